@@ -1,0 +1,280 @@
+"""Compiled inner loops of the image model (numba).
+
+All positions here are in pixels, ``(col, row)``; tables as in
+:class:`napari_grain3d.core.probe.FootprintTable`.  Each atom touches only the
+``(2R+2)²`` pixels of its footprint, so every routine costs what it touches.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+_JIT = dict(cache=True, nogil=True, fastmath=False)
+
+
+@nb.njit(**_JIT)
+def _phase(c, S):
+    c0 = math.floor(c)
+    g = (c - c0) * S
+    gi = math.floor(g)
+    return int(c0), int(gi), g - gi
+
+
+@nb.njit(**_JIT)
+def render_into(img, pos, amp, T, S, R, sign):
+    """``img += sign * Σ_j amp_j T(· − pos_j)``."""
+    H, W = img.shape
+    for j in range(pos.shape[0]):
+        cx0, gix, fx = _phase(pos[j, 0], S)
+        cy0, giy, fy = _phase(pos[j, 1], S)
+        a = sign * amp[j]
+        for dy in range(-R, R + 2):
+            row = cy0 + dy
+            if row < 0 or row >= H:
+                continue
+            qy = (dy + R + 1) * S - giy - 1
+            for dx in range(-R, R + 2):
+                col = cx0 + dx
+                if col < 0 or col >= W:
+                    continue
+                qx = (dx + R + 1) * S - gix - 1
+                v = (fy * (fx * T[qy, qx] + (1 - fx) * T[qy, qx + 1])
+                     + (1 - fy) * (fx * T[qy + 1, qx] + (1 - fx) * T[qy + 1, qx + 1]))
+                img[row, col] += a * v
+
+
+@nb.njit(**_JIT)
+def _sample(T, qy, qx, fy, fx):
+    return (fy * (fx * T[qy, qx] + (1 - fx) * T[qy, qx + 1])
+            + (1 - fy) * (fx * T[qy + 1, qx] + (1 - fx) * T[qy + 1, qx + 1]))
+
+
+@nb.njit(**_JIT)
+def gather_gradients(g, pos, amp, T, Tx, Ty, S, R, dpos, damp):
+    """Per-atom gradients of ``L`` given the pixel gradient ``g = ∂L/∂model``.
+
+    ``dpos[j] = ∂L/∂(col, row)_j``, ``damp[j] = ∂L/∂amp_j``.
+    """
+    H, W = g.shape
+    for j in range(pos.shape[0]):
+        cx0, gix, fx = _phase(pos[j, 0], S)
+        cy0, giy, fy = _phase(pos[j, 1], S)
+        sa = 0.0
+        sx = 0.0
+        sy = 0.0
+        for dy in range(-R, R + 2):
+            row = cy0 + dy
+            if row < 0 or row >= H:
+                continue
+            qy = (dy + R + 1) * S - giy - 1
+            for dx in range(-R, R + 2):
+                col = cx0 + dx
+                if col < 0 or col >= W:
+                    continue
+                gv = g[row, col]
+                if gv == 0.0:
+                    continue
+                qx = (dx + R + 1) * S - gix - 1
+                sa += gv * _sample(T, qy, qx, fy, fx)
+                sx += gv * _sample(Tx, qy, qx, fy, fx)
+                sy += gv * _sample(Ty, qy, qx, fy, fx)
+        damp[j] = sa
+        # offset u = pixel − atom, so ∂/∂atom = −∂/∂u
+        dpos[j, 0] = -amp[j] * sx
+        dpos[j, 1] = -amp[j] * sy
+
+
+@nb.njit(**_JIT)
+def scatter_adjoint(g, pos, amp, S, R, A):
+    """Fine-grid adjoint ``A += ∂L/∂T`` (for gradients w.r.t. the probe)."""
+    H, W = g.shape
+    for j in range(pos.shape[0]):
+        cx0, gix, fx = _phase(pos[j, 0], S)
+        cy0, giy, fy = _phase(pos[j, 1], S)
+        a = amp[j]
+        for dy in range(-R, R + 2):
+            row = cy0 + dy
+            if row < 0 or row >= H:
+                continue
+            qy = (dy + R + 1) * S - giy - 1
+            for dx in range(-R, R + 2):
+                col = cx0 + dx
+                if col < 0 or col >= W:
+                    continue
+                gv = g[row, col] * a
+                if gv == 0.0:
+                    continue
+                qx = (dx + R + 1) * S - gix - 1
+                A[qy, qx] += gv * fy * fx
+                A[qy, qx + 1] += gv * fy * (1 - fx)
+                A[qy + 1, qx] += gv * (1 - fy) * fx
+                A[qy + 1, qx + 1] += gv * (1 - fy) * (1 - fx)
+
+
+@nb.njit(**_JIT)
+def pixel_loss(m, d, poisson):
+    """Loss of one pixel: Poisson deviance or squared error."""
+    if poisson:
+        mm = m if m > 1e-9 else 1e-9
+        if d > 0:
+            return 2.0 * (d * math.log(d / mm) - (d - mm))
+        return 2.0 * mm
+    r = m - d
+    return r * r
+
+
+@nb.njit(**_JIT)
+def local_delta(model, data, valid, pos, amp, T, S, R, poisson, apply):
+    """Change in the loss from adding ``amp_j T(· − pos_j)`` for each j (signed amps).
+
+    The pixels touched by all listed footprints are evaluated once, so a move
+    (remove old, add new) or a merge is priced exactly.  With ``apply`` the
+    change is written into ``model``; otherwise ``model`` is left untouched.
+    """
+    H, W = model.shape
+    # bounding box of the touched pixels
+    r0 = H
+    r1 = -1
+    c0 = W
+    c1 = -1
+    for j in range(pos.shape[0]):
+        cx = int(math.floor(pos[j, 0]))
+        cy = int(math.floor(pos[j, 1]))
+        r0 = min(r0, max(cy - R, 0))
+        r1 = max(r1, min(cy + R + 1, H - 1))
+        c0 = min(c0, max(cx - R, 0))
+        c1 = max(c1, min(cx + R + 1, W - 1))
+    if r1 < r0 or c1 < c0:
+        return 0.0
+    patch = np.zeros((r1 - r0 + 1, c1 - c0 + 1))
+    for j in range(pos.shape[0]):
+        cx0, gix, fx = _phase(pos[j, 0], S)
+        cy0, giy, fy = _phase(pos[j, 1], S)
+        for dy in range(-R, R + 2):
+            row = cy0 + dy
+            if row < r0 or row > r1:
+                continue
+            qy = (dy + R + 1) * S - giy - 1
+            for dx in range(-R, R + 2):
+                col = cx0 + dx
+                if col < c0 or col > c1:
+                    continue
+                qx = (dx + R + 1) * S - gix - 1
+                patch[row - r0, col - c0] += amp[j] * _sample(T, qy, qx, fy, fx)
+    delta = 0.0
+    for row in range(r0, r1 + 1):
+        for col in range(c0, c1 + 1):
+            p = patch[row - r0, col - c0]
+            if p == 0.0:
+                continue
+            if valid[row, col]:
+                m = model[row, col]
+                delta += pixel_loss(m + p, data[row, col], poisson) - pixel_loss(
+                    m, data[row, col], poisson)
+            if apply:
+                model[row, col] += p
+    return delta
+
+
+@nb.njit(**_JIT)
+def fisher_blocks(pos, amp, T, Tx, Ty, S, R, inv_var, nbr_ptr, nbr_idx, out):
+    """Fisher information between each atom and its listed neighbours.
+
+    Parameters per atom are ``(col, row, amp)``.  ``inv_var`` is the inverse
+    noise variance per pixel (0 where masked).  ``out[p]`` is the 3×3 block
+    between atom ``i`` and neighbour ``nbr_idx[p]`` for ``p`` in
+    ``nbr_ptr[i]:nbr_ptr[i+1]``.
+    """
+    H, W = inv_var.shape
+    for i in range(pos.shape[0]):
+        cxi, gxi, fxi = _phase(pos[i, 0], S)
+        cyi, gyi, fyi = _phase(pos[i, 1], S)
+        for p in range(nbr_ptr[i], nbr_ptr[i + 1]):
+            k = nbr_idx[p]
+            cxk, gxk, fxk = _phase(pos[k, 0], S)
+            cyk, gyk, fyk = _phase(pos[k, 1], S)
+            acc = np.zeros((3, 3))
+            for dy in range(-R, R + 2):
+                row = cyi + dy
+                if row < 0 or row >= H:
+                    continue
+                dyk = row - cyk
+                if dyk < -R or dyk > R + 1:
+                    continue
+                qyi = (dy + R + 1) * S - gyi - 1
+                qyk = (dyk + R + 1) * S - gyk - 1
+                for dx in range(-R, R + 2):
+                    col = cxi + dx
+                    if col < 0 or col >= W:
+                        continue
+                    w = inv_var[row, col]
+                    if w == 0.0:
+                        continue
+                    dxk = col - cxk
+                    if dxk < -R or dxk > R + 1:
+                        continue
+                    qxi = (dx + R + 1) * S - gxi - 1
+                    qxk = (dxk + R + 1) * S - gxk - 1
+                    gi0 = -amp[i] * _sample(Tx, qyi, qxi, fyi, fxi)
+                    gi1 = -amp[i] * _sample(Ty, qyi, qxi, fyi, fxi)
+                    gi2 = _sample(T, qyi, qxi, fyi, fxi)
+                    gk0 = -amp[k] * _sample(Tx, qyk, qxk, fyk, fxk)
+                    gk1 = -amp[k] * _sample(Ty, qyk, qxk, fyk, fxk)
+                    gk2 = _sample(T, qyk, qxk, fyk, fxk)
+                    a = (gi0, gi1, gi2)
+                    b = (gk0, gk1, gk2)
+                    for u in range(3):
+                        for v in range(3):
+                            acc[u, v] += w * a[u] * b[v]
+            out[p] = acc
+
+
+@nb.njit(**_JIT)
+def gauss_newton_terms(g, w, pos, amp, T, Tx, Ty, S, R, G, grad_a, H_aa, H_ga):
+    """Per-atom Gauss–Newton terms over each footprint.
+
+    ``g`` = ∂L/∂model, ``w`` = GN weight per pixel (∂²L/∂model², 0 where
+    masked).  Atom parameters are ``(col, row, amp)``.  ``G`` (ng, H, W) are
+    image derivatives w.r.t. global parameters (ng may be 0).  Fills
+    ``grad_a`` (N, 3), ``H_aa`` (N, 3, 3) and ``H_ga`` (N, ng, 3).
+    """
+    Hh, Ww = g.shape
+    ng = G.shape[0]
+    for j in range(pos.shape[0]):
+        cx0, gix, fx = _phase(pos[j, 0], S)
+        cy0, giy, fy = _phase(pos[j, 1], S)
+        ga = np.zeros(3)
+        Ha = np.zeros((3, 3))
+        Hg = np.zeros((ng, 3))
+        for dy in range(-R, R + 2):
+            row = cy0 + dy
+            if row < 0 or row >= Hh:
+                continue
+            qy = (dy + R + 1) * S - giy - 1
+            for dx in range(-R, R + 2):
+                col = cx0 + dx
+                if col < 0 or col >= Ww:
+                    continue
+                wv = w[row, col]
+                if wv == 0.0:
+                    continue
+                qx = (dx + R + 1) * S - gix - 1
+                a0 = -amp[j] * _sample(Tx, qy, qx, fy, fx)
+                a1 = -amp[j] * _sample(Ty, qy, qx, fy, fx)
+                a2 = _sample(T, qy, qx, fy, fx)
+                a = (a0, a1, a2)
+                gv = g[row, col]
+                for u in range(3):
+                    ga[u] += gv * a[u]
+                    for v in range(3):
+                        Ha[u, v] += wv * a[u] * a[v]
+                for i in range(ng):
+                    gi = G[i, row, col] * wv
+                    for u in range(3):
+                        Hg[i, u] += gi * a[u]
+        grad_a[j] = ga
+        H_aa[j] = Ha
+        H_ga[j] = Hg

@@ -1,0 +1,119 @@
+"""Comparing a fitted atom list with a reference (ground truth or a peer's)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+__all__ = ["match_points", "MatchScore", "DetectionScore", "detection_score"]
+
+
+@dataclass
+class MatchScore:
+    """One-to-one matching of ``found`` against ``reference`` within ``tolerance``."""
+
+    n_reference: int
+    n_found: int
+    n_matched: int
+    recall: float
+    precision: float
+    mean_error: float            # mean Euclidean distance of matched pairs
+    rms_error_per_coord: float   # sqrt(mean(dx² + dy²) / 2)
+    pairs: np.ndarray            # (M, 2) indices (reference, found)
+    errors: np.ndarray           # (M, 2) found − reference
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in (
+            "n_reference", "n_found", "n_matched", "recall", "precision",
+            "mean_error", "rms_error_per_coord")}
+
+
+def match_points(reference, found, tolerance: float) -> MatchScore:
+    """Optimal one-to-one assignment of points within ``tolerance`` (same units)."""
+    ref = np.asarray(reference, float).reshape(-1, 2)
+    fnd = np.asarray(found, float).reshape(-1, 2)
+    pairs = np.zeros((0, 2), int)
+    if len(ref) and len(fnd):
+        near = cKDTree(fnd).query_ball_point(ref, tolerance)
+        ri = np.repeat(np.arange(len(ref)), [len(n) for n in near])
+        fi = np.fromiter((j for n in near for j in n), int, count=len(ri))
+        if len(ri):
+            rows, cols = np.unique(ri), np.unique(fi)
+            big = 1e6
+            cost = np.full((len(rows), len(cols)), big)
+            cost[np.searchsorted(rows, ri), np.searchsorted(cols, fi)] = np.hypot(
+                *(fnd[fi] - ref[ri]).T)
+            a, b = linear_sum_assignment(cost)
+            ok = cost[a, b] < big
+            pairs = np.c_[rows[a[ok]], cols[b[ok]]]
+    err = fnd[pairs[:, 1]] - ref[pairs[:, 0]] if len(pairs) else np.zeros((0, 2))
+    m = len(pairs)
+    d = np.hypot(err[:, 0], err[:, 1])
+    return MatchScore(
+        n_reference=len(ref), n_found=len(fnd), n_matched=m,
+        recall=m / len(ref) if len(ref) else float("nan"),
+        precision=m / len(fnd) if len(fnd) else float("nan"),
+        mean_error=float(d.mean()) if m else float("nan"),
+        rms_error_per_coord=float(np.sqrt(np.mean(err**2))) if m else float("nan"),
+        pairs=pairs, errors=err)
+
+
+@dataclass
+class DetectionScore:
+    """Recall and precision of atoms inside the field of view."""
+
+    recall: float
+    precision: float
+    mean_error_A: float
+    rms_error_per_coord_A: float
+    n_truth: int
+    n_found: int
+    match: MatchScore
+
+    def as_dict(self) -> dict:
+        return {"recall": self.recall, "precision": self.precision,
+                "mean_error_A": self.mean_error_A,
+                "rms_error_per_coord_A": self.rms_error_per_coord_A,
+                "n_truth_in_field": self.n_truth, "n_found_in_field": self.n_found}
+
+
+def in_field(points_A, pixel_size, shape, border_A=0.0):
+    """Which points lie inside the image (pixel centres at integer indices)."""
+    px = np.asarray(points_A, float).reshape(-1, 2) / pixel_size
+    b = border_A / pixel_size
+    H, W = shape
+    return ((px[:, 0] >= -0.5 + b) & (px[:, 0] <= W - 0.5 - b)
+            & (px[:, 1] >= -0.5 + b) & (px[:, 1] <= H - 0.5 - b))
+
+
+def detection_score(truth_A, found_A, pixel_size, shape, tolerance_A=0.5,
+                    border_A=0.5, valid=None) -> DetectionScore:
+    """Score atoms within the field, ``border_A`` in from its edge (and on
+    valid pixels, if given): recall counts truth atoms there matched to any
+    found atom, precision found atoms there matched to any truth atom, one to
+    one within ``tolerance_A``."""
+    t = np.asarray(truth_A, float).reshape(-1, 2)
+    f = np.asarray(found_A, float).reshape(-1, 2)
+    m = match_points(t, f, tolerance_A)
+    t_in = in_field(t, pixel_size, shape, border_A)
+    f_in = in_field(f, pixel_size, shape, border_A)
+    if valid is not None:
+        for pts, sel in ((t, t_in), (f, f_in)):
+            px = np.clip(np.round(pts / pixel_size).astype(int), 0, np.array(shape)[::-1] - 1)
+            sel &= valid[px[:, 1], px[:, 0]]
+    t_matched = np.zeros(len(t), bool)
+    f_matched = np.zeros(len(f), bool)
+    t_matched[m.pairs[:, 0]] = True
+    f_matched[m.pairs[:, 1]] = True
+    sel = t_in[m.pairs[:, 0]]
+    err = m.errors[sel]
+    d = np.hypot(err[:, 0], err[:, 1])
+    return DetectionScore(
+        recall=float(t_matched[t_in].mean()) if t_in.any() else float("nan"),
+        precision=float(f_matched[f_in].mean()) if f_in.any() else float("nan"),
+        mean_error_A=float(d.mean()) if len(d) else float("nan"),
+        rms_error_per_coord_A=float(np.sqrt(np.mean(err**2))) if len(d) else float("nan"),
+        n_truth=int(t_in.sum()), n_found=int(f_in.sum()), match=m)

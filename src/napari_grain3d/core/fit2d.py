@@ -1,0 +1,882 @@
+"""2D atom fitting: the paper's stochastic loop, made fast, plus joint refinement.
+
+Default fit (:func:`fit_atoms_2d`):
+
+1. start from matched-filter peaks (``init="peaks"``), from nothing
+   (``init="empty"``, as in the paper) or from given positions;
+2. stochastic structure phase, the paper's rule (a position; move the nearest
+   atom within ``r_cut`` there or add one; merge pairs closer than ``r_nbr``;
+   accept only if the error decreases), with positions drawn from the residual
+   as well as uniformly, and each trial priced over the pixels it touches;
+3. stochastic aberration phase (random moves of one probe parameter,
+   accept-if-better), which also picks the branch of the even aberrations;
+4. joint gradient refinement of all positions, intensities, background,
+   aberrations and source size (L-BFGS-B, analytic gradients);
+5. repeat 2–4 until the structure stops changing; then Cramér–Rao
+   uncertainties from the Fisher information of the noise model.
+
+:func:`fit_atoms_2d_paper` is the faithful paper-style loop (full
+re-simulation at every trial, sum of squared differences), kept for
+side-by-side benchmarks.
+
+Both are generators underneath (``iter_*``) that yield :class:`Progress` and
+return the :class:`~napari_grain3d.core.types.Model2D`, so a GUI can show
+progress and stop at the next yield.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+from scipy import ndimage as ndi
+from scipy.spatial import cKDTree
+
+from . import _kernels
+from .prepare import check_resolvable, estimate_noise_model
+from .probe import PROBE_PARAM_KEYS, FootprintTable, footprint_table
+from .types import Aberrations, FitTrace, Model2D, ProbeParams, View
+
+__all__ = ["FitSettings", "Progress", "fit_atoms_2d", "iter_fit_atoms_2d",
+           "fit_atoms_2d_paper", "iter_fit_atoms_2d_paper"]
+
+N_PROBE = len(PROBE_PARAM_KEYS)
+
+
+@dataclass
+class FitSettings:
+    """Parameters of the 2D fit (lengths in Å).
+
+    Attributes
+    ----------
+    probe : starting :class:`ProbeParams` (voltage, aperture, aberrations,
+        source size).  ``C30`` stays fixed.
+    init : ``"peaks"`` (matched-filter peaks), ``"empty"`` (no atoms, as in
+        the paper) or an (N, 2) array of ``(x, y)`` positions in Å.
+    noise : ``"auto"``, ``"poisson"`` (raw counts) or ``"gaussian"``.
+    r_cut_A, r_nbr_A : the paper's move radius and merge radius.
+    fit_aberrations, fit_source_size : refine the probe.
+    per_atom_intensity : refine one intensity per atom (else one scale).
+    gamma : exponent of the ``Z**gamma`` contrast.
+    radius_A, oversample : footprint radius and table oversampling.
+    max_rounds : structure/refinement rounds at most.
+    uniform_trials : uniformly placed trials per round (the paper's proposals).
+    aberration_trials : stochastic aberration trials per round.
+    refine_maxiter : Gauss–Newton iterations per refinement.
+    seed : random seed; the same seed gives the same result.
+    """
+
+    probe: ProbeParams = field(default_factory=ProbeParams)
+    init: object = "peaks"
+    noise: str = "auto"
+    r_cut_A: float = 0.5
+    r_nbr_A: float = 1.0
+    fit_aberrations: bool = True
+    fit_source_size: bool = True
+    per_atom_intensity: bool = True
+    gamma: float = 1.6
+    radius_A: float = 2.5
+    oversample: int = 8
+    max_rounds: int = 4
+    uniform_trials: int = 2000
+    aberration_trials: int = 60
+    refine_maxiter: int = 40
+    seed: int = 0
+
+    def __post_init__(self):
+        if isinstance(self.probe, dict):
+            self.probe = ProbeParams(**self.probe)
+        if self.noise not in ("auto", "poisson", "gaussian"):
+            raise ValueError(f"noise must be 'auto', 'poisson' or 'gaussian', got {self.noise!r}")
+        if not 0 < self.r_cut_A <= 0.5:
+            raise ValueError(f"r_cut_A must be in (0, 0.5] Å (paper), got {self.r_cut_A}")
+        if not 0 < self.r_nbr_A <= 1.0:
+            raise ValueError(f"r_nbr_A must be in (0, 1] Å (paper), got {self.r_nbr_A}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["probe"] = self.probe.to_dict()
+        if not isinstance(self.init, str):
+            d["init"] = f"given positions ({len(np.asarray(self.init))} atoms)"
+        return d
+
+
+@dataclass
+class Progress:
+    """What a running fit reports at each yield."""
+
+    phase: str
+    step: int
+    sigma: float
+    n_atoms: int
+    fraction: float = float("nan")   # rough fraction of the work done
+    message: str = ""
+
+
+# --------------------------------------------------------------------------
+# the objective
+
+
+class _Problem:
+    """Data, noise model and the image model for one view, in pixel units."""
+
+    def __init__(self, view: View, settings: FitSettings):
+        self.view = view
+        self.s = settings
+        self.P = view.pixel_size
+        valid = view.valid
+        self.valid = valid
+        self.data = np.where(valid, view.image, 0.0)
+        noise = settings.noise
+        if noise == "auto":
+            noise = estimate_noise_model(view.image, valid)
+        self.noise = noise
+        self.poisson = noise == "poisson"
+        if self.poisson and view.image[valid].min() < 0:
+            raise ValueError("noise='poisson' needs non-negative counts; use noise='gaussian' "
+                             "for background-subtracted or filtered images.")
+        self.n_valid = int(valid.sum())
+        self.C30 = settings.probe.aberrations.C30
+        self._cache = None
+
+    # probe parameter vector ↔ ProbeParams
+    def probe_vector(self, probe: ProbeParams) -> np.ndarray:
+        return np.r_[probe.aberrations.to_vector(), probe.source_sigma_A]
+
+    def probe_from(self, v) -> ProbeParams:
+        return replace(self.s.probe, aberrations=Aberrations.from_vector(v[:7], self.C30),
+                       source_sigma_A=float(max(v[7], 0.0)))
+
+    def table(self, v, derivatives=False) -> FootprintTable:
+        key = (tuple(np.round(v, 12)), derivatives)
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        if self._cache is not None and derivatives is False and self._cache[0][0] == key[0]:
+            return self._cache[1]
+        t = footprint_table(self.probe_from(v), self.P, self.s.radius_A, self.s.oversample,
+                            derivatives=derivatives)
+        self._cache = (key, t)
+        return t
+
+    def model(self, pos, amp, bg, table):
+        img = np.full(self.data.shape, float(bg))
+        if len(pos):
+            _kernels.render_into(img, np.ascontiguousarray(pos), np.ascontiguousarray(amp),
+                                 table.T, table.oversample, table.radius, 1.0)
+        return img
+
+    def loss(self, model, grad=False):
+        d, v = self.data, self.valid
+        if self.poisson:
+            m = np.maximum(model, 1e-9)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                term = np.where(d > 0, d * np.log(d / m), 0.0) - (d - m)
+            L = 2.0 * float(np.sum(term[v]))
+            if grad:
+                g = np.where(v, 2.0 * (1.0 - d / m), 0.0)
+                # below the floor the deviance is flat; push the model up again
+                g = np.where(model < 1e-9, -2.0 * d / 1e-9, g) * v
+                return L, g
+            return L
+        r = np.where(v, model - d, 0.0)
+        L = float(np.sum(r * r))
+        return (L, 2.0 * r) if grad else L
+
+    def inv_var(self, model, pos=None, amp=None):
+        """Inverse noise variance per pixel (0 where masked)."""
+        if self.poisson:
+            return np.where(self.valid, 1.0 / np.maximum(model, 1e-6), 0.0)
+        r = np.where(self.valid, model - self.data, 0.0)
+        n_par = 3 * (0 if pos is None else len(pos)) + 1
+        var = float(np.sum(r * r)) / max(self.n_valid - n_par, 1)
+        return np.where(self.valid, 1.0 / max(var, 1e-30), 0.0)
+
+
+# --------------------------------------------------------------------------
+# initialisation
+
+
+def _sample_footprint(table: FootprintTable) -> np.ndarray:
+    """The footprint of an atom at a pixel centre, on the pixel grid."""
+    S, R = table.oversample, table.radius
+    idx = np.arange(0, 2 * R + 3) * S
+    idx = idx[idx < table.T.shape[0]]
+    return table.T[np.ix_(idx, idx)]
+
+
+def _background_guess(prob: _Problem) -> float:
+    sm = ndi.uniform_filter(np.where(prob.valid, prob.data, np.nan), 3, mode="nearest")
+    vals = sm[prob.valid & np.isfinite(sm)]
+    return float(np.percentile(vals, 2)) if vals.size else 0.0
+
+
+def _find_peaks(prob: _Problem, image, min_sep_A=1.0, smooth_A=0.3):
+    """Local maxima of a lightly smoothed image, at least ``min_sep_A`` apart
+    (the higher one kept), on valid pixels; returns (rows, cols, values)."""
+    from skimage.feature import peak_local_max
+
+    sm = ndi.gaussian_filter(np.where(prob.valid, image, 0.0), smooth_A / prob.P)
+    norm = ndi.gaussian_filter(prob.valid.astype(float), smooth_A / prob.P)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sm = np.where(norm > 0.5, sm / norm, 0.0)
+    pk = peak_local_max(sm, min_distance=max(1, int(round(0.4 / prob.P))),
+                        threshold_abs=0.0, exclude_border=False)
+    pk = pk[prob.valid[pk[:, 0], pk[:, 1]]]
+    vals = sm[pk[:, 0], pk[:, 1]]
+    order = np.argsort(-vals)
+    pk, vals = pk[order], vals[order]
+    keep = np.ones(len(pk), bool)
+    if len(pk):
+        tree = cKDTree(pk)
+        for i in range(len(pk)):
+            if keep[i]:
+                for j in tree.query_ball_point(pk[i], min_sep_A / prob.P):
+                    if j > i:
+                        keep[j] = False
+    return pk[keep, 0], pk[keep, 1], vals[keep]
+
+
+def _peak_start(prob: _Problem, table):
+    bg = _background_guess(prob)
+    rows, cols, vals = _find_peaks(prob, prob.data - bg)
+    if len(vals) == 0:
+        return np.zeros((0, 2)), np.zeros(0), bg
+    typical = np.median(vals[vals >= np.median(vals)])
+    keep = vals > 0.35 * typical
+    pos = np.c_[cols[keep], rows[keep]].astype(float)
+    # peak height / footprint peak overestimates (neighbours overlap): scale down
+    amp = np.full(len(pos), 0.7 * typical / table.peak)
+    return pos, amp, bg
+
+
+# --------------------------------------------------------------------------
+# stochastic structure phase (local pricing)
+
+
+class _Structure:
+    """Mutable atom list with the current model image, for stochastic trials."""
+
+    def __init__(self, prob: _Problem, table, pos, amp, bg, rng):
+        self.prob, self.table, self.rng = prob, table, rng
+        self.pos = [tuple(p) for p in np.asarray(pos, float).reshape(-1, 2)]
+        self.amp = list(np.asarray(amp, float))
+        self.model = prob.model(np.asarray(pos, float).reshape(-1, 2),
+                                np.asarray(amp, float), bg, table)
+        self.sigma = prob.loss(self.model)
+        self.r_cut = prob.s.r_cut_A / prob.P
+        self.r_nbr = prob.s.r_nbr_A / prob.P
+        self.accepted = {"add": 0, "move": 0, "merge": 0, "remove": 0}
+
+    def _delta(self, pos, amp, apply):
+        t, p = self.table, self.prob
+        return _kernels.local_delta(
+            self.model, p.data, p.valid, np.asarray(pos, float).reshape(-1, 2),
+            np.asarray(amp, float), t.T, t.oversample, t.radius, p.poisson, apply)
+
+    def _tree(self):
+        return cKDTree(np.asarray(self.pos)) if self.pos else None
+
+    def typical_amp(self):
+        return float(np.median(self.amp)) if self.amp else None
+
+    def trial_at(self, xy, amp_new, tree=None):
+        """The paper's rule at position ``xy``; returns True if accepted."""
+        tree = tree if tree is not None else self._tree()
+        xy = (float(xy[0]), float(xy[1]))
+        j = None
+        if tree is not None:
+            d, j = tree.query(xy)
+            if not np.isfinite(d) or d > self.r_cut or j >= len(self.pos):
+                j = None
+        changes_pos, changes_amp = [], []
+        if j is not None:                       # move atom j to xy
+            kind = "move"
+            changes_pos += [self.pos[j], xy]
+            changes_amp += [-self.amp[j], self.amp[j]]
+            a_here = self.amp[j]
+            exclude = {j}
+        else:
+            kind = "add"
+            changes_pos.append(xy)
+            changes_amp.append(amp_new)
+            a_here = amp_new
+            exclude = set()
+        # merge with a neighbour closer than r_nbr: the pair becomes one atom
+        k = None
+        if tree is not None:
+            for kk in tree.query_ball_point(xy, self.r_nbr):
+                if kk not in exclude and kk < len(self.pos):
+                    k = kk
+                    break
+        if k is not None:
+            kind = "merge"
+            mid = ((xy[0] + self.pos[k][0]) / 2, (xy[1] + self.pos[k][1]) / 2)
+            a_mid = max(a_here, self.amp[k])
+            changes_pos = changes_pos[:-1] + [self.pos[k], mid]
+            changes_amp = changes_amp[:-1] + [-self.amp[k], a_mid]
+        dL = self._delta(changes_pos, changes_amp, False)
+        if dL < 0:
+            self._delta(changes_pos, changes_amp, True)
+            self.sigma += dL
+            if kind == "move":
+                self.pos[j] = xy
+            elif kind == "add":
+                self.pos.append(xy)
+                self.amp.append(amp_new)
+            else:
+                if j is not None:
+                    drop = sorted({j, k}, reverse=True)
+                else:
+                    drop = [k]
+                for d_ in drop:
+                    del self.pos[d_]
+                    del self.amp[d_]
+                self.pos.append(mid)
+                self.amp.append(a_mid)
+            self.accepted[kind] += 1
+            return True
+        return False
+
+    def try_remove(self, j):
+        dL = self._delta([self.pos[j]], [-self.amp[j]], False)
+        if dL < 0:
+            self._delta([self.pos[j]], [-self.amp[j]], True)
+            self.sigma += dL
+            del self.pos[j]
+            del self.amp[j]
+            self.accepted["remove"] += 1
+            return True
+        return False
+
+    def arrays(self):
+        return np.asarray(self.pos, float).reshape(-1, 2), np.asarray(self.amp, float)
+
+
+def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
+    """One stochastic structure round; yields progress; returns new (pos, amp, changed)."""
+    st = _Structure(prob, table, pos, amp, bg, rng)
+    H, W = prob.data.shape
+    a0 = st.typical_amp() or default_amp
+    # 1. atoms the data do not support (from the end, so indices stay valid)
+    for j in range(len(st.pos) - 1, -1, -1):
+        st.try_remove(j)
+    yield st
+    # 2. residual-guided trials: where the data exceed the model by an atom
+    rows, cols, vals = _find_peaks(prob, prob.data - st.model, min_sep_A=0.7)
+    tree = st._tree()
+    for rr, cc in zip(rows[vals > 0.3 * a0 * table.peak], cols[vals > 0.3 * a0 * table.peak]):
+        if st.trial_at((cc, rr), a0, tree):
+            tree = st._tree()
+    yield st
+    # 3. the paper's uniform trials (also fine-tune positions)
+    tree = st._tree()
+    xs = rng.uniform(-0.5, W - 0.5, n_uniform)
+    ys = rng.uniform(-0.5, H - 0.5, n_uniform)
+    for i in range(n_uniform):
+        if st.trial_at((xs[i], ys[i]), a0, tree):
+            tree = st._tree()
+    yield st
+    return st
+
+
+def _drop_outside(prob, pos, amp):
+    """Drop atoms the data cannot see: centres more than a footprint radius
+    outside the field or from any valid pixel, or with no intensity left.
+    Edge atoms stay: they image into the field (the paper keeps them as
+    background)."""
+    H, W = prob.data.shape
+    if not len(pos):
+        return pos, amp
+    m = prob.s.radius_A / prob.P
+    inside = ((pos[:, 0] >= -m) & (pos[:, 0] <= W - 1 + m)
+              & (pos[:, 1] >= -m) & (pos[:, 1] <= H - 1 + m))
+    near = ndi.maximum_filter(prob.valid, size=2 * int(round(m)) + 1)
+    ri = np.clip(np.round(pos[:, 1]).astype(int), 0, H - 1)
+    ci = np.clip(np.round(pos[:, 0]).astype(int), 0, W - 1)
+    keep = inside & near[ri, ci] & (amp > 1e-3 * max(np.median(amp), 1e-12))
+    return pos[keep], amp[keep]
+
+
+# --------------------------------------------------------------------------
+# stochastic aberration phase
+
+
+def _aberration_round(prob, pos, amp, bg, pvec, rng, n_trials, fit_source):
+    """Random single-parameter moves of the probe, accept if the error decreases."""
+    table = prob.table(pvec)
+    best = prob.loss(prob.model(pos, amp, bg, table))
+    # step sizes (Å): even aberrations matter at ~λ/α² scale, odd at ~λ/α³
+    lam_alpha2 = 0.0487 / (prob.s.probe.semiangle_mrad * 1e-3) ** 2 / 20
+    steps = np.array([1, 1, 1, 10, 10, 10, 10, 0.05]) * lam_alpha2 * np.r_[np.ones(7), 0.02]
+    steps[7] = 0.05
+    free = list(range(7)) + ([7] if fit_source else [])
+    # the intensity is blind to the sign of the even aberrations when C30 = 0:
+    # try the mirrored branch explicitly once, keep the better
+    mirror = pvec.copy()
+    mirror[:3] *= -1
+    if np.any(mirror != pvec):
+        L = prob.loss(prob.model(pos, amp, bg, prob.table(mirror)))
+        if L < best:
+            best, pvec = L, mirror
+    accepted = 0
+    for t in range(n_trials):
+        i = free[rng.integers(len(free))]
+        trial = pvec.copy()
+        trial[i] += steps[i] * rng.normal() * (3 if t < n_trials // 2 else 1)
+        if trial[7] < 0:
+            continue
+        L = prob.loss(prob.model(pos, amp, bg, prob.table(trial)))
+        if L < best:
+            best, pvec = L, trial
+            accepted += 1
+        if t % 10 == 9:
+            yield best
+    return pvec, best, accepted
+
+
+# --------------------------------------------------------------------------
+# joint refinement
+
+
+def _global_images(prob, pos, amp, table, free_probe, per_atom, Zg):
+    """Image derivatives w.r.t. the global parameters: background, the free
+    probe parameters and (without per-atom intensities) the scale."""
+    S, R = table.oversample, table.radius
+    G = [prob.valid.astype(float)]
+    if free_probe is not None and free_probe.any():
+        dT = table.probe_derivative_tables()
+        for k in np.nonzero(free_probe)[0]:
+            img = np.zeros(prob.data.shape)
+            _kernels.render_into(img, pos, amp, dT[k], S, R, 1.0)
+            G.append(img)
+    if not per_atom:
+        img = np.zeros(prob.data.shape)
+        _kernels.render_into(img, pos, np.ascontiguousarray(Zg), table.T, S, R, 1.0)
+        G.append(img)
+    return np.ascontiguousarray(np.array(G))
+
+
+def _gn_weights(prob, model):
+    """Gauss–Newton (Fisher-scoring) curvature of the per-pixel loss."""
+    if prob.poisson:
+        return np.where(prob.valid, 2.0 / np.maximum(model, 1e-6), 0.0)
+    return 2.0 * prob.valid
+
+
+def _schur_solve(grad_a, H_aa, H_ga, g_g, H_gg, lam, k):
+    """Solve the damped GN system with block-diagonal atoms (k params each)
+    and dense globals by the Schur complement; returns (δ_atoms, δ_globals)."""
+    N = len(grad_a)
+    ga = grad_a[:, :k]
+    Haa = H_aa[:, :k, :k].copy()
+    Hga = H_ga[:, :, :k]
+    d = np.einsum("nii->ni", Haa)
+    Haa[:, np.arange(k), np.arange(k)] += lam * d + 1e-12 * (d.max() + 1e-300)
+    Hgg = H_gg + lam * np.diag(np.diag(H_gg)) + 1e-12 * np.eye(len(H_gg)) * (np.diag(H_gg).max() + 1e-300)
+    X = np.linalg.solve(Haa, ga[..., None])[..., 0]                 # (N, k)
+    Y = np.linalg.solve(Haa, np.transpose(Hga, (0, 2, 1)))          # (N, k, ng)
+    Sg = Hgg - np.einsum("nik,nkj->ij", Hga, Y)
+    rg = g_g - np.einsum("nik,nk->i", Hga, X)
+    dg = -np.linalg.solve(Sg, rg)
+    da = -(X + np.einsum("nkj,j->nk", Y, dg))
+    if N == 0:
+        da = np.zeros((0, k))
+    return da, dg
+
+
+def _refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg, maxiter,
+            free_probe=None):
+    """Joint Gauss–Newton / Levenberg–Marquardt refinement of every atom's
+    position and intensity, the background, the probe and (without per-atom
+    intensities) the scale, with analytic Jacobians.  Atoms are coupled to
+    the globals exactly (Schur complement) and to each other through the
+    residual at every iteration.  Returns (pos, amp, bg, pvec, loss, n_iter)."""
+    pos = np.ascontiguousarray(pos, float)
+    amp = np.ascontiguousarray(amp, float)
+    if not with_probe:
+        free_probe = None
+    elif free_probe is None:
+        free_probe = np.ones(N_PROBE, bool)
+    k = 3 if per_atom else 2
+    scale = float(np.median(amp / Zg)) if len(amp) else 1.0
+    if not per_atom and len(amp):
+        amp = scale * Zg
+    lam = 1e-3
+    table = prob.table(pvec, derivatives=free_probe is not None)
+    model = prob.model(pos, amp, bg, table)
+    L, g = prob.loss(model, grad=True)
+    tol = 0.02 if prob.poisson else 1e-7 * L
+    n_iter = 0
+    for it in range(maxiter):
+        n_iter += 1
+        w = _gn_weights(prob, model)
+        G = _global_images(prob, pos, amp, table, free_probe, per_atom, Zg)
+        N = len(pos)
+        grad_a = np.zeros((N, 3))
+        H_aa = np.zeros((N, 3, 3))
+        H_ga = np.zeros((N, len(G), 3))
+        if N:
+            _kernels.gauss_newton_terms(g, w, pos, amp, table.T, table.Tx, table.Ty,
+                                        table.oversample, table.radius, G, grad_a, H_aa, H_ga)
+        Gf = G.reshape(len(G), -1)
+        g_g = Gf @ g.ravel()
+        H_gg = (Gf * w.ravel()) @ Gf.T
+        improved = False
+        for _ in range(8):
+            da, dg = _schur_solve(grad_a, H_aa, H_ga, g_g, H_gg, lam, k)
+            # a GN step of more than a pixel is not to be trusted: clip it
+            step = np.clip(da[:, :2], -1.0, 1.0)
+            p_new = np.ascontiguousarray(pos + step)
+            a_new = np.ascontiguousarray(np.maximum(amp + da[:, 2], 1e-6) if per_atom else amp)
+            i = 0
+            b_new = bg + dg[i]
+            i += 1
+            pv_new = pvec
+            if free_probe is not None:
+                pv_new = pvec.copy()
+                nf = int(free_probe.sum())
+                pv_new[free_probe] += dg[i:i + nf]
+                pv_new[7] = max(pv_new[7], 0.0)
+                i += nf
+            if not per_atom:
+                s_new = max(scale + dg[i], 1e-9)
+                a_new = np.ascontiguousarray(s_new * Zg)
+            t_new = prob.table(pv_new, derivatives=free_probe is not None)
+            m_new = prob.model(p_new, a_new, b_new, t_new)
+            L_new = prob.loss(m_new)
+            if L_new < L:
+                improved = True
+                dL = L - L_new
+                pos, amp, bg, pvec, table, model = p_new, a_new, b_new, pv_new, t_new, m_new
+                if not per_atom:
+                    scale = s_new
+                L, g = prob.loss(model, grad=True)
+                lam = max(lam / 3, 1e-6)
+                break
+            lam *= 4
+        if not improved or dL < tol:
+            break
+    return pos, amp, bg, np.array(pvec, float), float(L), n_iter
+
+
+# --------------------------------------------------------------------------
+# uncertainties
+
+
+def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
+    """Cramér–Rao standard deviations: per atom (col, row) and of the probe params."""
+    table = prob.table(pvec, derivatives=True)
+    model = prob.model(pos, amp, bg, table)
+    iv = prob.inv_var(model, pos, amp)
+    N = len(pos)
+    S, R = table.oversample, table.radius
+    tree = cKDTree(pos)
+    nbrs = tree.query_ball_point(pos, r_local_A / prob.P)
+    ptr = np.zeros(N + 1, np.int64)
+    ptr[1:] = np.cumsum([len(n) for n in nbrs])
+    idx = np.fromiter((k for n in nbrs for k in sorted(n)), np.int64, count=ptr[-1])
+    blocks = np.zeros((ptr[-1], 3, 3))
+    _kernels.fisher_blocks(pos, amp, table.T, table.Tx, table.Ty, S, R, iv, ptr, idx, blocks)
+    lookup = {}
+    for i in range(N):
+        for p in range(ptr[i], ptr[i + 1]):
+            lookup[(i, int(idx[p]))] = p
+    sig = np.full((N, 2), np.nan)
+    for i in range(N):
+        local = idx[ptr[i]:ptr[i + 1]]
+        m = len(local)
+        F = np.zeros((3 * m, 3 * m))
+        for a, ia in enumerate(local):
+            for b, ib in enumerate(local):
+                p = lookup.get((int(ia), int(ib)))
+                if p is not None:
+                    F[3 * a:3 * a + 3, 3 * b:3 * b + 3] = blocks[p]
+        a = int(np.nonzero(local == i)[0][0])
+        try:
+            C = np.linalg.inv(F)
+            sig[i] = np.sqrt(np.diag(C)[3 * a:3 * a + 2])
+        except np.linalg.LinAlgError:
+            pass
+    probe_sig = {}
+    if with_probe:
+        free = np.ones(N_PROBE, bool)
+        G = _global_images(prob, pos, amp, table, free, True, None)
+        g0 = np.zeros_like(model)
+        grad_a = np.zeros((N, 3))
+        F_aa = np.zeros((N, 3, 3))
+        F_ga = np.zeros((N, len(G), 3))
+        _kernels.gauss_newton_terms(g0, iv, pos, amp, table.T, table.Tx, table.Ty, S, R, G,
+                                    grad_a, F_aa, F_ga)
+        Gf = G.reshape(len(G), -1)
+        Fgg = (Gf * iv.ravel()) @ Gf.T
+        ok = np.linalg.det(F_aa) > 0
+        Y = np.linalg.solve(F_aa[ok], np.transpose(F_ga[ok], (0, 2, 1)))
+        Sg = Fgg - np.einsum("nik,nkj->ij", F_ga[ok], Y)
+        try:
+            sd = np.sqrt(np.abs(np.diag(np.linalg.inv(Sg))))
+            keys = ("background",) + PROBE_PARAM_KEYS
+            probe_sig = {k_: float(v) for k_, v in zip(keys, sd)}
+        except np.linalg.LinAlgError:
+            probe_sig = {}
+    return sig * prob.P, probe_sig
+
+
+# --------------------------------------------------------------------------
+# the default fit
+
+
+def _settings(settings, kwargs):
+    s = settings or FitSettings()
+    return replace(s, **kwargs) if kwargs else s
+
+
+def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs):
+    """Generator form of :func:`fit_atoms_2d`: yields :class:`Progress`, returns the model."""
+    s = _settings(settings, kwargs)
+    if not isinstance(view, View):
+        raise TypeError("view must be a napari_grain3d View (image, pixel size, mask)")
+    check_resolvable(view.shape, view.pixel_size)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(s.seed)
+    prob = _Problem(view, s)
+    trace = FitTrace()
+    step = 0
+    pvec = prob.probe_vector(s.probe)
+    table = prob.table(pvec)
+    Zval = 6.0
+
+    def zg(n):
+        return np.full(n, Zval ** s.gamma)
+
+    # 1. start
+    if isinstance(s.init, str) and s.init == "peaks":
+        pos, amp, bg = _peak_start(prob, table)
+    elif isinstance(s.init, str) and s.init == "empty":
+        pos, amp, bg = np.zeros((0, 2)), np.zeros(0), _background_guess(prob)
+    elif isinstance(s.init, str):
+        raise ValueError(f"init must be 'peaks', 'empty' or an (N, 2) array, got {s.init!r}")
+    else:
+        pos = np.asarray(s.init, float).reshape(-1, 2) / prob.P
+        bg = _background_guess(prob)
+        sm = ndi.gaussian_filter(prob.data - bg, 0.3 / prob.P)
+        H, W = prob.data.shape
+        ri = np.clip(np.round(pos[:, 1]).astype(int), 0, H - 1)
+        ci = np.clip(np.round(pos[:, 0]).astype(int), 0, W - 1)
+        amp = np.maximum(0.7 * sm[ri, ci] / table.peak, 1e-3)
+    default_amp = (np.percentile(prob.data[prob.valid], 99.5) - bg) / table.peak * 0.7
+    sigma = prob.loss(prob.model(pos, amp, bg, table))
+    trace.record(step, sigma, "init", len(pos), time.perf_counter() - t0)
+    yield Progress("init", step, sigma, len(pos), 0.0, f"{len(pos)} starting atoms")
+
+    if len(pos):
+        pos, amp, bg, pvec, sigma, ne = _refine(prob, pos, amp, bg, pvec, with_probe=False,
+                                                 per_atom=s.per_atom_intensity,
+                                                 Zg=zg(len(pos)), maxiter=15)
+        step += ne
+        trace.record(step, sigma, "refine", len(pos), time.perf_counter() - t0)
+        yield Progress("refine", step, sigma, len(pos), 0.05)
+
+    with_probe = s.fit_aberrations or s.fit_source_size
+    free = np.r_[np.full(7, s.fit_aberrations), s.fit_source_size]
+    for rnd in range(s.max_rounds):
+        # 2. stochastic structure
+        table = prob.table(pvec)
+        gen = _structure_round(prob, table, pos, amp, bg, rng, s.uniform_trials, default_amp)
+        while True:
+            try:
+                st = next(gen)
+            except StopIteration as stop:
+                st = stop.value
+                break
+            trace.record(step, st.sigma, "structure", len(st.pos), time.perf_counter() - t0)
+            yield Progress("structure", step, st.sigma, len(st.pos), (rnd + 0.3) / s.max_rounds)
+        step += 1
+        n_changed = st.accepted["add"] + st.accepted["remove"] + st.accepted["merge"]
+        pos, amp = st.arrays()
+        pos, amp = _drop_outside(prob, pos, amp)
+        if len(pos) == 0:
+            break
+        # 3. stochastic aberrations (on a structure refined with the current probe)
+        pos, amp, bg, pvec, sigma, ne = _refine(prob, pos, amp, bg, pvec, with_probe=False,
+                                                 per_atom=s.per_atom_intensity,
+                                                 Zg=zg(len(pos)), maxiter=15)
+        step += ne
+        if with_probe and rnd < 2 and s.aberration_trials:
+            gen = _aberration_round(prob, pos, amp, bg, pvec, rng, s.aberration_trials,
+                                    s.fit_source_size)
+            while True:
+                try:
+                    sig_ab = next(gen)
+                except StopIteration as stop:
+                    pvec, sigma, _ = stop.value
+                    break
+                step += 10
+                trace.record(step, sig_ab, "aberration", len(pos), time.perf_counter() - t0)
+                yield Progress("aberration", step, sig_ab, len(pos), (rnd + 0.5) / s.max_rounds)
+        # 4. joint refinement
+        pos, amp, bg, pvec, sigma, ne = _refine(prob, pos, amp, bg, pvec, with_probe=with_probe,
+                                                 per_atom=s.per_atom_intensity,
+                                                 Zg=zg(len(pos)), maxiter=s.refine_maxiter,
+                                                 free_probe=free)
+        step += ne
+        pos, amp = _drop_outside(prob, pos, amp)
+        trace.record(step, sigma, "refine", len(pos), time.perf_counter() - t0)
+        yield Progress("refine", step, sigma, len(pos), (rnd + 1) / s.max_rounds,
+                       f"round {rnd + 1}: {n_changed} atoms added/removed/merged")
+        if n_changed == 0 and rnd >= 1:
+            break
+
+    model = _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode="default")
+    yield Progress("done", step, model.sigma, model.n_atoms, 1.0)
+    return model
+
+
+def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
+    table = prob.table(pvec)
+    sigma = prob.loss(prob.model(pos, amp, bg, table))
+    if len(pos):
+        sig, probe_sig = _uncertainties(prob, pos, amp, bg, pvec, with_probe)
+    else:
+        sig, probe_sig = np.zeros((0, 2)), {}
+    Zs = np.full(len(pos), 6)
+    scale = float(np.median(amp / 6.0 ** s.gamma)) if len(amp) else float("nan")
+    params = s.to_dict()
+    params.update(mode=mode, noise_model=prob.noise, pixel_size_A=prob.P,
+                  image_shape=list(prob.data.shape), n_valid_pixels=prob.n_valid)
+    return Model2D(
+        positions=pos * prob.P, intensities=amp, uncertainties=sig, Z=Zs,
+        probe=prob.probe_from(pvec), background=float(bg), scale=scale,
+        pixel_size=prob.P, image_shape=tuple(prob.data.shape),
+        aberration_uncertainty=probe_sig, sigma=float(sigma), trace=trace, params=params,
+        runtime_s=time.perf_counter() - t0)
+
+
+def _drive(gen, progress=None):
+    while True:
+        try:
+            p = next(gen)
+        except StopIteration as stop:
+            return stop.value
+        if progress is not None:
+            progress(p)
+
+
+def fit_atoms_2d(view: View, settings: FitSettings | None = None, progress=None, **kwargs):
+    """Fit atoms (and the probe) to one view.
+
+    Parameters
+    ----------
+    view : :class:`View` (image, pixel size in Å, optional mask).
+    settings : :class:`FitSettings`; keyword arguments override its fields.
+    progress : optional callable receiving each :class:`Progress`.
+
+    Returns
+    -------
+    Model2D
+        Positions in Å with Cramér–Rao uncertainties, intensities, fitted
+        probe with its uncertainties, the σ trace and every parameter used.
+
+    Examples
+    --------
+    >>> from napari_grain3d import View, fit_atoms_2d
+    >>> model = fit_atoms_2d(View(image, pixel_size=0.156), seed=1)  # doctest: +SKIP
+    """
+    return _drive(iter_fit_atoms_2d(view, settings, **kwargs), progress)
+
+
+# --------------------------------------------------------------------------
+# the paper-style loop
+
+
+def iter_fit_atoms_2d_paper(view: View, settings: FitSettings | None = None,
+                            max_steps: int = 100_000, max_time_s: float = 600.0,
+                            target_sigma: float | None = None, aberration_every: int = 50,
+                            record_every: int = 100, **kwargs):
+    """The paper's loop, faithfully: empty start, one random trial per step,
+    full re-simulation of the image and the squared error σ at every trial,
+    accept only if σ decreases; every ``aberration_every`` steps one
+    stochastic trial of the imaging parameters (aberrations, source size,
+    intensity scale, background).  Stops at ``max_steps``, ``max_time_s`` or
+    when σ reaches ``target_sigma``."""
+    s = _settings(settings, kwargs)
+    s = replace(s, noise="gaussian")             # the paper's σ = Σ (I_exp − I_sim)²
+    check_resolvable(view.shape, view.pixel_size)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(s.seed)
+    prob = _Problem(view, s)
+    trace = FitTrace()
+    pvec = prob.probe_vector(s.probe)
+    table = prob.table(pvec)
+    bg = _background_guess(prob)
+    scale = (np.percentile(prob.data[prob.valid], 99.5) - bg) / table.peak * 0.7
+    pos = np.zeros((0, 2))
+    H, W = prob.data.shape
+    r_cut, r_nbr = s.r_cut_A / prob.P, s.r_nbr_A / prob.P
+
+    def sim(p, sc, b, pv):
+        return prob.loss(prob.model(p, np.full(len(p), sc), b, prob.table(pv)))
+
+    sigma = sim(pos, scale, bg, pvec)
+    trace.record(0, sigma, "init", 0, 0.0)
+    yield Progress("init", 0, sigma, 0, 0.0)
+    lam_alpha2 = 0.0487 / (s.probe.semiangle_mrad * 1e-3) ** 2 / 20
+    steps = np.r_[np.array([1, 1, 1, 10, 10, 10, 10]) * lam_alpha2, 0.05]
+    step = 0
+    for step in range(1, max_steps + 1):
+        if step % aberration_every == 0:
+            phase = "aberration"
+            i = rng.integers(N_PROBE + 2)
+            pv, sc, b = pvec.copy(), scale, bg
+            if i < N_PROBE:
+                pv[i] += steps[i] * rng.normal()
+                pv[7] = max(pv[7], 0.0)
+            elif i == N_PROBE:
+                sc *= math.exp(0.05 * rng.normal())
+            else:
+                b += 0.05 * max(abs(bg), 1.0) * rng.normal()
+            new = sim(pos, sc, b, pv)
+            if new < sigma:
+                sigma, pvec, scale, bg = new, pv, sc, b
+        else:
+            phase = "structure"
+            xy = np.array([rng.uniform(-0.5, W - 0.5), rng.uniform(-0.5, H - 0.5)])
+            trial = pos.copy()
+            if len(pos):
+                d = np.hypot(*(pos - xy).T)
+                j = int(np.argmin(d))
+                if d[j] <= r_cut:
+                    trial[j] = xy
+                    moved = j
+                else:
+                    trial = np.vstack([trial, xy])
+                    moved = len(trial) - 1
+                dn = np.hypot(*(trial - trial[moved]).T)
+                dn[moved] = np.inf
+                k = int(np.argmin(dn))
+                if dn[k] < r_nbr:
+                    mid = (trial[k] + trial[moved]) / 2
+                    trial = np.vstack([np.delete(trial, [k, moved], axis=0), mid])
+            else:
+                trial = xy[None]
+            new = sim(trial, scale, bg, pvec)
+            if new < sigma:
+                sigma, pos = new, trial
+        if step % record_every == 0:
+            trace.record(step, sigma, phase, len(pos), time.perf_counter() - t0)
+            yield Progress(phase, step, sigma, len(pos), step / max_steps)
+        if time.perf_counter() - t0 > max_time_s or (target_sigma is not None and sigma <= target_sigma):
+            break
+    trace.record(step, sigma, "structure", len(pos), time.perf_counter() - t0)
+    amp = np.full(len(pos), scale)
+    model = _finish(prob, s, pos, amp, bg, pvec, False, trace, t0, mode="paper")
+    model.params.update(max_steps=max_steps, max_time_s=max_time_s, steps_done=step,
+                        target_sigma=target_sigma, aberration_every=aberration_every)
+    yield Progress("done", step, model.sigma, model.n_atoms, 1.0)
+    return model
+
+
+def fit_atoms_2d_paper(view: View, settings: FitSettings | None = None, progress=None, **kw):
+    """Run :func:`iter_fit_atoms_2d_paper` to the end and return its Model2D."""
+    return _drive(iter_fit_atoms_2d_paper(view, settings, **kw), progress)

@@ -1,0 +1,99 @@
+"""The fast image model (atom image convolved with the probe) and synthetic data.
+
+An image is ``I(r) = b + Σ_j a_j T(r − r_j)`` with ``T`` the tabulated atom
+footprint of :mod:`napari_grain3d.core.probe` evaluated at each atom's exact
+sub-pixel position, and ``a_j = scale · Z_j**gamma`` (or a fitted per-atom
+intensity).  This is the paper's "zero-filled image with non-zero pixel values
+on the atomic positions, convolved with the probe", with the delta functions
+placed off-grid instead of rounded to the nearest pixel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _kernels
+from .geometry import project
+from .probe import FootprintTable, footprint_table
+from .structures import Structure
+from .types import ProbeParams, View
+
+__all__ = ["render", "simulate_image", "SyntheticView", "synthetic_view"]
+
+GAMMA_DEFAULT = 1.6
+
+
+def render(shape, positions_px, amplitudes, table: FootprintTable, background=0.0):
+    """Model image of atoms at ``positions_px`` ((N, 2) ``(col, row)``) with
+    integrated intensities ``amplitudes`` on a constant ``background``."""
+    img = np.full(shape, float(background))
+    pos = np.ascontiguousarray(positions_px, dtype=np.float64).reshape(-1, 2)
+    amp = np.ascontiguousarray(np.broadcast_to(amplitudes, (len(pos),)), dtype=np.float64)
+    _kernels.render_into(img, pos, amp, table.T, table.oversample, table.radius, 1.0)
+    return img
+
+
+def simulate_image(positions_A, shape, pixel_size, probe: ProbeParams | None = None,
+                   Z=6, scale=1.0, gamma=GAMMA_DEFAULT, background=0.0,
+                   radius_A=2.5, table=None):
+    """Noise-free image of atoms at ``positions_A`` ((N, 2) ``(x, y)`` Å)."""
+    probe = probe or ProbeParams()
+    table = table or footprint_table(probe, pixel_size, radius_A)
+    pos = np.asarray(positions_A, float).reshape(-1, 2) / pixel_size
+    amp = scale * np.broadcast_to(np.asarray(Z, float), (len(pos),)) ** gamma
+    return render(shape, pos, amp, table, background)
+
+
+@dataclass
+class SyntheticView:
+    """A noisy synthetic image with its ground truth."""
+
+    view: View
+    truth_px: np.ndarray        # (N, 2) (col, row) of every atom that images
+    truth_A: np.ndarray         # same in Å
+    amplitudes: np.ndarray      # integrated counts per atom
+    expected: np.ndarray        # the noise-free image
+    probe: ProbeParams
+    background: float
+    structure: Structure
+    params: dict
+
+
+def synthetic_view(structure: Structure, shape=(512, 512), pixel_size=80.0 / 512,
+                   probe: ProbeParams | None = None, tilt_deg=0.0, axis_deg=0.0,
+                   shift_A=(0.0, 0.0), peak_counts=15.0, background=3.0,
+                   gamma=GAMMA_DEFAULT, radius_A=2.5, seed=0, noise="poisson",
+                   name=None) -> SyntheticView:
+    """Image ``structure`` at a sample tilt with counting noise.
+
+    ``peak_counts`` sets the dose: a carbon atom's footprint peaks that many
+    counts above ``background`` (counts per pixel).  Atoms anywhere within a
+    footprint of the field contribute, so the edges are realistic.
+    """
+    probe = probe or ProbeParams()
+    table = footprint_table(probe, pixel_size, radius_A)
+    xy = project(structure.positions, tilt_deg, axis_deg, shift_A)
+    px = xy / pixel_size
+    r = table.radius + 1
+    inside = ((px[:, 0] > -r) & (px[:, 0] < shape[1] - 1 + r)
+              & (px[:, 1] > -r) & (px[:, 1] < shape[0] - 1 + r))
+    px = px[inside]
+    Zs = structure.Z[inside].astype(float)
+    amp = peak_counts / table.peak * (Zs / 6.0) ** gamma
+    expected = render(shape, px, amp, table, background)
+    rng = np.random.default_rng(seed)
+    if noise == "poisson":
+        img = rng.poisson(expected).astype(float)
+    elif noise == "none":
+        img = expected.copy()
+    else:
+        raise ValueError(f"noise must be 'poisson' or 'none', got {noise!r}")
+    view = View(img, pixel_size, tilt_deg=tilt_deg, name=name or f"tilt {tilt_deg:g}°")
+    params = dict(shape=list(shape), pixel_size=pixel_size, tilt_deg=tilt_deg,
+                  axis_deg=axis_deg, shift_A=list(shift_A), peak_counts=peak_counts,
+                  background=background, gamma=gamma, radius_A=radius_A, seed=seed,
+                  probe=probe.to_dict())
+    return SyntheticView(view, px, px * pixel_size, amp, expected, probe, background,
+                         structure, params)

@@ -1,0 +1,225 @@
+"""Plain data classes shared by every stage.
+
+Conventions (stated once, tested in ``tests/test_conventions.py``):
+
+* Images are indexed ``[row, col]``; pixel centres sit at integer indices.
+* Physical coordinates are in Å: ``x = col * pixel_size``, ``y = row * pixel_size``.
+* Angles at every interface are in degrees, measured from +x toward +y.
+* Aberrations are in Å (Krivanek notation, see :mod:`napari_grain3d.core.probe`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+__all__ = ["Aberrations", "ProbeParams", "View", "FitTrace", "Model2D"]
+
+# Order of the Cartesian aberration vector used inside the optimiser.
+ABERRATION_KEYS = ("C10", "C12a", "C12b", "C21a", "C21b", "C23a", "C23b")
+
+
+@dataclass
+class Aberrations:
+    """Probe aberrations in Krivanek notation.
+
+    Magnitudes in Å, angles in degrees (direction of the aberration's axis,
+    measured from +x toward +y in the image frame).  ``C30`` is not refined by
+    default: with it fixed, the sign of the even aberrations (C10, C12) is
+    defined; with ``C30 = 0`` the probe *intensity* is invariant under
+    ``(C10, C12) -> -(C10, C12)`` and that sign cannot be measured.
+    """
+
+    C10: float = 0.0
+    C12: float = 0.0
+    phi12: float = 0.0
+    C21: float = 0.0
+    phi21: float = 0.0
+    C23: float = 0.0
+    phi23: float = 0.0
+    C30: float = 0.0
+
+    def to_vector(self) -> np.ndarray:
+        """Cartesian components ``(C10, C12a, C12b, C21a, C21b, C23a, C23b)`` in Å."""
+        def ab(c, phi, m):
+            p = math.radians(phi) * m
+            return c * math.cos(p), c * math.sin(p)
+
+        return np.array(
+            [self.C10, *ab(self.C12, self.phi12, 2), *ab(self.C21, self.phi21, 1),
+             *ab(self.C23, self.phi23, 3)],
+            dtype=float,
+        )
+
+    @classmethod
+    def from_vector(cls, v, C30: float = 0.0) -> "Aberrations":
+        v = np.asarray(v, dtype=float)
+
+        def polar(a, b, m):
+            c = math.hypot(a, b)
+            phi = math.degrees(math.atan2(b, a)) / m if c > 0 else 0.0
+            return c, phi
+
+        c12, p12 = polar(v[1], v[2], 2)
+        c21, p21 = polar(v[3], v[4], 1)
+        c23, p23 = polar(v[5], v[6], 3)
+        return cls(float(v[0]), c12, p12, c21, p21, c23, p23, float(C30))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class ProbeParams:
+    """Everything that defines the probe (and so the image of one atom).
+
+    Parameters
+    ----------
+    voltage_kv : acceleration voltage in kV (wavelength is relativistic).
+    semiangle_mrad : convergence semi-angle of the probe-forming aperture.
+    aberrations : :class:`Aberrations`.
+    source_sigma_A : standard deviation (Å) of the Gaussian source-size blur
+        applied to the probe intensity.
+    """
+
+    voltage_kv: float = 60.0
+    semiangle_mrad: float = 30.0
+    aberrations: Aberrations = field(default_factory=Aberrations)
+    source_sigma_A: float = 0.3
+
+    def __post_init__(self):
+        if isinstance(self.aberrations, dict):
+            self.aberrations = Aberrations(**self.aberrations)
+        for name in ("voltage_kv", "semiangle_mrad"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}.")
+        if not (np.isfinite(self.source_sigma_A) and self.source_sigma_A >= 0):
+            raise ValueError(
+                f"source_sigma_A must be >= 0 Å, got {self.source_sigma_A!r}.")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["aberrations"] = self.aberrations.to_dict()
+        return d
+
+
+@dataclass
+class View:
+    """One STEM image with what is needed to interpret it.
+
+    Parameters
+    ----------
+    image : 2D array of raw intensities (counts where available).  NaN pixels
+        are treated as masked.
+    pixel_size : Å per pixel (square pixels).
+    mask : optional boolean array, same shape, ``True`` = excluded from every fit.
+    tilt_deg : nominal sample tilt of this view (degrees).
+    name : free label.
+
+    The validated image is kept as float64; ``valid`` is the boolean map of
+    pixels that count (not masked, finite).
+    """
+
+    image: np.ndarray
+    pixel_size: float
+    mask: np.ndarray | None = None
+    tilt_deg: float = 0.0
+    name: str = "view"
+
+    def __post_init__(self):
+        from .prepare import validate_image, validate_mask, validate_pixel_size
+
+        self.pixel_size = validate_pixel_size(self.pixel_size)
+        self.image = validate_image(self.image)
+        self.mask = validate_mask(self.mask, self.image)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.image.shape
+
+    @property
+    def valid(self) -> np.ndarray:
+        ok = np.isfinite(self.image)
+        if self.mask is not None:
+            ok &= ~self.mask
+        return ok
+
+    @property
+    def field_of_view_A(self) -> tuple[float, float]:
+        """(height, width) in Å."""
+        return (self.shape[0] * self.pixel_size, self.shape[1] * self.pixel_size)
+
+
+@dataclass
+class FitTrace:
+    """Error σ after each recorded step; ``phase`` says which process made it.
+
+    Phases: ``"init"``, ``"structure"`` (stochastic add/move/remove),
+    ``"aberration"`` (stochastic aberration moves), ``"refine"`` (joint
+    gradient refinement).
+    """
+
+    step: list = field(default_factory=list)
+    sigma: list = field(default_factory=list)
+    phase: list = field(default_factory=list)
+    n_atoms: list = field(default_factory=list)
+    time_s: list = field(default_factory=list)
+
+    def record(self, step, sigma, phase, n_atoms, time_s):
+        self.step.append(int(step))
+        self.sigma.append(float(sigma))
+        self.phase.append(str(phase))
+        self.n_atoms.append(int(n_atoms))
+        self.time_s.append(float(time_s))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Model2D:
+    """The 2D atom model fitted to one view.
+
+    Attributes
+    ----------
+    positions : (N, 2) float, ``(x, y)`` in Å.
+    intensities : (N,) integrated counts scattered by each atom (the image of
+        an atom integrates to its intensity).
+    uncertainties : (N, 2) Cramér–Rao standard deviations of ``(x, y)`` in Å.
+    Z : (N,) atomic numbers.
+    probe : the fitted :class:`ProbeParams`.
+    background : fitted constant background (counts per pixel).
+    scale : median intensity per atom divided by ``Z**gamma``.
+    aberration_uncertainty : standard deviation of each Cartesian aberration
+        component (keys of ``ABERRATION_KEYS`` and ``source_sigma_A``), Å.
+    sigma : final error (noise-model deviance or sum of squares).
+    trace : :class:`FitTrace`.
+    params : every parameter used, for the record.
+    """
+
+    positions: np.ndarray
+    intensities: np.ndarray
+    uncertainties: np.ndarray
+    Z: np.ndarray
+    probe: ProbeParams
+    background: float
+    scale: float
+    pixel_size: float
+    image_shape: tuple
+    aberration_uncertainty: dict = field(default_factory=dict)
+    sigma: float = float("nan")
+    trace: FitTrace = field(default_factory=FitTrace)
+    params: dict = field(default_factory=dict)
+    runtime_s: float = 0.0
+
+    @property
+    def n_atoms(self) -> int:
+        return int(len(self.positions))
+
+    @property
+    def positions_px(self) -> np.ndarray:
+        """(N, 2) ``(col, row)`` in pixels."""
+        return self.positions / self.pixel_size
