@@ -278,3 +278,29 @@ def gauss_newton_terms(g, w, pos, amp, T, Tx, Ty, S, R, G, grad_a, H_aa, H_ga):
         grad_a[j] = ga
         H_aa[j] = Ha
         H_ga[j] = Hg
+
+
+@nb.njit(**_JIT)
+def render_jvp(img, pos, amp, T, Tx, Ty, S, R, dpos, damp):
+    """``img += J · (dpos, damp)``: the image change, to first order, when atom j
+    moves by ``dpos[j]`` (pixels) and its intensity changes by ``damp[j]``."""
+    H, W = img.shape
+    for j in range(pos.shape[0]):
+        cx0, gix, fx = _phase(pos[j, 0], S)
+        cy0, giy, fy = _phase(pos[j, 1], S)
+        ax = -amp[j] * dpos[j, 0]
+        ay = -amp[j] * dpos[j, 1]
+        aa = damp[j]
+        for dy in range(-R, R + 2):
+            row = cy0 + dy
+            if row < 0 or row >= H:
+                continue
+            qy = (dy + R + 1) * S - giy - 1
+            for dx in range(-R, R + 2):
+                col = cx0 + dx
+                if col < 0 or col >= W:
+                    continue
+                qx = (dx + R + 1) * S - gix - 1
+                img[row, col] += (ax * _sample(Tx, qy, qx, fy, fx)
+                                  + ay * _sample(Ty, qy, qx, fy, fx)
+                                  + aa * _sample(T, qy, qx, fy, fx))

@@ -81,8 +81,8 @@ class FitSettings:
     oversample: int = 8
     max_rounds: int = 4
     uniform_trials: int = 2000
-    aberration_trials: int = 60
-    refine_maxiter: int = 40
+    aberration_trials: int = 30
+    refine_maxiter: int = 10
     seed: int = 0
 
     def __post_init__(self):
@@ -370,12 +370,20 @@ def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
         if st.trial_at((cc, rr), a0, tree):
             tree = st._tree()
     yield st
-    # 3. the paper's uniform trials (also fine-tune positions)
+    # 3. the paper's uniform trials over the field and, with a density that
+    # finds the atoms just outside it (they image into the edge pixels), over
+    # a band one footprint radius wide around it
+    R = table.radius
+    band_area = 2 * R * (H + W + 2 * R)
+    n_band = int(n_uniform * band_area / (H * W)) * 20
+    xs = np.r_[rng.uniform(-0.5, W - 0.5, n_uniform), rng.uniform(-R, W - 1 + R, n_band)]
+    ys = np.r_[rng.uniform(-0.5, H - 0.5, n_uniform), rng.uniform(-R, H - 1 + R, n_band)]
+    in_band = np.r_[np.zeros(n_uniform, bool), np.ones(n_band, bool)]
+    outside = (xs < -0.5) | (xs > W - 0.5) | (ys < -0.5) | (ys > H - 0.5)
+    keep = ~in_band | outside
     tree = st._tree()
-    xs = rng.uniform(-0.5, W - 0.5, n_uniform)
-    ys = rng.uniform(-0.5, H - 0.5, n_uniform)
-    for i in range(n_uniform):
-        if st.trial_at((xs[i], ys[i]), a0, tree):
+    for x_, y_ in zip(xs[keep], ys[keep]):
+        if st.trial_at((x_, y_), a0, tree):
             tree = st._tree()
     yield st
     return st
@@ -465,76 +473,165 @@ def _gn_weights(prob, model):
     return 2.0 * prob.valid
 
 
-def _schur_solve(grad_a, H_aa, H_ga, g_g, H_gg, lam, k):
-    """Solve the damped GN system with block-diagonal atoms (k params each)
-    and dense globals by the Schur complement; returns (δ_atoms, δ_globals)."""
-    N = len(grad_a)
-    ga = grad_a[:, :k]
-    Haa = H_aa[:, :k, :k].copy()
-    Hga = H_ga[:, :, :k]
-    d = np.einsum("nii->ni", Haa)
-    Haa[:, np.arange(k), np.arange(k)] += lam * d + 1e-12 * (d.max() + 1e-300)
-    Hgg = H_gg + lam * np.diag(np.diag(H_gg)) + 1e-12 * np.eye(len(H_gg)) * (np.diag(H_gg).max() + 1e-300)
-    X = np.linalg.solve(Haa, ga[..., None])[..., 0]                 # (N, k)
-    Y = np.linalg.solve(Haa, np.transpose(Hga, (0, 2, 1)))          # (N, k, ng)
-    Sg = Hgg - np.einsum("nik,nkj->ij", Hga, Y)
-    rg = g_g - np.einsum("nik,nk->i", Hga, X)
-    dg = -np.linalg.solve(Sg, rg)
-    da = -(X + np.einsum("nkj,j->nk", Y, dg))
-    if N == 0:
-        da = np.zeros((0, k))
-    return da, dg
+class _GNSystem:
+    """The Gauss–Newton normal equations ``(JᵀWJ + λD) δ = −∇L`` at one point,
+    applied matrix-free (render the perturbation, weight it, gather it back),
+    so atoms are coupled to each other and to the globals exactly."""
+
+    def __init__(self, prob, pos, amp, table, G, w, g, per_atom, floor_scale=1.0):
+        self.prob, self.pos, self.amp, self.table, self.G, self.w = prob, pos, amp, table, G, w
+        self.k = 3 if per_atom else 2
+        N, ng = len(pos), len(G)
+        self.N, self.ng = N, ng
+        grad_a = np.zeros((N, 3))
+        H_aa = np.zeros((N, 3, 3))
+        H_ga = np.zeros((N, ng, 3))
+        if N:
+            _kernels.gauss_newton_terms(g, w, pos, amp, table.T, table.Tx, table.Ty,
+                                        table.oversample, table.radius, G, grad_a, H_aa, H_ga)
+        self.Gf = G.reshape(ng, -1)
+        self.grad = np.concatenate([grad_a[:, :self.k].ravel(), self.Gf @ g.ravel()])
+        self.H_aa = H_aa[:, :self.k, :self.k]
+        self.H_ga = H_ga[:, :, :self.k]
+        self.H_gg = (self.Gf * w.ravel()) @ self.Gf.T
+        self.diag = np.concatenate([np.einsum("nii->ni", self.H_aa).ravel(), np.diag(self.H_gg)])
+        # Parameters the data barely see (atoms at the very edge) get a floor of
+        # curvature: a step prior of ~0.5 px and ~50 % intensity, in loss units
+        # (deviance, or squared counts scaled by the noise variance).
+        v = 1.0 if prob.poisson else max(float(np.sum((g / 2) ** 2)) / max(prob.n_valid, 1), 1e-30)
+        a_typ = float(np.median(amp)) if N else 1.0
+        fl_atom = np.array([8.0, 8.0, 8.0 / (0.5 * a_typ) ** 2])[:self.k] * v * floor_scale
+        fl_g = 1e-9 * np.maximum(np.diag(self.H_gg), 1e-300)
+        self.floor = np.concatenate([np.tile(fl_atom, N), fl_g])
+        self.diag = np.maximum(self.diag, self.floor)
+
+    def matvec(self, v, lam):
+        N, k, t = self.N, self.k, self.table
+        va = v[:N * k].reshape(N, k)
+        dpos = np.ascontiguousarray(va[:, :2])
+        damp = np.ascontiguousarray(va[:, 2]) if k == 3 else np.zeros(N)
+        img = (self.Gf.T @ v[N * k:]).reshape(self.prob.data.shape)
+        if N:
+            _kernels.render_jvp(img, self.pos, self.amp, t.T, t.Tx, t.Ty, t.oversample,
+                                t.radius, dpos, damp)
+        r = img * self.w
+        out_pos = np.zeros((N, 2))
+        out_amp = np.zeros(N)
+        if N:
+            _kernels.gather_gradients(r, self.pos, self.amp, t.T, t.Tx, t.Ty, t.oversample,
+                                      t.radius, out_pos, out_amp)
+        oa = np.c_[out_pos, out_amp][:, :k] if N else np.zeros((0, k))
+        return (np.concatenate([oa.ravel(), self.Gf @ r.ravel()])
+                + (lam * self.diag + self.floor) * v)
+
+    def preconditioner(self, lam):
+        """Exact inverse of the system with the atom–atom coupling dropped:
+        per-atom blocks, dense globals, joined by their Schur complement."""
+        N, k = self.N, self.k
+        dg = self.diag[:N * k].reshape(N, k)
+        fa = self.floor[:N * k].reshape(N, k)
+        Haa = self.H_aa + (lam * dg + fa)[:, :, None] * np.eye(k)
+        inv_aa = np.linalg.inv(Haa) if N else np.zeros((0, k, k))
+        Hga = self.H_ga
+        Y = np.einsum("nij,ngj->nig", inv_aa, Hga)            # H_aa⁻¹ H_ag, (N, k, ng)
+        Hgg = self.H_gg + np.diag(lam * self.diag[N * k:] + self.floor[N * k:])
+        inv_s = np.linalg.inv(Hgg - np.einsum("ngi,nih->gh", Hga, Y))
+
+        def apply(r):
+            ra = r[:N * k].reshape(N, k)
+            xa = np.einsum("nij,nj->ni", inv_aa, ra)
+            xg = inv_s @ (r[N * k:] - np.einsum("ngi,ni->g", Hga, xa))
+            xa = xa - np.einsum("nig,g->ni", Y, xg)
+            return np.concatenate([xa.ravel(), xg])
+        return apply
+
+    def solve(self, lam, maxiter=40, rtol=1e-3):
+        """The damped GN step by preconditioned conjugate gradients."""
+        return _pcg(lambda v: self.matvec(v, lam), self.preconditioner(lam), -self.grad,
+                    maxiter, rtol)
+
+    def atom_matvec(self, va):
+        """``H_aa · v`` (atoms only, no damping)."""
+        v = np.concatenate([va, np.zeros(self.ng)])
+        return self.matvec(v, 0.0)[:self.N * self.k]
+
+    def atom_preconditioner(self):
+        k = self.k
+        fa = self.floor[:self.N * k].reshape(self.N, k)
+        inv_aa = np.linalg.inv(self.H_aa + fa[:, :, None] * np.eye(k))
+        return lambda r: np.einsum("nij,nj->ni", inv_aa, r.reshape(self.N, k)).ravel()
 
 
-def _refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg, maxiter,
-            free_probe=None):
+def _pcg(matvec, M, b, maxiter, rtol):
+    """Preconditioned conjugate gradients for ``A x = b`` (A symmetric positive)."""
+    x = M(b)
+    r = b - matvec(x)
+    z = M(r)
+    p = z.copy()
+    rz = r @ z
+    b_norm = np.sqrt(max(b @ M(b), 0.0))
+    for _ in range(maxiter):
+        if np.sqrt(abs(rz)) <= rtol * b_norm:
+            break
+        Ap = matvec(p)
+        alpha = rz / (p @ Ap)
+        x += alpha * p
+        r -= alpha * Ap
+        z = M(r)
+        rz_new = r @ z
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x
+
+
+def _refine(*args, **kwargs):
+    """Run :func:`_iter_refine` to the end; returns (pos, amp, bg, pvec, loss, n_iter)."""
+    return _drive(_iter_refine(*args, **kwargs))
+
+
+def _iter_refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg, maxiter,
+                 free_probe=None):
     """Joint Gauss–Newton / Levenberg–Marquardt refinement of every atom's
     position and intensity, the background, the probe and (without per-atom
-    intensities) the scale, with analytic Jacobians.  Atoms are coupled to
-    the globals exactly (Schur complement) and to each other through the
-    residual at every iteration.  Returns (pos, amp, bg, pvec, loss, n_iter)."""
+    intensities) the scale, with analytic Jacobians; each step is solved by
+    preconditioned conjugate gradients over all parameters together.
+    Yields the loss after each iteration; returns (pos, amp, bg, pvec, loss, n_iter)."""
     pos = np.ascontiguousarray(pos, float)
     amp = np.ascontiguousarray(amp, float)
     if not with_probe:
         free_probe = None
     elif free_probe is None:
         free_probe = np.ones(N_PROBE, bool)
-    k = 3 if per_atom else 2
+    derivs = free_probe is not None
     scale = float(np.median(amp / Zg)) if len(amp) else 1.0
     if not per_atom and len(amp):
-        amp = scale * Zg
-    lam = 1e-3
-    table = prob.table(pvec, derivatives=free_probe is not None)
+        amp = np.ascontiguousarray(scale * Zg)
+    k = 3 if per_atom else 2
+    lam = 1e-2
+    table = prob.table(pvec, derivatives=derivs)
     model = prob.model(pos, amp, bg, table)
     L, g = prob.loss(model, grad=True)
-    tol = 0.02 if prob.poisson else 1e-7 * L
+    # converged when an iteration gains less than a quarter unit of deviance
+    # (statistically nothing) or moves no atom by more than 0.005 px
+    tol = 0.25 if prob.poisson else 0.25 * L / max(prob.n_valid, 1)
     n_iter = 0
+    N = len(pos)
     for it in range(maxiter):
         n_iter += 1
-        w = _gn_weights(prob, model)
         G = _global_images(prob, pos, amp, table, free_probe, per_atom, Zg)
-        N = len(pos)
-        grad_a = np.zeros((N, 3))
-        H_aa = np.zeros((N, 3, 3))
-        H_ga = np.zeros((N, len(G), 3))
-        if N:
-            _kernels.gauss_newton_terms(g, w, pos, amp, table.T, table.Tx, table.Ty,
-                                        table.oversample, table.radius, G, grad_a, H_aa, H_ga)
-        Gf = G.reshape(len(G), -1)
-        g_g = Gf @ g.ravel()
-        H_gg = (Gf * w.ravel()) @ Gf.T
+        system = _GNSystem(prob, pos, amp, table, G, _gn_weights(prob, model), g, per_atom)
         improved = False
-        for _ in range(8):
-            da, dg = _schur_solve(grad_a, H_aa, H_ga, g_g, H_gg, lam, k)
+        for _ in range(6):
+            delta = system.solve(lam)
+            da = delta[:N * k].reshape(N, k)
+            dg = delta[N * k:]
             # a GN step of more than a pixel is not to be trusted: clip it
-            step = np.clip(da[:, :2], -1.0, 1.0)
-            p_new = np.ascontiguousarray(pos + step)
+            p_new = np.ascontiguousarray(pos + np.clip(da[:, :2], -1.0, 1.0))
             a_new = np.ascontiguousarray(np.maximum(amp + da[:, 2], 1e-6) if per_atom else amp)
-            i = 0
-            b_new = bg + dg[i]
-            i += 1
+            b_new = bg + dg[0]
+            i = 1
             pv_new = pvec
-            if free_probe is not None:
+            if derivs:
                 pv_new = pvec.copy()
                 nf = int(free_probe.sum())
                 pv_new[free_probe] += dg[i:i + nf]
@@ -543,20 +640,24 @@ def _refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg, max
             if not per_atom:
                 s_new = max(scale + dg[i], 1e-9)
                 a_new = np.ascontiguousarray(s_new * Zg)
-            t_new = prob.table(pv_new, derivatives=free_probe is not None)
+            t_new = prob.table(pv_new, derivatives=derivs)
             m_new = prob.model(p_new, a_new, b_new, t_new)
             L_new = prob.loss(m_new)
             if L_new < L:
                 improved = True
                 dL = L - L_new
+                max_step = float(np.abs(p_new - pos).max()) if N else 0.0
                 pos, amp, bg, pvec, table, model = p_new, a_new, b_new, pv_new, t_new, m_new
                 if not per_atom:
                     scale = s_new
                 L, g = prob.loss(model, grad=True)
-                lam = max(lam / 3, 1e-6)
+                lam = max(lam / 4, 1e-5)
                 break
-            lam *= 4
-        if not improved or dL < tol:
+            lam *= 8
+        if not improved:
+            break
+        yield L
+        if dL < tol or max_step < 0.005:
             break
     return pos, amp, bg, np.array(pvec, float), float(L), n_iter
 
@@ -568,6 +669,8 @@ def _refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg, max
 def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
     """Cramér–Rao standard deviations: per atom (col, row) and of the probe params."""
     table = prob.table(pvec, derivatives=True)
+    pos = np.ascontiguousarray(pos, float)
+    amp = np.ascontiguousarray(amp, float)
     model = prob.model(pos, amp, bg, table)
     iv = prob.inv_var(model, pos, amp)
     N = len(pos)
@@ -594,30 +697,32 @@ def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
                 if p is not None:
                     F[3 * a:3 * a + 3, 3 * b:3 * b + 3] = blocks[p]
         a = int(np.nonzero(local == i)[0][0])
+        F[np.diag_indices_from(F)] += 1e-12 * (np.trace(F) / len(F) + 1e-300)
         try:
             C = np.linalg.inv(F)
-            sig[i] = np.sqrt(np.diag(C)[3 * a:3 * a + 2])
+            sig[i] = np.sqrt(np.abs(np.diag(C)[3 * a:3 * a + 2]))
         except np.linalg.LinAlgError:
             pass
     probe_sig = {}
     if with_probe:
-        free = np.ones(N_PROBE, bool)
-        G = _global_images(prob, pos, amp, table, free, True, None)
-        g0 = np.zeros_like(model)
-        grad_a = np.zeros((N, 3))
-        F_aa = np.zeros((N, 3, 3))
-        F_ga = np.zeros((N, len(G), 3))
-        _kernels.gauss_newton_terms(g0, iv, pos, amp, table.T, table.Tx, table.Ty, S, R, G,
-                                    grad_a, F_aa, F_ga)
-        Gf = G.reshape(len(G), -1)
-        Fgg = (Gf * iv.ravel()) @ Gf.T
-        ok = np.linalg.det(F_aa) > 0
-        Y = np.linalg.solve(F_aa[ok], np.transpose(F_ga[ok], (0, 2, 1)))
-        Sg = Fgg - np.einsum("nik,nkj->ij", F_ga[ok], Y)
+        # Exact Schur complement of the atoms (coupled to each other through
+        # overlapping footprints): the probe's uncertainty includes every
+        # collective atom motion that mimics it (coma looks like a shift).
+        G = _global_images(prob, pos, amp, table, np.ones(N_PROBE, bool), True, None)
+        fisher = _GNSystem(prob, pos, amp, table, G, iv, np.zeros_like(model), True,
+                           floor_scale=1e-6)
+        M = fisher.atom_preconditioner()
+        rhs = fisher.H_ga.reshape(N, len(G), 3).transpose(1, 0, 2).reshape(len(G), -1)
+        X = np.array([_pcg(fisher.atom_matvec, M, r_, 60, 1e-4) for r_ in rhs])  # (ng, 3N)
+        Sg = fisher.H_gg - rhs @ X.T
         try:
-            sd = np.sqrt(np.abs(np.diag(np.linalg.inv(Sg))))
+            cov = np.linalg.inv(0.5 * (Sg + Sg.T))
             keys = ("background",) + PROBE_PARAM_KEYS
-            probe_sig = {k_: float(v) for k_, v in zip(keys, sd)}
+            probe_sig = {k_: float(np.sqrt(abs(v))) for k_, v in zip(keys, np.diag(cov))}
+            # positions inherit the globals' uncertainty through their coupling
+            Xa = X.T.reshape(N, 3, len(G))[:, :2, :]
+            extra = np.einsum("nag,gh,nah->na", Xa, cov, Xa)
+            sig = np.sqrt(sig**2 + extra)
         except np.linalg.LinAlgError:
             probe_sig = {}
     return sig * prob.P, probe_sig
@@ -670,16 +775,27 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
     trace.record(step, sigma, "init", len(pos), time.perf_counter() - t0)
     yield Progress("init", step, sigma, len(pos), 0.0, f"{len(pos)} starting atoms")
 
-    if len(pos):
-        pos, amp, bg, pvec, sigma, ne = _refine(prob, pos, amp, bg, pvec, with_probe=False,
-                                                 per_atom=s.per_atom_intensity,
-                                                 Zg=zg(len(pos)), maxiter=15)
-        step += ne
-        trace.record(step, sigma, "refine", len(pos), time.perf_counter() - t0)
-        yield Progress("refine", step, sigma, len(pos), 0.05)
-
     with_probe = s.fit_aberrations or s.fit_source_size
-    free = np.r_[np.full(7, s.fit_aberrations), s.fit_source_size]
+    free = np.r_[np.full(7, s.fit_aberrations), s.fit_source_size].astype(bool)
+
+    def refine(probe_too, maxiter, fraction):
+        nonlocal pos, amp, bg, pvec, step
+        gen = _iter_refine(prob, pos, amp, bg, pvec, with_probe=probe_too,
+                           per_atom=s.per_atom_intensity, Zg=zg(len(pos)), maxiter=maxiter,
+                           free_probe=free)
+        while True:
+            try:
+                L = next(gen)
+            except StopIteration as stop:
+                pos, amp, bg, pvec, L, _ = stop.value
+                return L
+            step += 1
+            trace.record(step, L, "refine", len(pos), time.perf_counter() - t0)
+            yield Progress("refine", step, L, len(pos), fraction)
+
+    if len(pos):
+        yield from refine(False, 4, 0.05)
+
     for rnd in range(s.max_rounds):
         # 2. stochastic structure
         table = prob.table(pvec)
@@ -690,20 +806,17 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
             except StopIteration as stop:
                 st = stop.value
                 break
+            step += 1
             trace.record(step, st.sigma, "structure", len(st.pos), time.perf_counter() - t0)
             yield Progress("structure", step, st.sigma, len(st.pos), (rnd + 0.3) / s.max_rounds)
-        step += 1
         n_changed = st.accepted["add"] + st.accepted["remove"] + st.accepted["merge"]
         pos, amp = st.arrays()
         pos, amp = _drop_outside(prob, pos, amp)
         if len(pos) == 0:
             break
-        # 3. stochastic aberrations (on a structure refined with the current probe)
-        pos, amp, bg, pvec, sigma, ne = _refine(prob, pos, amp, bg, pvec, with_probe=False,
-                                                 per_atom=s.per_atom_intensity,
-                                                 Zg=zg(len(pos)), maxiter=15)
-        step += ne
-        if with_probe and rnd < 2 and s.aberration_trials:
+        # 3. stochastic aberrations, once, on a structure refined for the current probe
+        if with_probe and rnd == 0 and s.aberration_trials:
+            yield from refine(False, 3, 0.3 / s.max_rounds)
             gen = _aberration_round(prob, pos, amp, bg, pvec, rng, s.aberration_trials,
                                     s.fit_source_size)
             while True:
@@ -716,16 +829,11 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
                 trace.record(step, sig_ab, "aberration", len(pos), time.perf_counter() - t0)
                 yield Progress("aberration", step, sig_ab, len(pos), (rnd + 0.5) / s.max_rounds)
         # 4. joint refinement
-        pos, amp, bg, pvec, sigma, ne = _refine(prob, pos, amp, bg, pvec, with_probe=with_probe,
-                                                 per_atom=s.per_atom_intensity,
-                                                 Zg=zg(len(pos)), maxiter=s.refine_maxiter,
-                                                 free_probe=free)
-        step += ne
+        sigma = yield from refine(with_probe, s.refine_maxiter, (rnd + 0.8) / s.max_rounds)
         pos, amp = _drop_outside(prob, pos, amp)
-        trace.record(step, sigma, "refine", len(pos), time.perf_counter() - t0)
         yield Progress("refine", step, sigma, len(pos), (rnd + 1) / s.max_rounds,
                        f"round {rnd + 1}: {n_changed} atoms added/removed/merged")
-        if n_changed == 0 and rnd >= 1:
+        if rnd >= 1 and n_changed <= max(2, 0.002 * len(pos)):
             break
 
     model = _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode="default")
