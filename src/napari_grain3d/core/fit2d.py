@@ -36,13 +36,15 @@ from scipy.spatial import cKDTree
 
 from . import _kernels
 from .prepare import check_resolvable, estimate_noise_model
-from .probe import PROBE_PARAM_KEYS, FootprintTable, footprint_table
+from .probe import PROBE_PARAM_KEYS, FootprintTable, footprint_table, wavelength_A
 from .types import Aberrations, FitTrace, Model2D, ProbeParams, View
 
 __all__ = ["FitSettings", "Progress", "fit_atoms_2d", "iter_fit_atoms_2d",
            "fit_atoms_2d_paper", "iter_fit_atoms_2d_paper"]
 
 N_PROBE = len(PROBE_PARAM_KEYS)
+_N_CHUNKS = 2      # scatter buffers for the parallel image kernels (one per core)
+UNCERTAINTY_RTOL = 3e-3   # CG tolerance of the Schur solves (their error enters squared)
 
 
 @dataclass
@@ -411,37 +413,78 @@ def _drop_outside(prob, pos, amp):
 # stochastic aberration phase
 
 
+def _probe_steps(probe: ProbeParams) -> np.ndarray:
+    """Typical trial steps of the probe parameters (Å): an even aberration
+    changes the phase at the aperture edge by ~0.1 rad per ``λ/(20 α²)``, an
+    odd one by ~0.1 rad per ``λ/(2 α³)``."""
+    lam = wavelength_A(probe.voltage_kv)
+    a = probe.semiangle_mrad * 1e-3
+    even, odd = lam / a**2 / 20, lam / a**3 / 2 * 0.1
+    return np.array([even, even, even, odd, odd, odd, odd, 0.05])
+
+
+def _scaled_loss(prob, atoms_img, bg, iters=4):
+    """Loss of ``b + s · atoms_img`` with ``s`` and ``b`` re-fitted (Gauss–Newton):
+    a probe trial is judged after the intensity scale follows it."""
+    v = prob.valid
+    A = atoms_img[v]
+    d = prob.data[v]
+    s_, b_ = 1.0, bg
+    for _ in range(iters):
+        m = np.maximum(b_ + s_ * A, 1e-9)
+        if prob.poisson:
+            g = 1.0 - d / m
+            w = 1.0 / m
+        else:
+            g = m - d
+            w = np.ones_like(m)
+        J = np.array([[np.sum(w * A * A), np.sum(w * A)], [np.sum(w * A), np.sum(w)]])
+        step = np.linalg.solve(J + 1e-12 * np.trace(J) * np.eye(2), [np.sum(g * A), np.sum(g)])
+        s_, b_ = s_ - step[0], b_ - step[1]
+    img = np.full(prob.data.shape, b_)
+    img[v] += s_ * A
+    return prob.loss(img), s_, b_
+
+
 def _aberration_round(prob, pos, amp, bg, pvec, rng, n_trials, fit_source):
-    """Random single-parameter moves of the probe, accept if the error decreases."""
-    table = prob.table(pvec)
-    best = prob.loss(prob.model(pos, amp, bg, table))
-    # step sizes (Å): even aberrations matter at ~λ/α² scale, odd at ~λ/α³
-    lam_alpha2 = 0.0487 / (prob.s.probe.semiangle_mrad * 1e-3) ** 2 / 20
-    steps = np.array([1, 1, 1, 10, 10, 10, 10, 0.05]) * lam_alpha2 * np.r_[np.ones(7), 0.02]
-    steps[7] = 0.05
+    """Random single-parameter moves of the probe, accept if the error (with
+    the intensity scale and background following) decreases; yields σ every
+    ten trials and returns (pvec, amp, bg, σ, n_accepted)."""
+    def trial_loss(pv):
+        atoms = prob.model(pos, amp, 0.0, prob.table(pv))
+        return _scaled_loss(prob, atoms, bg)
+
+    best, s_best, b_best = trial_loss(pvec)
+    steps = _probe_steps(prob.s.probe)
     free = list(range(7)) + ([7] if fit_source else [])
-    # the intensity is blind to the sign of the even aberrations when C30 = 0:
-    # try the mirrored branch explicitly once, keep the better
-    mirror = pvec.copy()
-    mirror[:3] *= -1
-    if np.any(mirror != pvec):
-        L = prob.loss(prob.model(pos, amp, bg, prob.table(mirror)))
-        if L < best:
-            best, pvec = L, mirror
+    # The intensity barely sees the sign of the even aberrations (exactly
+    # blind to it when C30 = 0), and at zero their gradient vanishes: try the
+    # mirrored branch and a few symmetry-breaking starts explicitly.
+    starts = [pvec * np.r_[-1, -1, -1, np.ones(5)]]
+    for c10 in (-3, 3):
+        for phi in (0, 1, 2, 3):
+            p = pvec.copy()
+            p[0] += c10 * steps[0]
+            p[1] += 3 * steps[1] * np.cos(phi * np.pi / 4)
+            p[2] += 3 * steps[2] * np.sin(phi * np.pi / 4)
+            starts.append(p)
     accepted = 0
-    for t in range(n_trials):
-        i = free[rng.integers(len(free))]
-        trial = pvec.copy()
-        trial[i] += steps[i] * rng.normal() * (3 if t < n_trials // 2 else 1)
+    for t in range(len(starts) + n_trials):
+        if t < len(starts):
+            trial = starts[t]
+        else:
+            i = free[rng.integers(len(free))]
+            trial = pvec.copy()
+            trial[i] += steps[i] * rng.normal() * (3 if t < n_trials // 2 else 1)
         if trial[7] < 0:
             continue
-        L = prob.loss(prob.model(pos, amp, bg, prob.table(trial)))
+        L, s_, b_ = trial_loss(trial)
         if L < best:
-            best, pvec = L, trial
+            best, pvec, s_best, b_best = L, trial, s_, b_
             accepted += 1
         if t % 10 == 9:
             yield best
-    return pvec, best, accepted
+    return pvec, amp * s_best, b_best, best, accepted
 
 
 # --------------------------------------------------------------------------
@@ -506,23 +549,25 @@ class _GNSystem:
         self.diag = np.maximum(self.diag, self.floor)
 
     def matvec(self, v, lam):
+        """``(JᵀWJ + λD + floor) v`` for one vector (n,) or several (m, n)."""
+        V = np.atleast_2d(v)
+        m = len(V)
         N, k, t = self.N, self.k, self.table
-        va = v[:N * k].reshape(N, k)
-        dpos = np.ascontiguousarray(va[:, :2])
-        damp = np.ascontiguousarray(va[:, 2]) if k == 3 else np.zeros(N)
-        img = (self.Gf.T @ v[N * k:]).reshape(self.prob.data.shape)
+        va = V[:, :N * k].reshape(m, N, k)
+        dpos = np.ascontiguousarray(va[:, :, :2])
+        damp = np.ascontiguousarray(va[:, :, 2]) if k == 3 else np.zeros((m, N))
+        shape = self.prob.data.shape
+        img = (V[:, N * k:] @ self.Gf).T.reshape(shape + (m,))
         if N:
-            _kernels.render_jvp(img, self.pos, self.amp, t.T, t.Tx, t.Ty, t.oversample,
-                                t.radius, dpos, damp)
-        r = img * self.w
-        out_pos = np.zeros((N, 2))
-        out_amp = np.zeros(N)
-        if N:
-            _kernels.gather_gradients(r, self.pos, self.amp, t.T, t.Tx, t.Ty, t.oversample,
-                                      t.radius, out_pos, out_amp)
-        oa = np.c_[out_pos, out_amp][:, :k] if N else np.zeros((0, k))
-        return (np.concatenate([oa.ravel(), self.Gf @ r.ravel()])
-                + (lam * self.diag + self.floor) * v)
+            img += _kernels.jvp(self.pos, self.amp, t.T, t.Tx, t.Ty, t.oversample, t.radius,
+                                dpos, damp, shape, _N_CHUNKS)
+        r = np.ascontiguousarray(img * self.w[:, :, None])
+        oa = (_kernels.vjp(r, self.pos, self.amp, t.T, t.Tx, t.Ty, t.oversample, t.radius)
+              [:, :, :k] if N else np.zeros((m, 0, k)))
+        r = r.reshape(-1, m).T
+        out = (np.concatenate([oa.reshape(m, -1), r.reshape(m, -1) @ self.Gf.T], axis=1)
+               + (lam * self.diag + self.floor) * V)
+        return out if np.ndim(v) == 2 else out[0]
 
     def preconditioner(self, lam):
         """Exact inverse of the system with the atom–atom coupling dropped:
@@ -538,11 +583,13 @@ class _GNSystem:
         inv_s = np.linalg.inv(Hgg - np.einsum("ngi,nih->gh", Hga, Y))
 
         def apply(r):
-            ra = r[:N * k].reshape(N, k)
-            xa = np.einsum("nij,nj->ni", inv_aa, ra)
-            xg = inv_s @ (r[N * k:] - np.einsum("ngi,ni->g", Hga, xa))
-            xa = xa - np.einsum("nig,g->ni", Y, xg)
-            return np.concatenate([xa.ravel(), xg])
+            R2 = np.atleast_2d(r)
+            ra = R2[:, :N * k].reshape(len(R2), N, k)
+            xa = np.einsum("nij,mnj->mni", inv_aa, ra)
+            xg = (R2[:, N * k:] - np.einsum("ngi,mni->mg", Hga, xa)) @ inv_s.T
+            xa = xa - np.einsum("nig,mg->mni", Y, xg)
+            out = np.concatenate([xa.reshape(len(R2), -1), xg], axis=1)
+            return out if np.ndim(r) == 2 else out[0]
         return apply
 
     def solve(self, lam, maxiter=40, rtol=1e-3):
@@ -551,37 +598,43 @@ class _GNSystem:
                     maxiter, rtol)
 
     def atom_matvec(self, va):
-        """``H_aa · v`` (atoms only, no damping)."""
-        v = np.concatenate([va, np.zeros(self.ng)])
-        return self.matvec(v, 0.0)[:self.N * self.k]
+        """``H_aa · v`` (atoms only, no damping) for (m, N·k) vectors."""
+        v = np.concatenate([va, np.zeros((len(va), self.ng))], axis=1)
+        return self.matvec(v, 0.0)[:, :self.N * self.k]
 
     def atom_preconditioner(self):
-        k = self.k
-        fa = self.floor[:self.N * k].reshape(self.N, k)
+        k, N = self.k, self.N
+        fa = self.floor[:N * k].reshape(N, k)
         inv_aa = np.linalg.inv(self.H_aa + fa[:, :, None] * np.eye(k))
-        return lambda r: np.einsum("nij,nj->ni", inv_aa, r.reshape(self.N, k)).ravel()
+        return lambda r: np.einsum("nij,mnj->mni", inv_aa, r.reshape(len(r), N, k)).reshape(len(r), -1)
 
 
 def _pcg(matvec, M, b, maxiter, rtol):
-    """Preconditioned conjugate gradients for ``A x = b`` (A symmetric positive)."""
-    x = M(b)
-    r = b - matvec(x)
-    z = M(r)
-    p = z.copy()
-    rz = r @ z
-    b_norm = np.sqrt(max(b @ M(b), 0.0))
+    """Preconditioned conjugate gradients for ``A x = b`` (A symmetric
+    positive definite); ``b`` may hold several right-hand sides (m, n),
+    solved in lockstep so each operator application serves all of them."""
+    B = np.atleast_2d(b)
+    X = M(B)
+    Rr = B - matvec(X)
+    Z = M(Rr)
+    Pp = Z.copy()
+    rz = np.einsum("mi,mi->m", Rr, Z)
+    b_norm = np.sqrt(np.maximum(np.einsum("mi,mi->m", B, M(B)), 0.0))
     for _ in range(maxiter):
-        if np.sqrt(abs(rz)) <= rtol * b_norm:
+        active = np.sqrt(np.abs(rz)) > rtol * b_norm
+        if not active.any():
             break
-        Ap = matvec(p)
-        alpha = rz / (p @ Ap)
-        x += alpha * p
-        r -= alpha * Ap
-        z = M(r)
-        rz_new = r @ z
-        p = z + (rz_new / rz) * p
+        Ap = matvec(Pp)
+        pAp = np.einsum("mi,mi->m", Pp, Ap)
+        alpha = np.where(active, rz / np.where(pAp != 0, pAp, 1.0), 0.0)
+        X += alpha[:, None] * Pp
+        Rr -= alpha[:, None] * Ap
+        Z = M(Rr)
+        rz_new = np.einsum("mi,mi->m", Rr, Z)
+        beta = np.where(active, rz_new / np.where(rz != 0, rz, 1.0), 0.0)
+        Pp = Z + beta[:, None] * Pp
         rz = rz_new
-    return x
+    return X if np.ndim(b) == 2 else X[0]
 
 
 def _refine(*args, **kwargs):
@@ -713,7 +766,7 @@ def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
                            floor_scale=1e-6)
         M = fisher.atom_preconditioner()
         rhs = fisher.H_ga.reshape(N, len(G), 3).transpose(1, 0, 2).reshape(len(G), -1)
-        X = np.array([_pcg(fisher.atom_matvec, M, r_, 60, 1e-4) for r_ in rhs])  # (ng, 3N)
+        X = _pcg(fisher.atom_matvec, M, rhs, 60, UNCERTAINTY_RTOL)          # (ng, 3N)
         Sg = fisher.H_gg - rhs @ X.T
         try:
             cov = np.linalg.inv(0.5 * (Sg + Sg.T))
@@ -823,7 +876,7 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
                 try:
                     sig_ab = next(gen)
                 except StopIteration as stop:
-                    pvec, sigma, _ = stop.value
+                    pvec, amp, bg, sigma, _ = stop.value
                     break
                 step += 10
                 trace.record(step, sig_ab, "aberration", len(pos), time.perf_counter() - t0)
@@ -929,8 +982,7 @@ def iter_fit_atoms_2d_paper(view: View, settings: FitSettings | None = None,
     sigma = sim(pos, scale, bg, pvec)
     trace.record(0, sigma, "init", 0, 0.0)
     yield Progress("init", 0, sigma, 0, 0.0)
-    lam_alpha2 = 0.0487 / (s.probe.semiangle_mrad * 1e-3) ** 2 / 20
-    steps = np.r_[np.array([1, 1, 1, 10, 10, 10, 10]) * lam_alpha2, 0.05]
+    steps = _probe_steps(s.probe)
     step = 0
     for step in range(1, max_steps + 1):
         if step % aberration_every == 0:
