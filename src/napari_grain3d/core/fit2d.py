@@ -84,7 +84,7 @@ class FitSettings:
     max_rounds: int = 4
     uniform_trials: int = 2000
     aberration_trials: int = 30
-    refine_maxiter: int = 10
+    refine_maxiter: int = 6
     seed: int = 0
 
     def __post_init__(self):
@@ -270,6 +270,11 @@ class _Structure:
         self.r_cut = prob.s.r_cut_A / prob.P
         self.r_nbr = prob.s.r_nbr_A / prob.P
         self.accepted = {"add": 0, "move": 0, "merge": 0, "remove": 0}
+        self.changed_in_field = 0      # adds, merges and removals inside the image
+
+    def _in_field(self, xy):
+        H, W = self.prob.data.shape
+        return -0.5 <= xy[0] <= W - 0.5 and -0.5 <= xy[1] <= H - 0.5
 
     def _delta(self, pos, amp, apply):
         t, p = self.table, self.prob
@@ -338,6 +343,8 @@ class _Structure:
                 self.pos.append(mid)
                 self.amp.append(a_mid)
             self.accepted[kind] += 1
+            if kind != "move" and self._in_field(xy):
+                self.changed_in_field += 1
             return True
         return False
 
@@ -346,6 +353,7 @@ class _Structure:
         if dL < 0:
             self._delta([self.pos[j]], [-self.amp[j]], True)
             self.sigma += dL
+            self.changed_in_field += self._in_field(self.pos[j])
             del self.pos[j]
             del self.amp[j]
             self.accepted["remove"] += 1
@@ -539,13 +547,20 @@ class _GNSystem:
         self.H_gg = (self.Gf * w.ravel()) @ self.Gf.T
         self.diag = np.concatenate([np.einsum("nii->ni", self.H_aa).ravel(), np.diag(self.H_gg)])
         # Parameters the data barely see (atoms at the very edge) get a floor of
-        # curvature: a step prior of ~0.5 px and ~50 % intensity, in loss units
-        # (deviance, or squared counts scaled by the noise variance).
+        # curvature, a step prior of ~0.5 px and ~50 % intensity; the rest a
+        # negligible one (~5 px).  In loss units: deviance, or squared counts
+        # scaled by the noise variance.
         v = 1.0 if prob.poisson else max(float(np.sum((g / 2) ** 2)) / max(prob.n_valid, 1), 1e-30)
         a_typ = float(np.median(amp)) if N else 1.0
         fl_atom = np.array([8.0, 8.0, 8.0 / (0.5 * a_typ) ** 2])[:self.k] * v * floor_scale
+        d_atoms = self.diag[:N * self.k].reshape(N, self.k)
+        med = np.median(d_atoms, axis=0) if N else np.ones(self.k)
+        weak = d_atoms < 0.2 * med
+        # weak atoms are held in the joint step and moved by _weak_sweep
+        fl = np.where(weak, fl_atom * 1e6, 0.01 * fl_atom)
+        self.weak = np.nonzero(weak.any(axis=1))[0]
         fl_g = 1e-9 * np.maximum(np.diag(self.H_gg), 1e-300)
-        self.floor = np.concatenate([np.tile(fl_atom, N), fl_g])
+        self.floor = np.concatenate([fl.ravel(), fl_g])
         self.diag = np.maximum(self.diag, self.floor)
 
     def matvec(self, v, lam):
@@ -592,7 +607,7 @@ class _GNSystem:
             return out if np.ndim(r) == 2 else out[0]
         return apply
 
-    def solve(self, lam, maxiter=40, rtol=1e-3):
+    def solve(self, lam, maxiter=30, rtol=1e-2):
         """The damped GN step by preconditioned conjugate gradients."""
         return _pcg(lambda v: self.matvec(v, lam), self.preconditioner(lam), -self.grad,
                     maxiter, rtol)
@@ -637,6 +652,45 @@ def _pcg(matvec, M, b, maxiter, rtol):
     return X if np.ndim(b) == 2 else X[0]
 
 
+def _weak_sweep(prob, pos, amp, table, model, idx, floor, sweeps=2):
+    """Move the atoms the data barely see one at a time (their loss is far from
+    quadratic): a damped Newton step each (``floor`` (n, 3) its damping),
+    priced exactly over the pixels it touches, kept only if the loss
+    decreases.  Updates pos, amp, model in place; returns the loss gained."""
+    if len(idx) == 0:
+        return 0.0
+    t = table
+    gain = 0.0
+    for _ in range(sweeps):
+        _, g = prob.loss(model, grad=True)
+        w = _gn_weights(prob, model)
+        sub_pos = np.ascontiguousarray(pos[idx])
+        sub_amp = np.ascontiguousarray(amp[idx])
+        grad_a = np.zeros((len(idx), 3))
+        H_aa = np.zeros((len(idx), 3, 3))
+        H_ga = np.zeros((len(idx), 0, 3))
+        _kernels.gauss_newton_terms(g, w, sub_pos, sub_amp, t.T, t.Tx, t.Ty, t.oversample,
+                                    t.radius, np.zeros((0,) + model.shape), grad_a, H_aa, H_ga)
+        H_aa[:, np.arange(3), np.arange(3)] += floor
+        steps = -np.linalg.solve(H_aa, grad_a[..., None])[..., 0]
+        steps[:, :2] = np.clip(steps[:, :2], -0.5, 0.5)
+        for n, j in enumerate(idx):
+            new_p = pos[j] + steps[n, :2]
+            new_a = max(amp[j] + steps[n, 2], 1e-6)
+            pair = np.array([pos[j], new_p])
+            dL = _kernels.local_delta(model, prob.data, prob.valid, pair,
+                                      np.array([-amp[j], new_a]), t.T, t.oversample,
+                                      t.radius, prob.poisson, False)
+            if dL < 0:
+                _kernels.local_delta(model, prob.data, prob.valid, pair,
+                                     np.array([-amp[j], new_a]), t.T, t.oversample,
+                                     t.radius, prob.poisson, True)
+                pos[j] = new_p
+                amp[j] = new_a
+                gain -= dL
+    return gain
+
+
 def _refine(*args, **kwargs):
     """Run :func:`_iter_refine` to the end; returns (pos, amp, bg, pvec, loss, n_iter)."""
     return _drive(_iter_refine(*args, **kwargs))
@@ -664,9 +718,9 @@ def _iter_refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg
     table = prob.table(pvec, derivatives=derivs)
     model = prob.model(pos, amp, bg, table)
     L, g = prob.loss(model, grad=True)
-    # converged when an iteration gains less than a quarter unit of deviance
-    # (statistically nothing) or moves no atom by more than 0.005 px
-    tol = 0.25 if prob.poisson else 0.25 * L / max(prob.n_valid, 1)
+    # converged when the joint step gains less than one unit of deviance
+    # (statistically nothing) or moves no well-seen atom by more than 0.005 px
+    tol = 1.0 if prob.poisson else L / max(prob.n_valid, 1)
     n_iter = 0
     N = len(pos)
     for it in range(maxiter):
@@ -699,10 +753,19 @@ def _iter_refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg
             if L_new < L:
                 improved = True
                 dL = L - L_new
-                max_step = float(np.abs(p_new - pos).max()) if N else 0.0
+                strong = np.ones(N, bool)
+                strong[system.weak] = False
+                max_step = float(np.abs(p_new - pos)[strong].max()) if strong.any() else 0.0
                 pos, amp, bg, pvec, table, model = p_new, a_new, b_new, pv_new, t_new, m_new
                 if not per_atom:
                     scale = s_new
+                if len(system.weak):
+                    pos, amp = pos.copy(), amp.copy()
+                    # the weak atoms' own step prior (the joint step held them)
+                    fl = system.floor[:N * k].reshape(N, k)[system.weak] * 1e-6
+                    if k < 3:      # one shared scale: intensities stay put
+                        fl = np.c_[fl, np.full(len(fl), 1e30)]
+                    _weak_sweep(prob, pos, amp, table, model, system.weak, fl)
                 L, g = prob.loss(model, grad=True)
                 lam = max(lam / 4, 1e-5)
                 break
@@ -862,7 +925,7 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
             step += 1
             trace.record(step, st.sigma, "structure", len(st.pos), time.perf_counter() - t0)
             yield Progress("structure", step, st.sigma, len(st.pos), (rnd + 0.3) / s.max_rounds)
-        n_changed = st.accepted["add"] + st.accepted["remove"] + st.accepted["merge"]
+        n_changed = st.changed_in_field
         pos, amp = st.arrays()
         pos, amp = _drop_outside(prob, pos, amp)
         if len(pos) == 0:
@@ -885,7 +948,7 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
         sigma = yield from refine(with_probe, s.refine_maxiter, (rnd + 0.8) / s.max_rounds)
         pos, amp = _drop_outside(prob, pos, amp)
         yield Progress("refine", step, sigma, len(pos), (rnd + 1) / s.max_rounds,
-                       f"round {rnd + 1}: {n_changed} atoms added/removed/merged")
+                       f"round {rnd + 1}: {n_changed} atoms added/removed/merged in the field")
         if rnd >= 1 and n_changed <= max(2, 0.002 * len(pos)):
             break
 
