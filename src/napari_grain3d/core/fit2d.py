@@ -45,6 +45,8 @@ __all__ = ["FitSettings", "Progress", "fit_atoms_2d", "iter_fit_atoms_2d",
 N_PROBE = len(PROBE_PARAM_KEYS)
 _N_CHUNKS = 2      # scatter buffers for the parallel image kernels (one per core)
 UNCERTAINTY_RTOL = 3e-3   # CG tolerance of the Schur solves (their error enters squared)
+BOND_A = 1.42             # C–C bond: the spacing split and push moves assume
+SPLIT_ABOVE = 0.9        # atoms brighter than this × median are tried as two
 
 
 @dataclass
@@ -60,7 +62,9 @@ class FitSettings:
     noise : ``"auto"``, ``"poisson"`` (raw counts) or ``"gaussian"``.
     r_cut_A, r_nbr_A : the paper's move radius and merge radius.
     fit_aberrations, fit_source_size : refine the probe.
-    per_atom_intensity : refine one intensity per atom (else one scale).
+    per_atom_intensity : refine one intensity per atom; by default one scale
+        times ``Z**gamma`` (for an all-carbon sheet the extra freedom only lets
+        an atom swallow a neighbour at low dose).
     gamma : exponent of the ``Z**gamma`` contrast.
     radius_A, oversample : footprint radius and table oversampling.
     max_rounds : structure/refinement rounds at most.
@@ -77,7 +81,7 @@ class FitSettings:
     r_nbr_A: float = 1.0
     fit_aberrations: bool = True
     fit_source_size: bool = True
-    per_atom_intensity: bool = True
+    per_atom_intensity: bool = False
     gamma: float = 1.6
     radius_A: float = 2.5
     oversample: int = 8
@@ -288,8 +292,10 @@ class _Structure:
     def typical_amp(self):
         return float(np.median(self.amp)) if self.amp else None
 
-    def trial_at(self, xy, amp_new, tree=None):
-        """The paper's rule at position ``xy``; returns True if accepted."""
+    def trial_at(self, xy, amp_new, tree=None, push_to=None):
+        """The paper's rule at position ``xy``; returns True if accepted.  With
+        ``push_to`` (pixels), an add that the merge rule turns down is tried
+        once more with the neighbour pushed out to that distance."""
         tree = tree if tree is not None else self._tree()
         xy = (float(xy[0]), float(xy[1]))
         j = None
@@ -346,7 +352,40 @@ class _Structure:
             if kind != "move" and self._in_field(xy):
                 self.changed_in_field += 1
             return True
+        if push_to is not None and kind == "merge" and j is None:
+            return self._add_and_push(xy, amp_new, push_to, tree)
         return False
+
+    def _add_and_push(self, xy, amp_new, dist, tree):
+        """Add an atom at ``xy`` and push every atom closer than 0.85·``dist``
+        out to ``dist`` from it: where neighbours have drifted into the hole
+        of a missing atom, the merge rule alone would never let it back in."""
+        near = [k for k in tree.query_ball_point(xy, 0.85 * dist) if k < len(self.pos)]
+        change, amps, moved = [xy], [amp_new], []
+        for k in near:
+            pk = self.pos[k]
+            v = np.array([pk[0] - xy[0], pk[1] - xy[1]])
+            n = np.hypot(*v)
+            if n == 0:
+                return False
+            new_k = (xy[0] + v[0] / n * dist, xy[1] + v[1] / n * dist)
+            # the neighbours had taken the missing atom's intensity: reset it
+            change += [pk, new_k]
+            amps += [-self.amp[k], amp_new]
+            moved.append((k, new_k))
+        dL = self._delta(change, amps, False)
+        if dL >= 0:
+            return False
+        self._delta(change, amps, True)
+        self.sigma += dL
+        for k, new_k in moved:
+            self.pos[k] = new_k
+            self.amp[k] = amp_new
+        self.pos.append(xy)
+        self.amp.append(amp_new)
+        self.accepted["add"] += 1
+        self.changed_in_field += self._in_field(xy)
+        return True
 
     def try_remove(self, j):
         dL = self._delta([self.pos[j]], [-self.amp[j]], False)
@@ -359,6 +398,34 @@ class _Structure:
             self.accepted["remove"] += 1
             return True
         return False
+
+    def try_split(self, j, a_new, half_sep, n_dir=6):
+        """Replace atom j by two atoms ``2·half_sep`` apart through its place,
+        in the best of ``n_dir`` directions, if that lowers the error.  The
+        paper's merge rule can never undo a pair that the start fused into
+        one atom; this move can."""
+        c = self.pos[j]
+        best = (0.0, None)
+        for k in range(n_dir):
+            ang = np.pi * k / n_dir
+            u = (half_sep * math.cos(ang), half_sep * math.sin(ang))
+            p1 = (c[0] + u[0], c[1] + u[1])
+            p2 = (c[0] - u[0], c[1] - u[1])
+            dL = self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], False)
+            if dL < best[0]:
+                best = (dL, (p1, p2))
+        if best[1] is None:
+            return False
+        p1, p2 = best[1]
+        self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], True)
+        self.sigma += best[0]
+        del self.pos[j]
+        del self.amp[j]
+        self.pos += [p1, p2]
+        self.amp += [a_new, a_new]
+        self.accepted["split"] = self.accepted.get("split", 0) + 1
+        self.changed_in_field += self._in_field(c)
+        return True
 
     def arrays(self):
         return np.asarray(self.pos, float).reshape(-1, 2), np.asarray(self.amp, float)
@@ -373,12 +440,37 @@ def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
     for j in range(len(st.pos) - 1, -1, -1):
         st.try_remove(j)
     yield st
+    # 1b. atoms brighter than one: try two atoms a bond apart in their place
+    amps = np.asarray(st.amp)
+    bright = np.nonzero(amps > SPLIT_ABOVE * np.median(amps))[0] if len(amps) else []
+    for j in sorted(bright, reverse=True):
+        st.try_split(int(j), a0, 0.5 * BOND_A / prob.P)
     # 2. residual-guided trials: where the data exceed the model by an atom
     rows, cols, vals = _find_peaks(prob, prob.data - st.model, min_sep_A=0.7)
     tree = st._tree()
+    bond_px = BOND_A / prob.P
     for rr, cc in zip(rows[vals > 0.3 * a0 * table.peak], cols[vals > 0.3 * a0 * table.peak]):
-        if st.trial_at((cc, rr), a0, tree):
+        if st.trial_at((cc, rr), a0, tree, push_to=bond_px):
             tree = st._tree()
+    yield st
+    # 2b. three atoms closer than 1.9 Å to each other (a three-membered ring,
+    # which sp² carbon does not form) usually surround a missing atom whose
+    # neighbours drifted into its hole: try it at their centroid
+    pos_now, _ = st.arrays()
+    if len(pos_now) >= 3:
+        tri_tree = cKDTree(pos_now)
+        pairs = tri_tree.query_pairs(1.9 / prob.P)
+        nb = {}
+        for a_, b_ in pairs:
+            nb.setdefault(a_, set()).add(b_)
+            nb.setdefault(b_, set()).add(a_)
+        triangles = {tuple(sorted((a_, b_, c_))) for a_, b_ in pairs
+                     for c_ in nb[a_] & nb[b_]}
+        cents = [pos_now[list(t)].mean(axis=0) for t in triangles]
+        tree = st._tree()
+        for c in cents:
+            if st.trial_at(tuple(c), a0, tree, push_to=bond_px):
+                tree = st._tree()
     yield st
     # 3. the paper's uniform trials over the field and, with a density that
     # finds the atoms just outside it (they image into the edge pixels), over
@@ -392,8 +484,8 @@ def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
     outside = (xs < -0.5) | (xs > W - 0.5) | (ys < -0.5) | (ys > H - 0.5)
     keep = ~in_band | outside
     tree = st._tree()
-    for x_, y_ in zip(xs[keep], ys[keep]):
-        if st.trial_at((x_, y_), a0, tree):
+    for x_, y_, band in zip(xs[keep], ys[keep], in_band[keep]):
+        if st.trial_at((x_, y_), a0, tree, push_to=None if band else bond_px):
             tree = st._tree()
     yield st
     return st
@@ -952,7 +1044,25 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
         if rnd >= 1 and n_changed <= max(2, 0.002 * len(pos)):
             break
 
+    # 5. the mirrored branch of the even aberrations (C10, C12 → −C10, −C12)
+    # images almost alike; refine it too and say how well the data decide
+    branch = {}
+    if with_probe and s.fit_aberrations and len(pos):
+        L_here = prob.loss(prob.model(pos, amp, bg, prob.table(pvec)))
+        mirror = pvec * np.r_[-1, -1, -1, np.ones(5)]
+        alt = _refine(prob, pos, amp, bg, mirror, with_probe=True, per_atom=s.per_atom_intensity,
+                      Zg=zg(len(pos)), maxiter=4, free_probe=free)
+        step += alt[5]
+        if alt[4] < L_here:
+            pos, amp, bg, pvec = alt[0], alt[1], alt[2], alt[3]
+        delta = abs(alt[4] - L_here)
+        branch = {"even_aberration_sign_delta_deviance": float(delta),
+                  "even_aberration_sign_determined": bool(delta > 4.0)}
+        trace.record(step, min(alt[4], L_here), "refine", len(pos), time.perf_counter() - t0)
+        yield Progress("refine", step, min(alt[4], L_here), len(pos), 0.98,
+                       f"mirrored even-aberration branch: Δdeviance {delta:.1f}")
     model = _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode="default")
+    model.params.update(branch)
     yield Progress("done", step, model.sigma, model.n_atoms, 1.0)
     return model
 
