@@ -1,0 +1,5 @@
+#!/usr/bin/env bash
+# Install napari-grain3d and run the demo on the bundled sample: bash scripts/demo.sh [OUTDIR]
+source "$(dirname "$0")/_env.sh"
+.venv/bin/python -m pip install -q -e .
+exec .venv/bin/grain3d demo -o "${1:-grain3d-demo}"
