@@ -523,6 +523,19 @@ def _probe_steps(probe: ProbeParams) -> np.ndarray:
     return np.array([even, even, even, odd, odd, odd, odd, 0.05])
 
 
+def _mirror_branch(pvec, probe: ProbeParams) -> np.ndarray:
+    """The other branch of the even aberrations.  The probe intensity is
+    unchanged by χ(k) → −χ(−k), i.e. (C10, C12, C30) → −(C10, C12, C30).  With
+    C30 held, −C30 α⁴/4 is best matched over the aperture by C30 α⁴/4 plus a
+    defocus −0.75 C30 α_max² (least squares of α⁴ by α² on the disc), so
+    C10 → −C10 − 0.75 C30 α_max²."""
+    a = probe.semiangle_mrad * 1e-3
+    out = np.array(pvec, float).copy()
+    out[0] = -out[0] - 0.75 * probe.aberrations.C30 * a**2
+    out[1:3] *= -1
+    return out
+
+
 def _scaled_loss(prob, atoms_img, bg, iters=4):
     """Loss of ``b + s · atoms_img`` with ``s`` and ``b`` re-fitted (Gauss–Newton):
     a probe trial is judged after the intensity scale follows it."""
@@ -560,7 +573,7 @@ def _aberration_round(prob, pos, amp, bg, pvec, rng, n_trials, fit_source):
     # The intensity barely sees the sign of the even aberrations (exactly
     # blind to it when C30 = 0), and at zero their gradient vanishes: try the
     # mirrored branch and a few symmetry-breaking starts explicitly.
-    starts = [pvec * np.r_[-1, -1, -1, np.ones(5)]]
+    starts = [_mirror_branch(pvec, prob.s.probe)]
     for c10 in (-3, 3):
         for phi in (0, 1, 2, 3):
             p = pvec.copy()
@@ -1048,16 +1061,22 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
     # images almost alike; refine it too and say how well the data decide
     branch = {}
     if with_probe and s.fit_aberrations and len(pos):
-        L_here = prob.loss(prob.model(pos, amp, bg, prob.table(pvec)))
-        mirror = pvec * np.r_[-1, -1, -1, np.ones(5)]
-        alt = _refine(prob, pos, amp, bg, mirror, with_probe=True, per_atom=s.per_atom_intensity,
-                      Zg=zg(len(pos)), maxiter=4, free_probe=free)
-        step += alt[5]
-        if alt[4] < L_here:
-            pos, amp, bg, pvec = alt[0], alt[1], alt[2], alt[3]
+        # both branches get the same refinement, so only the branch differs
+        kw = dict(with_probe=True, per_atom=s.per_atom_intensity, Zg=zg(len(pos)),
+                  maxiter=6, free_probe=free)
+        here = _refine(prob, pos, amp, bg, pvec, **kw)
+        alt = _refine(prob, pos, amp, bg, _mirror_branch(pvec, s.probe), **kw)
+        step += here[5] + alt[5]
+        L_here = here[4]
+        best, other = (alt, here) if alt[4] < here[4] else (here, alt)
+        pos, amp, bg, pvec = best[:4]
         delta = abs(alt[4] - L_here)
+        # Δdeviance < 4 (2σ for one degree of freedom): the images cannot
+        # tell the branches apart; both are reported
         branch = {"even_aberration_sign_delta_deviance": float(delta),
-                  "even_aberration_sign_determined": bool(delta > 4.0)}
+                  "even_aberration_sign_determined": bool(delta > 4.0),
+                  "even_aberration_other_branch_A": dict(zip(("C10", "C12a", "C12b"),
+                                                             map(float, other[3][:3])))}
         trace.record(step, min(alt[4], L_here), "refine", len(pos), time.perf_counter() - t0)
         yield Progress("refine", step, min(alt[4], L_here), len(pos), 0.98,
                        f"mirrored even-aberration branch: Δdeviance {delta:.1f}")
