@@ -28,8 +28,10 @@ def crb_ratio(sv, model):
 def test_finds_every_atom_at_the_noise_limit(small_gb, small_gb_fit):
     ds = score(small_gb, small_gb_fit)
     assert ds.recall >= 0.99 and ds.precision >= 0.99
-    # errors consistent with the reported uncertainty (±30 % for ~150 atoms)
-    assert 0.7 < crb_ratio(small_gb, small_gb_fit) < 1.3
+    # errors consistent with the reported uncertainty; part of the bound is
+    # common to all atoms (the probe's uncertainty: coma looks like a shift),
+    # and one small image draws that part once, so the ratio may fall lower
+    assert 0.5 < crb_ratio(small_gb, small_gb_fit) < 1.3
 
 
 def test_reports_uncertainties_trace_and_parameters(small_gb_fit):

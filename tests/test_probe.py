@@ -90,13 +90,3 @@ def test_derivative_tables_match_finite_differences():
     # position derivatives
     fd = (t.T[:, 2:] - t.T[:, :-2]) / (2 / t.oversample)
     assert np.abs(fd - t.Tx[:, 1:-1]).max() < 5e-3 * np.abs(t.Tx).max()
-
-
-def test_probe_gradient_contracts_the_adjoint():
-    t = footprint_table(ProbeParams(aberrations=Aberrations(C10=-10, C30=1e4)), P,
-                        derivatives=True)
-    rng = np.random.default_rng(0)
-    A = rng.normal(size=t.T.shape)
-    g = t.probe_gradient(A)
-    dT = t.probe_derivative_tables()
-    assert np.allclose(g, np.einsum("ij,kij->k", A, dT), rtol=1e-8, atol=1e-12)

@@ -41,7 +41,8 @@ def _probe_from(args) -> ProbeParams:
 
 def _settings_from(args) -> FitSettings:
     return FitSettings(probe=_probe_from(args), init=args.init, noise=args.noise,
-                       fit_aberrations=not args.no_fit_aberrations, seed=args.seed)
+                       fit_aberrations=not args.no_fit_aberrations, seed=args.seed,
+                       high_pass_A=args.high_pass)
 
 
 def _progress(quiet):
@@ -117,6 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start from image peaks (default) or from no atoms (paper)")
     f.add_argument("--noise", choices=["auto", "poisson", "gaussian"], default="auto",
                    help="noise model: Poisson for raw counts, Gaussian otherwise (auto)")
+    f.add_argument("--high-pass", type=float, default=None, metavar="SIGMA_A",
+                   help="fit the image high-pass filtered at this width (Å), for experimental "
+                        "images with long-range intensity variations (Gaussian noise model)")
     f.add_argument("-q", "--quiet", action="store_true")
     _add_probe_args(f)
     f.set_defaults(func=cmd_fit2d)

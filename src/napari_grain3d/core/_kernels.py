@@ -53,68 +53,6 @@ def _sample(T, qy, qx, fy, fx):
 
 
 @nb.njit(**_JIT)
-def gather_gradients(g, pos, amp, T, Tx, Ty, S, R, dpos, damp):
-    """Per-atom gradients of ``L`` given the pixel gradient ``g = ∂L/∂model``.
-
-    ``dpos[j] = ∂L/∂(col, row)_j``, ``damp[j] = ∂L/∂amp_j``.
-    """
-    H, W = g.shape
-    for j in range(pos.shape[0]):
-        cx0, gix, fx = _phase(pos[j, 0], S)
-        cy0, giy, fy = _phase(pos[j, 1], S)
-        sa = 0.0
-        sx = 0.0
-        sy = 0.0
-        for dy in range(-R, R + 2):
-            row = cy0 + dy
-            if row < 0 or row >= H:
-                continue
-            qy = (dy + R + 1) * S - giy - 1
-            for dx in range(-R, R + 2):
-                col = cx0 + dx
-                if col < 0 or col >= W:
-                    continue
-                gv = g[row, col]
-                if gv == 0.0:
-                    continue
-                qx = (dx + R + 1) * S - gix - 1
-                sa += gv * _sample(T, qy, qx, fy, fx)
-                sx += gv * _sample(Tx, qy, qx, fy, fx)
-                sy += gv * _sample(Ty, qy, qx, fy, fx)
-        damp[j] = sa
-        # offset u = pixel − atom, so ∂/∂atom = −∂/∂u
-        dpos[j, 0] = -amp[j] * sx
-        dpos[j, 1] = -amp[j] * sy
-
-
-@nb.njit(**_JIT)
-def scatter_adjoint(g, pos, amp, S, R, A):
-    """Fine-grid adjoint ``A += ∂L/∂T`` (for gradients w.r.t. the probe)."""
-    H, W = g.shape
-    for j in range(pos.shape[0]):
-        cx0, gix, fx = _phase(pos[j, 0], S)
-        cy0, giy, fy = _phase(pos[j, 1], S)
-        a = amp[j]
-        for dy in range(-R, R + 2):
-            row = cy0 + dy
-            if row < 0 or row >= H:
-                continue
-            qy = (dy + R + 1) * S - giy - 1
-            for dx in range(-R, R + 2):
-                col = cx0 + dx
-                if col < 0 or col >= W:
-                    continue
-                gv = g[row, col] * a
-                if gv == 0.0:
-                    continue
-                qx = (dx + R + 1) * S - gix - 1
-                A[qy, qx] += gv * fy * fx
-                A[qy, qx + 1] += gv * fy * (1 - fx)
-                A[qy + 1, qx] += gv * (1 - fy) * fx
-                A[qy + 1, qx + 1] += gv * (1 - fy) * (1 - fx)
-
-
-@nb.njit(**_JIT)
 def pixel_loss(m, d, poisson):
     """Loss of one pixel: Poisson deviance or squared error."""
     if poisson:

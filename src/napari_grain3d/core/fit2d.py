@@ -35,7 +35,7 @@ from scipy import ndimage as ndi
 from scipy.spatial import cKDTree
 
 from . import _kernels
-from .prepare import check_resolvable, estimate_noise_model
+from .prepare import check_resolvable, estimate_noise_model, high_pass
 from .probe import PROBE_PARAM_KEYS, FootprintTable, footprint_table, wavelength_A
 from .types import Aberrations, FitTrace, Model2D, ProbeParams, View
 
@@ -72,6 +72,10 @@ class FitSettings:
     aberration_trials : stochastic aberration trials per round.
     refine_maxiter : Gauss–Newton iterations per refinement.
     seed : random seed; the same seed gives the same result.
+    high_pass_A : if set, fit the high-pass filtered image (Gaussian of this
+        width in Å subtracted, as the paper does for experimental images with
+        long-range intensity variations); the noise model is then Gaussian.
+        Leave unset for raw counts, whose statistics the filter would destroy.
     """
 
     probe: ProbeParams = field(default_factory=ProbeParams)
@@ -90,6 +94,7 @@ class FitSettings:
     aberration_trials: int = 30
     refine_maxiter: int = 6
     seed: int = 0
+    high_pass_A: float | None = None
 
     def __post_init__(self):
         if isinstance(self.probe, dict):
@@ -134,8 +139,15 @@ class _Problem:
         self.P = view.pixel_size
         valid = view.valid
         self.valid = valid
-        self.data = np.where(valid, view.image, 0.0)
+        image = view.image
         noise = settings.noise
+        if settings.high_pass_A:
+            image = high_pass(image, view.pixel_size, settings.high_pass_A, mask=view.mask)
+            if noise == "poisson":
+                raise ValueError("a high-pass filtered image has no counting statistics: "
+                                 "use noise='gaussian' (or 'auto') with high_pass_A")
+            noise = "gaussian"
+        self.data = np.where(valid, image, 0.0)
         if noise == "auto":
             noise = estimate_noise_model(view.image, valid)
         self.noise = noise
@@ -839,7 +851,11 @@ def _iter_refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg
             dg = delta[N * k:]
             # a GN step of more than a pixel is not to be trusted: clip it
             p_new = np.ascontiguousarray(pos + np.clip(da[:, :2], -1.0, 1.0))
-            a_new = np.ascontiguousarray(np.maximum(amp + da[:, 2], 1e-6) if per_atom else amp)
+            # intensities change by at most a factor of two per step: a
+            # Gauss–Newton step from a poor start can overshoot to zero, where
+            # the positions lose their gradient for good
+            a_new = np.ascontiguousarray(np.clip(amp + da[:, 2], 0.5 * amp, 2.0 * amp)
+                                         if per_atom else amp)
             b_new = bg + dg[0]
             i = 1
             pv_new = pvec
@@ -850,7 +866,7 @@ def _iter_refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg
                 pv_new[7] = max(pv_new[7], 0.0)
                 i += nf
             if not per_atom:
-                s_new = max(scale + dg[i], 1e-9)
+                s_new = float(np.clip(scale + dg[i], 0.5 * scale, 2.0 * scale))
                 a_new = np.ascontiguousarray(s_new * Zg)
             t_new = prob.table(pv_new, derivatives=derivs)
             m_new = prob.model(p_new, a_new, b_new, t_new)

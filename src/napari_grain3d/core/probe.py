@@ -118,9 +118,8 @@ class FootprintTable:
     radius: int
     pixel_size: float
     probe: ProbeParams
-    # Pieces kept to turn a fine-grid adjoint into probe-parameter gradients.
-    _Ey: np.ndarray | None = None
-    _Ex: np.ndarray | None = None
+    # Pieces kept for the derivative tables w.r.t. the probe parameters.
+    _E: np.ndarray | None = None
     _dspec: np.ndarray | None = None
     _window: np.ndarray | None = None
 
@@ -136,15 +135,8 @@ class FootprintTable:
         """``∂T/∂p`` for each of :data:`PROBE_PARAM_KEYS`, shape (P, nt, nt)."""
         if self._dspec is None:
             raise RuntimeError("table built without probe derivatives")
-        E = self._Ey
+        E = self._E
         return np.array([self._window * np.real(E @ s @ E.T) for s in self._dspec])
-
-    def probe_gradient(self, adjoint: np.ndarray) -> np.ndarray:
-        """Contract a fine-grid adjoint ``∂L/∂T`` into ``∂L/∂(probe params)``."""
-        if self._dspec is None:
-            raise RuntimeError("table built without probe derivatives")
-        B = self._Ey.T @ (adjoint * self._window) @ self._Ex
-        return np.real(np.einsum("iab,ab->i", self._dspec, B))
 
 
 def footprint_table(probe: ProbeParams, pixel_size: float, radius_A: float = 2.5,
@@ -216,5 +208,5 @@ def footprint_table(probe: ProbeParams, pixel_size: float, radius_A: float = 2.5
         dblur = -4 * np.pi**2 * probe.source_sigma_A * k2[np.ix_(band, band)]
         dspecs.append(spec * dblur)
         table._dspec = np.array(dspecs) * scale
-        table._Ey, table._Ex, table._window = E, E, W
+        table._E, table._window = E, W
     return table
