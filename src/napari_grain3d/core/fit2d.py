@@ -571,7 +571,7 @@ def _scaled_loss(prob, atoms_img, bg, iters=4):
     return prob.loss(img), s_, b_
 
 
-def _aberration_round(prob, pos, amp, bg, pvec, rng, n_trials, fit_source):
+def _aberration_round(prob, pos, amp, bg, pvec, rng, n_trials, fit_source, fit_aberrations=True):
     """Random single-parameter moves of the probe, accept if the error (with
     the intensity scale and background following) decreases; yields σ every
     ten trials and returns (pvec, amp, bg, σ, n_accepted)."""
@@ -581,12 +581,14 @@ def _aberration_round(prob, pos, amp, bg, pvec, rng, n_trials, fit_source):
 
     best, s_best, b_best = trial_loss(pvec)
     steps = _probe_steps(prob.s.probe)
-    free = list(range(7)) + ([7] if fit_source else [])
+    free = (list(range(7)) if fit_aberrations else []) + ([7] if fit_source else [])
+    if not free:
+        return pvec, amp, bg, prob.loss(prob.model(pos, amp, bg, prob.table(pvec))), 0
     # The intensity barely sees the sign of the even aberrations (exactly
     # blind to it when C30 = 0), and at zero their gradient vanishes: try the
     # mirrored branch and a few symmetry-breaking starts explicitly.
-    starts = [_mirror_branch(pvec, prob.s.probe)]
-    for c10 in (-3, 3):
+    starts = [_mirror_branch(pvec, prob.s.probe)] if fit_aberrations else []
+    for c10 in ((-3, 3) if fit_aberrations else ()):
         for phi in (0, 1, 2, 3):
             p = pvec.copy()
             p[0] += c10 * steps[0]
@@ -1055,7 +1057,7 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
         if with_probe and rnd == 0 and s.aberration_trials:
             yield from refine(False, 3, 0.3 / s.max_rounds)
             gen = _aberration_round(prob, pos, amp, bg, pvec, rng, s.aberration_trials,
-                                    s.fit_source_size)
+                                    s.fit_source_size, s.fit_aberrations)
             while True:
                 try:
                     sig_ab = next(gen)
