@@ -1,4 +1,3 @@
-import numpy as np
 import pytest
 
 from napari_grain3d.core.simulate import synthetic_view

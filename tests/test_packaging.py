@@ -6,7 +6,6 @@ import zipfile
 from importlib import resources
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,6 +1,5 @@
 """The probe: wavelength, aberration-function conventions, the atom footprint."""
 
-import math
 
 import numpy as np
 import pytest

@@ -9,9 +9,11 @@
   that view (the ``ATOM id x y w`` lines after ``VIEW 0`` in the .top file).
 
 Images with no counting statistics (normalised, filtered) are fitted with the
-Gaussian noise model; the experimental ones high-pass filtered (3 Å), as the
+Gaussian noise model; the experimental ones high-pass filtered (2 Å), as the
 paper does, because of their long-range intensity variations.  Their pixel
-size is the nominal field of view over 512 (the README says "about").  Atoms within 0.5 Å of the field edge or of masked
+size is first the nominal field of view over 512 (the data README says
+"about"), then, if that is more than 2 % off, the one that makes the median
+nearest-neighbour distance of our own first fit graphene's 1.42 Å.  Atoms within 0.5 Å of the field edge or of masked
 pixels are left out of both sides of the comparison.
 
     python validation/validate_fit2d_external.py [--data ../shared/data] [--out validation/results]
@@ -66,15 +68,17 @@ def compare(name, image, pixel_size, reference_px, settings, out, mask=None):
     ref_A = np.asarray(reference_px, float) * pixel_size
     ds = detection_score(ref_A, model.positions, pixel_size, view.shape, tolerance_A=0.5,
                          border_A=0.5, valid=view.valid)
-    write_model2d(model, out / name, extra={"reference_comparison": ds.as_dict()})
+    write_model2d(model, out / name.replace(" ", "_").replace("(", "").replace(")", ""),
+                  extra={"reference_comparison": ds.as_dict()})
     row = dict(name=name, shape=list(view.shape), pixel_size_A=pixel_size,
                n_reference=ds.n_truth, n_found=ds.n_found,
                found_of_reference=ds.recall, extra_fraction=1 - ds.precision,
                mean_offset_A=ds.mean_error_A, runtime_s=dt,
                noise_model=model.params["noise_model"],
                fitted_probe=model.probe.aberrations.to_dict(),
+               median_nearest_neighbour_A=model.params.get("median_nearest_neighbour_A"),
                source_sigma_A=model.probe.source_sigma_A)
-    print(f"{name:<28}{ds.n_truth:>7}{ds.n_found:>7}{ds.recall:>10.3f}{1 - ds.precision:>9.3f}"
+    print(f"{name:<36}{ds.n_truth:>7}{ds.n_found:>7}{ds.recall:>10.3f}{1 - ds.precision:>9.3f}"
           f"{ds.mean_error_A:>10.3f}{dt:>8.1f}")
     return row
 
@@ -91,7 +95,7 @@ def main(argv=None):
         return 0
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"{'image':<28}{'ref':>7}{'found':>7}{'ref found':>10}{'extra':>9}"
+    print(f"{'image':<36}{'ref':>7}{'found':>7}{'ref found':>10}{'extra':>9}"
           f"{'offset Å':>10}{'time s':>8}")
     rows = []
     # experimental HAADF: unknown voltage and dose, normalised intensities
@@ -105,9 +109,15 @@ def main(argv=None):
         ref = np.load(ref_p, allow_pickle=True).item()[0]
         ref_px = np.c_[ref[:, 1], ref[:, 0]]                      # (col, row)
         # long-range intensity variations: fitted high-pass filtered, as in the paper
-        rows.append(compare(stem, img, fov_nm * 10 / img.shape[1], ref_px,
-                            FitSettings(probe=start, noise="gaussian", high_pass_A=3.0,
-                                        seed=0), out))
+        settings = FitSettings(probe=start, noise="gaussian", high_pass_A=2.0, seed=0)
+        P_nominal = fov_nm * 10 / img.shape[1]
+        row = compare(stem, img, P_nominal, ref_px, settings, out)
+        rows.append(row)
+        # the field of view is only "about" right: calibrate the pixel size on
+        # graphene's 1.42 Å bond measured in our own first fit, and fit again
+        P_cal = P_nominal * 1.42 / row["median_nearest_neighbour_A"]
+        if abs(P_cal / P_nominal - 1) > 0.02:
+            rows.append(compare(f"{stem} (P from bonds)", img, P_cal, ref_px, settings, out))
     # the authors' simulated pair, view 0
     ch = data / "CH-reconstruction"
     if (ch / "noisy_projections.tif").exists():

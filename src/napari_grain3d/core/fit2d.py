@@ -216,14 +216,6 @@ class _Problem:
 # initialisation
 
 
-def _sample_footprint(table: FootprintTable) -> np.ndarray:
-    """The footprint of an atom at a pixel centre, on the pixel grid."""
-    S, R = table.oversample, table.radius
-    idx = np.arange(0, 2 * R + 3) * S
-    idx = idx[idx < table.T.shape[0]]
-    return table.T[np.ix_(idx, idx)]
-
-
 def _background_guess(prob: _Problem) -> float:
     sm = ndi.uniform_filter(np.where(prob.valid, prob.data, np.nan), 3, mode="nearest")
     vals = sm[prob.valid & np.isfinite(sm)]
@@ -669,7 +661,9 @@ class _GNSystem:
         # curvature, a step prior of ~0.5 px and ~50 % intensity; the rest a
         # negligible one (~5 px).  In loss units: deviance, or squared counts
         # scaled by the noise variance.
-        v = 1.0 if prob.poisson else max(float(np.sum((g / 2) ** 2)) / max(prob.n_valid, 1), 1e-30)
+        # (the Fisher system passes g = 0 and weights 1/variance: unit scale)
+        v = (1.0 if prob.poisson or not np.any(g)
+             else max(float(np.sum((g / 2) ** 2)) / max(prob.n_valid, 1), 1e-30))
         a_typ = float(np.median(amp)) if N else 1.0
         fl_atom = np.array([8.0, 8.0, 8.0 / (0.5 * a_typ) ** 2])[:self.k] * v * floor_scale
         d_atoms = self.diag[:N * self.k].reshape(N, self.k)
@@ -739,7 +733,8 @@ class _GNSystem:
     def atom_preconditioner(self):
         k, N = self.k, self.N
         fa = self.floor[:N * k].reshape(N, k)
-        inv_aa = np.linalg.inv(self.H_aa + fa[:, :, None] * np.eye(k))
+        eps = 1e-12 * float(self.diag.max()) + 1e-300
+        inv_aa = np.linalg.inv(self.H_aa + (fa + eps)[:, :, None] * np.eye(k))
         return lambda r: np.einsum("nij,mnj->mni", inv_aa, r.reshape(len(r), N, k)).reshape(len(r), -1)
 
 
@@ -1116,6 +1111,15 @@ def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
     params = s.to_dict()
     params.update(mode=mode, noise_model=prob.noise, pixel_size_A=prob.P,
                   image_shape=list(prob.data.shape), n_valid_pixels=prob.n_valid)
+    # graphene's 1.42 Å bond checks the pixel size the user gave
+    if len(pos) > 10:
+        d, _ = cKDTree(pos).query(pos, 2)
+        nn = float(np.median(d[:, 1]) * prob.P)
+        params["median_nearest_neighbour_A"] = nn
+        if abs(nn / BOND_A - 1) > 0.03:
+            params["warning"] = (f"nearest neighbours measure {nn:.3f} Å, not graphene's "
+                                 f"{BOND_A} Å: is the pixel size {prob.P:.4g} Å right? "
+                                 f"({prob.P * BOND_A / nn:.4g} Å would match)")
     return Model2D(
         positions=pos * prob.P, intensities=amp, uncertainties=sig, Z=Zs,
         probe=prob.probe_from(pvec), background=float(bg), scale=scale,
