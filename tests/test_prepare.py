@@ -67,3 +67,19 @@ def test_high_pass_removes_long_range_variation_and_keeps_nan():
     inner = out[30:-30, 30:-30]
     assert abs(np.nanmean(inner)) < 0.05
     assert np.corrcoef(inner.ravel(), atoms[30:-30, 30:-30].ravel())[0, 1] > 0.95
+
+
+def test_contamination_mask_finds_a_bright_blob_and_little_else():
+    from conftest import small_view
+    from napari_grain3d.core.prepare import contamination_mask
+
+    sv = small_view(n_px=128, seed=2)
+    img = sv.view.image.copy()
+    yy, xx = np.indices(img.shape)
+    blob = 40.0 * np.exp(-((xx - 90) ** 2 + (yy - 40) ** 2) / (2 * 12.0**2))
+    img += np.random.default_rng(1).poisson(blob)
+    m = contamination_mask(img, sv.view.pixel_size)
+    assert m[40, 90] and m[40, 80]
+    far = (xx - 90) ** 2 + (yy - 40) ** 2 > 45**2
+    assert m[far].mean() < 0.02
+    assert not contamination_mask(sv.view.image, sv.view.pixel_size).mean() > 0.02

@@ -10,7 +10,9 @@
 
 Images with no counting statistics (normalised, filtered) are fitted with the
 Gaussian noise model; the experimental ones high-pass filtered (2 Å), as the
-paper does, because of their long-range intensity variations.  Their pixel
+paper does, because of their long-range intensity variations, and their
+bright contamination masked (``contamination_mask``: smoothed image more than
+5 robust spreads above its median, grown by 2 Å), as the paper masks by hand.  Their pixel
 size is first the nominal field of view over 512 (the data README says
 "about"), then, if that is more than 2 % off, the one that makes the median
 nearest-neighbour distance of our own first fit graphene's 1.42 Å.  Atoms within 0.5 Å of the field edge or of masked
@@ -32,6 +34,7 @@ import numpy as np
 from napari_grain3d.core.compare import detection_score
 from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
 from napari_grain3d.core.io import write_model2d
+from napari_grain3d.core.prepare import contamination_mask
 from napari_grain3d.core.types import Aberrations, ProbeParams, View
 
 
@@ -77,6 +80,7 @@ def compare(name, image, pixel_size, reference_px, settings, out, mask=None):
                noise_model=model.params["noise_model"],
                fitted_probe=model.probe.aberrations.to_dict(),
                median_nearest_neighbour_A=model.params.get("median_nearest_neighbour_A"),
+               masked_fraction=float(view.mask.mean()) if view.mask is not None else 0.0,
                source_sigma_A=model.probe.source_sigma_A)
     print(f"{name:<36}{ds.n_truth:>7}{ds.n_found:>7}{ds.recall:>10.3f}{1 - ds.precision:>9.3f}"
           f"{ds.mean_error_A:>10.3f}{dt:>8.1f}")
@@ -111,13 +115,16 @@ def main(argv=None):
         # long-range intensity variations: fitted high-pass filtered, as in the paper
         settings = FitSettings(probe=start, noise="gaussian", high_pass_A=2.0, seed=0)
         P_nominal = fov_nm * 10 / img.shape[1]
-        row = compare(stem, img, P_nominal, ref_px, settings, out)
+        # bright contamination is masked, as the paper does by hand
+        mask = contamination_mask(img, P_nominal)
+        row = compare(stem, img, P_nominal, ref_px, settings, out, mask=mask)
         rows.append(row)
         # the field of view is only "about" right: calibrate the pixel size on
         # graphene's 1.42 Å bond measured in our own first fit, and fit again
         P_cal = P_nominal * 1.42 / row["median_nearest_neighbour_A"]
         if abs(P_cal / P_nominal - 1) > 0.02:
-            rows.append(compare(f"{stem} (P from bonds)", img, P_cal, ref_px, settings, out))
+            rows.append(compare(f"{stem} (P from bonds)", img, P_cal, ref_px, settings, out,
+                                mask=mask))
     # the authors' simulated pair, view 0
     ch = data / "CH-reconstruction"
     if (ch / "noisy_projections.tif").exists():

@@ -8,7 +8,7 @@ functions.
 from .core.compare import match_points
 from .core.fit2d import (FitSettings, Progress, fit_atoms_2d, fit_atoms_2d_paper,
                          iter_fit_atoms_2d, iter_fit_atoms_2d_paper)
-from .core.prepare import high_pass, normalize
+from .core.prepare import contamination_mask, high_pass, normalize
 from .core.probe import footprint_table, wavelength_A
 from .core.samples import sample_grain_boundary
 from .core.simulate import render, simulate_image, synthetic_view
@@ -19,7 +19,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Aberrations", "FitSettings", "FitTrace", "Model2D", "ProbeParams", "Progress",
-    "Structure", "View", "add_bump", "add_kink", "fit_atoms_2d", "fit_atoms_2d_paper",
+    "Structure", "View", "add_bump", "add_kink", "contamination_mask", "fit_atoms_2d", "fit_atoms_2d_paper",
     "footprint_table", "grain_boundary", "graphene", "high_pass", "iter_fit_atoms_2d",
     "iter_fit_atoms_2d_paper", "match_points", "normalize", "render",
     "sample_grain_boundary", "simulate_image", "synthetic_view", "wavelength_A",

@@ -11,7 +11,7 @@ from scipy import ndimage as ndi
 
 __all__ = [
     "validate_image", "validate_mask", "validate_pixel_size", "check_resolvable",
-    "high_pass", "normalize", "estimate_noise_model",
+    "high_pass", "normalize", "estimate_noise_model", "contamination_mask",
 ]
 
 # Carbon–carbon bond in graphene (Å); images must sample it.
@@ -135,3 +135,24 @@ def estimate_noise_model(image, valid) -> str:
     if v.min() >= 0 and np.allclose(v, np.round(v)) and v.max() < 1e6:
         return "poisson"
     return "gaussian"
+
+
+def contamination_mask(image, pixel_size: float, sigma_A: float = 3.0, n_mad: float = 5.0,
+                       grow_A: float = 2.0, mask=None) -> np.ndarray:
+    """Suggest a mask of bright contamination: where the image smoothed over
+    ``sigma_A`` (Å) exceeds its median by ``n_mad`` robust spreads, grown by
+    ``grow_A``.  A starting point for the hand-drawn masks of the paper, not a
+    replacement: look at it before fitting."""
+    img = validate_image(image)
+    p = validate_pixel_size(pixel_size)
+    valid = np.isfinite(img)
+    if mask is not None:
+        valid &= ~validate_mask(mask, img)
+    sm = _nan_gaussian(img, sigma_A / p, valid)
+    v = sm[valid & np.isfinite(sm)]
+    med = np.median(v)
+    mad = 1.4826 * np.median(np.abs(v - med))
+    bright = np.nan_to_num(sm, nan=med) > med + n_mad * mad
+    r = max(1, int(round(grow_A / p)))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    return ndi.binary_dilation(bright, structure=(xx**2 + yy**2) <= r * r)
