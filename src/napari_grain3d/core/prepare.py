@@ -140,8 +140,8 @@ def estimate_noise_model(image, valid) -> str:
 def contamination_mask(image, pixel_size: float, sigma_A: float = 3.0, n_mad: float = 5.0,
                        grow_A: float = 2.0, mask=None) -> np.ndarray:
     """Suggest a mask of bright contamination: where the image smoothed over
-    ``sigma_A`` (Å) exceeds its median by ``n_mad`` robust spreads, grown by
-    ``grow_A``.  A starting point for the hand-drawn masks of the paper, not a
+    ``sigma_A`` (Å) exceeds its median by ``n_mad`` robust spreads and by a
+    fifth of the raw image's 5–95 % range, grown by ``grow_A``.  A starting point for the hand-drawn masks of the paper, not a
     replacement: look at it before fitting."""
     img = validate_image(image)
     p = validate_pixel_size(pixel_size)
@@ -152,7 +152,11 @@ def contamination_mask(image, pixel_size: float, sigma_A: float = 3.0, n_mad: fl
     v = sm[valid & np.isfinite(sm)]
     med = np.median(v)
     mad = 1.4826 * np.median(np.abs(v - med))
-    bright = np.nan_to_num(sm, nan=med) > med + n_mad * mad
+    # a clean lattice smooths to nearly flat, so its spread alone would flag
+    # every ripple: also require a fifth of the raw image's intensity range
+    raw = img[valid]
+    floor = 0.2 * (np.percentile(raw, 95) - np.percentile(raw, 5))
+    bright = np.nan_to_num(sm, nan=med) > med + max(n_mad * mad, floor)
     r = max(1, int(round(grow_A / p)))
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
     return ndi.binary_dilation(bright, structure=(xx**2 + yy**2) <= r * r)
