@@ -3,9 +3,9 @@
 Two MAADF-like noise levels at 60 kV (counting noise, atom peaks ~15 and ~5
 counts over a background of 3): recall and precision, position error against
 the Cramér–Rao bound the fit reports, and the aberrations used to make the
-image recovered within their uncertainty (|z| ≤ 3; for C10 and C12, in one
-of the two sign branches the fit reports when the images cannot tell them
-apart).  About 25 s per image.
+image recovered within their uncertainty (|z| ≤ 3; where the images cannot
+tell the two sign branches of C10 and C12 apart, the reported uncertainty
+spans both).  About 25 s per image.
 """
 
 import numpy as np
@@ -38,13 +38,6 @@ def test_grain_boundary_512(peak, min_rp):
     fitted = np.r_[m.probe.aberrations.to_vector(), m.probe.source_sigma_A]
     sd = np.array([m.aberration_uncertainty[k] for k in KEYS])
     z = (fitted - truth) / sd
-    if not m.params["even_aberration_sign_determined"]:
-        # the images cannot tell the two branches of (C10, C12) apart: the
-        # truth must lie within the uncertainty of one of the two reported
-        other = m.params["even_aberration_other_branch_A"]
-        z_other = (np.array([other[k] for k in KEYS[:3]]) - truth[:3]) / sd[:3]
-        if np.max(np.abs(z_other)) < np.max(np.abs(z[:3])):
-            z[:3] = z_other
     print(f"\npeak {peak}: recall {ds.recall:.4f} precision {ds.precision:.4f} "
           f"rms error/coord {rms_err:.4f} Å vs CRB {rms_crb:.4f} Å (×{rms_err / rms_crb:.3f}); "
           f"mean |error| {mean_err:.4f} Å vs {mean_crb:.4f} Å; runtime {m.runtime_s:.1f} s")

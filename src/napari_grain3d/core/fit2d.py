@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 from . import _kernels
 from .prepare import check_resolvable, estimate_noise_model, high_pass
 from .probe import PROBE_PARAM_KEYS, FootprintTable, footprint_table, wavelength_A
-from .types import Aberrations, FitTrace, Model2D, ProbeParams, View
+from .types import ABERRATION_KEYS, Aberrations, FitTrace, Model2D, ProbeParams, View
 
 __all__ = ["FitSettings", "Progress", "fit_atoms_2d", "iter_fit_atoms_2d",
            "fit_atoms_2d_paper", "iter_fit_atoms_2d_paper"]
@@ -1095,6 +1095,16 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
                        f"mirrored even-aberration branch: Δdeviance {delta:.1f}")
     model = _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode="default")
     model.params.update(branch)
+    if branch and not branch["even_aberration_sign_determined"] and model.aberration_uncertainty:
+        # two modes the data cannot tell apart: the uncertainty of C10 and C12
+        # spans both (within-branch sd and half the distance, in quadrature)
+        unc = model.aberration_uncertainty
+        model.params["even_aberration_sd_within_branch_A"] = {
+            k: unc[k] for k in ("C10", "C12a", "C12b")}
+        for k, other in branch["even_aberration_other_branch_A"].items():
+            i = ABERRATION_KEYS.index(k)
+            half = 0.5 * abs(float(pvec[i]) - other)
+            unc[k] = float(np.hypot(unc[k], half))
     yield Progress("done", step, model.sigma, model.n_atoms, 1.0)
     return model
 
