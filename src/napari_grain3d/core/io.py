@@ -139,8 +139,12 @@ def write_model2d(model: Model2D, outdir, extra: dict | None = None) -> dict:
     info = fit_json_dict(model)
     if extra:
         info.update(_jsonable(extra))
-    atomic_write_text(out / "atoms.csv", atoms_csv_text(model))
-    atomic_write_text(out / "fit.json", json.dumps(info, indent=2, allow_nan=False))
+    # everything is formatted before anything is written, so a failure while
+    # preparing leaves no file behind, and each file is replaced atomically
+    atoms = atoms_csv_text(model)
+    fit = json.dumps(info, indent=2, allow_nan=False)
+    atomic_write_text(out / "atoms.csv", atoms)
+    atomic_write_text(out / "fit.json", fit)
     return {"atoms": out / "atoms.csv", "fit": out / "fit.json"}
 
 
