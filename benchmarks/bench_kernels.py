@@ -66,7 +66,7 @@ def main():
 
     def numba_render():
         img = np.zeros(shape)
-        _kernels.render_into(img, pos, amp, table.T, table.oversample, table.radius, 1.0)
+        _kernels.render_into(img, pos, amp, table.T, table.oversample, table.radius)
         return img
 
     def numpy_render():

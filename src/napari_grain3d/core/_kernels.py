@@ -24,13 +24,13 @@ def _phase(c, S):
 
 
 @nb.njit(**_JIT)
-def render_into(img, pos, amp, T, S, R, sign):
-    """``img += sign * Σ_j amp_j T(· − pos_j)``."""
+def render_into(img, pos, amp, T, S, R):
+    """``img += Σ_j amp_j T(· − pos_j)``."""
     H, W = img.shape
     for j in range(pos.shape[0]):
         cx0, gix, fx = _phase(pos[j, 0], S)
         cy0, giy, fy = _phase(pos[j, 1], S)
-        a = sign * amp[j]
+        a = amp[j]
         for dy in range(-R, R + 2):
             row = cy0 + dy
             if row < 0 or row >= H:

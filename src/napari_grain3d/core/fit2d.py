@@ -37,6 +37,7 @@ from scipy.spatial import cKDTree
 from . import _kernels
 from .prepare import check_resolvable, estimate_noise_model, high_pass
 from .probe import PROBE_PARAM_KEYS, FootprintTable, footprint_table, wavelength_A
+from .simulate import render
 from .types import ABERRATION_KEYS, Aberrations, FitTrace, Model2D, ProbeParams, View
 
 __all__ = ["FitSettings", "Progress", "fit_atoms_2d", "iter_fit_atoms_2d",
@@ -179,11 +180,7 @@ class _Problem:
         return t
 
     def model(self, pos, amp, bg, table):
-        img = np.full(self.data.shape, float(bg))
-        if len(pos):
-            _kernels.render_into(img, np.ascontiguousarray(pos), np.ascontiguousarray(amp),
-                                 table.T, table.oversample, table.radius, 1.0)
-        return img
+        return render(self.data.shape, pos, amp, table, bg)
 
     def loss(self, model, grad=False):
         d, v = self.data, self.valid
@@ -613,18 +610,12 @@ def _aberration_round(prob, pos, amp, bg, pvec, rng, n_trials, fit_source, fit_a
 def _global_images(prob, pos, amp, table, free_probe, per_atom, Zg):
     """Image derivatives w.r.t. the global parameters: background, the free
     probe parameters and (without per-atom intensities) the scale."""
-    S, R = table.oversample, table.radius
     G = [prob.valid.astype(float)]
     if free_probe is not None and free_probe.any():
         dT = table.probe_derivative_tables()
-        for k in np.nonzero(free_probe)[0]:
-            img = np.zeros(prob.data.shape)
-            _kernels.render_into(img, pos, amp, dT[k], S, R, 1.0)
-            G.append(img)
+        G += [render(prob.data.shape, pos, amp, table, T=dT[k]) for k in np.nonzero(free_probe)[0]]
     if not per_atom:
-        img = np.zeros(prob.data.shape)
-        _kernels.render_into(img, pos, np.ascontiguousarray(Zg), table.T, S, R, 1.0)
-        G.append(img)
+        G.append(render(prob.data.shape, pos, Zg, table))
     return np.ascontiguousarray(np.array(G))
 
 

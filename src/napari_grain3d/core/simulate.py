@@ -25,13 +25,17 @@ __all__ = ["render", "simulate_image", "SyntheticView", "synthetic_view"]
 GAMMA_DEFAULT = 1.6
 
 
-def render(shape, positions_px, amplitudes, table: FootprintTable, background=0.0):
+def render(shape, positions_px, amplitudes, table: FootprintTable, background=0.0, T=None):
     """Model image of atoms at ``positions_px`` ((N, 2) ``(col, row)``) with
-    integrated intensities ``amplitudes`` on a constant ``background``."""
+    integrated intensities ``amplitudes`` on a constant ``background``.
+    ``T`` renders another function tabulated on the table's grid instead of
+    the footprint (a derivative table, say)."""
     img = np.full(shape, float(background))
     pos = np.ascontiguousarray(positions_px, dtype=np.float64).reshape(-1, 2)
     amp = np.ascontiguousarray(np.broadcast_to(amplitudes, (len(pos),)), dtype=np.float64)
-    _kernels.render_into(img, pos, amp, table.T, table.oversample, table.radius, 1.0)
+    if len(pos):
+        _kernels.render_into(img, pos, amp, table.T if T is None else T, table.oversample,
+                             table.radius)
     return img
 
 
