@@ -5,22 +5,69 @@ classes below; the napari widgets and the ``grain3d`` command call the same
 functions.
 """
 
-from .core.compare import match_points
+from .core.analysis import BoundaryReport, analyze_boundary
+from .core.compare import deviation_3d, match_points
 from .core.fit2d import (FitSettings, Progress, fit_atoms_2d, fit_atoms_2d_paper,
                          iter_fit_atoms_2d, iter_fit_atoms_2d_paper)
+from .core.identify import Identification, IdentificationError, identify_atoms
+from .core.network import Network, bond_network
+from .core.pipeline import Reconstruction, iter_reconstruct_pair, reconstruct_pair
 from .core.prepare import contamination_mask, high_pass, normalize
 from .core.probe import footprint_table, wavelength_A
-from .core.samples import sample_grain_boundary
+from .core.reconstruct import (ReconstructionError, ReconstructSettings, iter_reconstruct_3d,
+                               reconstruct_3d)
+from .core.samples import sample_grain_boundary, sample_pair
 from .core.simulate import render, simulate_image, synthetic_view
-from .core.structures import Structure, add_bump, add_kink, grain_boundary, graphene
-from .core.types import Aberrations, FitTrace, Model2D, ProbeParams, View
+from .core.structures import (Structure, add_bump, add_kink, add_stone_wales, grain_boundary,
+                              graphene)
+from .core.types import Aberrations, FitTrace, Model2D, Model3D, ProbeParams, View, ViewGeometry
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Aberrations", "FitSettings", "FitTrace", "Model2D", "ProbeParams", "Progress",
-    "Structure", "View", "add_bump", "add_kink", "contamination_mask", "fit_atoms_2d", "fit_atoms_2d_paper",
-    "footprint_table", "grain_boundary", "graphene", "high_pass", "iter_fit_atoms_2d",
-    "iter_fit_atoms_2d_paper", "match_points", "normalize", "render",
-    "sample_grain_boundary", "simulate_image", "synthetic_view", "wavelength_A",
+    "Aberrations",
+    "BoundaryReport",
+    "FitSettings",
+    "FitTrace",
+    "Identification",
+    "IdentificationError",
+    "Model2D",
+    "Model3D",
+    "Network",
+    "ProbeParams",
+    "Progress",
+    "Reconstruction",
+    "ReconstructionError",
+    "ReconstructSettings",
+    "Structure",
+    "View",
+    "ViewGeometry",
+    "add_bump",
+    "add_kink",
+    "add_stone_wales",
+    "analyze_boundary",
+    "bond_network",
+    "contamination_mask",
+    "deviation_3d",
+    "fit_atoms_2d",
+    "fit_atoms_2d_paper",
+    "footprint_table",
+    "grain_boundary",
+    "graphene",
+    "high_pass",
+    "identify_atoms",
+    "iter_fit_atoms_2d",
+    "iter_fit_atoms_2d_paper",
+    "iter_reconstruct_3d",
+    "iter_reconstruct_pair",
+    "match_points",
+    "normalize",
+    "reconstruct_3d",
+    "reconstruct_pair",
+    "render",
+    "sample_grain_boundary",
+    "sample_pair",
+    "simulate_image",
+    "synthetic_view",
+    "wavelength_A",
 ]

@@ -1,7 +1,12 @@
 """``grain3d``: the command line over the public API.
 
     grain3d fit2d IMAGE --pixel-size P [--mask MASK] [--seed S] -o OUTDIR
+    grain3d reconstruct VIEW1 VIEW2 --pixel-size P [--pixel-size2 P2] --tilt1 B1
+            --tilt2 B2 --tilt-axis PHI [--mask1 M1] [--mask2 M2] [--seed S] -o OUTDIR
     grain3d demo [-o OUTDIR]
+
+Lengths in Å, angles in degrees; the tilt axis is measured from +x (columns)
+toward +y (rows) in image 1.
 """
 
 from __future__ import annotations
@@ -68,32 +73,95 @@ def cmd_fit2d(args) -> int:
     return 0
 
 
+def cmd_reconstruct(args) -> int:
+    from .core.io import write_reconstruction
+    from .core.pipeline import reconstruct_pair
+    from .core.reconstruct import ReconstructSettings
+
+    views = []
+    for k, (img, msk, P) in enumerate(((args.view1, args.mask1, args.pixel_size),
+                                       (args.view2, args.mask2,
+                                        args.pixel_size2 or args.pixel_size)), 1):
+        image = read_image(img)
+        mask = read_mask(msk, np.shape(image)) if msk else None
+        tilt = args.tilt1 if k == 1 else args.tilt2
+        views.append(View(image, P, mask=mask, tilt_deg=tilt, name=Path(img).name))
+    settings = ReconstructSettings(tilt1_deg=args.tilt1, tilt2_deg=args.tilt2,
+                                   axis_deg=args.tilt_axis, seed=args.seed,
+                                   image_phase=not args.no_image_phase, prior=args.prior)
+    rec = reconstruct_pair(*views, settings=settings, seed=args.seed,
+                           fit_settings=_settings_from(args), progress=_progress(args.quiet))
+    paths = write_reconstruction(rec, args.output)
+    _print_summary(rec)
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def _print_summary(rec):
+    r, m = rec.report, rec.model
+    g2 = m.geometry2
+
+    def fmt(v, unit):
+        return "absent" if v is None else f"{v:.2f}{unit}"
+    print(f"{m.n_atoms} atoms in 3D ({m.params['identification']['matched_fraction']:.1%} of "
+          f"the overlap identified); tilt {m.geometry1.tilt_deg:g}° / {g2.tilt_deg:.2f}°, "
+          f"axis {g2.axis_deg:.2f}°; θ = {fmt(r.theta_deg, '°')}, α = "
+          f"{fmt(r.kink_angle_deg, '°')}, Δz = {fmt(r.delta_z_A, ' Å')}, "
+          f"σz = {r.sigma_z_A:.2f} Å; {rec.runtime_s:.1f} s")
+    for w in m.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+
+
 def cmd_demo(args) -> int:
-    from .core.samples import sample_grain_boundary
+    """The whole pipeline on the bundled synthetic pair, scored against its truth."""
+    from .core.compare import deviation_3d, truth_for_model
+    from .core.figures import fit2d_figure, reconstruction_figure
+    from .core.io import write_reconstruction
+    from .core.pipeline import reconstruct_pair
+    from .core.samples import sample_pair
 
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    sv = sample_grain_boundary()
-    np.save(out / "sample_image.npy", sv.view.image)
-    print(f"bundled sample: {sv.view.shape[0]}×{sv.view.shape[1]} px, "
-          f"{sv.view.pixel_size:.4f} Å/px, grain boundary θ = "
-          f"{sv.structure.info['theta_deg']:.1f}°", file=sys.stderr)
-    settings = FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=sv.probe.aberrations.C30)),
-                           seed=args.seed)
-    model = fit_atoms_2d(sv.view, settings, progress=_progress(args.quiet))
-    H, W = sv.view.shape
-    truth = sv.truth_A
-    score = _field_score(truth, model.positions, sv.view.pixel_size, (H, W))
-    paths = write_model2d(model, out, extra={
-        "command": "grain3d demo", "sample": sv.params,
-        "against_truth": score})
-    from .core.figures import fit2d_figure
+    pair = sample_pair()
+    st = pair.structure
+    v1, v2 = pair.view1, pair.view2
+    np.save(out / "sample_view1.npy", v1.view.image)
+    np.save(out / "sample_view2.npy", v2.view.image)
+    print(f"bundled sample pair: {v1.view.shape[0]}×{v1.view.shape[1]} px at "
+          f"{v1.view.pixel_size:.4f} Å/px, tilts {pair.tilt1_deg:g}° and {pair.tilt2_deg:g}° "
+          f"about {pair.axis_deg:g}°; θ = {st.info['theta_deg']:.1f}°, kink "
+          f"{st.info['kink_deg']:g}°", file=sys.stderr)
+    fit = FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=v1.probe.aberrations.C30)))
+    rec = reconstruct_pair(v1.view, v2.view, tilt1_deg=pair.tilt1_deg,
+                           tilt2_deg=pair.tilt2_deg, axis_deg=pair.axis_deg, seed=args.seed,
+                           fit_settings=fit, progress=_progress(args.quiet))
+    truth, ok = truth_for_model(rec.model, rec.model1.positions, st.positions,
+                                pair.tilt1_deg, pair.axis_deg)
+    dev = deviation_3d(rec.model.positions[ok], truth[ok])
+    score2d = [_field_score(sv.truth_A, m.positions, sv.view.pixel_size, sv.view.shape)
+               for sv, m in ((v1, rec.model1), (v2, rec.model2))]
+    paths = write_reconstruction(rec, out)
+    import json
 
-    fig_path = fit2d_figure(sv.view, model, out / "fit2d.png", truth_A=truth)
-    print(f"{model.n_atoms} atoms in {model.runtime_s:.1f} s; against the known truth: "
-          f"recall {score['recall']:.4f}, precision {score['precision']:.4f}, "
-          f"mean error {score['mean_error_A']:.4f} Å")
-    print(f"wrote {paths['atoms']}, {paths['fit']}, {fig_path}")
+    from .core.io import _jsonable, atomic_write_text
+
+    truth_info = {"sample": {"theta_deg": st.info["theta_deg"], "kink_deg": st.info["kink_deg"],
+                             "tilt1_deg": pair.tilt1_deg, "tilt2_deg": pair.tilt2_deg,
+                             "axis_deg": pair.axis_deg, "view2": v2.params},
+                  "deviation_3d": dev, "fit2d_view1": score2d[0], "fit2d_view2": score2d[1]}
+    atomic_write_text(out / "against_truth.json",
+                      json.dumps(_jsonable(truth_info), indent=2, allow_nan=False))
+    fig1 = fit2d_figure(v1.view, rec.model1, out / "fit2d.png", truth_A=v1.truth_A)
+    fig3 = reconstruction_figure(rec, out / "reconstruction.png")
+    _print_summary(rec)
+    r = rec.report
+    print(f"against the known truth: 2D recall {score2d[0]['recall']:.4f} / "
+          f"{score2d[1]['recall']:.4f}; 3D mean deviation in-plane "
+          f"{dev['mean_in_plane_A']:.3f} Å, out-of-plane {dev['mean_out_of_plane_A']:.3f} Å; "
+          f"θ error {abs(r.theta_deg - st.info['theta_deg']) if r.theta_deg is not None else float('nan'):.2f}°, "
+          f"α error {abs(r.kink_angle_deg - st.info['kink_deg']) if r.kink_angle_deg is not None else float('nan'):.2f}°")
+    print(f"wrote {', '.join(str(p) for p in paths.values())}, {out / 'against_truth.json'}, "
+          f"{fig1}, {fig3}")
     return 0
 
 
@@ -124,6 +192,31 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("-q", "--quiet", action="store_true")
     _add_probe_args(f)
     f.set_defaults(func=cmd_fit2d)
+
+    r = sub.add_parser("reconstruct", help="3D structure from two images at different tilts")
+    r.add_argument("view1", help="image 1 (.npy, TIFF, or via rosettasciio); NaN = masked")
+    r.add_argument("view2", help="image 2, the same area at another tilt")
+    r.add_argument("--pixel-size", type=float, required=True, help="Å per pixel of image 1")
+    r.add_argument("--pixel-size2", type=float, default=None,
+                   help="Å per pixel of image 2 (default: the same)")
+    r.add_argument("--tilt1", type=float, required=True, help="sample tilt of image 1, °")
+    r.add_argument("--tilt2", type=float, required=True, help="sample tilt of image 2, °")
+    r.add_argument("--tilt-axis", type=float, required=True,
+                   help="tilt axis in image 1, ° from +x (columns) toward +y (rows)")
+    r.add_argument("--mask1", help="mask of image 1 (.npy/TIFF, true = excluded)")
+    r.add_argument("--mask2", help="mask of image 2")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("-o", "--output", required=True, help="output folder")
+    r.add_argument("--init", choices=["peaks", "empty"], default="peaks")
+    r.add_argument("--noise", choices=["auto", "poisson", "gaussian"], default="auto")
+    r.add_argument("--high-pass", type=float, default=None, metavar="SIGMA_A")
+    r.add_argument("--prior", choices=["bending"], default=None,
+                   help="optional physical prior on the heights (off by default)")
+    r.add_argument("--no-image-phase", action="store_true",
+                   help="stop after phase 1 (fit to the 2D positions only)")
+    r.add_argument("-q", "--quiet", action="store_true")
+    _add_probe_args(r)
+    r.set_defaults(func=cmd_reconstruct)
 
     d = sub.add_parser("demo", help="run the pipeline on the bundled synthetic sample")
     d.add_argument("-o", "--output", default="grain3d-demo", help="output folder")

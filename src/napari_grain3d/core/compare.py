@@ -117,3 +117,39 @@ def detection_score(truth_A, found_A, pixel_size, shape, tolerance_A=0.5,
         mean_error_A=float(d.mean()) if len(d) else float("nan"),
         rms_error_per_coord_A=float(np.sqrt(np.mean(err**2))) if len(d) else float("nan"),
         n_truth=int(t_in.sum()), n_found=int(f_in.sum()), match=m)
+
+
+def rigid_align(moving, reference):
+    """Best rigid motion (rotation + translation, no mirror) of ``moving`` onto
+    ``reference`` ((N, 3) each, same order; Kabsch).  Returns the moved points."""
+    a = np.asarray(moving, float)
+    b = np.asarray(reference, float)
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    U, _, Vt = np.linalg.svd((b - cb).T @ (a - ca))
+    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    R = U @ np.diag([1.0, 1.0, d]) @ Vt
+    return (a - ca) @ R.T + cb
+
+
+def deviation_3d(found, truth, align=True) -> dict:
+    """Mean in-plane (x, y distance) and out-of-plane (|z|) deviation of a 3D
+    model from the truth (same atom order) after the best rigid alignment, as
+    in the paper's validation (Å)."""
+    f = rigid_align(found, truth) if align else np.asarray(found, float)
+    e = f - np.asarray(truth, float)
+    return {"n_atoms": int(len(e)),
+            "mean_in_plane_A": float(np.mean(np.hypot(e[:, 0], e[:, 1]))),
+            "mean_out_of_plane_A": float(np.mean(np.abs(e[:, 2]))),
+            "rms_z_A": float(np.sqrt(np.mean(e[:, 2] ** 2))),
+            "max_out_of_plane_A": float(np.max(np.abs(e[:, 2]))) if len(e) else float("nan")}
+
+
+def truth_for_model(model3d, model1_positions, structure_positions, tilt1_deg, axis_deg,
+                    tolerance_A=0.5):
+    """The true 3D position of each model atom: its view-1 atom matched to the
+    structure projected into view 1.  Returns (truth (N, 3), found mask (N,))."""
+    from .geometry import project
+
+    p1 = project(structure_positions, tilt1_deg, axis_deg)
+    d, nn = cKDTree(p1).query(np.asarray(model1_positions)[model3d.index1])
+    return np.asarray(structure_positions)[nn], d < tolerance_A

@@ -8,7 +8,7 @@ import numpy as np
 
 from .io import atomic_write_bytes
 
-__all__ = ["fit2d_figure"]
+__all__ = ["fit2d_figure", "reconstruction_figure"]
 
 _PHASE_COLOURS = {"init": "0.5", "structure": "k", "aberration": "tab:red", "refine": "tab:blue"}
 
@@ -63,6 +63,64 @@ def fit2d_figure(view, model, path, truth_A=None, crop_A=25.0):
     ax[2].set_ylabel("σ")
     ax[2].legend(fontsize=8)
     ax[2].set_title("convergence")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    atomic_write_bytes(Path(path), buf.getvalue())
+    return Path(path)
+
+
+def reconstruction_figure(rec, path):
+    """Top view coloured by z with bonds, side view across the boundary, z
+    along the boundary, and the σ traces of both 3D phases."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.collections import LineCollection
+    from matplotlib.figure import Figure
+
+    m, rep = rec.model, rec.report
+    r = m.positions
+    fig = Figure(figsize=(16, 4.6), dpi=110)
+    ax = fig.subplots(1, 4)
+    lo, hi = np.percentile(r[:, 2], [1, 99])
+    if len(m.bonds):
+        seg = r[m.bonds][:, :, :2]
+        zc = r[m.bonds][:, :, 2].mean(axis=1)
+        lc = LineCollection(seg, array=zc, cmap="viridis", linewidths=1.0)
+        lc.set_clim(lo, hi)
+        ax[0].add_collection(lc)
+    sc = ax[0].scatter(r[:, 0], r[:, 1], c=r[:, 2], s=5, cmap="viridis", vmin=lo, vmax=hi)
+    fig.colorbar(sc, ax=ax[0], label="z (Å)")
+    ax[0].set_aspect("equal")
+    ax[0].invert_yaxis()
+    ax[0].set_xlabel("x (Å)")
+    ax[0].set_ylabel("y (Å)")
+    ttl = "θ absent" if rep.theta_deg is None else f"θ = {rep.theta_deg:.1f}°"
+    ax[0].set_title(f"{m.n_atoms} atoms, {ttl}")
+    for a, prof, lab in ((ax[1], rep.profile_across, "distance from the boundary (Å)"),
+                         (ax[2], rep.profile_along, "along the boundary (Å)")):
+        if prof and len(prof.get("coord_A", [])):
+            a.plot(prof["coord_A"], prof["z_A"], ".", ms=2, color="0.5")
+            a.plot(prof["bin_centre_A"], prof["bin_mean_z_A"], "-", color="tab:red")
+        a.set_xlabel(lab)
+        a.set_ylabel("z (Å)")
+    ka = "absent" if rep.kink_angle_deg is None else f"{rep.kink_angle_deg:.1f}°"
+    ax[1].set_title(f"side view: α = {ka}, σz = {rep.sigma_z_A:.2f} Å")
+    dz = "absent" if rep.delta_z_A is None else f"{rep.delta_z_A:.2f} Å"
+    ax[2].set_title(f"along the boundary (±1 nm): Δz = {dz}")
+    for tr, c, lab in ((m.trace1, "tab:blue", "phase 1: χ² to 2D positions"),
+                       (m.trace2, "tab:red", "phase 2: image error")):
+        if tr.sigma:
+            s = np.array(tr.sigma)
+            ax[3].plot(tr.step, s / s[0], "o-", ms=3, color=c, label=lab)
+    ax[3].set_xlabel("iteration")
+    ax[3].set_ylabel("σ / σ at start")
+    ax[3].set_yscale("log")
+    ax[3].legend(fontsize=8)
+    ax[3].set_title("3D convergence")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")

@@ -689,27 +689,13 @@ class _GNSystem:
         return out if np.ndim(v) == 2 else out[0]
 
     def preconditioner(self, lam):
-        """Exact inverse of the system with the atom–atom coupling dropped:
-        per-atom blocks, dense globals, joined by their Schur complement."""
+        """Exact inverse of the system with the atom–atom coupling dropped."""
         N, k = self.N, self.k
         dg = self.diag[:N * k].reshape(N, k)
         fa = self.floor[:N * k].reshape(N, k)
         Haa = self.H_aa + (lam * dg + fa)[:, :, None] * np.eye(k)
-        inv_aa = np.linalg.inv(Haa) if N else np.zeros((0, k, k))
-        Hga = self.H_ga
-        Y = np.einsum("nij,ngj->nig", inv_aa, Hga)            # H_aa⁻¹ H_ag, (N, k, ng)
         Hgg = self.H_gg + np.diag(lam * self.diag[N * k:] + self.floor[N * k:])
-        inv_s = np.linalg.inv(Hgg - np.einsum("ngi,nih->gh", Hga, Y))
-
-        def apply(r):
-            R2 = np.atleast_2d(r)
-            ra = R2[:, :N * k].reshape(len(R2), N, k)
-            xa = np.einsum("nij,mnj->mni", inv_aa, ra)
-            xg = (R2[:, N * k:] - np.einsum("ngi,mni->mg", Hga, xa)) @ inv_s.T
-            xa = xa - np.einsum("nig,mg->mni", Y, xg)
-            out = np.concatenate([xa.reshape(len(R2), -1), xg], axis=1)
-            return out if np.ndim(r) == 2 else out[0]
-        return apply
+        return schur_preconditioner(Haa, self.H_ga, Hgg)
 
     def solve(self, lam, maxiter=30, rtol=1e-2):
         """The damped GN step by preconditioned conjugate gradients."""
@@ -727,6 +713,28 @@ class _GNSystem:
         eps = 1e-12 * float(self.diag.max()) + 1e-300
         inv_aa = np.linalg.inv(self.H_aa + (fa + eps)[:, :, None] * np.eye(k))
         return lambda r: np.einsum("nij,mnj->mni", inv_aa, r.reshape(len(r), N, k)).reshape(len(r), -1)
+
+
+def schur_preconditioner(H_aa, H_ga, H_gg):
+    """Inverse of a block system with per-atom blocks ``H_aa`` (N, k, k), dense
+    globals ``H_gg`` (g, g) and their coupling ``H_ga`` (N, g, k), the
+    atom–atom coupling dropped: joined exactly by the globals' Schur
+    complement.  Returns ``apply(r)`` for (n,) or (m, n) vectors ordered
+    (atoms, globals)."""
+    N, k = H_aa.shape[0], H_aa.shape[-1]
+    inv_aa = np.linalg.inv(H_aa) if N else np.zeros((0, k, k))
+    Y = np.einsum("nij,ngj->nig", inv_aa, H_ga)            # H_aa⁻¹ H_ag, (N, k, g)
+    inv_s = np.linalg.inv(H_gg - np.einsum("ngi,nih->gh", H_ga, Y))
+
+    def apply(r):
+        R2 = np.atleast_2d(r)
+        ra = R2[:, :N * k].reshape(len(R2), N, k)
+        xa = np.einsum("nij,mnj->mni", inv_aa, ra)
+        xg = (R2[:, N * k:] - np.einsum("ngi,mni->mg", H_ga, xa)) @ inv_s.T
+        xa = xa - np.einsum("nig,mg->mni", Y, xg)
+        out = np.concatenate([xa.reshape(len(R2), -1), xg], axis=1)
+        return out if np.ndim(r) == 2 else out[0]
+    return apply
 
 
 def _pcg(matvec, M, b, maxiter, rtol):
@@ -835,6 +843,9 @@ def _iter_refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg
         improved = False
         for _ in range(6):
             delta = system.solve(lam)
+            if not np.all(np.isfinite(delta)):      # a singular system at very low dose
+                lam *= 8
+                continue
             da = delta[:N * k].reshape(N, k)
             dg = delta[N * k:]
             # a GN step of more than a pixel is not to be trusted: clip it

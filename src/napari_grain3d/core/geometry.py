@@ -1,17 +1,20 @@
-"""Tilt rotations and projections.
+"""Tilt rotations, projections and the in-plane transforms between views.
 
-View k sees ``p = P(R_u(β_k) r) + t_k`` where ``R_u(β)`` is the right-handed
-rotation by β about ``u = (cos φ, sin φ, 0)``, φ the tilt-axis angle measured
-from +x toward +y in the image frame of view 1, ``P`` drops z and ``t_k`` is a
-2D shift.  ``(x, y, z)`` is right-handed with ``x = col·P``, ``y = row·P`` (so
-+z points away from the viewer of an image displayed with rows going down).
+View k sees ``p = A_k P(R_u(β_k) r) + t_k`` where ``R_u(β)`` is the
+right-handed rotation by β about ``u = (cos φ, sin φ, 0)``, φ the tilt-axis
+angle measured from +x toward +y in the image frame of view 1, ``P`` drops z,
+``A_k = s_k Rot(ψ_k)`` an in-plane rotation by ψ_k (degrees, +x toward +y)
+and magnification ``s_k`` (1 and 0° for view 1) and ``t_k`` a 2D shift in Å.
+``(x, y, z)`` is right-handed with ``x = col·P``, ``y = row·P`` (so +z points
+away from the viewer of an image displayed with rows going down).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["rotation_about_axis", "project"]
+__all__ = ["rotation_about_axis", "in_plane", "view_matrix", "project",
+           "flat_compression"]
 
 
 def rotation_about_axis(tilt_deg: float, axis_deg: float) -> np.ndarray:
@@ -23,10 +26,33 @@ def rotation_about_axis(tilt_deg: float, axis_deg: float) -> np.ndarray:
     return np.eye(3) + np.sin(b) * K + (1 - np.cos(b)) * (K @ K)
 
 
-def project(positions, tilt_deg: float = 0.0, axis_deg: float = 0.0, shift=(0.0, 0.0)):
+def in_plane(rotation_deg: float = 0.0, scale: float = 1.0) -> np.ndarray:
+    """2×2 ``s·Rot(ψ)``: the in-plane rotation and magnification of a view."""
+    c, s = np.cos(np.radians(rotation_deg)), np.sin(np.radians(rotation_deg))
+    return scale * np.array([[c, -s], [s, c]])
+
+
+def view_matrix(tilt_deg: float, axis_deg: float, rotation_deg: float = 0.0,
+                scale: float = 1.0) -> np.ndarray:
+    """The 2×3 linear part ``A P R_u(β)`` of a view's projection."""
+    return in_plane(rotation_deg, scale) @ rotation_about_axis(tilt_deg, axis_deg)[:2]
+
+
+def project(positions, tilt_deg: float = 0.0, axis_deg: float = 0.0, shift=(0.0, 0.0),
+            rotation_deg: float = 0.0, scale: float = 1.0):
     """Project 3D positions (N, 3) in Å onto a view: returns (N, 2) ``(x, y)`` in Å."""
     r = np.asarray(positions, dtype=float)
     if r.ndim != 2 or r.shape[1] != 3:
         raise ValueError(f"positions must have shape (N, 3), got {r.shape}")
-    R = rotation_about_axis(tilt_deg, axis_deg)
-    return (r @ R.T)[:, :2] + np.asarray(shift, dtype=float)
+    M = view_matrix(tilt_deg, axis_deg, rotation_deg, scale)
+    return r @ M.T + np.asarray(shift, dtype=float)
+
+
+def flat_compression(tilt1_deg: float, tilt2_deg: float, axis_deg: float) -> np.ndarray:
+    """2×2 map from view 1 to view 2 (before view 2's rotation/scale) for a flat
+    sheet: across the tilt axis lengths shrink by ``cos β2 / cos β1``."""
+    phi = np.radians(axis_deg)
+    u = np.array([np.cos(phi), np.sin(phi)])
+    v = np.array([-u[1], u[0]])
+    ratio = np.cos(np.radians(tilt2_deg)) / np.cos(np.radians(tilt1_deg))
+    return np.outer(u, u) + ratio * np.outer(v, v)

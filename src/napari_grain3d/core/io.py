@@ -13,7 +13,8 @@ import numpy as np
 
 from .types import Model2D
 
-__all__ = ["read_image", "read_mask", "write_model2d", "atomic_write_text", "read_atoms_csv"]
+__all__ = ["read_image", "read_mask", "write_model2d", "atomic_write_text", "read_atoms_csv",
+           "write_reconstruction", "extxyz_text", "read_model3d"]
 
 
 def read_image(path) -> np.ndarray:
@@ -95,17 +96,22 @@ def _jsonable(obj):
     return obj
 
 
-def atoms_csv_text(model: Model2D) -> str:
+def atoms_csv_text(model: Model2D, model_index=None) -> str:
+    """CSV of a 2D model; with ``model_index`` ((N,) int, −1 = not in the 3D
+    model) a column linking each atom to its row in ``model.extxyz``."""
     H, W = model.image_shape
     px = model.positions_px
     in_field = ((px[:, 0] >= -0.5) & (px[:, 0] <= W - 0.5)
                 & (px[:, 1] >= -0.5) & (px[:, 1] <= H - 0.5))
     buf = _io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["x_A", "y_A", "intensity", "sigma_x_A", "sigma_y_A", "Z", "in_field"])
-    for (x, y), a, (sx, sy), z, f in zip(model.positions, model.intensities,
-                                         model.uncertainties, model.Z, in_field):
-        w.writerow([f"{x:.5f}", f"{y:.5f}", f"{a:.4f}", f"{sx:.5f}", f"{sy:.5f}", int(z), int(f)])
+    head = ["x_A", "y_A", "intensity", "sigma_x_A", "sigma_y_A", "Z", "in_field"]
+    w.writerow(head + ([] if model_index is None else ["model_index"]))
+    extra = np.full(model.n_atoms, -1) if model_index is None else np.asarray(model_index)
+    for (x, y), a, (sx, sy), z, f, k in zip(model.positions, model.intensities,
+                                            model.uncertainties, model.Z, in_field, extra):
+        row = [f"{x:.5f}", f"{y:.5f}", f"{a:.4f}", f"{sx:.5f}", f"{sy:.5f}", int(z), int(f)]
+        w.writerow(row + ([] if model_index is None else [int(k)]))
     return buf.getvalue()
 
 
@@ -152,3 +158,62 @@ def read_atoms_csv(path) -> np.ndarray:
     """(N, 2) ``(x, y)`` Å from an ``atoms.csv`` written by :func:`write_model2d`."""
     data = np.genfromtxt(path, delimiter=",", names=True)
     return np.c_[np.atleast_1d(data["x_A"]), np.atleast_1d(data["y_A"])]
+
+
+def extxyz_text(model3d, info: dict | None = None) -> str:
+    """The 3D model as extended XYZ (ASE): positions in Å in the sample frame,
+    per-atom ``sigma_xyz`` (Å) and the atom's index in each view's 2D model."""
+    from ase import Atoms
+    from ase.io import write
+
+    atoms = Atoms(numbers=model3d.Z, positions=model3d.positions)
+    atoms.new_array("sigma_xyz", np.asarray(model3d.uncertainties, float))
+    atoms.new_array("index_view1", np.asarray(model3d.index1, int))
+    atoms.new_array("index_view2", np.asarray(model3d.index2, int))
+    g1, g2 = model3d.geometry1, model3d.geometry2
+    atoms.info.update(tilt1_deg=g1.tilt_deg, tilt2_deg=g2.tilt_deg, tilt_axis_deg=g2.axis_deg,
+                      frame="sample at zero tilt, x/y of view 1, best-fit plane z = 0")
+    for k, v in (info or {}).items():
+        if isinstance(v, (int, float, str)) and v is not None:
+            atoms.info[k] = v
+    buf = _io.StringIO()
+    write(buf, atoms, format="extxyz")
+    return buf.getvalue()
+
+
+def write_reconstruction(rec, outdir) -> dict:
+    """Write ``model.extxyz``, ``atoms_view1.csv``, ``atoms_view2.csv`` and
+    ``report.json`` into ``outdir``; everything is formatted first, then each
+    file replaced atomically.  Returns the paths."""
+    from .pipeline import report_dict
+
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    m = rec.model
+    report = _jsonable(report_dict(rec))
+    idx = []
+    for mm, ii in ((rec.model1, m.index1), (rec.model2, m.index2)):
+        k = np.full(mm.n_atoms, -1)
+        k[ii] = np.arange(len(ii))
+        idx.append(k)
+    texts = {
+        "model": ("model.extxyz", extxyz_text(m, {k: report[k] for k in (
+            "theta_deg", "kink_angle_deg", "delta_z_A", "sigma_z_A") if report[k] is not None})),
+        "atoms_view1": ("atoms_view1.csv", atoms_csv_text(rec.model1, idx[0])),
+        "atoms_view2": ("atoms_view2.csv", atoms_csv_text(rec.model2, idx[1])),
+        "report": ("report.json", json.dumps(report, indent=2, allow_nan=False)),
+    }
+    paths = {}
+    for key, (name, text) in texts.items():
+        atomic_write_text(out / name, text)
+        paths[key] = out / name
+    return paths
+
+
+def read_model3d(path):
+    """``(positions (N, 3) Å, sigma (N, 3) Å or None, info dict)`` from an extxyz file."""
+    from ase.io import read
+
+    atoms = read(path, format="extxyz")
+    sig = atoms.arrays.get("sigma_xyz")
+    return atoms.get_positions(), sig, dict(atoms.info)

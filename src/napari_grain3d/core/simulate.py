@@ -67,18 +67,21 @@ class SyntheticView:
 
 def synthetic_view(structure: Structure, shape=(512, 512), pixel_size=80.0 / 512,
                    probe: ProbeParams | None = None, tilt_deg=0.0, axis_deg=0.0,
-                   shift_A=(0.0, 0.0), peak_counts=15.0, background=3.0,
+                   shift_A=(0.0, 0.0), rotation_deg=0.0, scale=1.0,
+                   peak_counts=15.0, background=3.0,
                    gamma=GAMMA_DEFAULT, radius_A=2.5, seed=0, noise="poisson",
                    name=None) -> SyntheticView:
     """Image ``structure`` at a sample tilt with counting noise.
 
+    The geometry is that of :mod:`geometry`: ``rotation_deg`` and ``scale`` are
+    the view's in-plane rotation and magnification, ``shift_A`` its shift.
     ``peak_counts`` sets the dose: a carbon atom's footprint peaks that many
     counts above ``background`` (counts per pixel).  Atoms anywhere within a
     footprint of the field contribute, so the edges are realistic.
     """
     probe = probe or ProbeParams()
     table = footprint_table(probe, pixel_size, radius_A)
-    xy = project(structure.positions, tilt_deg, axis_deg, shift_A)
+    xy = project(structure.positions, tilt_deg, axis_deg, shift_A, rotation_deg, scale)
     px = xy / pixel_size
     r = table.radius + 1
     inside = ((px[:, 0] > -r) & (px[:, 0] < shape[1] - 1 + r)
@@ -96,7 +99,8 @@ def synthetic_view(structure: Structure, shape=(512, 512), pixel_size=80.0 / 512
         raise ValueError(f"noise must be 'poisson' or 'none', got {noise!r}")
     view = View(img, pixel_size, tilt_deg=tilt_deg, name=name or f"tilt {tilt_deg:g}°")
     params = dict(shape=list(shape), pixel_size=pixel_size, tilt_deg=tilt_deg,
-                  axis_deg=axis_deg, shift_A=list(shift_A), peak_counts=peak_counts,
+                  axis_deg=axis_deg, shift_A=list(shift_A), rotation_deg=rotation_deg,
+                  scale=scale, peak_counts=peak_counts,
                   background=background, gamma=gamma, radius_A=radius_A, seed=seed,
                   probe=probe.to_dict())
     return SyntheticView(view, px, px * pixel_size, amp, expected, probe, background,

@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 __all__ = ["Structure", "graphene", "grain_boundary", "misorientation_of",
-           "add_kink", "add_bump"]
+           "add_kink", "add_bump", "add_stone_wales"]
 
 A_GRAPHENE = 2.46          # lattice constant, Å
 CC_BOND = A_GRAPHENE / math.sqrt(3)
@@ -145,4 +145,24 @@ def add_bump(structure: Structure, height_A: float, width_A: float, centre=None)
     r2 = np.sum((s.positions[:, :2] - c) ** 2, axis=1)
     s.positions[:, 2] += height_A * np.exp(-r2 / (2 * width_A**2))
     s.info.update(bump_height_A=float(height_A), bump_width_A=float(width_A))
+    return s
+
+
+def add_stone_wales(structure: Structure, centre=None) -> Structure:
+    """Rotate the C–C bond nearest ``centre`` (x, y) by 90° in-plane about its
+    midpoint: the 55-77 Stone–Wales defect (two pentagons, two heptagons)."""
+    s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
+    xy = s.positions[:, :2]
+    c = xy.mean(axis=0) if centre is None else np.asarray(centre, float)
+    tree = cKDTree(xy)
+    pairs = tree.query_pairs(CC_BOND * 1.1, output_type="ndarray")
+    if len(pairs) == 0:
+        raise ValueError("no C–C bond to rotate")
+    mid = (xy[pairs[:, 0]] + xy[pairs[:, 1]]) / 2
+    i, j = pairs[np.argmin(np.sum((mid - c) ** 2, axis=1))]
+    m = (xy[i] + xy[j]) / 2
+    for k in (i, j):
+        d = xy[k] - m
+        s.positions[k, :2] = m + np.array([-d[1], d[0]])
+    s.info.setdefault("stone_wales", []).append([float(m[0]), float(m[1])])
     return s

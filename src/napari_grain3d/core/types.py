@@ -15,7 +15,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-__all__ = ["Aberrations", "ProbeParams", "View", "FitTrace", "Model2D"]
+__all__ = ["Aberrations", "ProbeParams", "View", "FitTrace", "Model2D", "ViewGeometry",
+           "Model3D"]
 
 # Order of the Cartesian aberration vector used inside the optimiser.
 ABERRATION_KEYS = ("C10", "C12a", "C12b", "C21a", "C21b", "C23a", "C23b")
@@ -223,3 +224,81 @@ class Model2D:
     def positions_px(self) -> np.ndarray:
         """(N, 2) ``(col, row)`` in pixels."""
         return self.positions / self.pixel_size
+
+
+@dataclass
+class ViewGeometry:
+    """How one view sees the sample: ``p = s·Rot(ψ)·P(R_u(β) r) + t``
+    (see :mod:`napari_grain3d.core.geometry`).  Degrees and Å."""
+
+    tilt_deg: float
+    axis_deg: float
+    rotation_deg: float = 0.0
+    scale: float = 1.0
+    shift_A: tuple = (0.0, 0.0)
+
+    def matrix(self) -> np.ndarray:
+        """The 2×3 linear part of the projection."""
+        from .geometry import view_matrix
+
+        return view_matrix(self.tilt_deg, self.axis_deg, self.rotation_deg, self.scale)
+
+    def project(self, positions) -> np.ndarray:
+        """(N, 3) Å in the sample frame → (N, 2) ``(x, y)`` Å in this view."""
+        return np.asarray(positions, float) @ self.matrix().T + np.asarray(self.shift_A, float)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["shift_A"] = [float(v) for v in self.shift_A]
+        return d
+
+
+@dataclass
+class Model3D:
+    """The 3D atom model reconstructed from two views.
+
+    Attributes
+    ----------
+    positions : (N, 3) ``(x, y, z)`` Å in the sample frame at zero tilt, x/y
+        aligned with view 1 (with β1 = 0 an atom's x, y are where it sits in
+        view 1); the best-fit plane of the atoms is z = 0.
+    uncertainties : (N, 3) standard deviations of ``(x, y, z)`` in Å (the
+        two-view Cramér–Rao limit from both 2D fits).
+    Z : (N,) atomic numbers.
+    index1, index2 : (N,) the atom's index in the view-1 and view-2 2D models.
+    bonds : (M, 2) bonds between model atoms (from view 1's network).
+    geometry1, geometry2 : refined :class:`ViewGeometry` of each view.
+    probes, backgrounds, scales : per view, after the image phase.
+    trace1 : σ trace of phase 1 (χ² of projected against 2D positions).
+    trace2 : σ trace of phase 2 (summed image error of both views).
+    residuals : per view, final position and image residuals.
+    params : every parameter used; ``warnings`` what a user should know.
+    """
+
+    positions: np.ndarray
+    uncertainties: np.ndarray
+    Z: np.ndarray
+    index1: np.ndarray
+    index2: np.ndarray
+    bonds: np.ndarray
+    geometry1: ViewGeometry
+    geometry2: ViewGeometry
+    probes: list = field(default_factory=list)
+    backgrounds: list = field(default_factory=list)
+    scales: list = field(default_factory=list)
+    trace1: FitTrace = field(default_factory=FitTrace)
+    trace2: FitTrace = field(default_factory=FitTrace)
+    residuals: dict = field(default_factory=dict)
+    timings_s: dict = field(default_factory=dict)
+    params: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+    runtime_s: float = 0.0
+
+    @property
+    def n_atoms(self) -> int:
+        return int(len(self.positions))
+
+    def projected(self, view: int) -> np.ndarray:
+        """(N, 2) positions in view 1 or 2 (Å) under the refined geometry."""
+        g = {1: self.geometry1, 2: self.geometry2}[view]
+        return g.project(self.positions)

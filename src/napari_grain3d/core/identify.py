@@ -1,0 +1,382 @@
+"""The same atom in both views.
+
+Two steps, as robust as the lattice allows:
+
+1. **The map between the views.**  A lattice repeats itself, so atoms alone
+   fix the map only up to a lattice vector; what does not repeat are the
+   defects.  The non-hexagonal rings of both networks are matched by RANSAC
+   over pairs of rings of the same sizes, with the view-2 frame a similarity
+   (rotation, magnification, shift, all unknown) of view 1 compressed across
+   the tilt axis by ``cos β2 / cos β1`` (the nominal tilts, the only guess).
+2. **Atoms by their place in the network.**  From seed atoms near matched
+   defects, matches spread along bonds: a neighbour of a matched atom can only
+   match a neighbour of its partner, in the direction of the mapped bond.
+   Smooth parallax (height differences) never accumulates, because only
+   bond vectors are compared, and a wrong match is caught when the bonds of
+   its matched neighbours disagree with it.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .geometry import flat_compression
+from .network import Network, bond_network
+
+__all__ = ["Identification", "IdentificationError", "identify_atoms", "eligible_atoms"]
+
+
+class IdentificationError(ValueError):
+    """The two views could not be put in correspondence."""
+
+
+@dataclass
+class Identification:
+    """Correspondence between the atoms of two 2D models.
+
+    Attributes
+    ----------
+    pairs : (M, 2) int, indices ``(view-1 atom, view-2 atom)``.
+    matrix : (2, 2) linear part of the best affine map view 1 → view 2 (Å → Å).
+    shift_A : (2,) its shift: ``p2 ≈ matrix @ p1 + shift_A``.
+    rotation_deg, scale : the similarity part of that map (after the nominal
+        tilt compression is taken out).
+    matched_fraction : matched atoms / atoms eligible in the overlap of both views.
+    unmatched1, unmatched2 : eligible atoms in the overlap that found no partner.
+    n_anchors : defect rings matched between the views.
+    anchor_margin : anchors of the best map minus those of the best map that
+        differs from it by more than a bond: small means ambiguous.
+    ambiguous : the defects did not single out one map (periodic boundary,
+        too few defects).
+    warnings : what a user should know about this result.
+    """
+
+    pairs: np.ndarray
+    matrix: np.ndarray
+    shift_A: np.ndarray
+    rotation_deg: float
+    scale: float
+    matched_fraction: float
+    unmatched1: np.ndarray
+    unmatched2: np.ndarray
+    n_anchors: int
+    anchor_margin: int
+    ambiguous: bool
+    n_rejected: int = 0
+    warnings: list = field(default_factory=list)
+    params: dict = field(default_factory=dict)
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self.pairs)
+
+    def summary(self) -> dict:
+        return dict(n_pairs=self.n_pairs, matched_fraction=self.matched_fraction,
+                    n_unmatched_view1=len(self.unmatched1),
+                    n_unmatched_view2=len(self.unmatched2),
+                    rotation_deg=self.rotation_deg, scale=self.scale,
+                    shift_A=[float(v) for v in self.shift_A],
+                    matrix=np.asarray(self.matrix).tolist(),
+                    n_anchors=self.n_anchors, anchor_margin=self.anchor_margin,
+                    ambiguous=self.ambiguous, n_rejected=self.n_rejected,
+                    warnings=list(self.warnings))
+
+
+def eligible_atoms(positions_A, pixel_size, shape, valid=None, edge_A=1.5):
+    """Atoms at least ``edge_A`` inside the image and from every invalid pixel:
+    the ones whose fitted position the image really pins down."""
+    p = np.asarray(positions_A, float).reshape(-1, 2) / pixel_size
+    e = edge_A / pixel_size
+    h, w = shape
+    ok = (p[:, 0] >= e - 0.5) & (p[:, 0] <= w - 0.5 - e) & (p[:, 1] >= e - 0.5) & (
+        p[:, 1] <= h - 0.5 - e)
+    if valid is not None and not np.all(valid):
+        from scipy import ndimage as ndi
+
+        dist = ndi.distance_transform_edt(valid)
+        c = np.clip(np.rint(p[:, 0]).astype(int), 0, w - 1)
+        r = np.clip(np.rint(p[:, 1]).astype(int), 0, h - 1)
+        ok &= dist[r, c] >= e
+    return ok
+
+
+def _similarity(src, dst):
+    """Least-squares ``dst ≈ s Rot(ψ) src + t`` (Umeyama); returns (M, t)."""
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - ms, dst - md
+    cov = b.T @ a / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    D = np.diag([1.0, d])
+    R = U @ D @ Vt
+    var = np.mean(np.sum(a * a, axis=1))
+    s = np.trace(np.diag(S) @ D) / var if var > 0 else 1.0
+    M = s * R
+    return M, md - M @ ms
+
+
+def _affine(src, dst):
+    X = np.c_[src, np.ones(len(src))]
+    sol, *_ = np.linalg.lstsq(X, dst, rcond=None)
+    return sol[:2].T, sol[2]
+
+
+def _defects(net: Network):
+    sizes = net.ring_sizes
+    keep = sizes != 6
+    return net.ring_centres[keep], sizes[keep]
+
+
+def _anchor_map(d1, s1, d2, s2, C, rng, tol_A, scale_range, max_pairs, max_hypotheses):
+    """RANSAC over pairs of same-size defect rings; returns the best maps."""
+    if len(d1) < 2 or len(d2) < 2:
+        return []
+    c1 = d1 @ C.T          # view 1 compressed as a flat sheet would be in view 2
+    tree2 = cKDTree(d2)
+    i1, j1 = np.triu_indices(len(d1), 1)
+    sep1 = np.linalg.norm(c1[i1] - c1[j1], axis=1)
+    use = sep1 > 4.0
+    i1, j1, sep1 = i1[use], j1[use], sep1[use]
+    if len(i1) > max_pairs:
+        # far-apart pairs pin the rotation best
+        pick = rng.choice(len(i1), max_pairs, replace=False, p=sep1 / sep1.sum())
+        i1, j1, sep1 = i1[pick], j1[pick], sep1[pick]
+    k2, l2 = np.nonzero(~np.eye(len(d2), dtype=bool))
+    sep2 = np.linalg.norm(d2[k2] - d2[l2], axis=1)
+    hyps = []
+    for a, b, sp in zip(i1, j1, sep1):
+        ok = (s2[k2] == s1[a]) & (s2[l2] == s1[b])
+        ratio = sep2 / sp
+        ok &= (ratio > scale_range[0]) & (ratio < scale_range[1])
+        hyps += [(a, b, k, l) for k, l in zip(k2[ok], l2[ok])]
+    if len(hyps) > max_hypotheses:
+        hyps = [hyps[i] for i in rng.choice(len(hyps), max_hypotheses, replace=False)]
+    results = {}
+    for a, b, k, l in hyps:
+        M, t = _similarity(c1[[a, b]], d2[[k, l]])
+        mapped = c1 @ M.T + t
+        dist, nn = tree2.query(mapped, distance_upper_bound=tol_A)
+        hit = np.isfinite(dist) & (s2[np.minimum(nn, len(d2) - 1)] == s1)
+        score = int(hit.sum())
+        if score < 2:
+            continue
+        key = (int(round(t[0] / 1.0)), int(round(t[1] / 1.0)),
+               int(round(np.degrees(np.arctan2(M[1, 0], M[0, 0])))))
+        if key not in results or results[key][0] < score:
+            results[key] = (score, M, t, hit, nn)
+    return sorted(results.values(), key=lambda r: -r[0])
+
+
+def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
+                   axis_deg: float, network1: Network | None = None,
+                   network2: Network | None = None, eligible1=None, eligible2=None,
+                   guess=None, tol_A: float = 0.45, seed: int = 0,
+                   scale_range=(0.9, 1.1), max_pairs: int = 200,
+                   max_hypotheses: int = 20000) -> Identification:
+    """Find the same atoms in two 2D models of one sample seen at two tilts.
+
+    Parameters
+    ----------
+    positions1, positions2 : (N1, 2), (N2, 2) ``(x, y)`` in Å of each view's atoms.
+    tilt1_deg, tilt2_deg, axis_deg : nominal tilts and tilt axis (view-1 frame).
+    network1, network2 : their bond networks (built if not given).
+    eligible1, eligible2 : (N,) bool, atoms that may be matched (default all;
+        see :func:`eligible_atoms` to drop edge and masked atoms).
+    guess : optional ``(matrix, shift)`` map view 1 → view 2 in Å, used instead
+        of the defect anchors (e.g. for pristine lattices, which have none).
+    tol_A : how far (Å) a mapped bond may miss its partner.
+    seed : for the RANSAC draws.
+    scale_range : magnification of view 2 relative to view 1 that is searched
+        (the pixel sizes are known to a few per cent).
+    max_pairs, max_hypotheses : RANSAC budget.
+
+    Returns
+    -------
+    Identification
+
+    Raises
+    ------
+    IdentificationError
+        If no map between the views is found (no common defects and no
+        ``guess``) or the views do not overlap.
+    """
+    p1 = np.asarray(positions1, float).reshape(-1, 2)
+    p2 = np.asarray(positions2, float).reshape(-1, 2)
+    for name, p in (("view 1", p1), ("view 2", p2)):
+        if len(p) < 3:
+            raise IdentificationError(f"{name} has {len(p)} atoms: fit atoms first")
+        if not np.all(np.isfinite(p)):
+            raise IdentificationError(f"{name} has NaN positions; drop those atoms")
+    net1 = network1 or bond_network(p1)
+    net2 = network2 or bond_network(p2)
+    el1 = np.ones(len(p1), bool) if eligible1 is None else np.asarray(eligible1, bool)
+    el2 = np.ones(len(p2), bool) if eligible2 is None else np.asarray(eligible2, bool)
+    rng = np.random.default_rng(seed)
+    C = flat_compression(tilt1_deg, tilt2_deg, axis_deg)
+    warnings = []
+    if guess is not None:
+        M0, t0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
+        n_anchor, margin, ambiguous, anchor_seeds = 0, 0, False, None
+    else:
+        d1, s1 = _defects(net1)
+        d2, s2 = _defects(net2)
+        maps = _anchor_map(d1, s1, d2, s2, C, rng, 1.2, scale_range, max_pairs,
+                           max_hypotheses)
+        if not maps:
+            raise IdentificationError(
+                f"no common defects found to anchor the views (non-hexagonal rings: "
+                f"{len(d1)} in view 1, {len(d2)} in view 2). A pristine lattice repeats "
+                f"itself, so the shift between the views is undetermined: pass "
+                f"guess=(matrix, shift) or check that both views show the same area.")
+        # the candidates, refit on every defect they match (two rings alone leave
+        # the far field off) and judged by how many atoms they put on atoms: noise
+        # makes spurious rings, but not a lattice that lands on the other view's
+        tree2 = cKDTree(p2[el2])
+        cands = []
+        for score, Ms, t_, hit, nn in maps[:40]:
+            Ms, t_ = _similarity(d1[hit] @ C.T, d2[nn[hit]])
+            d, _ = tree2.query(p1[el1] @ (Ms @ C).T + t_)
+            cands.append((int(np.sum(d < tol_A)), score, Ms @ C, t_, hit))
+        cands.sort(key=lambda c: (-c[0], -c[1]))
+        # the final judge is the network: a map that only lines up one grain's
+        # lattice (a symmetry of it) stops growing at the boundary
+        grown = []
+        for c in cands[:8]:
+            seeds = d1[c[4]] if c[4].any() else None
+            grown.append((len(_grow(p1, p2, net1, net2, el1, el2, c[2], c[3], tol_A, seeds)),)
+                         + c)
+        grown.sort(key=lambda c: (-c[0], -c[1], -c[2]))
+        cands = [c[1:] for c in grown] + cands[8:]
+        atoms_hit, score, M0, t0, hit = cands[0]
+        # the best map that is really different (moves the centre by > a bond)
+        centre = p1.mean(axis=0)
+        second, second_atoms = 0, 0
+        for ah, sc, M_, t_, _ in cands[1:]:
+            if np.linalg.norm(M_ @ centre + t_ - (M0 @ centre + t0)) > 1.4:
+                second, second_atoms = sc, ah
+                break
+        n_anchor, margin = int(score), int(score - second)
+        ambiguous = second_atoms >= 0.95 * atoms_hit and margin < 2
+        if ambiguous:
+            warnings.append(
+                f"identification ambiguous: the best map anchors {score} defects and "
+                f"{atoms_hit} atoms, another one {second} and {second_atoms}; the boundary "
+                f"may be periodic. Check the pairs.")
+        anchor_seeds = d1[hit] if hit.any() else None
+
+    pairs = _grow(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, anchor_seeds)
+    if len(pairs) < 3:
+        raise IdentificationError(
+            f"only {len(pairs)} atoms could be identified in both views: the views may "
+            f"not overlap, or the nominal tilts ({tilt1_deg}°, {tilt2_deg}°) and axis "
+            f"({axis_deg}°) are far from the truth")
+    M, t = _affine(p1[pairs[:, 0]], p2[pairs[:, 1]])
+    # second pass with the fitted map picks up islands cut off by masks
+    pairs = _grow(p1, p2, net1, net2, el1, el2, M, t, tol_A, None, pairs)
+    pairs, n_rej = _check_topology(pairs, net1, net2)
+    M, t = _affine(p1[pairs[:, 0]], p2[pairs[:, 1]])
+    S, _ = _similarity(p1[pairs[:, 0]] @ C.T, p2[pairs[:, 1]])
+    rot = float(np.degrees(np.arctan2(S[1, 0], S[0, 0])))
+    scale = float(np.sqrt(abs(np.linalg.det(S))))
+
+    # eligible atoms that should have a partner: mapped into the other's eligible hull
+    in2 = _inside(p2[el2], p1 @ M.T + t) & el1
+    inv = np.linalg.inv(M)
+    in1 = _inside(p1[el1], (p2 - t) @ inv.T) & el2
+    m1 = np.zeros(len(p1), bool)
+    m1[pairs[:, 0]] = True
+    m2 = np.zeros(len(p2), bool)
+    m2[pairs[:, 1]] = True
+    n_expected = max(int(in2.sum()), 1)
+    frac = float(np.sum(m1 & in2) / n_expected)
+    if frac < 0.8:
+        warnings.append(f"only {frac:.0%} of the atoms in the overlap were identified")
+    return Identification(
+        pairs=pairs, matrix=M, shift_A=t, rotation_deg=rot, scale=scale,
+        matched_fraction=frac, unmatched1=np.nonzero(in2 & ~m1)[0],
+        unmatched2=np.nonzero(in1 & ~m2)[0], n_anchors=n_anchor, anchor_margin=margin,
+        ambiguous=ambiguous, n_rejected=n_rej, warnings=warnings,
+        params=dict(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg, axis_deg=axis_deg,
+                    tol_A=tol_A, seed=seed, scale_range=list(scale_range),
+                    guess=None if guess is None else "given"))
+
+
+def _inside(ref, pts, r_A=1.6):
+    """Points within ``r_A`` of some reference point (inside its covered area)."""
+    if len(ref) == 0:
+        return np.zeros(len(pts), bool)
+    d, _ = cKDTree(ref).query(pts)
+    return d < r_A
+
+
+def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, seed_points=None, pairs=None):
+    """Match atoms along bonds from seeds, breadth first."""
+    adj1, adj2 = net1.neighbours(), net2.neighbours()
+    part1 = -np.ones(len(p1), int)
+    part2 = -np.ones(len(p2), int)
+    if pairs is not None:
+        part1[pairs[:, 0]] = pairs[:, 1]
+        part2[pairs[:, 1]] = pairs[:, 0]
+    tree2 = cKDTree(p2)
+    mapped = p1 @ M.T + t
+    d, nn = tree2.query(mapped)
+    back, _ = cKDTree(mapped).query(p2[nn])
+    # seeds: mutual nearest atoms that land well within tolerance
+    ok = (d < tol) & el1 & el2[nn] & np.isclose(back, d)
+    if seed_points is not None:
+        near, _ = cKDTree(seed_points).query(p1)
+        ok &= near < 4.0
+    order = np.argsort(d)
+    queue = deque()
+    for i in order:
+        if not ok[i]:
+            continue
+        j = nn[i]
+        if part1[i] < 0 and part2[j] < 0:
+            if seed_points is not None or not _has_matched_neighbour(i, adj1, part1):
+                part1[i], part2[j] = j, i
+                queue.append(i)
+    queue.extend(np.nonzero(part1 >= 0)[0])
+    while queue:
+        a = queue.popleft()
+        b = part1[a]
+        for a2 in adj1[a]:
+            if part1[a2] >= 0 or not el1[a2]:
+                continue
+            want = p2[b] + M @ (p1[a2] - p1[a])
+            best, best_d = -1, tol
+            for b2 in adj2[b]:
+                dd = np.linalg.norm(p2[b2] - want)
+                if dd < best_d and part2[b2] < 0 and el2[b2]:
+                    best, best_d = b2, dd
+            if best >= 0:
+                part1[a2], part2[best] = best, a2
+                queue.append(a2)
+    i = np.nonzero(part1 >= 0)[0]
+    return np.c_[i, part1[i]].astype(int)
+
+
+def _has_matched_neighbour(i, adj, part):
+    return any(part[j] >= 0 for j in adj[i])
+
+
+def _check_topology(pairs, net1, net2):
+    """Drop pairs whose matched neighbours are not bonded to the partner."""
+    adj1 = net1.neighbours()
+    adj2 = [set(a) for a in net2.neighbours()]
+    total = 0
+    while True:
+        part = dict(map(tuple, pairs))
+        bad = []
+        for a, b in pairs:
+            nb = [part[x] for x in adj1[a] if x in part]
+            if nb and sum(x in adj2[b] for x in nb) * 2 < len(nb):
+                bad.append(a)
+        if not bad:
+            return pairs, total
+        total += len(bad)
+        pairs = pairs[~np.isin(pairs[:, 0], bad)]

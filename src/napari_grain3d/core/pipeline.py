@@ -1,0 +1,154 @@
+"""The whole method in one call: two images → 2D models → identified atoms →
+3D model → grain-boundary report.  The CLI, the demo and batch scripts use
+this; each stage is also available on its own."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .analysis import BoundaryReport, analyze_boundary
+from .fit2d import FitSettings, Progress, _drive, iter_fit_atoms_2d
+from .identify import Identification
+from .reconstruct import ReconstructSettings, iter_reconstruct_3d
+from .types import Model2D, Model3D, View
+
+__all__ = ["Reconstruction", "reconstruct_pair", "iter_reconstruct_pair", "report_dict"]
+
+
+@dataclass
+class Reconstruction:
+    """Everything one two-view reconstruction produced."""
+
+    view1: View
+    view2: View
+    model1: Model2D
+    model2: Model2D
+    model: Model3D
+    report: BoundaryReport
+    identification: Identification | None = None
+    timings_s: dict = field(default_factory=dict)
+    runtime_s: float = 0.0
+
+
+def _as_view(image, pixel_size, mask, tilt, name):
+    if isinstance(image, View):
+        return image
+    if pixel_size is None:
+        raise ValueError(f"{name}: the pixel size is missing; give it in Å per pixel "
+                         f"(e.g. field of view / number of pixels)")
+    return View(np.asarray(image), pixel_size, mask=mask, tilt_deg=tilt, name=name)
+
+
+def iter_reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_deg=20.0,
+                          axis_deg=0.0, *, pixel_size2=None, mask1=None, mask2=None,
+                          seed=0, fit_settings: FitSettings | None = None,
+                          settings: ReconstructSettings | None = None,
+                          model1: Model2D | None = None, model2: Model2D | None = None):
+    """Generator form of :func:`reconstruct_pair`: yields :class:`Progress`
+    (phases ``fit2d view 1``, ``fit2d view 2``, ``identify``, ``positions``,
+    ``images``, ``analyze``), returns a :class:`Reconstruction`."""
+    t0 = time.perf_counter()
+    view1 = _as_view(image1, pixel_size, mask1, tilt1_deg, "view 1")
+    view2 = _as_view(image2, pixel_size if pixel_size2 is None else pixel_size2, mask2,
+                     tilt2_deg, "view 2")
+    fs = fit_settings or FitSettings()
+    fs = replace(fs, seed=seed)
+    timings = {}
+    models = []
+    for k, (v, m) in enumerate(((view1, model1), (view2, model2)), 1):
+        if m is None:
+            t = time.perf_counter()
+            gen = iter_fit_atoms_2d(v, fs)
+            while True:
+                try:
+                    p = next(gen)
+                except StopIteration as stop:
+                    m = stop.value
+                    break
+                yield replace(p, phase=f"fit2d view {k}", message=f"view {k}: {p.message}",
+                              fraction=(k - 1 + np.nan_to_num(p.fraction)) * 0.4)
+            timings[f"fit2d_view{k}"] = time.perf_counter() - t
+        models.append(m)
+    rs = settings or ReconstructSettings(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg,
+                                         axis_deg=axis_deg, seed=seed)
+    gen = iter_reconstruct_3d(view1, models[0], view2, models[1], rs)
+    while True:
+        try:
+            p = next(gen)
+        except StopIteration as stop:
+            m3 = stop.value
+            break
+        yield replace(p, fraction=0.8 + 0.15 * np.nan_to_num(p.fraction))
+    timings.update(m3.timings_s)
+    t = time.perf_counter()
+    report = analyze_boundary(m3.positions)
+    timings["analyze"] = time.perf_counter() - t
+    yield Progress("analyze", 0, float("nan"), m3.n_atoms, 1.0,
+                   "θ = " + ("absent" if report.theta_deg is None else f"{report.theta_deg:.2f}°"))
+    return Reconstruction(view1, view2, models[0], models[1], m3, report,
+                          timings_s=timings, runtime_s=time.perf_counter() - t0)
+
+
+def reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_deg=20.0,
+                     axis_deg=0.0, *, progress=None, **kwargs) -> Reconstruction:
+    """Two images in, the 3D structure and its grain-boundary numbers out.
+
+    Parameters
+    ----------
+    image1, image2 : 2D arrays (raw counts; NaN = masked) or :class:`View` s.
+    pixel_size : Å per pixel of image 1 (and of image 2 unless ``pixel_size2``).
+    tilt1_deg, tilt2_deg : nominal sample tilts (degrees).
+    axis_deg : tilt axis, degrees from +x toward +y in image 1.
+    pixel_size2, mask1, mask2, seed : see the CLI (``grain3d reconstruct``).
+    fit_settings : :class:`FitSettings` for both 2D fits.
+    settings : :class:`ReconstructSettings` (overrides the tilts and axis).
+    model1, model2 : ready 2D models (e.g. edited by hand) instead of fitting.
+    progress : optional callable receiving each :class:`Progress`.
+
+    Returns
+    -------
+    Reconstruction
+        ``.model`` (the :class:`Model3D`), ``.report`` (θ, α, σz, Δz), both
+        2D models and views.
+    """
+    return _drive(iter_reconstruct_pair(image1, image2, pixel_size, tilt1_deg, tilt2_deg,
+                                        axis_deg, **kwargs), progress)
+
+
+def report_dict(rec: Reconstruction) -> dict:
+    """The numbers of ``report.json`` (plain JSON types)."""
+    m, rep = rec.model, rec.report
+    idn = m.params.get("identification", {})
+    g1, g2 = m.geometry1, m.geometry2
+    return {
+        "theta_deg": rep.theta_deg,
+        "kink_angle_deg": rep.kink_angle_deg,
+        "delta_z_A": rep.delta_z_A,
+        "sigma_z_A": rep.sigma_z_A,
+        "n_atoms": m.n_atoms,
+        "matched_fraction": idn.get("matched_fraction"),
+        "tilt1_deg": g1.tilt_deg,
+        "tilt2_deg": g2.tilt_deg,
+        "tilt_axis_deg": g2.axis_deg,
+        "view2_rotation_deg": g2.rotation_deg,
+        "view2_scale": g2.scale,
+        "view2_shift_A": list(g2.shift_A),
+        "median_sigma_z_A": float(np.median(m.uncertainties[:, 2])),
+        "residuals": m.residuals,
+        "runtime_s": rec.runtime_s,
+        "timings_s": rec.timings_s,
+        "warnings": list(m.warnings),
+        "analysis": rep.to_dict(),
+        "identification": idn,
+        "traces": {"phase1_positions": m.trace1.to_dict(), "phase2_images": m.trace2.to_dict()},
+        "views": [{"pixel_size_A": v.pixel_size, "shape": list(v.shape),
+                   "n_masked_pixels": int((~v.valid).sum()), "n_atoms_2d": mm.n_atoms,
+                   "probe": p.to_dict(), "background": b, "scale": s}
+                  for v, mm, p, b, s in zip((rec.view1, rec.view2), (rec.model1, rec.model2),
+                                            m.probes, m.backgrounds, m.scales)],
+        "params": {"reconstruct": {k: v for k, v in m.params.items() if k != "identification"},
+                   "fit2d_view1": rec.model1.params, "fit2d_view2": rec.model2.params},
+    }
