@@ -14,6 +14,12 @@ Two steps, as robust as the lattice allows:
    Smooth parallax (height differences) never accumulates, because only
    bond vectors are compared, and a wrong match is caught when the bonds of
    its matched neighbours disagree with it.
+
+Tilting about the axis u never moves a point along u, so in both views an
+atom has the same coordinate along the axis (after view 2's rotation and
+magnification are undone).  Every match must honour that, which stops the
+growth from walking through a lattice that only nearly fits (a slightly
+rotated grain) and rejects identifications of views that do not overlap.
 """
 
 from __future__ import annotations
@@ -176,7 +182,7 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
                    network2: Network | None = None, eligible1=None, eligible2=None,
                    guess=None, tol_A: float = 0.45, seed: int = 0,
                    scale_range=(0.9, 1.1), max_pairs: int = 200,
-                   max_hypotheses: int = 20000) -> Identification:
+                   max_hypotheses: int = 20000, drift_A: float = 1.0) -> Identification:
     """Find the same atoms in two 2D models of one sample seen at two tilts.
 
     Parameters
@@ -193,6 +199,8 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     scale_range : magnification of view 2 relative to view 1 that is searched
         (the pixel sizes are known to a few per cent).
     max_pairs, max_hypotheses : RANSAC budget.
+    drift_A : largest difference (Å) of an atom's along-axis coordinate in the
+        two views (under the current map) that a match may have.
 
     Returns
     -------
@@ -217,6 +225,7 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     el2 = np.ones(len(p2), bool) if eligible2 is None else np.asarray(eligible2, bool)
     rng = np.random.default_rng(seed)
     C = flat_compression(tilt1_deg, tilt2_deg, axis_deg)
+    u = np.array([np.cos(np.radians(axis_deg)), np.sin(np.radians(axis_deg))])
     warnings = []
     if guess is not None:
         M0, t0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
@@ -247,8 +256,8 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         grown = []
         for c in cands[:8]:
             seeds = d1[c[4]] if c[4].any() else None
-            grown.append((len(_grow(p1, p2, net1, net2, el1, el2, c[2], c[3], tol_A, seeds)),)
-                         + c)
+            grown.append((len(_grow(p1, p2, net1, net2, el1, el2, c[2], c[3], tol_A, u,
+                                    drift_A, seeds)),) + c)
         grown.sort(key=lambda c: (-c[0], -c[1], -c[2]))
         cands = [c[1:] for c in grown] + cands[8:]
         atoms_hit, score, M0, t0, hit = cands[0]
@@ -268,7 +277,7 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
                 f"may be periodic. Check the pairs.")
         anchor_seeds = d1[hit] if hit.any() else None
 
-    pairs = _grow(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, anchor_seeds)
+    pairs = _grow(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u, drift_A, anchor_seeds)
     if len(pairs) < 3:
         raise IdentificationError(
             f"only {len(pairs)} atoms could be identified in both views: the views may "
@@ -276,9 +285,20 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
             f"({axis_deg}°) are far from the truth")
     M, t = _affine(p1[pairs[:, 0]], p2[pairs[:, 1]])
     # second pass with the fitted map picks up islands cut off by masks
-    pairs = _grow(p1, p2, net1, net2, el1, el2, M, t, tol_A, None, pairs)
+    pairs = _grow(p1, p2, net1, net2, el1, el2, M, t, tol_A, u, drift_A, None, pairs)
     pairs, n_rej = _check_topology(pairs, net1, net2)
     M, t = _affine(p1[pairs[:, 0]], p2[pairs[:, 1]])
+    # the along-axis test with the final map: outliers are wrong partners
+    e = _along_axis(p1[pairs[:, 0]], p2[pairs[:, 1]], M, t, u)
+    spread = 1.4826 * np.median(np.abs(e - np.median(e)))
+    good = np.abs(e - np.median(e)) < max(0.3, 5 * spread)
+    n_rej += int((~good).sum())
+    pairs = pairs[good]
+    if len(pairs) < 3:
+        raise IdentificationError("no consistent identification between the views")
+    M, t = _affine(p1[pairs[:, 0]], p2[pairs[:, 1]])
+    along_rms = float(np.sqrt(np.mean(_along_axis(p1[pairs[:, 0]], p2[pairs[:, 1]], M, t,
+                                                  u) ** 2)))
     S, _ = _similarity(p1[pairs[:, 0]] @ C.T, p2[pairs[:, 1]])
     rot = float(np.degrees(np.arctan2(S[1, 0], S[0, 0])))
     scale = float(np.sqrt(abs(np.linalg.det(S))))
@@ -301,7 +321,8 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         unmatched2=np.nonzero(in1 & ~m2)[0], n_anchors=n_anchor, anchor_margin=margin,
         ambiguous=ambiguous, n_rejected=n_rej, warnings=warnings,
         params=dict(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg, axis_deg=axis_deg,
-                    tol_A=tol_A, seed=seed, scale_range=list(scale_range),
+                    tol_A=tol_A, seed=seed, scale_range=list(scale_range), drift_A=drift_A,
+                    along_axis_rms_A=along_rms,
                     guess=None if guess is None else "given"))
 
 
@@ -313,9 +334,19 @@ def _inside(ref, pts, r_A=1.6):
     return d < r_A
 
 
-def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, seed_points=None, pairs=None):
+def _along_axis(p1, p2, M, t, u):
+    """Difference of the along-axis coordinates of matched atoms (Å): zero up
+    to noise for the same atom, whatever its height."""
+    return (np.atleast_2d(p2 - t) @ np.linalg.inv(M).T - np.atleast_2d(p1)) @ u
+
+
+def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, u, drift_A, seed_points=None,
+          pairs=None):
     """Match atoms along bonds from seeds, breadth first."""
     adj1, adj2 = net1.neighbours(), net2.neighbours()
+    Minv = np.linalg.inv(M)
+    q1 = p1 @ u                      # along-axis coordinates
+    q2 = (p2 - t) @ Minv.T @ u
     part1 = -np.ones(len(p1), int)
     part2 = -np.ones(len(p2), int)
     if pairs is not None:
@@ -326,7 +357,7 @@ def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, seed_points=None, pairs=None)
     d, nn = tree2.query(mapped)
     back, _ = cKDTree(mapped).query(p2[nn])
     # seeds: mutual nearest atoms that land well within tolerance
-    ok = (d < tol) & el1 & el2[nn] & np.isclose(back, d)
+    ok = (d < tol) & el1 & el2[nn] & np.isclose(back, d) & (np.abs(q2[nn] - q1) < drift_A)
     if seed_points is not None:
         near, _ = cKDTree(seed_points).query(p1)
         ok &= near < 4.0
@@ -351,7 +382,8 @@ def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, seed_points=None, pairs=None)
             best, best_d = -1, tol
             for b2 in adj2[b]:
                 dd = np.linalg.norm(p2[b2] - want)
-                if dd < best_d and part2[b2] < 0 and el2[b2]:
+                if (dd < best_d and part2[b2] < 0 and el2[b2]
+                        and abs(q2[b2] - q1[a2]) < drift_A):
                     best, best_d = b2, dd
             if best >= 0:
                 part1[a2], part2[best] = best, a2

@@ -5,12 +5,20 @@ View 1 defines the frame (``A_1 = 1``, ``t_1 = 0``, β1 fixed at its nominal
 value); view 2's tilt β2, the common axis φ, view 2's rotation ψ,
 magnification s and shift t2 are refined with the atoms.
 
-Two projections fix a shape only up to a gauge: a planar slope of the sheet
-across the axis is indistinguishable from a change of β2, one along the axis
-from a change of ψ/φ, and a height offset from a shift of t2.  We fix it by
-requiring that the best-fit plane of the atoms is z = 0 in the frame of
-view 1 at its nominal tilt; β2 is then the tilt of view 2 relative to the
-sample's mean plane.
+Two projections fix a shape only up to a gauge (the two-view ambiguity of
+orthographic projection): a height offset is a shift of t2; a planar slope
+of the sheet across the axis together with a scaling of all heights is
+exactly a change of β2 (``z' = (sin β/sin β') z + ((cos β' − cos β)/sin β')
+v·r`` gives the same two images); a slope along the axis is, to first order,
+a change of φ and ψ.  So the tilt angle and the axis cannot both be refined
+and the sample's mean slope be measured.  ``tilt_gauge`` picks one:
+
+* ``"level"`` (default): the least-squares plane of the heights over view 1's
+  (x, y) is z = 0; β2 and φ are refined (relative to the sample's mean plane).
+  A sample whose mean plane is tilted by γ across the axis in view 1 comes out
+  level, with its heights scaled by about ``sin β/sin(β + γ)``.
+* ``"nominal"``: β2 and φ are held at the goniometer's values; only the mean
+  height is fixed (Σz = 0) and the mean slopes are measured.
 
 * **Phase 1** fits the 3D positions so that their projections match both 2D
   models.  For a given view geometry this is linear in the atoms, each atom a
@@ -65,10 +73,17 @@ class ReconstructSettings:
     min_pairs : fewer identified atoms than this is an error.
     min_matched_fraction : identifying fewer of the atoms in the overlap than
         this is a failed identification (an error, not a flat model).
+    outlier_chi2 : an atom whose four projected coordinates miss their 2D
+        positions by more than this χ² is a wrong partner (left out).
+    max_reduced_chi2 : above this reduced χ² of phase 1 the two models cannot
+        be one structure seen twice: an error.
     max_iter_positions, max_iter_images : iteration caps of the two phases.
     prior : ``None`` (default) or ``"bending"``: a penalty on each atom's
         height above the mean of its bonded neighbours (the discrete
         Laplacian of z, graphene's bending energy), of width ``prior_sigma_A``.
+    tilt_gauge : ``"level"`` (refine β2 and φ, the atoms' best-fit plane is
+        z = 0) or ``"nominal"`` (hold β2 and φ, measure the mean slope); see
+        the module notes for why both cannot be had.
     identify_tol_A : how far a mapped bond may miss its partner.
     seed : for the identification's RANSAC.
     """
@@ -82,11 +97,14 @@ class ReconstructSettings:
     edge_A: float = 1.5
     min_pairs: int = 20
     min_matched_fraction: float = 0.5
+    outlier_chi2: float = 25.0
+    max_reduced_chi2: float = 9.0
     max_iter_positions: int = 50
     max_iter_images: int = 12
     prior: str | None = None
     prior_sigma_A: float = 0.1
     identify_tol_A: float = 0.45
+    tilt_gauge: str = "level"
     seed: int = 0
 
     def __post_init__(self):
@@ -101,6 +119,8 @@ class ReconstructSettings:
                 f"the tilts differ by {abs(self.tilt2_deg - self.tilt1_deg):.2g}°: two views "
                 f"at (nearly) the same tilt have no parallax and give no heights. Image the "
                 f"second view at a different tilt (the paper uses ~20°).")
+        if self.tilt_gauge not in ("level", "nominal"):
+            raise ValueError(f"tilt_gauge must be 'level' or 'nominal', got {self.tilt_gauge!r}")
         if self.prior not in (None, "bending"):
             raise ValueError(f"prior must be None or 'bending', got {self.prior!r}")
 
@@ -159,12 +179,13 @@ class _Geometry:
         return g1, g2
 
 
-def _gauge_rows(xy):
+def _gauge_rows(xy, level=True):
     """Rows (3, N) of the gauge: Σ z = Σ z x̃ = Σ z ỹ = 0 (x̃, ỹ view-1 positions,
-    centred and scaled)."""
+    centred and scaled); only the first without ``level``."""
     c = xy - xy.mean(axis=0)
     c = c / max(float(np.std(c)), 1e-9)
-    return np.vstack([np.ones(len(xy)), c[:, 0], c[:, 1]]) / np.sqrt(len(xy))
+    rows = np.vstack([np.ones(len(xy)), c[:, 0], c[:, 1]]) if level else np.ones((1, len(xy)))
+    return rows / np.sqrt(len(xy))
 
 
 # --------------------------------------------------------------------------
@@ -416,10 +437,11 @@ class _Joint:
         base = _f.schur_preconditioner(Haa, self.H_ga, Hgg)
         # the gauge penalty couples every atom's z: add it back exactly (Woodbury)
         n = len(self.diag)
-        U = np.zeros((3, n))
+        k = len(self.F)
+        U = np.zeros((k, n))
         U[:, 2:3 * N:3] = np.sqrt(2 * self.rho) * self.F
         BU = base(U)
-        small = np.linalg.inv(np.eye(3) + U @ BU.T)
+        small = np.linalg.inv(np.eye(k) + U @ BU.T)
 
         def apply(r):
             x = base(r)
@@ -568,27 +590,57 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
         sig = np.asarray(m.uncertainties, float)[i]
         sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
         w.append(1.0 / sig**2)
-    F = _gauge_rows(obs[0])
+    F = _gauge_rows(obs[0], s.tilt_gauge == "level")
     geom = _Geometry(s.tilt1_deg)
     # start: nominal tilt and axis, view 2's rotation/scale/shift from the identification
     th0 = np.array([s.tilt2_deg, s.axis_deg, idn.rotation_deg, np.log(idn.scale),
                     *idn.shift_A])
     free = np.full(N_GEOM, s.refine_geometry)
+    if s.tilt_gauge == "nominal":
+        free[:2] = False
     trace1, trace2 = FitTrace(), FitTrace()
 
-    # phase 1
+    # phase 1; then atoms whose two views disagree (a wrong partner) go to the
+    # background and phase 1 runs again without them
     t1 = time.perf_counter()
-    gen = _iter_phase1(geom, th0, obs, w, F, free, s.max_iter_positions, trace1, t0)
-    while True:
-        try:
-            chi2 = next(gen)
-        except StopIteration as stop:
-            th, r = stop.value
+    n_outliers = 0
+    for attempt in range(2):
+        gen = _iter_phase1(geom, th0, obs, w, F, free, s.max_iter_positions, trace1, t0)
+        while True:
+            try:
+                chi2 = next(gen)
+            except StopIteration as stop:
+                th, r = stop.value
+                break
+            yield Progress("positions", len(trace1.step), chi2, len(pairs), 0.1,
+                           f"phase 1: χ² {chi2:.4g} over {4 * len(pairs)} coordinates")
+        per_atom = _phase1_residual(geom, th, obs, w, F)[0].reshape(2, -1, 2)
+        per_atom = np.sum(per_atom**2, axis=(0, 2))
+        bad = per_atom > s.outlier_chi2
+        if attempt or not bad.any() or bad.mean() > 0.2:
             break
-        yield Progress("positions", len(trace1.step), chi2, len(pairs), 0.1,
-                       f"phase 1: χ² {chi2:.4g} over {4 * len(pairs)} coordinates")
+        n_outliers = int(bad.sum())
+        keep = ~bad
+        pairs, i1, i2 = pairs[keep], i1[keep], i2[keep]
+        obs = (obs[0][keep], obs[1][keep])
+        w = [w[0][keep], w[1][keep]]
+        F = _gauge_rows(obs[0], s.tilt_gauge == "level")
+        th0 = th
     timings["phase1_positions"] = time.perf_counter() - t1
     chi2_1 = float(trace1.sigma[-1])
+    # 4 coordinates per atom fix 3: one redundant number per atom (its position
+    # along the tilt axis, the same in both views) measures the consistency
+    red = chi2_1 / max(len(pairs) - N_GEOM, 1)
+    if red > s.max_reduced_chi2:
+        raise ReconstructionError(
+            f"the two 2D models are not two views of one 3D structure: the reduced χ² of "
+            f"phase 1 is {red:.3g} (≈ 1 or less expected; the along-axis positions disagree "
+            f"by {np.sqrt(red):.2g}× their noise). The identification is probably wrong (views "
+            f"that do not overlap, a periodic boundary) or the tilt axis is off; check "
+            f"--tilt-axis and the identified pairs.")
+    if n_outliers:
+        warnings.append(f"{n_outliers} identified atoms disagreed between the views by more "
+                        f"than {np.sqrt(s.outlier_chi2):.0f}σ and were left out of the model")
 
     # phase 2
     bonds = _model_bonds(net1, i1)
@@ -634,6 +686,8 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
             res["noise_model"] = v.prob.noise
         residuals[f"view{k}"] = res
     residuals["phase1_chi2"] = chi2_1
+    residuals["phase1_reduced_chi2"] = red
+    residuals["n_outliers"] = n_outliers
     if abs(g2.scale - 1) > 0.05:
         warnings.append(f"view 2 appears magnified {g2.scale:.3f}× relative to view 1: the "
                         f"pixel sizes given ({view1.pixel_size:.4g}, {view2.pixel_size:.4g} Å) "
@@ -648,7 +702,9 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
     params.update(identification=idn.summary(), n_model_atoms=int(len(r)),
                   n_background_view1=int(model1.n_atoms - len(r)),
                   n_background_view2=int(model2.n_atoms - len(r)),
-                  gauge="best-fit plane of the atoms is z = 0 in view 1's frame at tilt1",
+                  gauge=("least-squares plane of z over view 1's (x, y) is z = 0; tilt2 and "
+                         "axis refined" if s.tilt_gauge == "level" else
+                         "mean z = 0; tilt2 and axis held at nominal, mean slope measured"),
                   pixel_size1_A=view1.pixel_size, pixel_size2_A=view2.pixel_size)
     timings["total"] = time.perf_counter() - t0
     model = Model3D(

@@ -1,0 +1,84 @@
+import numpy as np
+import pytest
+
+from napari_grain3d.core.geometry import flat_compression, in_plane, project
+from napari_grain3d.core.identify import IdentificationError, _check_topology, identify_atoms
+from napari_grain3d.core.network import bond_network
+from napari_grain3d.core.structures import (add_kink, add_stone_wales, grain_boundary,
+                                            graphene)
+
+
+def two_views(st, axis=30.0, tilt2=20.0, rot=7.0, scale=1.02, shift=(3.0, -2.0), noise=0.05,
+              seed=1):
+    rng = np.random.default_rng(seed)
+    r = st.positions
+    p1 = project(r, 0.0, axis) + rng.normal(0, noise, (len(r), 2))
+    p2 = project(r, tilt2, axis, shift, rot, scale) + rng.normal(0, noise, (len(r), 2))
+    # different fields of view: each view misses atoms the other has
+    i1 = np.nonzero(p1[:, 0] < 52.0)[0]
+    i2 = np.nonzero(p2[:, 1] > 6.0)[0]
+    return p1[i1], p2[i2], i1, i2
+
+
+@pytest.fixture(scope="module")
+def kinked():
+    st = grain_boundary(21.8, size=(60.0, 60.0))
+    return add_kink(add_stone_wales(st, centre=(15.0, 40.0)), 10.0)
+
+
+def test_identifies_every_common_atom_correctly(kinked):
+    p1, p2, i1, i2 = two_views(kinked)
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+    common = len(np.intersect1d(i1, i2))
+    truth_ok = i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]
+    assert truth_ok.all()
+    assert idn.n_pairs >= 0.97 * common
+    assert idn.matched_fraction > 0.95
+    # the similarity part of the map is what the views were given
+    assert abs(idn.rotation_deg - 7.0) < 0.3 and abs(idn.scale - 1.02) < 0.005
+    assert not idn.ambiguous
+
+
+def test_large_unknown_rotation_and_shift(kinked):
+    p1, p2, i1, i2 = two_views(kinked, rot=-65.0, shift=(25.0, 40.0), scale=0.97)
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+    assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
+    assert abs(idn.rotation_deg + 65.0) < 0.3
+
+
+def test_pristine_lattice_needs_a_guess():
+    st = graphene((40.0, 40.0))
+    p1, p2, i1, i2 = two_views(st)
+    with pytest.raises(IdentificationError, match="guess"):
+        identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+    M = in_plane(7.0, 1.02) @ flat_compression(0.0, 20.0, 30.0)
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0, guess=(M, np.array([3.0, -2.0])))
+    assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all() and idn.matched_fraction > 0.95
+
+
+def test_views_that_do_not_overlap_are_flagged(kinked):
+    # two different boundaries: a chance map may line up a grain's lattice, but
+    # it cannot anchor the defects of both or look like a clean identification
+    # (the reconstruction then refuses it, see test_reconstruct)
+    other = add_stone_wales(grain_boundary(13.2, size=(60.0, 60.0)), centre=(40.0, 10.0))
+    p1, *_ = two_views(kinked)
+    _, p2, *_ = two_views(other)
+    try:
+        idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+    except IdentificationError:
+        return
+    assert idn.ambiguous or idn.matched_fraction < 0.8
+    assert idn.warnings
+
+
+def test_topology_catches_a_wrong_partner(kinked):
+    p1, p2, i1, i2 = two_views(kinked)
+    n1, n2 = bond_network(p1), bond_network(p2)
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0, n1, n2)
+    pairs = idn.pairs.copy()
+    # give two atoms far apart each other's partner
+    a, b = 100, len(pairs) - 100
+    pairs[[a, b], 1] = pairs[[b, a], 1]
+    kept, n_rej = _check_topology(pairs, n1, n2)
+    assert n_rej >= 2
+    assert not np.isin(pairs[[a, b], 0], kept[:, 0]).any()
