@@ -82,11 +82,72 @@ def test_console_script_is_installed():
     assert r.returncode == 0 and "fit2d" in r.stdout
 
 
-def test_demo_runs_and_scores_itself(tmp_path):
+def test_demo_runs_the_whole_pipeline_and_scores_itself(tmp_path):
     rc = main(["demo", "-o", str(tmp_path), "-q"])
     assert rc == 0
-    info = json.loads((tmp_path / "fit.json").read_text())
-    assert info["against_truth"]["recall"] >= 0.995
-    assert info["against_truth"]["precision"] >= 0.995
-    assert (tmp_path / "fit2d.png").stat().st_size > 10_000
-    assert (tmp_path / "atoms.csv").exists()
+    truth = json.loads((tmp_path / "against_truth.json").read_text())
+    assert truth["fit2d_view1"]["recall"] >= 0.995 and truth["fit2d_view2"]["recall"] >= 0.99
+    assert truth["deviation_3d"]["mean_in_plane_A"] < 0.066
+    assert truth["deviation_3d"]["mean_out_of_plane_A"] < 0.23
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert abs(rep["theta_deg"] - truth["sample"]["theta_deg"]) < 0.5
+    assert abs(rep["kink_angle_deg"] - truth["sample"]["kink_deg"]) < 1.0
+    for f in ("fit2d.png", "reconstruction.png"):
+        assert (tmp_path / f).stat().st_size > 10_000
+    for f in ("model.extxyz", "atoms_view1.csv", "atoms_view2.csv"):
+        assert (tmp_path / f).exists()
+
+
+@pytest.fixture(scope="module")
+def pair_files(tmp_path_factory):
+    from napari_grain3d.core.samples import sample_pair
+
+    d = tmp_path_factory.mktemp("pair")
+    pair = sample_pair(size_px=192, fov_A=30.0)
+    img2 = pair.view2.view.image.copy()
+    img2[:6] = np.nan                              # NaN rows count as masked
+    np.save(d / "v1.npy", pair.view1.view.image)
+    np.save(d / "v2.npy", img2)
+    return d, pair
+
+
+def test_reconstruct_writes_model_csvs_and_report(pair_files, tmp_path):
+    from ase.io import read
+
+    d, pair = pair_files
+    P = pair.view1.view.pixel_size
+    rc = main(["reconstruct", str(d / "v1.npy"), str(d / "v2.npy"), "--pixel-size", str(P),
+               "--tilt1", "0", "--tilt2", "20", "--tilt-axis", str(pair.axis_deg),
+               "--seed", "1", "-o", str(tmp_path), "-q"])
+    assert rc == 0
+    rep = json.loads((tmp_path / "report.json").read_text())
+    for k in ("theta_deg", "kink_angle_deg", "delta_z_A", "sigma_z_A", "n_atoms",
+              "matched_fraction", "tilt2_deg", "tilt_axis_deg", "residuals", "runtime_s",
+              "params"):
+        assert k in rep
+    atoms = read(tmp_path / "model.extxyz")
+    assert len(atoms) == rep["n_atoms"] > 100
+    assert atoms.arrays["sigma_xyz"].shape == (len(atoms), 3)
+    # B1 = 0: an atom's x, y are where it sits in view 1
+    v1 = np.genfromtxt(tmp_path / "atoms_view1.csv", delimiter=",", names=True)
+    k = v1["model_index"].astype(int)
+    inm = k >= 0
+    assert inm.sum() == len(atoms)
+    xy = atoms.get_positions()[k[inm], :2]
+    assert np.allclose(xy, np.c_[v1["x_A"][inm], v1["y_A"][inm]], atol=0.2)
+    assert abs(rep["theta_deg"] - pair.structure.info["theta_deg"]) < 1.0
+    assert rep["views"][1]["n_masked_pixels"] >= 6 * 192
+
+
+@pytest.mark.parametrize("extra, msg", [
+    (["--tilt2", "0"], "parallax"),
+    (["--tilt2", "20", "--pixel-size", "0"], "pixel"),
+])
+def test_reconstruct_bad_input_is_a_clear_error(pair_files, tmp_path, capsys, extra, msg):
+    d, pair = pair_files
+    args = ["reconstruct", str(d / "v1.npy"), str(d / "v2.npy"), "--pixel-size", "0.15625",
+            "--tilt1", "0", "--tilt-axis", "80", "-o", str(tmp_path / "out"), "-q"]
+    rc = main(args + extra)
+    assert rc == 2
+    assert msg in capsys.readouterr().err.lower()
+    assert not (tmp_path / "out" / "report.json").exists()

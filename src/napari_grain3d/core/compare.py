@@ -8,7 +8,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-__all__ = ["match_points", "MatchScore", "DetectionScore", "detection_score"]
+__all__ = ["match_points", "MatchScore", "DetectionScore", "detection_score", "rigid_align",
+           "deviation_3d", "truth_for_model", "noise_limit_3d"]
 
 
 @dataclass
@@ -153,3 +154,34 @@ def truth_for_model(model3d, model1_positions, structure_positions, tilt1_deg, a
     p1 = project(structure_positions, tilt1_deg, axis_deg)
     d, nn = cKDTree(p1).query(np.asarray(model1_positions)[model3d.index1])
     return np.asarray(structure_positions)[nn], d < tolerance_A
+
+
+def noise_limit_3d(synthetic_views, truth_3d, geometries, n_draws=400, seed=0) -> dict:
+    """The two-view Cramér–Rao limit of a 3D model at the truth.
+
+    ``synthetic_views`` the two :class:`SyntheticView` s (their true atoms,
+    intensities, probe, background); ``truth_3d`` (N, 3) the true positions
+    of the model's atoms; ``geometries`` each view's true :class:`ViewGeometry`.
+    Per view the position covariance is that of all its atoms with the probe
+    known (what is left after a rigid alignment); the views are independent.
+    Returns the per-atom (σx, σy, σz) and the expected mean in-plane and
+    out-of-plane deviations (Monte Carlo over the per-atom 3×3 covariances)."""
+    from .fit2d import FitSettings, _Problem, _uncertainties
+
+    H = 0.0
+    for sv, g in zip(synthetic_views, geometries):
+        prob = _Problem(sv.view, FitSettings(probe=sv.probe, noise="poisson"))
+        sig, _ = _uncertainties(prob, np.ascontiguousarray(sv.truth_px, float),
+                                np.ascontiguousarray(sv.amplitudes, float), sv.background,
+                                prob.probe_vector(sv.probe), with_probe=False)
+        _, nn = cKDTree(sv.truth_A).query(g.project(truth_3d))
+        w = 1.0 / np.maximum(sig[nn], 1e-6) ** 2
+        M = g.matrix()
+        H = H + np.einsum("ka,nk,kb->nab", M, w, M)
+    cov = np.linalg.inv(H)
+    L = np.linalg.cholesky(cov)
+    rng = np.random.default_rng(seed)
+    e = np.einsum("nab,mnb->mna", L, rng.normal(size=(n_draws,) + cov.shape[:2]))
+    return {"sigma_xyz_A": np.sqrt(np.einsum("nii->ni", cov)),
+            "mean_in_plane_A": float(np.mean(np.hypot(e[..., 0], e[..., 1]))),
+            "mean_out_of_plane_A": float(np.mean(np.abs(e[..., 2])))}

@@ -84,7 +84,8 @@ class ReconstructSettings:
     tilt_gauge : ``"level"`` (refine β2 and φ, the atoms' best-fit plane is
         z = 0) or ``"nominal"`` (hold β2 and φ, measure the mean slope); see
         the module notes for why both cannot be had.
-    identify_tol_A : how far a mapped bond may miss its partner.
+    identify_tol_A : how far a mapped bond may miss its partner (Å); by default
+        from the 2D models' uncertainties (0.45 Å at low noise, up to 1 Å).
     seed : for the identification's RANSAC.
     """
 
@@ -98,12 +99,12 @@ class ReconstructSettings:
     min_pairs: int = 20
     min_matched_fraction: float = 0.5
     outlier_chi2: float = 25.0
-    max_reduced_chi2: float = 9.0
+    max_reduced_chi2: float = 4.0
     max_iter_positions: int = 50
     max_iter_images: int = 12
     prior: str | None = None
     prior_sigma_A: float = 0.1
-    identify_tol_A: float = 0.45
+    identify_tol_A: float | None = None
     tilt_gauge: str = "level"
     seed: int = 0
 
@@ -562,9 +563,15 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
     net1 = bond_network(model1.positions)
     if identification is None:
         net2 = bond_network(model2.positions)
+        # a mapped bond's end moves by the noise of four coordinates
+        sig = float(np.nanmedian(np.r_[model1.uncertainties.ravel(),
+                                       model2.uncertainties.ravel()]))
+        sig = sig if np.isfinite(sig) else 0.05
+        tol = s.identify_tol_A or float(np.clip(6 * sig, 0.45, 1.0))
         identification = identify_atoms(
             model1.positions, model2.positions, s.tilt1_deg, s.tilt2_deg, s.axis_deg,
-            net1, net2, el1, el2, tol_A=s.identify_tol_A, seed=s.seed)
+            net1, net2, el1, el2, tol_A=tol, seed=s.seed,
+            drift_A=max(1.0, 5 * np.sqrt(2) * sig))
     idn = identification
     warnings += idn.warnings
     if idn.matched_fraction < s.min_matched_fraction:

@@ -1,0 +1,185 @@
+"""Wall time and peak memory of each phase of the two-view reconstruction.
+
+The bundled 512×512, 8 nm kinked grain-boundary pair (``sample_pair()``, 0° and
+20°) goes through :func:`iter_reconstruct_pair` with the demo's fit settings
+(only C30 = 1 µm known).  Work between two consecutive yields of the
+generator is charged to the phase of the later yield (the generator yields
+after it has done that work); the wall time per phase is the sum of those
+intervals and its peak memory the largest tracemalloc peak among them
+(``tracemalloc.reset_peak()`` at every yield; numpy reports its buffers to
+tracemalloc).
+
+tracemalloc slows pure-Python code a lot (the identification several times),
+so by default the pipeline runs twice, each in its own subprocess: once
+untraced, for the wall times and the ratio to the issue's limit (a 512×512
+pair reconstructed in ≤ 120 s on 2 cores), and once traced, for the memory
+(its wall times are printed too, to show the overhead).  The process max RSS
+is that of each child at its end.
+
+    python benchmarks/bench_reconstruct.py [--peak 15] [--only time|memory]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+LIMIT_S = 120.0
+
+# Progress phase → table row (in pipeline order)
+ROWS = [("fit2d view 1", "fit2d view 1"),
+        ("fit2d view 2", "fit2d view 2"),
+        ("identify", "identify"),
+        ("positions", "phase 1 positions"),
+        ("images", "phase 2 images"),
+        ("done", "3D finish (uncertainties)"),
+        ("analyze", "analyze")]
+RECON_3D = ("identify", "positions", "images", "done")
+
+
+def run(peak: float, traced: bool) -> dict:
+    import tracemalloc
+
+    import numpy as np
+
+    from napari_grain3d.core.fit2d import FitSettings
+    from napari_grain3d.core.pipeline import iter_reconstruct_pair
+    from napari_grain3d.core.samples import sample_pair
+    from napari_grain3d.core.types import Aberrations, ProbeParams
+
+    pair = sample_pair(peak_counts=peak)
+    v1, v2 = pair.view1.view, pair.view2.view
+    fit = FitSettings(probe=ProbeParams(
+        aberrations=Aberrations(C30=pair.view1.probe.aberrations.C30)))
+    if traced:
+        tracemalloc.start()
+    wall = {}
+    peak_b = {}
+    start_b = {}
+    gen = iter_reconstruct_pair(v1, v2, tilt1_deg=pair.tilt1_deg, tilt2_deg=pair.tilt2_deg,
+                                axis_deg=pair.axis_deg, fit_settings=fit)
+    t0 = last = time.perf_counter()
+    cur0 = tracemalloc.get_traced_memory()[0] if traced else 0
+    done = False
+    while not done:
+        try:
+            phase = next(gen).phase
+        except StopIteration as stop:
+            rec = stop.value
+            phase = "analyze"          # building the result after the last yield
+            done = True
+        now = time.perf_counter()
+        wall[phase] = wall.get(phase, 0.0) + now - last
+        if traced:
+            cur, pk = tracemalloc.get_traced_memory()
+            peak_b[phase] = max(peak_b.get(phase, 0), pk)
+            start_b.setdefault(phase, cur0)
+            tracemalloc.reset_peak()
+            cur0 = cur
+        last = time.perf_counter()         # the bookkeeping is not charged
+    total = sum(wall.values())
+    if traced:
+        tracemalloc.stop()
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rep = rec.report
+    return dict(traced=traced, peak=peak, wall_s=wall, total_s=total,
+                elapsed_s=time.perf_counter() - t0,
+                peak_traced_mb={k: v / 2**20 for k, v in peak_b.items()},
+                start_traced_mb={k: v / 2**20 for k, v in start_b.items()},
+                max_rss_mb=rss_mb, pipeline_timings_s=rec.timings_s,
+                n_atoms_2d=[rec.model1.n_atoms, rec.model2.n_atoms],
+                n_atoms_3d=rec.model.n_atoms,
+                matched_fraction=rec.model.params["identification"]["matched_fraction"],
+                theta_deg=rep.theta_deg, kink_deg=rep.kink_angle_deg,
+                shape=list(v1.shape), cores=os.cpu_count(),
+                median_sigma_z_A=float(np.median(rec.model.uncertainties[:, 2])))
+
+
+def _child(mode, peak):
+    out = subprocess.run([sys.executable, __file__, "--_child", mode, "--peak", str(peak)],
+                         capture_output=True, text=True, env=os.environ)
+    if out.returncode != 0:
+        sys.stderr.write(out.stderr)
+        raise SystemExit(f"the {mode} run failed (exit {out.returncode})")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--peak", type=float, default=15.0,
+                    help="dose: counts of a carbon atom's peak above the background (15)")
+    ap.add_argument("--only", choices=["time", "memory"], default=None,
+                    help="run only the untraced (time) or the traced (memory) pass")
+    ap.add_argument("--json", default=None, help="also write the raw numbers here")
+    ap.add_argument("--_child", choices=["time", "memory"], help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a._child:
+        print(json.dumps(run(a.peak, a._child == "memory")))
+        return
+    modes = [a.only] if a.only else ["time", "memory"]
+    res = {m: _child(m, a.peak) for m in modes}
+    any_r = next(iter(res.values()))
+    H, W = any_r["shape"]
+    print(f"3D reconstruction, bundled {H}×{W} kinked-GB pair (0°/20°), {a.peak:g} counts/atom "
+          f"peak, {any_r['cores']} cores; {any_r['n_atoms_2d'][0]}/{any_r['n_atoms_2d'][1]} "
+          f"atoms in 2D, {any_r['n_atoms_3d']} in 3D ({any_r['matched_fraction']:.1%} "
+          f"identified), θ = {any_r['theta_deg']}, α = {any_r['kink_deg']}")
+    tr, mr = res.get("time"), res.get("memory")
+    hdr = f"{'phase':<28}"
+    if tr:
+        hdr += f"{'wall s':>9}{'share':>7}"
+    if mr:
+        hdr += f"{'wall s (traced)':>17}{'peak traced MB':>16}{'Δ over start MB':>17}"
+    print(hdr)
+    known = {k for k, _ in ROWS}
+    extra = sorted({k for r in res.values() for k in r["wall_s"] if k not in known})
+    for key, label in ROWS + [(k, k) for k in extra]:
+        line = f"{label:<28}"
+        if tr:
+            w = tr["wall_s"].get(key, 0.0)
+            line += f"{w:>9.2f}{w / tr['total_s']:>7.1%}"
+        if mr:
+            w = mr["wall_s"].get(key, 0.0)
+            pk = mr["peak_traced_mb"].get(key, float("nan"))
+            st = mr["start_traced_mb"].get(key, float("nan"))
+            line += f"{w:>17.2f}{pk:>16.1f}{pk - st:>17.1f}"
+        print(line)
+    line = f"{'total':<28}"
+    if tr:
+        line += f"{tr['total_s']:>9.2f}{1:>7.0%}"
+    if mr:
+        line += (f"{mr['total_s']:>17.2f}"
+                 f"{max(mr['peak_traced_mb'].values()):>16.1f}{'':>17}")
+    print(line)
+    for m, r in res.items():
+        print(f"process max RSS ({'untraced' if m == 'time' else 'traced'} run): "
+              f"{r['max_rss_mb']:.0f} MB")
+    r = tr or mr
+    w = r["wall_s"]
+    t3d = sum(w.get(k, 0.0) for k in ("identify", "positions", "images"))
+    t3d_fin = t3d + w.get("done", 0.0)
+    tall = r["total_s"]
+    which = "untraced" if tr else "TRACED (times inflated by tracemalloc)"
+    print(f"against the issue's limit ({LIMIT_S:.0f} s for a 512×512 pair on 2 cores), "
+          f"{which} run:")
+    print(f"  3D reconstruction only (identify + phase 1 + phase 2): {t3d:7.2f} s = "
+          f"{t3d / LIMIT_S:.3f} × limit  (with the final uncertainties: {t3d_fin:.2f} s = "
+          f"{t3d_fin / LIMIT_S:.3f} ×)")
+    print(f"  whole pipeline including both 2D fits:                 {tall:7.2f} s = "
+          f"{tall / LIMIT_S:.3f} × limit  -> {'PASS' if tall <= LIMIT_S else 'FAIL'}")
+    if tr and mr:
+        print(f"tracemalloc overhead on the whole pipeline: "
+              f"{mr['total_s'] / tr['total_s']:.2f}× wall time")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(res, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

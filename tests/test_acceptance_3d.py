@@ -1,0 +1,135 @@
+"""Issue 3 acceptance: two-view 3D accuracy on synthetic pairs of known structures.
+
+256×256 px at 0.156 Å/px (4 nm, the pixel size of the paper's 512 px / 8 nm
+images), sample tilts 0° and 20° about an axis at 80°, view 2 re-found 3°
+rotated, 1 % magnified and shifted.  The dose is set so that one view's
+in-plane Cramér–Rao limit is ≈ 0.06 Å per coordinate; "3× worse" has a ninth
+of the counts.  Limits are computed at the truth (probe known) and printed
+beside the results (run with ``-s``).
+"""
+
+import numpy as np
+import pytest
+
+from napari_grain3d.core.compare import deviation_3d, noise_limit_3d, truth_for_model
+from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
+from napari_grain3d.core.identify import IdentificationError
+from napari_grain3d.core.pipeline import reconstruct_pair
+from napari_grain3d.core.reconstruct import ReconstructionError, reconstruct_3d
+from napari_grain3d.core.samples import SAMPLE_PROBE
+from napari_grain3d.core.simulate import synthetic_view
+from napari_grain3d.core.structures import (add_bump, add_kink, add_stone_wales, grain_boundary,
+                                            graphene)
+from napari_grain3d.core.types import Aberrations, ProbeParams, ViewGeometry
+
+N_PX, P = 256, 0.15625
+AXIS, TILT2 = 80.0, 20.0
+V2 = dict(shift_A=(1.5, -2.0), rotation_deg=3.0, scale=1.01)
+PEAK = 10.0
+START = FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=1.0e4)), seed=1)
+
+
+def structure(kind):
+    fov = N_PX * P
+    m = 8.0
+    if kind == "kink":
+        st = add_kink(add_stone_wales(grain_boundary(21.8, size=(fov + 2 * m, fov + 2 * m)),
+                                      centre=(m + 0.3 * fov, m + 0.6 * fov)), 10.0)
+    else:
+        c = (m + 0.5 * fov, m + 0.5 * fov)
+        st = add_bump(add_stone_wales(graphene((fov + 2 * m, fov + 2 * m), 9.0), centre=c),
+                      2.0, 6.0, centre=c)
+    st.positions[:, :2] -= m
+    st.positions[:, 2] -= st.positions[:, 2].mean()
+    return st
+
+
+def views(st, peak, seed=0):
+    kw = dict(shape=(N_PX, N_PX), pixel_size=P, probe=SAMPLE_PROBE, axis_deg=AXIS,
+              peak_counts=peak)
+    return (synthetic_view(st, tilt_deg=0.0, seed=seed + 1, **kw),
+            synthetic_view(st, tilt_deg=TILT2, seed=seed + 2, **V2, **kw))
+
+
+@pytest.fixture(scope="module", params=["kink", "bump"])
+def case(request):
+    st = structure(request.param)
+    sv = views(st, PEAK)
+    rec = reconstruct_pair(sv[0].view, sv[1].view, tilt1_deg=0.0, tilt2_deg=TILT2,
+                           axis_deg=AXIS, fit_settings=START, seed=1)
+    return request.param, st, sv, rec
+
+
+def test_dose_is_at_the_one_view_limit_of_0_06(case):
+    kind, st, sv, rec = case
+    # the fitted models' own Cramér–Rao σ per coordinate (one view)
+    s1 = float(np.median(rec.model1.uncertainties))
+    s2 = float(np.median(rec.model2.uncertainties))
+    print(f"\n{kind}: one-view in-plane σ per coordinate {s1:.4f} / {s2:.4f} Å")
+    assert 0.045 < s1 < 0.075 and 0.045 < s2 < 0.075
+
+
+def test_accuracy_at_the_paper_noise_level(case):
+    kind, st, sv, rec = case
+    truth, ok = truth_for_model(rec.model, rec.model1.positions, st.positions, 0.0, AXIS)
+    assert ok.mean() > 0.99
+    dev = deviation_3d(rec.model.positions[ok], truth[ok])
+    geoms = (ViewGeometry(0.0, AXIS), ViewGeometry(TILT2, AXIS, V2["rotation_deg"],
+                                                   V2["scale"], V2["shift_A"]))
+    lim = noise_limit_3d(sv, truth[ok], geoms)
+    print(f"\n{kind}: {dev['n_atoms']} atoms, matched "
+          f"{rec.model.params['identification']['matched_fraction']:.3f}; mean deviation "
+          f"in-plane {dev['mean_in_plane_A']:.4f} Å (limit {lim['mean_in_plane_A']:.4f}), "
+          f"out-of-plane {dev['mean_out_of_plane_A']:.4f} Å (limit "
+          f"{lim['mean_out_of_plane_A']:.4f}); refined tilt {rec.model.geometry2.tilt_deg:.3f}°")
+    assert dev["mean_in_plane_A"] <= 0.066
+    assert dev["mean_out_of_plane_A"] <= 0.23
+    rep = rec.report
+    if kind == "kink":
+        print(f"  θ {rep.theta_deg:.3f}° (truth 21.787), α {rep.kink_angle_deg:.3f}° (truth 10)")
+        assert abs(rep.theta_deg - st.info["theta_deg"]) < 0.5
+        assert abs(rep.kink_angle_deg - 10.0) < 1.0
+    else:
+        assert rep.theta_deg is None and rep.kink_angle_deg is None
+
+
+def test_mirrored_tilt_fails_the_accuracy_test(case):
+    kind, st, sv, rec = case
+    try:
+        wrong = reconstruct_3d(sv[0].view, rec.model1, sv[1].view, rec.model2,
+                               tilt1_deg=0.0, tilt2_deg=-TILT2, axis_deg=AXIS, seed=1)
+    except (ReconstructionError, IdentificationError):
+        return
+    truth, ok = truth_for_model(wrong, rec.model1.positions, st.positions, 0.0, AXIS)
+    dev = deviation_3d(wrong.positions[ok], truth[ok])
+    print(f"\n{kind}: mirrored tilt: out-of-plane {dev['mean_out_of_plane_A']:.3f} Å")
+    assert dev["mean_out_of_plane_A"] > 0.23
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "not met: at a ninth of the counts the 2D refinement itself loses atoms (recall ≈ 0.73 "
+    "within 0.5 Å even from the true start) and the identification picks a wrong map"))
+def test_three_times_worse_noise_within_1_3_of_the_limit_detection_given():
+    """A ninth of the counts: σ per coordinate ≈ 0.18 Å.  At that dose the 2D
+    detection itself breaks down (spurious and missed atoms break the bond
+    network; see the issue note), so the 2D fits start from the true atoms and
+    only refine them against the images; what is tested is the two-view
+    reconstruction against its noise limit."""
+    st = structure("kink")
+    sv = views(st, PEAK / 9.0, seed=10)
+    models = [fit_atoms_2d(s.view, FitSettings(probe=SAMPLE_PROBE, init=s.truth_A,
+                                               max_rounds=0, seed=1)) for s in sv]
+    m3 = reconstruct_3d(sv[0].view, models[0], sv[1].view, models[1], tilt1_deg=0.0,
+                        tilt2_deg=TILT2, axis_deg=AXIS, seed=1)
+    truth, ok = truth_for_model(m3, models[0].positions, st.positions, 0.0, AXIS)
+    dev = deviation_3d(m3.positions[ok], truth[ok])
+    geoms = (ViewGeometry(0.0, AXIS), ViewGeometry(TILT2, AXIS, V2["rotation_deg"],
+                                                   V2["scale"], V2["shift_A"]))
+    lim = noise_limit_3d(sv, truth[ok], geoms)
+    print(f"\n3× noise: {dev['n_atoms']} atoms; in-plane {dev['mean_in_plane_A']:.4f} Å "
+          f"(limit {lim['mean_in_plane_A']:.4f}, ratio "
+          f"{dev['mean_in_plane_A'] / lim['mean_in_plane_A']:.2f}), out-of-plane "
+          f"{dev['mean_out_of_plane_A']:.4f} Å (limit {lim['mean_out_of_plane_A']:.4f}, ratio "
+          f"{dev['mean_out_of_plane_A'] / lim['mean_out_of_plane_A']:.2f})")
+    assert dev["mean_in_plane_A"] <= 1.3 * lim["mean_in_plane_A"]
+    assert dev["mean_out_of_plane_A"] <= 1.3 * lim["mean_out_of_plane_A"]
