@@ -67,6 +67,20 @@ simulation and the Å conversion of view-1 errors.  So the main run fits
 view 1 at view 0's pixel size.  A diagnostic run at the nominal 0.1953 Å/px
 is included (skip with ``--no-nominal-fov``) and shows what happens then.
 
+Refined axis: with the default ``tilt_gauge="level"`` the axis refines to
+≈ −85.5°, not −90°.  That comes from the gauge, not from an error in the
+data or the convention: their MASTER's best-fit plane slopes 1.44° along the
+axis (dz/dy = 0.025), and the level gauge absorbs a slope along the axis into
+φ and ψ (to first order only).  ``gauge_check`` fits our geometry to their own
+noise-free projections (SEEN lines) in that gauge and gets the same numbers
+(17.09°, −85.46°, ψ 0.23°), with 0.008 Å rms left over (0.039 Å with φ held
+at −90°).  The ``tilt_gauge="nominal"`` variant holds β2 and φ and reproduces
+their heights without any detrending.
+
+Result when this was written (package at d73ea63 plus work in progress):
+1095 atoms matched, r(z) 0.991, mean |Δz| 0.089 Å, in-plane 0.032 Å; mirrored
+r(z) −0.71, mean |Δz| 1.49 Å; identification 99.2 %; about 2 minutes in all.
+
 Controls: (a) our z mirrored (z → −z) before the rigid alignment; (b) a real
 reconstruction with the opposite tilt sign (tilt2 = −17.189° about −89.997°),
 which must give (a) up to noise, since it is the same projections with z → −z.
@@ -89,7 +103,12 @@ from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
 from napari_grain3d import FitSettings, View, fit_atoms_2d, reconstruct_pair
-from napari_grain3d.core.compare import deviation_3d, detection_score, match_points, rigid_align
+from napari_grain3d.core.compare import (
+    detection_score,
+    deviation_3d,
+    match_points,
+    rigid_align,
+)
 from napari_grain3d.core.geometry import project, rotation_about_axis, view_matrix
 from napari_grain3d.core.identify import eligible_atoms, identify_atoms
 from napari_grain3d.core.reconstruct import ReconstructionError
@@ -204,8 +223,9 @@ def compare_heights(ours, theirs):
     dev = deviation_3d(ours, theirs)
     al = rigid_align(ours, theirs)
     return {
-        "n_matched": int(len(ours)),
+        "n_matched": len(ours),
         "pearson_z_aligned": float(np.corrcoef(al[:, 2], theirs[:, 2])[0, 1]),
+        "pearson_z_raw": float(np.corrcoef(ours[:, 2], theirs[:, 2])[0, 1]),
         "pearson_z_detrended": float(np.corrcoef(_detrended(ours[:, 2], ours[:, :2]),
                                                  _detrended(theirs[:, 2], theirs[:, :2]))[0, 1]),
         "mean_abs_dz_A": dev["mean_out_of_plane_A"],
@@ -256,7 +276,7 @@ def main(argv=None):
     bl = [np.linalg.norm(X[np.searchsorted(ids, i)] - X[np.searchsorted(ids, j)])
           for i, j in bonds if master[i][0] == 2 and master[j][0] == 2]
     out = {"data": str(ch), "pixel_size_view0_A": P0, "pixel_size_view1_nominal_A": P1_nominal,
-           "n_master_atoms": int(len(ids)), "master_median_bond_A": float(np.median(bl))}
+           "n_master_atoms": len(ids), "master_median_bond_A": float(np.median(bl))}
     print(f"CH-reconstruction: {len(ids)} MASTER atoms in both views (median 3D bond "
           f"{np.median(bl):.3f} Å at P0 = {P0:.5f} Å/px, so MASTER x, y, z are view-0 pixels)")
 
@@ -359,6 +379,26 @@ def main(argv=None):
         "residuals": m3.residuals,
     }
 
+    # ---- variant: tilt_gauge="nominal" (β2, φ held at the file's values) ---------
+    print("\nvariant: tilt_gauge='nominal' (tilt and axis held, mean slope measured)…",
+          flush=True)
+    try:
+        from napari_grain3d.core.reconstruct import ReconstructSettings
+
+        rs_nom = ReconstructSettings(tilt1_deg=0.0, tilt2_deg=tilt2, axis_deg=axis, seed=0,
+                                     tilt_gauge="nominal")
+        rec_g = reconstruct_pair(v1, v2, tilt1_deg=0.0, tilt2_deg=tilt2, axis_deg=axis,
+                                 fit_settings=fs, seed=0, model1=rec.model1,
+                                 model2=rec.model2, settings=rs_nom)
+        og, tg, _ = match_to_master(rec_g, X[:, :2] + T0, X)
+        gauge_cmp = compare_heights(og, tg)
+        gauge_cmp.update(tilt2_refined_deg=rec_g.model.geometry2.tilt_deg,
+                         axis_refined_deg=rec_g.model.geometry2.axis_deg,
+                         runtime_s=rec_g.runtime_s, warnings=list(rec_g.model.warnings))
+    except (TypeError, ValueError, ReconstructionError) as e:
+        gauge_cmp = {"error": f"{type(e).__name__}: {e}"}
+        print(f"  failed: {gauge_cmp['error']}")
+
     # ---- control (b): the opposite tilt sign, same 2D models --------------------
     print(f"\ncontrol: reconstruction with the opposite tilt sign (tilt2 = {-tilt2:+.3f}°)…",
           flush=True)
@@ -366,7 +406,7 @@ def main(argv=None):
         rec_b = reconstruct_pair(v1, v2, tilt1_deg=0.0, tilt2_deg=-tilt2, axis_deg=axis,
                                  fit_settings=fs, seed=0, model1=rec.model1,
                                  model2=rec.model2)
-        ob, tb, msb = match_to_master(rec_b, X[:, :2] + T0, X)
+        ob, tb, _ = match_to_master(rec_b, X[:, :2] + T0, X)
         flip_cmp = compare_heights(ob, tb)
         flip_cmp.update(tilt2_refined_deg=rec_b.model.geometry2.tilt_deg,
                         axis_refined_deg=rec_b.model.geometry2.axis_deg,
@@ -442,17 +482,18 @@ def main(argv=None):
     total = time.perf_counter() - t_start
     # ---- table ---------------------------------------------------------------------
     rows = [("ours (tilt +, z as derived)", main_cmp),
+            ("ours, tilt_gauge='nominal'", gauge_cmp),
             ("control a: our z → −z", mirror_cmp),
             ("control b: tilt sign flipped", flip_cmp)]
     print("\n" + "=" * 96)
-    print(f"{'':<30}{'matched':>8}{'r(z)':>8}{'r(z) detr':>10}{'mean|Δz| Å':>12}"
+    print(f"{'':<30}{'matched':>8}{'r(z)':>8}{'r detr':>8}{'r raw':>8}{'mean|Δz| Å':>12}"
           f"{'rms Δz Å':>10}{'in-plane Å':>12}")
     for name, r in rows:
         if "error" in r:
             print(f"{name:<30}  failed: {r['error'][:60]}")
             continue
         print(f"{name:<30}{r['n_matched']:>8d}{r['pearson_z_aligned']:>8.3f}"
-              f"{r['pearson_z_detrended']:>10.3f}{r['mean_abs_dz_A']:>12.3f}"
+              f"{r['pearson_z_detrended']:>8.3f}{r['pearson_z_raw']:>8.3f}{r['mean_abs_dz_A']:>12.3f}"
               f"{r['rms_dz_A']:>10.3f}{r['mean_in_plane_A']:>12.3f}")
     print("-" * 96)
     print(f"their heights (matched atoms): range {truth_stats['z_range_A']:.2f} Å "
@@ -473,7 +514,7 @@ def main(argv=None):
     print("=" * 96)
 
     res = {**out, "convention": conv, "truth": truth_stats, "main": result_main,
-           "control_mirrored_z": mirror_cmp, "control_flipped_tilt": flip_cmp,
+           "variant_tilt_gauge_nominal": gauge_cmp, "control_mirrored_z": mirror_cmp, "control_flipped_tilt": flip_cmp,
            "diagnostic_nominal_fov_view1": nominal, "fit_settings": fs.to_dict(),
            "script_runtime_s": total}
     od = Path(a.out)

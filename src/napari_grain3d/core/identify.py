@@ -302,6 +302,11 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     S, _ = _similarity(p1[pairs[:, 0]] @ C.T, p2[pairs[:, 1]])
     rot = float(np.degrees(np.arctan2(S[1, 0], S[0, 0])))
     scale = float(np.sqrt(abs(np.linalg.det(S))))
+    if not scale_range[0] <= scale <= scale_range[1]:
+        raise IdentificationError(
+            f"the best map between the views magnifies view 2 by {scale:.3f}, outside the "
+            f"searched {scale_range[0]}–{scale_range[1]}: the pixel sizes of the two views are "
+            f"probably inconsistent (check --pixel-size2), or the views do not overlap")
 
     # eligible atoms that should have a partner: mapped into the other's eligible hull
     in2 = _inside(p2[el2], p1 @ M.T + t) & el1

@@ -643,8 +643,8 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
             f"the two 2D models are not two views of one 3D structure: the reduced χ² of "
             f"phase 1 is {red:.3g} (≈ 1 or less expected; the along-axis positions disagree "
             f"by {np.sqrt(red):.2g}× their noise). The identification is probably wrong (views "
-            f"that do not overlap, a periodic boundary) or the tilt axis is off; check "
-            f"--tilt-axis and the identified pairs.")
+            f"that do not overlap, a periodic boundary, inconsistent pixel sizes) or the tilt "
+            f"axis is off; check --tilt-axis, --pixel-size2 and the identified pairs.")
     if n_outliers:
         warnings.append(f"{n_outliers} identified atoms disagreed between the views by more "
                         f"than {np.sqrt(s.outlier_chi2):.0f}σ and were left out of the model")

@@ -1,0 +1,185 @@
+"""Dock 2, Fit atoms: the 2D fit per view, an editable Points layer of atoms,
+simulated and residual images, a live convergence plot, the aberrations."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from magicgui.widgets import (CheckBox, ComboBox, Container, FloatSpinBox, Label, PushButton,
+                              SpinBox)
+from napari.utils.notifications import show_error, show_info
+
+from ..core.fit2d import FitSettings, iter_fit_atoms_2d
+from ..core.simulate import simulate_image
+from ..core.types import Aberrations, ProbeParams
+from ._layers import atoms_features, points_from_model, positions_from_points, upsert
+from ._plots import PlotCanvas, plot_traces
+from ._state import (atoms_name, current_views, load_settings, residual_name, save_settings,
+                     session, simulated_name)
+
+
+def _fit_each(views, settings, inits):
+    """Fit the views one after the other; yields (k, Progress), returns {k: Model2D}."""
+    out = {}
+    for k, v in views.items():
+        s = settings if inits.get(k) is None else replace(settings, init=inits[k],
+                                                            max_rounds=0)
+        gen = iter_fit_atoms_2d(v, s)
+        while True:
+            try:
+                p = next(gen)
+            except StopIteration as stop:
+                out[k] = stop.value
+                break
+            yield k, p
+    return out
+
+
+class FitWidget(Container):
+    """Run the 2D fit; refine from the points as edited."""
+
+    def __init__(self, napari_viewer):
+        super().__init__(labels=True)
+        self.viewer = napari_viewer
+        self.session = session(napari_viewer)
+        saved = load_settings("fit")
+        self.which = ComboBox(label="fit", choices=["both views", "view 1", "view 2"],
+                              value="both views")
+        self.seed = SpinBox(label="seed", min=0, max=2**31 - 1, value=saved.get("seed", 0))
+        self.noise = ComboBox(label="noise", choices=["auto", "poisson", "gaussian"],
+                              value=saved.get("noise", "auto"))
+        self.high_pass = FloatSpinBox(label="high-pass σ (Å, 0 = raw)", min=0, max=50,
+                                      step=0.5, value=saved.get("high_pass", 0.0))
+        self.C30 = FloatSpinBox(label="C30 (Å, held)", min=-1e7, max=1e7, step=1000,
+                                value=saved.get("C30", 1.0e4))
+        self.fit_ab = CheckBox(text="fit aberrations", value=saved.get("fit_ab", True))
+        self.run_btn = PushButton(text="Fit atoms")
+        self.refine_btn = PushButton(text="Refine from current points")
+        self.cancel_btn = PushButton(text="Cancel", enabled=False)
+        self.status = Label(value="")
+        self.aberr = Label(value="")
+        self.plot = PlotCanvas()
+        self.run_btn.changed.connect(lambda _=None: self.run(refine=False))
+        self.refine_btn.changed.connect(lambda _=None: self.run(refine=True))
+        self.cancel_btn.changed.connect(self.cancel)
+        self.extend([self.which, self.seed, self.noise, self.high_pass, self.C30, self.fit_ab,
+                     self.run_btn, self.refine_btn, self.cancel_btn, self.status, self.aberr])
+        self.native.layout().addWidget(self.plot)
+        self.worker = None
+        self._live = {}
+        self.confirm = _ask          # replaced in tests
+
+    # ---------------------------------------------------------------- inputs
+    def settings(self) -> FitSettings:
+        return FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=self.C30.value)),
+                           seed=self.seed.value, noise=self.noise.value,
+                           high_pass_A=self.high_pass.value or None,
+                           fit_aberrations=self.fit_ab.value)
+
+    def _views(self):
+        ks = {"both views": (1, 2), "view 1": (1,), "view 2": (2,)}[self.which.value]
+        return current_views(self.viewer, ks)
+
+    def _edited(self, k):
+        m = self.session.models.get(k)
+        name = atoms_name(k)
+        if m is None or name not in self.viewer.layers:
+            return False
+        d = np.asarray(self.viewer.layers[name].data)
+        return d.shape != (m.n_atoms, 2) or not np.allclose(d, points_from_model(m))
+
+    # ---------------------------------------------------------------- running
+    def run(self, refine=False):
+        if self.worker is not None:
+            show_error("a fit is already running: cancel it first")
+            return
+        try:
+            views = self._views()
+        except ValueError as exc:
+            show_error(str(exc))
+            return
+        inits = {}
+        for k, v in views.items():
+            if refine:
+                if atoms_name(k) not in self.viewer.layers:
+                    show_error(f"no atoms layer for view {k}: fit atoms first")
+                    return
+                inits[k] = positions_from_points(self.viewer.layers[atoms_name(k)],
+                                                 v.pixel_size)
+            elif self._edited(k) and not self.confirm(
+                    f"The atoms of view {k} were edited by hand. A fresh fit replaces them. "
+                    f"Go on? ('Refine from current points' keeps them.)"):
+                return
+        s = self.settings()
+        save_settings("fit", {"seed": s.seed, "noise": s.noise, "high_pass": self.high_pass.value,
+                              "C30": self.C30.value, "fit_ab": self.fit_ab.value})
+        self._live = {k: ([], [], []) for k in views}
+        self._views_running = views
+        from ._worker import run_generator
+
+        self.cancel_btn.enabled = True
+        self.run_btn.enabled = self.refine_btn.enabled = False
+        self.worker = run_generator(_fit_each, views, s, inits, desc="2D fit",
+                                    on_yield=self._progress, on_return=self._done,
+                                    on_done=self._finished)
+
+    def cancel(self, _=None):
+        if self.worker is not None:
+            self.worker.quit()
+            self.status.value = "cancelled: the previous atoms are kept"
+
+    def _progress(self, item):
+        k, p = item
+        st, sg, ph = self._live[k]
+        if np.isfinite(p.sigma):
+            st.append(p.step)
+            sg.append(p.sigma)
+            ph.append(p.phase)
+        self.status.value = f"view {k}: {p.phase} step {p.step}, σ {p.sigma:.6g}, {p.n_atoms} atoms"
+        if len(st) % 5 == 1 or p.phase == "done":
+            from ..core.types import FitTrace
+
+            plot_traces(self.plot, [FitTrace(step=st, sigma=sg, phase=ph)], f"view {k}")
+
+    def _finished(self):
+        self.worker = None
+        self.cancel_btn.enabled = False
+        self.run_btn.enabled = self.refine_btn.enabled = True
+
+    def _done(self, models):
+        for k, m in models.items():
+            self.show_model(k, m, self._views_running[k])
+        self.session.networks = {1: None, 2: None}
+        self.session.identification = None
+        show_info(self.status.value)
+
+    def show_model(self, k, m, view):
+        """Put a fitted model into its layers (in place)."""
+        self.session.models[k] = m
+        P = m.pixel_size
+        upsert(self.viewer, atoms_name(k), "points", points_from_model(m), scale=(P, P),
+               features=atoms_features(m), size=0.8 / P * 1.0, face_color="orange",
+               border_width=0)
+        sim = simulate_image(m.positions, view.shape, P, m.probe, Z=m.Z, scale=m.scale,
+                             gamma=m.params.get("gamma", 1.6), background=m.background)
+        upsert(self.viewer, simulated_name(k), "image", sim, scale=(P, P), colormap="gray",
+               visible=False)
+        res = np.where(view.valid, view.image - sim, np.nan)
+        lim = float(np.nanpercentile(np.abs(res), 99)) or 1.0
+        upsert(self.viewer, residual_name(k), "image", res, scale=(P, P), colormap="PiYG",
+               contrast_limits=(-lim, lim), visible=False)
+        self.viewer.layers.selection.active = self.viewer.layers[atoms_name(k)]
+        a = m.probe.aberrations
+        self.aberr.value = (f"view {k}: C10 {a.C10:.1f} Å, C12 {a.C12:.1f} Å @ {a.phi12:.0f}°, "
+                            f"C21 {a.C21:.0f} Å, C23 {a.C23:.0f} Å, source "
+                            f"{m.probe.source_sigma_A:.2f} Å")
+        self.status.value = (f"view {k}: {m.n_atoms} atoms, σ {m.sigma:.6g} "
+                             f"({m.params.get('noise_model')}), {m.runtime_s:.1f} s")
+        plot_traces(self.plot, [m.trace], f"view {k}")
+
+
+def _ask(question: str) -> bool:
+    from qtpy.QtWidgets import QMessageBox
+
+    return QMessageBox.question(None, "napari-grain3d", question) == QMessageBox.Yes

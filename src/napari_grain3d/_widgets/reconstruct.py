@@ -1,0 +1,98 @@
+"""Dock 4, Reconstruct 3D: both phases; a 3D Points layer coloured by z and a
+Vectors layer of bonds coloured by z, the viewer in 3D; both σ traces."""
+
+from __future__ import annotations
+
+import numpy as np
+from magicgui.widgets import CheckBox, ComboBox, Container, Label, PushButton
+from napari.utils.notifications import show_error, show_info
+
+from ..core.reconstruct import iter_reconstruct_3d
+from ._layers import bond_vectors3d, points3d, points_from_model, upsert
+from ._plots import PlotCanvas, plot_traces
+from ._state import ATOMS_3D, BONDS_3D, atoms_name, current_views, session
+
+
+class ReconstructWidget(Container):
+    """Run the two 3D phases on the fitted (and identified) views."""
+
+    def __init__(self, napari_viewer):
+        super().__init__(labels=True)
+        self.viewer = napari_viewer
+        self.session = session(napari_viewer)
+        self.gauge = ComboBox(label="tilt gauge", choices=["level", "nominal"], value="level")
+        self.image_phase = CheckBox(text="phase 2: fit both images", value=True)
+        self.prior = CheckBox(text="bending prior (off by default)", value=False)
+        self.run_btn = PushButton(text="Reconstruct 3D")
+        self.cancel_btn = PushButton(text="Cancel", enabled=False)
+        self.status = Label(value="")
+        self.plot = PlotCanvas()
+        self.run_btn.changed.connect(self.run)
+        self.cancel_btn.changed.connect(self.cancel)
+        self.extend([self.gauge, self.image_phase, self.prior, self.run_btn, self.cancel_btn,
+                     self.status])
+        self.native.layout().addWidget(self.plot)
+        self.worker = None
+
+    def run(self, _=None):
+        s = self.session
+        try:
+            views = current_views(self.viewer)
+            for k in (1, 2):
+                m = s.models.get(k)
+                if m is None:
+                    raise ValueError(f"fit the atoms of view {k} first")
+                d = np.asarray(self.viewer.layers[atoms_name(k)].data)
+                if d.shape != (m.n_atoms, 2) or not np.allclose(d, points_from_model(m)):
+                    raise ValueError(f"the atoms of view {k} were edited: press 'Refine from "
+                                     f"current points' in Fit atoms first")
+        except (ValueError, KeyError) as exc:
+            show_error(str(exc))
+            return
+        kw = dict(tilt1_deg=views[1].tilt_deg, tilt2_deg=views[2].tilt_deg,
+                  axis_deg=s.axis_deg, tilt_gauge=self.gauge.value,
+                  image_phase=self.image_phase.value,
+                  prior="bending" if self.prior.value else None)
+        from ._worker import run_generator
+
+        self.cancel_btn.enabled, self.run_btn.enabled = True, False
+        self.worker = run_generator(iter_reconstruct_3d, views[1], s.models[1], views[2],
+                                    s.models[2], None, s.identification, desc="3D reconstruction",
+                                    on_yield=self._progress, on_return=self.show_model,
+                                    on_done=self._finished, **kw)
+
+    def cancel(self, _=None):
+        if self.worker is not None:
+            self.worker.quit()
+            self.status.value = "cancelled: the previous 3D model is kept"
+
+    def _finished(self):
+        self.worker = None
+        self.cancel_btn.enabled, self.run_btn.enabled = False, True
+
+    def _progress(self, p):
+        self.status.value = f"{p.phase}: {p.message}"
+
+    def show_model(self, m):
+        self.session.model3d = m
+        data, feats = points3d(m)
+        lo, hi = np.percentile(m.positions[:, 2], [1, 99]) if m.n_atoms else (0, 1)
+        hi = hi if hi > lo else lo + 1e-3
+        upsert(self.viewer, ATOMS_3D, "points", data, features=feats, face_color="z",
+               face_colormap="viridis", face_contrast_limits=(lo, hi), size=0.7,
+               border_width=0, scale=(1, 1, 1))
+        vec, vf = bond_vectors3d(m.positions, m.bonds)
+        upsert(self.viewer, BONDS_3D, "vectors", vec, features=vf, edge_color="z",
+               edge_colormap="viridis", edge_contrast_limits=(lo, hi), edge_width=0.15,
+               vector_style="line", scale=(1, 1, 1))
+        for ly in self.viewer.layers:
+            if ly.ndim == 2:
+                ly.visible = False
+        self.viewer.dims.ndisplay = 3
+        self.viewer.reset_view()
+        g = m.geometry2
+        self.status.value = (f"{m.n_atoms} atoms; tilt {g.tilt_deg:.2f}°, axis "
+                             f"{g.axis_deg:.2f}°, z {lo:.2f} … {hi:.2f} Å (colour)"
+                             + "".join(f"\n⚠ {w}" for w in m.warnings))
+        plot_traces(self.plot, [m.trace1, m.trace2], "phase 1 (positions), phase 2 (images)")
+        show_info(f"3D model of {m.n_atoms} atoms")

@@ -1,0 +1,126 @@
+"""Dock 1, Views: the two images, their pixel sizes, tilts and axis; a Shapes
+layer per view for contamination masks; a high-pass preview."""
+
+from __future__ import annotations
+
+from magicgui.widgets import ComboBox, Container, FloatSpinBox, Label, PushButton
+from napari.utils.notifications import show_error, show_info
+
+from ..core.prepare import high_pass
+from ._layers import pixel_size_of, upsert, view_from_layers
+from ._state import load_settings, mask_name, save_settings, session
+
+
+class ViewsWidget(Container):
+    """Pick the two Image layers and say how they were taken."""
+
+    def __init__(self, napari_viewer):
+        super().__init__(labels=True)
+        self.viewer = napari_viewer
+        self.session = session(napari_viewer)
+        saved = load_settings("views")
+        self.image = {}
+        self.pixel = {}
+        self.tilt = {}
+        for k in (1, 2):
+            self.image[k] = ComboBox(label=f"view {k} image", choices=self._image_names)
+            self.pixel[k] = FloatSpinBox(label=f"pixel size {k} (Å)", min=0.0, max=10.0,
+                                         step=1e-6, value=0.0)
+            self.tilt[k] = FloatSpinBox(label=f"tilt {k} (°)", min=-80.0, max=80.0, step=0.1,
+                                        value=saved.get(f"tilt{k}", 0.0 if k == 1 else 20.0))
+            self.image[k].changed.connect(lambda _=None, k=k: self._fill_from_layer(k))
+        self.axis = FloatSpinBox(label="tilt axis (°)", min=-360.0, max=360.0, step=0.1,
+                                 value=saved.get("axis", 0.0))
+        self.sigma = FloatSpinBox(label="high-pass σ (Å)", min=0.0, max=50.0, step=0.5,
+                                  value=saved.get("high_pass", 2.0))
+        self.apply_btn = PushButton(text="Use these views (adds mask layers)")
+        self.preview_btn = PushButton(text="High-pass preview")
+        self.status = Label(value="")
+        self.apply_btn.changed.connect(self.apply)
+        self.preview_btn.changed.connect(self.preview)
+        self.extend([self.image[1], self.pixel[1], self.tilt[1], self.image[2], self.pixel[2],
+                     self.tilt[2], self.axis, self.apply_btn, self.sigma, self.preview_btn,
+                     self.status])
+        napari_viewer.layers.events.inserted.connect(self._refresh)
+        napari_viewer.layers.events.removed.connect(self._refresh)
+        self._refresh()
+
+    def _image_names(self, _=None):
+        return [ly.name for ly in self.viewer.layers if ly._type_string == "image"
+                and ly.ndim == 2 and not ly.name.startswith(("simulated", "residual",
+                                                               "high-pass"))]
+
+    def _refresh(self, _=None):
+        for k in (1, 2):
+            self.image[k].reset_choices()
+        names = self._image_names()
+        if len(names) >= 2 and self.image[1].value == self.image[2].value:
+            self.image[2].value = names[1]
+        for k in (1, 2):
+            self._fill_from_layer(k)
+
+    def _fill_from_layer(self, k):
+        name = self.image[k].value
+        if not name or name not in self.viewer.layers:
+            return
+        layer = self.viewer.layers[name]
+        P = pixel_size_of(layer)
+        if P and not self.pixel[k].value:
+            self.pixel[k].value = P
+        meta = layer.metadata or {}
+        if "tilt_deg" in meta:
+            self.tilt[k].value = float(meta["tilt_deg"])
+        if "axis_deg" in meta:
+            self.axis.value = float(meta["axis_deg"])
+
+    def views(self):
+        """The two :class:`View` s as typed in (masks from the Shapes layers)."""
+        out = {}
+        for k in (1, 2):
+            name = self.image[k].value
+            if not name:
+                raise ValueError(f"pick an image layer for view {k}")
+            if not self.pixel[k].value:
+                raise ValueError(f"the pixel size of view {k} is missing: type it in Å per "
+                                 f"pixel (field of view / number of pixels)")
+            shapes = (self.viewer.layers[mask_name(k)] if mask_name(k) in self.viewer.layers
+                      else None)
+            out[k] = view_from_layers(self.viewer.layers[name], self.pixel[k].value,
+                                      self.tilt[k].value, shapes, name=f"view {k}")
+        if self.image[1].value == self.image[2].value:
+            raise ValueError("views 1 and 2 are the same layer: pick the two images")
+        return out
+
+    def apply(self, _=None):
+        try:
+            views = self.views()
+        except ValueError as exc:
+            show_error(str(exc))
+            return
+        s = self.session
+        for k, v in views.items():
+            layer = self.viewer.layers[self.image[k].value]
+            layer.scale = (v.pixel_size, v.pixel_size)
+            s.views[k] = dict(layer=layer.name, pixel_size=v.pixel_size, tilt_deg=v.tilt_deg)
+            if mask_name(k) not in self.viewer.layers:
+                self.viewer.add_shapes(name=mask_name(k), scale=(v.pixel_size, v.pixel_size),
+                                       face_color=[1, 1, 1, 0.35], edge_color="white",
+                                       ndim=2)
+        s.axis_deg = self.axis.value
+        save_settings("views", {"tilt1": self.tilt[1].value, "tilt2": self.tilt[2].value,
+                                "axis": self.axis.value, "high_pass": self.sigma.value})
+        self.status.value = (f"views set: tilts {self.tilt[1].value:g}° / "
+                             f"{self.tilt[2].value:g}°, axis {self.axis.value:g}°; draw "
+                             f"contamination on the mask layers")
+        show_info(self.status.value)
+
+    def preview(self, _=None):
+        try:
+            views = self.views()
+        except ValueError as exc:
+            show_error(str(exc))
+            return
+        for k, v in views.items():
+            hp = high_pass(v.image, v.pixel_size, self.sigma.value or 2.0, mask=v.mask)
+            upsert(self.viewer, f"high-pass view {k}", "image", hp,
+                   scale=(v.pixel_size, v.pixel_size), colormap="gray", visible=True)

@@ -1,0 +1,193 @@
+"""The dock widgets, headless under Xvfb: the whole pipeline through the GUI."""
+
+import json
+
+import numpy as np
+import pytest
+
+napari = pytest.importorskip("napari")
+
+from napari_grain3d._widgets import (AnalyzeWidget, FitWidget, NetworkWidget,  # noqa: E402
+                                     ReconstructWidget, ViewsWidget)
+from napari_grain3d._widgets._state import ATOMS_3D, BONDS_3D, atoms_name, session  # noqa: E402
+from napari_grain3d.core.samples import sample_pair  # noqa: E402
+
+WIDGETS = {"1. Views": ViewsWidget, "2. Fit atoms": FitWidget, "3. Network": NetworkWidget,
+           "4. Reconstruct 3D": ReconstructWidget, "5. Analyze": AnalyzeWidget}
+
+
+@pytest.fixture(autouse=True)
+def _settings_in_tmp(tmp_path, monkeypatch):
+    monkeypatch.setenv("NAPARI_GRAIN3D_CONFIG", str(tmp_path / "config"))
+
+
+@pytest.fixture(scope="module")
+def small_pair():
+    return sample_pair(size_px=192, fov_A=30.0)
+
+
+def dock_all(viewer):
+    out = {}
+    for name, cls in WIDGETS.items():
+        _, w = viewer.window.add_plugin_dock_widget("napari-grain3d", name)
+        assert isinstance(w, cls)
+        out[cls] = w
+    return out
+
+
+def wait(qtbot, w, timeout=240_000):
+    qtbot.waitUntil(lambda: w.worker is None, timeout=timeout)
+
+
+def set_views(viewer, w, pair):
+    for k, sv in ((1, pair.view1), (2, pair.view2)):
+        P = sv.view.pixel_size
+        viewer.add_image(sv.view.image, name=f"img{k}", scale=(P, P),
+                         metadata={"tilt_deg": sv.view.tilt_deg, "axis_deg": pair.axis_deg})
+    vw = w[ViewsWidget]
+    vw.image[1].value, vw.image[2].value = "img1", "img2"
+    vw.apply()
+    return vw
+
+
+def run_fit(qtbot, w):
+    fw = w[FitWidget]
+    fw.confirm = lambda q: True
+    fw.run()
+    wait(qtbot, fw)
+    return fw
+
+
+def test_every_widget_docks_from_the_manifest(make_napari_viewer):
+    viewer = make_napari_viewer()
+    dock_all(viewer)
+
+
+def test_sample_pair_opens_with_pixel_size_and_tilts(make_napari_viewer):
+    viewer = make_napari_viewer()
+    viewer.open_sample("napari-grain3d", "grain_boundary_pair")
+    w = dock_all(viewer)
+    vw = w[ViewsWidget]
+    assert {vw.image[1].value, vw.image[2].value} == {ly.name for ly in viewer.layers}
+    P = 80.0 / 512
+    assert vw.pixel[1].value == pytest.approx(P) and vw.pixel[2].value == pytest.approx(P)
+    tilts = sorted([vw.tilt[1].value, vw.tilt[2].value])
+    assert tilts == [0.0, 20.0] and vw.axis.value == 80.0
+
+
+def test_pipeline_through_the_widgets(make_napari_viewer, qtbot, small_pair, tmp_path):
+    viewer = make_napari_viewer()
+    w = dock_all(viewer)
+    set_views(viewer, w, small_pair)
+    assert "mask view 1" in viewer.layers and "mask view 2" in viewer.layers
+    assert viewer.layers["mask view 1"].scale[0] == pytest.approx(small_pair.view1.view.pixel_size)
+    fw = run_fit(qtbot, w)
+    s = session(viewer)
+    for k in (1, 2):
+        pts = viewer.layers[atoms_name(k)]
+        assert len(pts.data) == s.models[k].n_atoms > 200
+        assert {"intensity", "sigma_x_A", "sigma_y_A"} <= set(pts.features.columns)
+        assert f"simulated view {k}" in viewer.layers and f"residual view {k}" in viewer.layers
+    assert fw.plot.figure.axes[0].lines            # the convergence plot was drawn
+    w[NetworkWidget].run()
+    assert s.identification.matched_fraction > 0.9
+    assert "coordination" in viewer.layers[atoms_name(1)].features
+    rw = w[ReconstructWidget]
+    rw.run()
+    wait(qtbot, rw)
+    m = s.model3d
+    pts3 = viewer.layers[ATOMS_3D]
+    assert np.allclose(pts3.features["z"], m.positions[:, 2])
+    assert np.allclose(pts3.data[:, 0], m.positions[:, 2])
+    assert len(viewer.layers[BONDS_3D].data) == len(m.bonds)
+    assert viewer.dims.ndisplay == 3
+    aw = w[AnalyzeWidget]
+    aw.run()
+    vals = dict(aw.rows())
+    assert [r[1] for r in aw.table.value["data"]] == list(vals.values())   # what the table shows
+    assert float(vals["misorientation θ (°)"]) == pytest.approx(21.79, abs=1.0)
+    csv_path = aw.export(tmp_path / "table.csv")
+    assert "kink angle" in csv_path.read_text()
+    out = aw.save(tmp_path / "analysis")
+    info = json.loads((out / "analysis.json").read_text())
+    assert set(info["views"]) == {"1", "2"} and (out / "model.extxyz").exists()
+    # the saved folder opens again: images, masks, atoms, 3D model
+    viewer2 = make_napari_viewer()
+    viewer2.open(str(out), plugin="napari-grain3d")
+    names = {ly.name for ly in viewer2.layers}
+    assert {"img1", "img2", atoms_name(1), atoms_name(2), ATOMS_3D} <= names
+    assert len(viewer2.layers[atoms_name(1)].data) == len(viewer.layers[atoms_name(1)].data)
+
+
+def test_edits_survive_refine_and_cancel_keeps_the_last_state(make_napari_viewer, qtbot,
+                                                              small_pair):
+    viewer = make_napari_viewer()
+    w = dock_all(viewer)
+    set_views(viewer, w, small_pair)
+    fw = run_fit(qtbot, w)
+    pts = viewer.layers[atoms_name(1)]
+    P = small_pair.view1.view.pixel_size
+    n = len(pts.data)
+    # delete two atoms, move one, add one at an empty spot (in pixels, row/col)
+    data = np.delete(np.asarray(pts.data), [10, 20], axis=0)
+    data[5] += [1.0, -1.0]
+    new = np.array([3.0, 3.0])
+    data = np.vstack([data, new])
+    pts.data = data
+    fw.which.value = "view 1"
+    fw.run(refine=True)
+    wait(qtbot, fw)
+    after = np.asarray(viewer.layers[atoms_name(1)].data)
+    assert len(after) == n - 1
+    assert np.min(np.linalg.norm(after - new, axis=1)) * P < 1.0   # the added atom stayed
+    # a fresh fit asks before replacing edits; saying no changes nothing
+    viewer.layers[atoms_name(1)].data = after[:-1]
+    fw.confirm = lambda q: False
+    fw.run()
+    assert fw.worker is None and len(viewer.layers[atoms_name(1)].data) == n - 2
+    # cancel mid-fit: the layers stay as they were
+    before = np.asarray(viewer.layers[atoms_name(2)].data).copy()
+    fw.confirm = lambda q: True
+    fw.which.value = "view 2"
+    fw.run()
+    qtbot.waitUntil(lambda: fw._live.get(2) and len(fw._live[2][0]) > 0, timeout=60_000)
+    fw.cancel()
+    wait(qtbot, fw)
+    assert np.array_equal(np.asarray(viewer.layers[atoms_name(2)].data), before)
+
+
+def test_bad_input_is_a_notification_and_changes_nothing(make_napari_viewer, monkeypatch):
+    import napari_grain3d._widgets.fit as fit_mod
+
+    shown = []
+    monkeypatch.setattr(fit_mod, "show_error", lambda msg: shown.append(msg))
+    viewer = make_napari_viewer()
+    w = dock_all(viewer)
+    n_layers = len(viewer.layers)
+    w[FitWidget].run()
+    assert shown and "views" in shown[0]
+    assert len(viewer.layers) == n_layers
+
+
+def test_3d_view_is_rendered(make_napari_viewer, small_pair, qtbot):
+    """Under Xvfb with the viewer shown: the 3D points are really drawn."""
+    from napari_grain3d._widgets._layers import points3d
+    from napari_grain3d.core.reconstruct import ReconstructSettings  # noqa: F401
+    from napari_grain3d.core.structures import add_kink, grain_boundary
+    from napari_grain3d.core.types import Model3D, ViewGeometry
+
+    viewer = make_napari_viewer(show=True)
+    st = add_kink(grain_boundary(21.8, size=(30.0, 30.0)), 15.0)
+    n = len(st)
+    m = Model3D(positions=st.positions, uncertainties=np.full((n, 3), 0.1), Z=st.Z,
+                index1=np.arange(n), index2=np.arange(n), bonds=np.zeros((0, 2), int),
+                geometry1=ViewGeometry(0, 0), geometry2=ViewGeometry(20, 0))
+    w = ReconstructWidget(viewer)
+    w.show_model(m)
+    qtbot.wait(200)
+    img = viewer.screenshot(canvas_only=True, flash=False)
+    rgb = img[..., :3].reshape(-1, 3)
+    lit = np.mean(rgb.max(axis=1) > 40)
+    colours = len(np.unique(rgb[rgb.max(axis=1) > 40] // 16, axis=0))
+    assert lit > 0.02 and colours > 5, (lit, colours)
+    assert viewer.layers[ATOMS_3D].features["z"].std() > 0.5

@@ -1,0 +1,392 @@
+"""Acceptance table: 3D accuracy on synthetic pairs of known structures at 20° tilt.
+
+Structures (0.156 Å/px, field of view = size × 80/512 Å, views at 0° and 20°
+about an axis at 80°, view 2 re-found 3° rotated, 1 % magnified and shifted
+by (2, −3) Å, both with the bundled probe, as :func:`sample_pair`):
+
+* ``gb``   the kinked grain boundary of :func:`sample_pair` (θ = 21.8°, kink
+  10°, a Stone–Wales defect in one grain);
+* ``bump`` graphene with a Stone–Wales defect at the centre of the field and
+  a Gaussian bump ``z += h exp(−r²/2w²)`` (h = 2 Å, w = 6 Å) centred on it.
+
+Noise levels: ``nominal`` = ``--peak`` counts (10) over ``--background`` (3),
+for which one view's in-plane Cramér–Rao limit is ≈ 0.06 Å per coordinate
+(checked: the limit at the true positions, and the fitted models' median
+uncertainty, are printed); ``3x noise`` = the dose divided by 9 (peak and
+background / 9, so every Cramér–Rao limit is exactly 3× larger; with
+``--worse-background fixed`` only the peak is divided by 9).
+
+Per structure × noise, both views are fitted once (the demo's FitSettings:
+only C30 = 1 µm known) and reconstructed with
+* the default settings, and ``prior="bending"``;
+* a *mirrored z* control: the same 2D models with tilt2 = −20°;
+* at the 3× noise level (all levels with ``--given-all``), *detection given*:
+  the 2D fits start from the true atom list of each view
+  (``FitSettings(init=truth_A, max_rounds=0)``: no atom added or removed,
+  positions, scale, background and probe refined), so the 3D accuracy relative
+  to the noise limit is measured even where detection breaks down.
+
+Reported: the mean in-plane and out-of-plane deviation from the truth after
+the best rigid alignment (``truth_for_model`` + ``deviation_3d``); the
+two-view noise limit from the Model3D's ``uncertainties`` (the two-view
+Cramér–Rao limit from both 2D fits), as the expected mean deviations of
+Gaussian errors of those σ after the same rigid alignment (Monte Carlo; the
+analytic E|dz| = sqrt(2/π)·σz is in the JSON); achieved/limit; θ and α errors
+(gb) or their absence (bump); identified fraction; the fraction of identified
+pairs that are the same true atom in both views; refined tilt; and the 2D fits'
+recall/precision against the truth (``detection_score``).
+
+    python validation/accuracy_3d.py [--size 512|256] [--peak 10] [--background 3]
+        [--structures gb bump] [--levels nominal 3x] [--given-all]
+        [--out validation/results/accuracy_3d.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from napari_grain3d.core import fit2d
+from napari_grain3d.core.compare import deviation_3d, detection_score, truth_for_model
+from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
+from napari_grain3d.core.geometry import project
+from napari_grain3d.core.pipeline import reconstruct_pair
+from napari_grain3d.core.reconstruct import ReconstructSettings
+from napari_grain3d.core.samples import SAMPLE_PROBE, sample_pair
+from napari_grain3d.core.simulate import synthetic_view
+from napari_grain3d.core.structures import add_bump, add_stone_wales, graphene
+from napari_grain3d.core.types import Aberrations, ProbeParams
+
+PIXEL_A = 80.0 / 512
+TILT2, AXIS = 20.0, 80.0
+V2_GEOM = dict(shift_A=(2.0, -3.0), rotation_deg=3.0, scale=1.01)
+SEED = 2018
+THETA_TRUE, KINK_TRUE = 21.8, 10.0
+BUMP_H, BUMP_W = 2.0, 6.0
+MC_DRAWS = 200
+
+
+@dataclass
+class Pair:
+    view1: object
+    view2: object
+    structure: object
+    name: str
+
+
+def make_pair(kind, size, peak, background):
+    fov = size * PIXEL_A
+    if kind == "gb":
+        sp = sample_pair(peak_counts=peak, background=background, theta_deg=THETA_TRUE,
+                         kink_deg=KINK_TRUE, size_px=size, fov_A=fov, tilt2_deg=TILT2,
+                         axis_deg=AXIS, seed=SEED)
+        return Pair(sp.view1, sp.view2, sp.structure, "kinked GB")
+    margin = 10.0
+    side = fov + 2 * margin
+    st = graphene(size=(side, side))
+    st = add_stone_wales(st, centre=(margin + fov / 2, margin + fov / 2))
+    sw = st.info["stone_wales"][0]
+    st = add_bump(st, BUMP_H, BUMP_W, centre=sw)
+    st.positions[:, :2] -= margin
+    st.positions[:, 2] -= st.positions[:, 2].mean()
+    common = dict(shape=(size, size), pixel_size=PIXEL_A, probe=SAMPLE_PROBE, axis_deg=AXIS,
+                  peak_counts=peak, background=background)
+    v1 = synthetic_view(st, tilt_deg=0.0, seed=SEED, name="bump view 1 (0°)", **common)
+    v2 = synthetic_view(st, tilt_deg=TILT2, seed=SEED + 1, name="bump view 2 (20°)",
+                        **V2_GEOM, **common)
+    return Pair(v1, v2, st, "SW + bump")
+
+
+def crlb_at_truth(sv):
+    """Median per-coordinate Cramér–Rao σ (Å) of a view at its true atoms,
+    probe and dose (probe refined too, as in the fit)."""
+    s = FitSettings(probe=sv.probe, noise="poisson")
+    prob = fit2d._Problem(sv.view, s)
+    sig, _ = fit2d._uncertainties(prob, sv.truth_px, sv.amplitudes, sv.background,
+                                  prob.probe_vector(sv.probe), True)
+    H, W = sv.view.shape
+    m = 1.5 / sv.view.pixel_size
+    px = sv.truth_px
+    inside = (px[:, 0] > m) & (px[:, 0] < W - 1 - m) & (px[:, 1] > m) & (px[:, 1] < H - 1 - m)
+    return float(np.nanmedian(sig[inside]))
+
+
+def fit_view(sv, settings):
+    t = time.perf_counter()
+    m = fit_atoms_2d(sv.view, settings)
+    dt = time.perf_counter() - t
+    d = detection_score(sv.truth_A, m.positions, sv.view.pixel_size, sv.view.shape)
+    return m, dict(time_s=dt, n_atoms=m.n_atoms, n_truth_imaged=int(len(sv.truth_A)),
+                   median_sigma_A=float(np.nanmedian(m.uncertainties)), **d.as_dict())
+
+
+def noise_limit(truth, sig, rng):
+    """Expected mean deviations of Gaussian errors with per-atom σ (N, 3) after
+    the same rigid alignment as the measurement (Monte Carlo)."""
+    ip, oop = [], []
+    for _ in range(MC_DRAWS):
+        d = deviation_3d(truth + rng.normal(size=truth.shape) * sig, truth)
+        ip.append(d["mean_in_plane_A"])
+        oop.append(d["mean_out_of_plane_A"])
+    return dict(mean_in_plane_A=float(np.mean(ip)), mean_out_of_plane_A=float(np.mean(oop)),
+                mc_sd_in_plane_A=float(np.std(ip)), mc_sd_out_of_plane_A=float(np.std(oop)),
+                analytic_mean_abs_dz_A=float(np.mean(math.sqrt(2 / math.pi) * sig[:, 2])),
+                median_sigma_xyz_A=[float(v) for v in np.median(sig, axis=0)])
+
+
+def positions_only_sigma(view, m):
+    """The 2D Cramér–Rao σ (Å, (N, 2)) of a fitted model with its probe held
+    known: without the part the probe's uncertainty adds, which moves all
+    atoms alike (coma looks like a shift) and which view 2's refined shift
+    and the rigid alignment take out of the 3D deviations."""
+    p = m.params
+    s = FitSettings(probe=m.probe, noise=p.get("noise_model", "auto"), gamma=p.get("gamma", 1.6),
+                    radius_A=p.get("radius_A", 2.5), oversample=p.get("oversample", 8))
+    prob = fit2d._Problem(view, s)
+    sig, _ = fit2d._uncertainties(prob, m.positions_px, m.intensities, m.background,
+                                  prob.probe_vector(m.probe), False)
+    return sig
+
+
+def two_view_sigma(m3, sig1, sig2):
+    """Per-atom (σx, σy, σz) of the two-view least squares from 2D σ's, as
+    the reconstruction computes its ``uncertainties`` (gauge left out)."""
+    H = np.zeros((m3.n_atoms, 3, 3))
+    for g, sig in ((m3.geometry1, sig1[m3.index1]), (m3.geometry2, sig2[m3.index2])):
+        M = g.matrix()
+        sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
+        H += np.einsum("ka,nk,kb->nab", M, 1.0 / sig**2, M)
+    return np.sqrt(np.einsum("nii->ni", np.linalg.inv(H)))
+
+
+def identification_correct(pair, m3, m1, m2, tol=0.5):
+    """Fraction of identified pairs whose view-1 and view-2 atoms are the same
+    true atom (each matched to the structure projected with the true geometry)."""
+    st = pair.structure.positions
+    p1 = project(st, 0.0, AXIS)
+    p2 = project(st, TILT2, AXIS, V2_GEOM["shift_A"], V2_GEOM["rotation_deg"],
+                 V2_GEOM["scale"])
+    d1, a = cKDTree(p1).query(m1.positions[m3.index1])
+    d2, b = cKDTree(p2).query(m2.positions[m3.index2])
+    return float(np.mean((a == b) & (d1 < tol) & (d2 < tol)))
+
+
+def reconstruct(pair, m1, m2, prior, tilt2, rng, sig0):
+    rs = ReconstructSettings(tilt1_deg=0.0, tilt2_deg=tilt2, axis_deg=AXIS, prior=prior, seed=0)
+    out = dict(prior=prior, tilt2_nominal_deg=tilt2)
+    t = time.perf_counter()
+    try:
+        rec = reconstruct_pair(pair.view1.view, pair.view2.view, model1=m1, model2=m2,
+                               settings=rs, seed=0)
+    except Exception as exc:       # noqa: BLE001 - the table reports what happened
+        out.update(status="raised", error=f"{type(exc).__name__}: {exc}",
+                   traceback=traceback.format_exc(), time_s=time.perf_counter() - t)
+        return out
+    out["time_s"] = time.perf_counter() - t
+    m3, rep = rec.model, rec.report
+    truth, ok = truth_for_model(m3, m1.positions, pair.structure.positions, 0.0, AXIS)
+    dev = deviation_3d(m3.positions[ok], truth[ok])
+    lim = noise_limit(truth[ok], m3.uncertainties[ok], rng)
+    check = two_view_sigma(m3, m1.uncertainties, m2.uncertainties)
+    lim0 = noise_limit(truth[ok], two_view_sigma(m3, *sig0)[ok], rng)
+    idn = m3.params["identification"]
+    g2 = m3.geometry2
+    out.update(
+        status="ok", n_atoms_3d=m3.n_atoms, n_truth_matched=int(ok.sum()),
+        matched_fraction=idn["matched_fraction"], identification_ambiguous=idn["ambiguous"],
+        identification_correct=identification_correct(pair, m3, m1, m2),
+        deviation=dev, limit=lim,
+        ratio_in_plane=dev["mean_in_plane_A"] / lim["mean_in_plane_A"],
+        ratio_out_of_plane=dev["mean_out_of_plane_A"] / lim["mean_out_of_plane_A"],
+        limit_probe_known=lim0,
+        ratio_in_plane_probe_known=dev["mean_in_plane_A"] / lim0["mean_in_plane_A"],
+        ratio_out_of_plane_probe_known=dev["mean_out_of_plane_A"] / lim0["mean_out_of_plane_A"],
+        uncertainty_recomputed_max_rel_diff=float(np.max(np.abs(check / m3.uncertainties - 1))),
+        theta_deg=rep.theta_deg, kink_angle_deg=rep.kink_angle_deg,
+        delta_z_A=rep.delta_z_A, sigma_z_A=rep.sigma_z_A,
+        tilt2_refined_deg=g2.tilt_deg, axis_refined_deg=g2.axis_deg,
+        view2_rotation_deg=g2.rotation_deg, view2_scale=g2.scale,
+        warnings=list(m3.warnings), timings_s=rec.timings_s)
+    return out
+
+
+def run_case(kind, level, size, peak, bg, fit_base, given, check_crlb, rng, log):
+    pair = make_pair(kind, size, peak, bg)
+    case = dict(structure=kind, structure_name=pair.name, level=level, size_px=size,
+                peak_counts=peak, background=bg, fov_A=size * PIXEL_A,
+                n_structure_atoms=len(pair.structure))
+    if check_crlb:
+        case["crlb_at_truth_view1_A"] = crlb_at_truth(pair.view1)
+        log(f"  Cramér–Rao σ at the truth, view 1: {case['crlb_at_truth_view1_A']:.4f} Å")
+    inputs = [("fitted", fit_base)]
+    if given:
+        inputs.append(("detection given", None))
+    case["fits"], case["rows"] = {}, []
+    for label, fs in inputs:
+        models, sig0 = [], []
+        for k, sv in ((1, pair.view1), (2, pair.view2)):
+            s = fs if fs is not None else replace(fit_base, init=sv.truth_A, max_rounds=0)
+            m, info = fit_view(sv, s)
+            models.append(m)
+            sig0.append(positions_only_sigma(sv.view, m))
+            info["median_sigma_probe_known_A"] = float(np.nanmedian(sig0[-1]))
+            case["fits"][f"{label} view{k}"] = info
+            log(f"  2D fit ({label}) view {k}: {info['n_atoms']} atoms, recall "
+                f"{info['recall']:.3f}, precision {info['precision']:.3f}, median σ "
+                f"{info['median_sigma_A']:.4f} Å, {info['time_s']:.1f} s")
+        variants = [(None, TILT2, ""), ("bending", TILT2, "")]
+        if label == "fitted":
+            variants.append((None, -TILT2, "mirrored z"))
+        for prior, tilt2, extra in variants:
+            row = reconstruct(pair, *models, prior, tilt2, rng, sig0)
+            row.update(input=label, control=extra)
+            case["rows"].append(row)
+            if row["status"] == "ok":
+                log(f"  3D ({label}, prior {prior}, tilt2 {tilt2:+g}°): in-plane "
+                    f"{row['deviation']['mean_in_plane_A']:.3f} Å, out-of-plane "
+                    f"{row['deviation']['mean_out_of_plane_A']:.3f} Å "
+                    f"(×{row['ratio_out_of_plane']:.2f} limit), {row['time_s']:.1f} s")
+            else:
+                log(f"  3D ({label}, prior {prior}, tilt2 {tilt2:+g}°): {row['error']}")
+    return case
+
+
+def _f(v, fmt, none="—"):
+    return none if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+
+def print_tables(cases, size):
+    print(f"\n3D accuracy on synthetic pairs, {size}×{size} px at {PIXEL_A:.4f} Å/px "
+          f"({size * PIXEL_A:.0f} Å), tilts 0°/20° about {AXIS:g}°; deviations after rigid "
+          f"alignment, mean over the identified atoms (Å); limit = the two-view Cramér–Rao "
+          f"limit of the Model3D uncertainties")
+    print("\n2D fits against the truth (recall/precision within 0.5 Å, atoms ≥ 0.5 Å inside "
+          "the field; med σ = the fit's median Cramér–Rao σ per coordinate; CRLB@truth = the "
+          "same at the true atoms, probe and dose)")
+    print(f"{'structure':<10}{'noise':<18}{'2D input':<17}{'view':>5}{'atoms':>7}{'recall':>8}"
+          f"{'precis.':>8}{'med σ Å':>9}{'σ, probe known':>15}{'CRLB@truth':>11}{'time s':>8}")
+    for c in cases:
+        noise = f"{c['level']} ({c['peak_counts']:.3g}/{c['background']:.3g})"
+        for key, f in c["fits"].items():
+            label, view = key.rsplit(" view", 1)
+            crlb = c.get("crlb_at_truth_view1_A") if view == "1" else None
+            print(f"{c['structure']:<10}{noise:<18}{label:<17}{view:>5}{f['n_atoms']:>7}"
+                  f"{f['recall']:>8.3f}{f['precision']:>8.3f}{f['median_sigma_A']:>9.4f}"
+                  f"{f['median_sigma_probe_known_A']:>15.4f}{_f(crlb, '11.4f', ' ' * 10 + '—')}{f['time_s']:>8.1f}")
+    print("\n3D reconstruction against the truth")
+    print(f"{'structure':<10}{'noise':<9}{'2D input':<16}{'variant':<22}{'ident.':>7}"
+          f"{'id ok':>7}{'in-pl.':>8}{'limit':>7}{'ratio':>6}{'out-pl.':>8}{'limit':>7}"
+          f"{'ratio':>6}{'r0 ip':>6}{'r0 z':>6}{'θ err°':>8}{'α err°':>8}{'tilt2°':>8}{'s':>6}")
+    for c in cases:
+        for r in c["rows"]:
+            var = ("prior bending" if r["prior"] else "default")
+            if r["control"]:
+                var = f"{r['control']} (β2 {r['tilt2_nominal_deg']:+g}°)"
+            head = f"{c['structure']:<10}{c['level']:<9}{r['input']:<16}{var:<22}"
+            if r["status"] != "ok":
+                print(head + f"  RAISED {r['error'][:150]}")
+                continue
+            d, lim = r["deviation"], r["limit"]
+            if c["structure"] == "gb":
+                th = _f(None if r["theta_deg"] is None else abs(r["theta_deg"] - THETA_TRUE),
+                        "8.2f", "  absent")
+                al = _f(None if r["kink_angle_deg"] is None else
+                        abs(r["kink_angle_deg"] - KINK_TRUE), "8.2f", "  absent")
+            else:      # must be absent (None)
+                th = "    None" if r["theta_deg"] is None else f"{r['theta_deg']:7.2f}!"
+                al = "    None" if r["kink_angle_deg"] is None else f"{r['kink_angle_deg']:7.2f}!"
+            print(head + f"{r['matched_fraction']:>7.1%}{r['identification_correct']:>7.1%}"
+                  f"{d['mean_in_plane_A']:>8.3f}{lim['mean_in_plane_A']:>7.3f}"
+                  f"{r['ratio_in_plane']:>6.2f}{d['mean_out_of_plane_A']:>8.3f}"
+                  f"{lim['mean_out_of_plane_A']:>7.3f}{r['ratio_out_of_plane']:>6.2f}"
+                  f"{r['ratio_in_plane_probe_known']:>6.2f}{r['ratio_out_of_plane_probe_known']:>6.2f}"
+                  f"{th:>8}{al:>8}{r['tilt2_refined_deg']:>8.2f}{r['time_s']:>6.0f}")
+    print("\nident. = identified fraction of the overlap; id ok = identified pairs that are the "
+          "same true atom in both views; limit/ratio: against the Model3D uncertainties; r0 ip/z: "
+          "the same ratios against the limit with each 2D fit's probe held known (no "
+          "probe-coupled, common-mode part); θ/α err vs 21.8°/10° (gb), for the bump θ and α must "
+          "be None; s = reconstruction wall time. '!' marks a θ/α reported where there is no "
+          "boundary.")
+    for c in cases:
+        for r in c["rows"]:
+            for w in r.get("warnings", []):
+                print(f"warning [{c['structure']} {c['level']} {r['input']} "
+                      f"{r['prior'] or r['control'] or 'default'}]: {w}")
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, (np.floating, float)):
+        return float(o) if math.isfinite(o) else None
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    return o
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", type=int, default=512, help="image side in pixels (512; 256 quick)")
+    ap.add_argument("--peak", type=float, default=10.0, help="nominal dose: peak counts (10)")
+    ap.add_argument("--background", type=float, default=3.0, help="nominal background (3)")
+    ap.add_argument("--worse-background", choices=["dose", "fixed"], default="dose",
+                    help="3× noise: divide the background by 9 too (dose, default) or keep it")
+    ap.add_argument("--structures", nargs="+", choices=["gb", "bump"], default=["gb", "bump"])
+    ap.add_argument("--levels", nargs="+", choices=["nominal", "3x"], default=["nominal", "3x"])
+    ap.add_argument("--given-all", action="store_true",
+                    help="add the detection-given rows at every noise level, not only 3×")
+    ap.add_argument("--no-crlb-check", action="store_true",
+                    help="skip the Cramér–Rao limit at the true positions")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "accuracy_3d.json"))
+    a = ap.parse_args()
+    fit_base = FitSettings(probe=ProbeParams(aberrations=Aberrations(
+        C30=SAMPLE_PROBE.aberrations.C30)), seed=0)
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+
+    def log(msg):
+        print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = dict(size_px=a.size, pixel_size_A=PIXEL_A, tilt2_deg=TILT2, axis_deg=AXIS,
+                view2_geometry=V2_GEOM, seed=SEED, nominal_peak=a.peak,
+                nominal_background=a.background, worse_background=a.worse_background,
+                bump_height_A=BUMP_H, bump_width_A=BUMP_W, mc_draws=MC_DRAWS,
+                fit_settings=fit_base.to_dict(), cores=os.cpu_count())
+    cases = []
+    for kind in a.structures:
+        for level in a.levels:
+            peak, bg = a.peak, a.background
+            if level == "3x":
+                peak = a.peak / 9
+                bg = a.background / 9 if a.worse_background == "dose" else a.background
+            log(f"{kind}, {level} noise: peak {peak:.3g}, background {bg:.3g}")
+            cases.append(run_case(kind, level, a.size, peak, bg, fit_base,
+                                  a.given_all or level == "3x", not a.no_crlb_check, rng, log))
+            meta["wall_s"] = time.perf_counter() - t0
+            out.write_text(json.dumps(_jsonable(dict(meta=meta, cases=cases)), indent=2,
+                                      allow_nan=False))
+    print_tables(cases, a.size)
+    print(f"\nwrote {out} ({time.perf_counter() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
