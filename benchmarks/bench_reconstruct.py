@@ -7,9 +7,13 @@ generator is charged to the phase of the later yield (the generator yields
 after it has done that work); the wall time per phase is the sum of those
 intervals and its peak memory the largest tracemalloc peak among them
 (``tracemalloc.reset_peak()`` at every yield; numpy reports its buffers to
-tracemalloc).
+tracemalloc; tracing starts after the pair is simulated, so the input images
+are not counted).  "Δ over start" is that peak minus what was live when the
+phase began.
 
-tracemalloc slows pure-Python code a lot (the identification several times),
+cpu s is the process CPU time (both numba threads) per phase: with other
+jobs on the machine (load average printed) wall times go up, CPU times much
+less.  tracemalloc slows pure-Python code a lot (the identification several times),
 so by default the pipeline runs twice, each in its own subprocess: once
 untraced, for the wall times and the ratio to the issue's limit (a 512×512
 pair reconstructed in ≤ 120 s on 2 cores), and once traced, for the memory
@@ -39,7 +43,6 @@ ROWS = [("fit2d view 1", "fit2d view 1"),
         ("images", "phase 2 images"),
         ("done", "3D finish (uncertainties)"),
         ("analyze", "analyze")]
-RECON_3D = ("identify", "positions", "images", "done")
 
 
 def run(peak: float, traced: bool) -> dict:
@@ -58,12 +61,14 @@ def run(peak: float, traced: bool) -> dict:
         aberrations=Aberrations(C30=pair.view1.probe.aberrations.C30)))
     if traced:
         tracemalloc.start()
-    wall = {}
+    wall, cpu = {}, {}
     peak_b = {}
     start_b = {}
     gen = iter_reconstruct_pair(v1, v2, tilt1_deg=pair.tilt1_deg, tilt2_deg=pair.tilt2_deg,
                                 axis_deg=pair.axis_deg, fit_settings=fit)
+    load0 = os.getloadavg()
     t0 = last = time.perf_counter()
+    c_last = time.process_time()
     cur0 = tracemalloc.get_traced_memory()[0] if traced else 0
     done = False
     while not done:
@@ -73,21 +78,23 @@ def run(peak: float, traced: bool) -> dict:
             rec = stop.value
             phase = "analyze"          # building the result after the last yield
             done = True
-        now = time.perf_counter()
+        now, c_now = time.perf_counter(), time.process_time()
         wall[phase] = wall.get(phase, 0.0) + now - last
+        cpu[phase] = cpu.get(phase, 0.0) + c_now - c_last
         if traced:
             cur, pk = tracemalloc.get_traced_memory()
             peak_b[phase] = max(peak_b.get(phase, 0), pk)
             start_b.setdefault(phase, cur0)
             tracemalloc.reset_peak()
             cur0 = cur
-        last = time.perf_counter()         # the bookkeeping is not charged
+        last, c_last = time.perf_counter(), time.process_time()   # bookkeeping not charged
     total = sum(wall.values())
     if traced:
         tracemalloc.stop()
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rep = rec.report
-    return dict(traced=traced, peak=peak, wall_s=wall, total_s=total,
+    return dict(traced=traced, peak=peak, wall_s=wall, cpu_s=cpu, total_s=total,
+                load_avg_start=load0, load_avg_end=os.getloadavg(),
                 elapsed_s=time.perf_counter() - t0,
                 peak_traced_mb={k: v / 2**20 for k, v in peak_b.items()},
                 start_traced_mb={k: v / 2**20 for k, v in start_b.items()},
@@ -102,7 +109,7 @@ def run(peak: float, traced: bool) -> dict:
 
 def _child(mode, peak):
     out = subprocess.run([sys.executable, __file__, "--_child", mode, "--peak", str(peak)],
-                         capture_output=True, text=True, env=os.environ)
+                         capture_output=True, text=True, env=os.environ, check=False)
     if out.returncode != 0:
         sys.stderr.write(out.stderr)
         raise SystemExit(f"the {mode} run failed (exit {out.returncode})")
@@ -133,7 +140,7 @@ def main():
     tr, mr = res.get("time"), res.get("memory")
     hdr = f"{'phase':<28}"
     if tr:
-        hdr += f"{'wall s':>9}{'share':>7}"
+        hdr += f"{'wall s':>9}{'cpu s':>8}{'share':>7}"
     if mr:
         hdr += f"{'wall s (traced)':>17}{'peak traced MB':>16}{'Δ over start MB':>17}"
     print(hdr)
@@ -143,7 +150,7 @@ def main():
         line = f"{label:<28}"
         if tr:
             w = tr["wall_s"].get(key, 0.0)
-            line += f"{w:>9.2f}{w / tr['total_s']:>7.1%}"
+            line += f"{w:>9.2f}{tr['cpu_s'].get(key, 0.0):>8.1f}{w / tr['total_s']:>7.1%}"
         if mr:
             w = mr["wall_s"].get(key, 0.0)
             pk = mr["peak_traced_mb"].get(key, float("nan"))
@@ -152,14 +159,16 @@ def main():
         print(line)
     line = f"{'total':<28}"
     if tr:
-        line += f"{tr['total_s']:>9.2f}{1:>7.0%}"
+        line += f"{tr['total_s']:>9.2f}{sum(tr['cpu_s'].values()):>8.1f}{1:>7.0%}"
     if mr:
         line += (f"{mr['total_s']:>17.2f}"
                  f"{max(mr['peak_traced_mb'].values()):>16.1f}{'':>17}")
     print(line)
     for m, r in res.items():
         print(f"process max RSS ({'untraced' if m == 'time' else 'traced'} run): "
-              f"{r['max_rss_mb']:.0f} MB")
+              f"{r['max_rss_mb']:.0f} MB; load average (1 min) at start/end "
+              f"{r['load_avg_start'][0]:.2f}/{r['load_avg_end'][0]:.2f} on "
+              f"{r['cores']} cores")
     r = tr or mr
     w = r["wall_s"]
     t3d = sum(w.get(k, 0.0) for k in ("identify", "positions", "images"))

@@ -7,8 +7,13 @@ import pytest
 
 napari = pytest.importorskip("napari")
 
-from napari_grain3d._widgets import (AnalyzeWidget, FitWidget, NetworkWidget,  # noqa: E402
-                                     ReconstructWidget, ViewsWidget)
+from napari_grain3d._widgets import (  # noqa: E402
+    AnalyzeWidget,
+    FitWidget,
+    NetworkWidget,
+    ReconstructWidget,
+    ViewsWidget,
+)
 from napari_grain3d._widgets._state import ATOMS_3D, BONDS_3D, atoms_name, session  # noqa: E402
 from napari_grain3d.core.samples import sample_pair  # noqa: E402
 
@@ -89,6 +94,10 @@ def test_pipeline_through_the_widgets(make_napari_viewer, qtbot, small_pair, tmp
         assert {"intensity", "sigma_x_A", "sigma_y_A"} <= set(pts.features.columns)
         assert f"simulated view {k}" in viewer.layers and f"residual view {k}" in viewer.layers
     assert fw.plot.figure.axes[0].lines            # the convergence plot was drawn
+    n_layers = len(viewer.layers)
+    fw.run()                                      # a rerun updates in place
+    wait(qtbot, fw)
+    assert len(viewer.layers) == n_layers
     w[NetworkWidget].run()
     assert s.identification.matched_fraction > 0.9
     assert "coordination" in viewer.layers[atoms_name(1)].features
@@ -171,7 +180,6 @@ def test_bad_input_is_a_notification_and_changes_nothing(make_napari_viewer, mon
 
 def test_3d_view_is_rendered(make_napari_viewer, small_pair, qtbot):
     """Under Xvfb with the viewer shown: the 3D points are really drawn."""
-    from napari_grain3d._widgets._layers import points3d
     from napari_grain3d.core.reconstruct import ReconstructSettings  # noqa: F401
     from napari_grain3d.core.structures import add_kink, grain_boundary
     from napari_grain3d.core.types import Model3D, ViewGeometry
@@ -191,3 +199,24 @@ def test_3d_view_is_rendered(make_napari_viewer, small_pair, qtbot):
     colours = len(np.unique(rgb[rgb.max(axis=1) > 40] // 16, axis=0))
     assert lit > 0.02 and colours > 5, (lit, colours)
     assert viewer.layers[ATOMS_3D].features["z"].std() > 0.5
+
+
+def test_writers_give_angstrom_csv_and_extxyz(tmp_path):
+    import pandas as pd
+    from ase.io import read
+
+    from napari_grain3d._writer import write_points_csv, write_points_extxyz
+
+    P = 0.2
+    rc = np.array([[10.0, 20.0], [30.0, 5.0]])          # (row, col) pixels
+    write_points_csv(str(tmp_path / "a.csv"), rc,
+                     {"scale": (P, P), "features": pd.DataFrame({"intensity": [1.0, 2.0]})})
+    f = pd.read_csv(tmp_path / "a.csv")
+    assert np.allclose(f[["x_A", "y_A"]], [[4.0, 2.0], [1.0, 6.0]])
+    assert list(f["intensity"]) == [1.0, 2.0]
+    zyx = np.array([[0.5, 1.0, 2.0], [-0.5, 3.0, 4.0]])
+    write_points_extxyz(str(tmp_path / "m.extxyz"), zyx, {"scale": (1, 1, 1)})
+    atoms = read(tmp_path / "m.extxyz")
+    assert np.allclose(atoms.get_positions(), zyx[:, ::-1])
+    with pytest.raises(ValueError, match="3D"):
+        write_points_extxyz(str(tmp_path / "x.extxyz"), rc, {"scale": (P, P)})

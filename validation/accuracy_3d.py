@@ -23,18 +23,24 @@ only C30 = 1 µm known) and reconstructed with
 * at the 3× noise level (all levels with ``--given-all``), *detection given*:
   the 2D fits start from the true atom list of each view
   (``FitSettings(init=truth_A, max_rounds=0)``: no atom added or removed,
-  positions, scale, background and probe refined), so the 3D accuracy relative
-  to the noise limit is measured even where detection breaks down.
+  positions, scale, background and probe refined from the demo start), and
+  *detection + probe given* (also the true probe, held, as in
+  tests/test_acceptance_3d.py), so the 3D accuracy relative to the noise limit
+  is measured even where detection breaks down.
 
 Reported: the mean in-plane and out-of-plane deviation from the truth after
 the best rigid alignment (``truth_for_model`` + ``deviation_3d``); the
 two-view noise limit from the Model3D's ``uncertainties`` (the two-view
 Cramér–Rao limit from both 2D fits), as the expected mean deviations of
 Gaussian errors of those σ after the same rigid alignment (Monte Carlo; the
-analytic E|dz| = sqrt(2/π)·σz is in the JSON); achieved/limit; θ and α errors
-(gb) or their absence (bump); identified fraction; the fraction of identified
-pairs that are the same true atom in both views; refined tilt; and the 2D fits'
-recall/precision against the truth (``detection_score``).
+analytic E|dz| = sqrt(2/π)·σz is in the JSON); achieved/limit, also against
+``compare.noise_limit_3d`` (the limit at the truth with the probe known: the
+2D fits' σ include the probe's uncertainty, which moves atoms alike and is
+largely taken out by view 2's refined shift and the rigid alignment); θ and α
+errors (gb) or their absence (bump); identified fraction; the fraction of
+identified pairs that are the same true atom in both views; refined tilt,
+axis and view-2 rotation; and the 2D fits' recall/precision against the truth
+(``detection_score``).
 
     python validation/accuracy_3d.py [--size 512|256] [--peak 10] [--background 3]
         [--structures gb bump] [--levels nominal 3x] [--given-all]
@@ -57,7 +63,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from napari_grain3d.core import fit2d
-from napari_grain3d.core.compare import deviation_3d, detection_score, truth_for_model
+from napari_grain3d.core.compare import (detection_score, deviation_3d, noise_limit_3d,
+                                         truth_for_model)
 from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
 from napari_grain3d.core.geometry import project
 from napari_grain3d.core.pipeline import reconstruct_pair
@@ -65,7 +72,7 @@ from napari_grain3d.core.reconstruct import ReconstructSettings
 from napari_grain3d.core.samples import SAMPLE_PROBE, sample_pair
 from napari_grain3d.core.simulate import synthetic_view
 from napari_grain3d.core.structures import add_bump, add_stone_wales, graphene
-from napari_grain3d.core.types import Aberrations, ProbeParams
+from napari_grain3d.core.types import Aberrations, ProbeParams, ViewGeometry
 
 PIXEL_A = 80.0 / 512
 TILT2, AXIS = 20.0, 80.0
@@ -126,7 +133,7 @@ def fit_view(sv, settings):
     m = fit_atoms_2d(sv.view, settings)
     dt = time.perf_counter() - t
     d = detection_score(sv.truth_A, m.positions, sv.view.pixel_size, sv.view.shape)
-    return m, dict(time_s=dt, n_atoms=m.n_atoms, n_truth_imaged=int(len(sv.truth_A)),
+    return m, dict(time_s=dt, n_atoms=m.n_atoms, n_truth_imaged=len(sv.truth_A),
                    median_sigma_A=float(np.nanmedian(m.uncertainties)), **d.as_dict())
 
 
@@ -144,31 +151,6 @@ def noise_limit(truth, sig, rng):
                 median_sigma_xyz_A=[float(v) for v in np.median(sig, axis=0)])
 
 
-def positions_only_sigma(view, m):
-    """The 2D Cramér–Rao σ (Å, (N, 2)) of a fitted model with its probe held
-    known: without the part the probe's uncertainty adds, which moves all
-    atoms alike (coma looks like a shift) and which view 2's refined shift
-    and the rigid alignment take out of the 3D deviations."""
-    p = m.params
-    s = FitSettings(probe=m.probe, noise=p.get("noise_model", "auto"), gamma=p.get("gamma", 1.6),
-                    radius_A=p.get("radius_A", 2.5), oversample=p.get("oversample", 8))
-    prob = fit2d._Problem(view, s)
-    sig, _ = fit2d._uncertainties(prob, m.positions_px, m.intensities, m.background,
-                                  prob.probe_vector(m.probe), False)
-    return sig
-
-
-def two_view_sigma(m3, sig1, sig2):
-    """Per-atom (σx, σy, σz) of the two-view least squares from 2D σ's, as
-    the reconstruction computes its ``uncertainties`` (gauge left out)."""
-    H = np.zeros((m3.n_atoms, 3, 3))
-    for g, sig in ((m3.geometry1, sig1[m3.index1]), (m3.geometry2, sig2[m3.index2])):
-        M = g.matrix()
-        sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
-        H += np.einsum("ka,nk,kb->nab", M, 1.0 / sig**2, M)
-    return np.sqrt(np.einsum("nii->ni", np.linalg.inv(H)))
-
-
 def identification_correct(pair, m3, m1, m2, tol=0.5):
     """Fraction of identified pairs whose view-1 and view-2 atoms are the same
     true atom (each matched to the structure projected with the true geometry)."""
@@ -181,8 +163,14 @@ def identification_correct(pair, m3, m1, m2, tol=0.5):
     return float(np.mean((a == b) & (d1 < tol) & (d2 < tol)))
 
 
-def reconstruct(pair, m1, m2, prior, tilt2, rng, sig0):
-    rs = ReconstructSettings(tilt1_deg=0.0, tilt2_deg=tilt2, axis_deg=AXIS, prior=prior, seed=0)
+TRUE_GEOMETRIES = (ViewGeometry(0.0, AXIS),
+                   ViewGeometry(TILT2, AXIS, V2_GEOM["rotation_deg"], V2_GEOM["scale"],
+                                V2_GEOM["shift_A"]))
+
+
+def reconstruct(pair, m1, m2, prior, tilt2, rng, fit_aberrations=True):
+    rs = ReconstructSettings(tilt1_deg=0.0, tilt2_deg=tilt2, axis_deg=AXIS, prior=prior, seed=0,
+                             fit_aberrations=fit_aberrations)
     out = dict(prior=prior, tilt2_nominal_deg=tilt2)
     t = time.perf_counter()
     try:
@@ -197,8 +185,8 @@ def reconstruct(pair, m1, m2, prior, tilt2, rng, sig0):
     truth, ok = truth_for_model(m3, m1.positions, pair.structure.positions, 0.0, AXIS)
     dev = deviation_3d(m3.positions[ok], truth[ok])
     lim = noise_limit(truth[ok], m3.uncertainties[ok], rng)
-    check = two_view_sigma(m3, m1.uncertainties, m2.uncertainties)
-    lim0 = noise_limit(truth[ok], two_view_sigma(m3, *sig0)[ok], rng)
+    lim0 = noise_limit_3d((pair.view1, pair.view2), truth[ok], TRUE_GEOMETRIES)
+    lim0.pop("sigma_xyz_A")
     idn = m3.params["identification"]
     g2 = m3.geometry2
     out.update(
@@ -208,14 +196,14 @@ def reconstruct(pair, m1, m2, prior, tilt2, rng, sig0):
         deviation=dev, limit=lim,
         ratio_in_plane=dev["mean_in_plane_A"] / lim["mean_in_plane_A"],
         ratio_out_of_plane=dev["mean_out_of_plane_A"] / lim["mean_out_of_plane_A"],
-        limit_probe_known=lim0,
-        ratio_in_plane_probe_known=dev["mean_in_plane_A"] / lim0["mean_in_plane_A"],
-        ratio_out_of_plane_probe_known=dev["mean_out_of_plane_A"] / lim0["mean_out_of_plane_A"],
-        uncertainty_recomputed_max_rel_diff=float(np.max(np.abs(check / m3.uncertainties - 1))),
+        limit_at_truth=lim0,
+        ratio_in_plane_at_truth=dev["mean_in_plane_A"] / lim0["mean_in_plane_A"],
+        ratio_out_of_plane_at_truth=dev["mean_out_of_plane_A"] / lim0["mean_out_of_plane_A"],
         theta_deg=rep.theta_deg, kink_angle_deg=rep.kink_angle_deg,
         delta_z_A=rep.delta_z_A, sigma_z_A=rep.sigma_z_A,
         tilt2_refined_deg=g2.tilt_deg, axis_refined_deg=g2.axis_deg,
         view2_rotation_deg=g2.rotation_deg, view2_scale=g2.scale,
+        view2_shift_A=list(g2.shift_A), identification=idn, residuals=m3.residuals,
         warnings=list(m3.warnings), timings_s=rec.timings_s)
     return out
 
@@ -228,18 +216,20 @@ def run_case(kind, level, size, peak, bg, fit_base, given, check_crlb, rng, log)
     if check_crlb:
         case["crlb_at_truth_view1_A"] = crlb_at_truth(pair.view1)
         log(f"  Cramér–Rao σ at the truth, view 1: {case['crlb_at_truth_view1_A']:.4f} Å")
-    inputs = [("fitted", fit_base)]
-    if given:
-        inputs.append(("detection given", None))
+    inputs = ["fitted"] + (["detection given", "det.+probe given"] if given else [])
     case["fits"], case["rows"] = {}, []
-    for label, fs in inputs:
-        models, sig0 = [], []
+    for label in inputs:
+        models = []
         for k, sv in ((1, pair.view1), (2, pair.view2)):
-            s = fs if fs is not None else replace(fit_base, init=sv.truth_A, max_rounds=0)
+            if label == "fitted":
+                s = fit_base
+            elif label == "detection given":      # the true atom list, probe refined
+                s = replace(fit_base, init=sv.truth_A, max_rounds=0)
+            else:                                  # true atoms and probe, probe held
+                s = replace(fit_base, probe=sv.probe, init=sv.truth_A, max_rounds=0,
+                            fit_aberrations=False, fit_source_size=False)
             m, info = fit_view(sv, s)
             models.append(m)
-            sig0.append(positions_only_sigma(sv.view, m))
-            info["median_sigma_probe_known_A"] = float(np.nanmedian(sig0[-1]))
             case["fits"][f"{label} view{k}"] = info
             log(f"  2D fit ({label}) view {k}: {info['n_atoms']} atoms, recall "
                 f"{info['recall']:.3f}, precision {info['precision']:.3f}, median σ "
@@ -248,7 +238,8 @@ def run_case(kind, level, size, peak, bg, fit_base, given, check_crlb, rng, log)
         if label == "fitted":
             variants.append((None, -TILT2, "mirrored z"))
         for prior, tilt2, extra in variants:
-            row = reconstruct(pair, *models, prior, tilt2, rng, sig0)
+            row = reconstruct(pair, *models, prior, tilt2, rng,
+                              fit_aberrations=label != "det.+probe given")
             row.update(input=label, control=extra)
             case["rows"].append(row)
             if row["status"] == "ok":
@@ -274,7 +265,7 @@ def print_tables(cases, size):
           "the field; med σ = the fit's median Cramér–Rao σ per coordinate; CRLB@truth = the "
           "same at the true atoms, probe and dose)")
     print(f"{'structure':<10}{'noise':<18}{'2D input':<17}{'view':>5}{'atoms':>7}{'recall':>8}"
-          f"{'precis.':>8}{'med σ Å':>9}{'σ, probe known':>15}{'CRLB@truth':>11}{'time s':>8}")
+          f"{'precis.':>8}{'med σ Å':>9}{'CRLB@truth':>11}{'time s':>8}")
     for c in cases:
         noise = f"{c['level']} ({c['peak_counts']:.3g}/{c['background']:.3g})"
         for key, f in c["fits"].items():
@@ -282,41 +273,47 @@ def print_tables(cases, size):
             crlb = c.get("crlb_at_truth_view1_A") if view == "1" else None
             print(f"{c['structure']:<10}{noise:<18}{label:<17}{view:>5}{f['n_atoms']:>7}"
                   f"{f['recall']:>8.3f}{f['precision']:>8.3f}{f['median_sigma_A']:>9.4f}"
-                  f"{f['median_sigma_probe_known_A']:>15.4f}{_f(crlb, '11.4f', ' ' * 10 + '—')}{f['time_s']:>8.1f}")
+                  f"{_f(crlb, '11.4f', ' ' * 10 + '—')}{f['time_s']:>8.1f}")
     print("\n3D reconstruction against the truth")
-    print(f"{'structure':<10}{'noise':<9}{'2D input':<16}{'variant':<22}{'ident.':>7}"
-          f"{'id ok':>7}{'in-pl.':>8}{'limit':>7}{'ratio':>6}{'out-pl.':>8}{'limit':>7}"
-          f"{'ratio':>6}{'r0 ip':>6}{'r0 z':>6}{'θ err°':>8}{'α err°':>8}{'tilt2°':>8}{'s':>6}")
+    print(f"{'structure':<10}{'noise':<9}{'2D input':<17}{'variant':<21}{'ident.':>7}"
+          f"{'id ok':>7}{'in-pl.':>7}{'limit':>7}{'ratio':>6}{'rT':>6}{'out-pl.':>8}"
+          f"{'limit':>7}{'ratio':>6}{'rT':>6}{'θ err°':>8}{'α err°':>8}{'tilt2°':>8}"
+          f"{'axis°':>7}{'ψ2°':>7}{'s':>5}")
     for c in cases:
         for r in c["rows"]:
             var = ("prior bending" if r["prior"] else "default")
             if r["control"]:
                 var = f"{r['control']} (β2 {r['tilt2_nominal_deg']:+g}°)"
-            head = f"{c['structure']:<10}{c['level']:<9}{r['input']:<16}{var:<22}"
+            head = f"{c['structure']:<10}{c['level']:<9}{r['input']:<17}{var:<21}"
             if r["status"] != "ok":
                 print(head + f"  RAISED {r['error'][:150]}")
                 continue
             d, lim = r["deviation"], r["limit"]
             if c["structure"] == "gb":
                 th = _f(None if r["theta_deg"] is None else abs(r["theta_deg"] - THETA_TRUE),
-                        "8.2f", "  absent")
+                        ".2f", "absent")
                 al = _f(None if r["kink_angle_deg"] is None else
-                        abs(r["kink_angle_deg"] - KINK_TRUE), "8.2f", "  absent")
+                        abs(r["kink_angle_deg"] - KINK_TRUE), ".2f", "absent")
             else:      # must be absent (None)
-                th = "    None" if r["theta_deg"] is None else f"{r['theta_deg']:7.2f}!"
-                al = "    None" if r["kink_angle_deg"] is None else f"{r['kink_angle_deg']:7.2f}!"
-            print(head + f"{r['matched_fraction']:>7.1%}{r['identification_correct']:>7.1%}"
-                  f"{d['mean_in_plane_A']:>8.3f}{lim['mean_in_plane_A']:>7.3f}"
-                  f"{r['ratio_in_plane']:>6.2f}{d['mean_out_of_plane_A']:>8.3f}"
-                  f"{lim['mean_out_of_plane_A']:>7.3f}{r['ratio_out_of_plane']:>6.2f}"
-                  f"{r['ratio_in_plane_probe_known']:>6.2f}{r['ratio_out_of_plane_probe_known']:>6.2f}"
-                  f"{th:>8}{al:>8}{r['tilt2_refined_deg']:>8.2f}{r['time_s']:>6.0f}")
-    print("\nident. = identified fraction of the overlap; id ok = identified pairs that are the "
-          "same true atom in both views; limit/ratio: against the Model3D uncertainties; r0 ip/z: "
-          "the same ratios against the limit with each 2D fit's probe held known (no "
-          "probe-coupled, common-mode part); θ/α err vs 21.8°/10° (gb), for the bump θ and α must "
-          "be None; s = reconstruction wall time. '!' marks a θ/α reported where there is no "
-          "boundary.")
+                th = "None" if r["theta_deg"] is None else f"{r['theta_deg']:.2f}!"
+                al = "None" if r["kink_angle_deg"] is None else f"{r['kink_angle_deg']:.2f}!"
+            idok = f"{r['identification_correct']:.1%}"
+            print(head + f"{r['matched_fraction']:>7.1%}{idok:>7}"
+                  f"{d['mean_in_plane_A']:>7.3f}{lim['mean_in_plane_A']:>7.3f}"
+                  f"{r['ratio_in_plane']:>6.2f}{r['ratio_in_plane_at_truth']:>6.2f}"
+                  f"{d['mean_out_of_plane_A']:>8.3f}{lim['mean_out_of_plane_A']:>7.3f}"
+                  f"{r['ratio_out_of_plane']:>6.2f}{r['ratio_out_of_plane_at_truth']:>6.2f}"
+                  f"{th:>8}{al:>8}{r['tilt2_refined_deg']:>8.2f}{r['axis_refined_deg']:>7.1f}"
+                  f"{r['view2_rotation_deg']:>7.1f}{r['time_s']:>5.0f}")
+    print(f"\nident. = identified fraction of the overlap; id ok = identified pairs that are "
+          f"the same true atom in both views; limit = expected mean deviation from the Model3D "
+          f"uncertainties (the 2D fits' Cramér–Rao σ, probe uncertainty included), ratio = "
+          f"achieved/limit; rT = achieved / compare.noise_limit_3d (the two-view limit at the "
+          f"truth, probe known); θ/α err vs {THETA_TRUE}°/{KINK_TRUE:g}° (gb); for the bump θ "
+          f"and α must be None ('!' = reported without a boundary); truth: axis {AXIS:g}°, "
+          f"ψ2 = {V2_GEOM['rotation_deg']:g}°; s = reconstruction wall time. 'detection given': "
+          f"2D fits from the true atom list (max_rounds=0, probe refined from the demo start); "
+          f"'det.+probe given': also the true probe, held (as tests/test_acceptance_3d.py).")
     for c in cases:
         for r in c["rows"]:
             for w in r.get("warnings", []):

@@ -61,3 +61,26 @@ def plot_traces(canvas: PlotCanvas, traces, title=""):
     ax.set_ylabel("σ", fontsize=8)
     ax.set_title(title, fontsize=8)
     canvas.draw()
+
+
+def plot_colorbar(canvas: PlotCanvas, lo, hi, cmap="viridis", label="z (Å)"):
+    """A horizontal colour bar: napari draws none for Points, so the dock does."""
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    (ax,) = canvas.axes()
+    cb = canvas.figure.colorbar(ScalarMappable(Normalize(lo, hi), cmap), cax=ax,
+                                orientation="horizontal")
+    cb.set_label(label, color="w", fontsize=8)
+    cb.ax.tick_params(colors="w", labelsize=7)
+    canvas.draw()
+
+
+def wrapped_label():
+    """A magicgui Label that wraps, so long messages never widen the dock."""
+    from magicgui.widgets import Label
+
+    lab = Label(value="")
+    lab.native.setWordWrap(True)
+    lab.native.setMinimumWidth(10)
+    return lab

@@ -8,12 +8,12 @@ import io as _io
 from pathlib import Path
 
 import numpy as np
-from magicgui.widgets import Container, FileEdit, Label, PushButton, Table
+from magicgui.widgets import Container, FileEdit, PushButton, Table
 from napari.utils.notifications import show_error, show_info
 
 from ..core.analysis import analyze_boundary
 from ..core.io import atomic_write_text
-from ._plots import PlotCanvas
+from ._plots import PlotCanvas, wrapped_label
 from ._state import session
 
 ROWS = (("misorientation θ (°)", "theta_deg"), ("kink angle α (°)", "kink_angle_deg"),
@@ -40,7 +40,7 @@ class AnalyzeWidget(Container):
         self.collect_btn = PushButton(text="Add to collection (Fig. 7)")
         self.folder = FileEdit(mode="d", label="analysis folder", value="grain3d-analysis")
         self.save_btn = PushButton(text="Save whole analysis to folder")
-        self.status = Label(value="")
+        self.status = wrapped_label()
         self.profiles = PlotCanvas(height=2.4)
         self.trends = PlotCanvas(height=2.4)
         self.run_btn.changed.connect(self.run)
@@ -48,7 +48,8 @@ class AnalyzeWidget(Container):
         self.collect_btn.changed.connect(self.collect)
         self.save_btn.changed.connect(lambda _=None: self.save(self.folder.value))
         self.extend([self.run_btn, self.table, self.export_path, self.export_btn,
-                     self.collect_btn, self.folder, self.save_btn, self.status])
+                     self.collect_btn, self.folder, self.save_btn])
+        self.native.layout().addWidget(self.status.native)
         self.native.layout().addWidget(self.profiles)
         self.native.layout().addWidget(self.trends)
 

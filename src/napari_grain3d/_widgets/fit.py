@@ -6,17 +6,30 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-from magicgui.widgets import (CheckBox, ComboBox, Container, FloatSpinBox, Label, PushButton,
-                              SpinBox)
+from magicgui.widgets import (
+    CheckBox,
+    ComboBox,
+    Container,
+    FloatSpinBox,
+    PushButton,
+    SpinBox,
+)
 from napari.utils.notifications import show_error, show_info
 
 from ..core.fit2d import FitSettings, iter_fit_atoms_2d
 from ..core.simulate import simulate_image
 from ..core.types import Aberrations, ProbeParams
 from ._layers import atoms_features, points_from_model, positions_from_points, upsert
-from ._plots import PlotCanvas, plot_traces
-from ._state import (atoms_name, current_views, load_settings, residual_name, save_settings,
-                     session, simulated_name)
+from ._plots import PlotCanvas, plot_traces, wrapped_label
+from ._state import (
+    atoms_name,
+    current_views,
+    load_settings,
+    residual_name,
+    save_settings,
+    session,
+    simulated_name,
+)
 
 
 def _fit_each(views, settings, inits):
@@ -57,14 +70,16 @@ class FitWidget(Container):
         self.run_btn = PushButton(text="Fit atoms")
         self.refine_btn = PushButton(text="Refine from current points")
         self.cancel_btn = PushButton(text="Cancel", enabled=False)
-        self.status = Label(value="")
-        self.aberr = Label(value="")
+        self.status = wrapped_label()
+        self.aberr = wrapped_label()
         self.plot = PlotCanvas()
         self.run_btn.changed.connect(lambda _=None: self.run(refine=False))
         self.refine_btn.changed.connect(lambda _=None: self.run(refine=True))
         self.cancel_btn.changed.connect(self.cancel)
         self.extend([self.which, self.seed, self.noise, self.high_pass, self.C30, self.fit_ab,
-                     self.run_btn, self.refine_btn, self.cancel_btn, self.status, self.aberr])
+                     self.run_btn, self.refine_btn, self.cancel_btn])
+        self.native.layout().addWidget(self.status.native)
+        self.native.layout().addWidget(self.aberr.native)
         self.native.layout().addWidget(self.plot)
         self.worker = None
         self._live = {}

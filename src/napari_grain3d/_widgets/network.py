@@ -4,12 +4,13 @@ coordination in the features, and the atoms identified in both views."""
 from __future__ import annotations
 
 import numpy as np
-from magicgui.widgets import Container, Label, PushButton
+from magicgui.widgets import Container, PushButton
 from napari.utils.notifications import show_error, show_info
 
 from ..core.identify import eligible_atoms, identify_atoms
 from ..core.network import bond_network
 from ._layers import bond_vectors2d, positions_from_points
+from ._plots import wrapped_label
 from ._state import atoms_name, bonds_name, current_views, session
 
 HEX, ODD, UNMATCHED = [1.0, 0.65, 0.0, 1.0], [1.0, 0.1, 0.3, 1.0], [0.4, 0.6, 1.0, 1.0]
@@ -23,9 +24,10 @@ class NetworkWidget(Container):
         self.viewer = napari_viewer
         self.session = session(napari_viewer)
         self.run_btn = PushButton(text="Bonds, rings and identification")
-        self.status = Label(value="")
+        self.status = wrapped_label()
         self.run_btn.changed.connect(self.run)
-        self.extend([self.run_btn, self.status])
+        self.extend([self.run_btn])
+        self.native.layout().addWidget(self.status.native)
 
     def run(self, _=None):
         try:

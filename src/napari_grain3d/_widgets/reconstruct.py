@@ -4,13 +4,21 @@ Vectors layer of bonds coloured by z, the viewer in 3D; both σ traces."""
 from __future__ import annotations
 
 import numpy as np
-from magicgui.widgets import CheckBox, ComboBox, Container, Label, PushButton
+from magicgui.widgets import CheckBox, ComboBox, Container, PushButton
 from napari.utils.notifications import show_error, show_info
 
 from ..core.reconstruct import iter_reconstruct_3d
 from ._layers import bond_vectors3d, points3d, points_from_model, upsert
-from ._plots import PlotCanvas, plot_traces
-from ._state import ATOMS_3D, BONDS_3D, atoms_name, current_views, session
+from ._plots import PlotCanvas, plot_colorbar, plot_traces, wrapped_label
+from ._state import (
+    ATOMS_3D,
+    BONDS_3D,
+    atoms_name,
+    current_views,
+    load_settings,
+    save_settings,
+    session,
+)
 
 
 class ReconstructWidget(Container):
@@ -20,17 +28,23 @@ class ReconstructWidget(Container):
         super().__init__(labels=True)
         self.viewer = napari_viewer
         self.session = session(napari_viewer)
-        self.gauge = ComboBox(label="tilt gauge", choices=["level", "nominal"], value="level")
-        self.image_phase = CheckBox(text="phase 2: fit both images", value=True)
-        self.prior = CheckBox(text="bending prior (off by default)", value=False)
+        saved = load_settings("reconstruct")
+        self.gauge = ComboBox(label="tilt gauge", choices=["level", "nominal"],
+                              value=saved.get("gauge", "level"))
+        self.image_phase = CheckBox(text="phase 2: fit both images",
+                                    value=saved.get("image_phase", True))
+        self.prior = CheckBox(text="bending prior (off by default)",
+                              value=saved.get("prior", False))
         self.run_btn = PushButton(text="Reconstruct 3D")
         self.cancel_btn = PushButton(text="Cancel", enabled=False)
-        self.status = Label(value="")
+        self.status = wrapped_label()
         self.plot = PlotCanvas()
         self.run_btn.changed.connect(self.run)
         self.cancel_btn.changed.connect(self.cancel)
-        self.extend([self.gauge, self.image_phase, self.prior, self.run_btn, self.cancel_btn,
-                     self.status])
+        self.extend([self.gauge, self.image_phase, self.prior, self.run_btn, self.cancel_btn])
+        self.native.layout().addWidget(self.status.native)
+        self.colorbar = PlotCanvas(height=0.9)
+        self.native.layout().addWidget(self.colorbar)
         self.native.layout().addWidget(self.plot)
         self.worker = None
 
@@ -53,6 +67,9 @@ class ReconstructWidget(Container):
                   axis_deg=s.axis_deg, tilt_gauge=self.gauge.value,
                   image_phase=self.image_phase.value,
                   prior="bending" if self.prior.value else None)
+        save_settings("reconstruct", {"gauge": self.gauge.value,
+                                      "image_phase": self.image_phase.value,
+                                      "prior": self.prior.value})
         from ._worker import run_generator
 
         self.cancel_btn.enabled, self.run_btn.enabled = True, False
@@ -95,4 +112,5 @@ class ReconstructWidget(Container):
                              f"{g.axis_deg:.2f}°, z {lo:.2f} … {hi:.2f} Å (colour)"
                              + "".join(f"\n⚠ {w}" for w in m.warnings))
         plot_traces(self.plot, [m.trace1, m.trace2], "phase 1 (positions), phase 2 (images)")
+        plot_colorbar(self.colorbar, lo, hi)
         show_info(f"3D model of {m.n_atoms} atoms")

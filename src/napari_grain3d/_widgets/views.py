@@ -3,11 +3,12 @@ layer per view for contamination masks; a high-pass preview."""
 
 from __future__ import annotations
 
-from magicgui.widgets import ComboBox, Container, FloatSpinBox, Label, PushButton
+from magicgui.widgets import ComboBox, Container, FloatSpinBox, PushButton
 from napari.utils.notifications import show_error, show_info
 
 from ..core.prepare import high_pass
 from ._layers import pixel_size_of, upsert, view_from_layers
+from ._plots import wrapped_label
 from ._state import load_settings, mask_name, save_settings, session
 
 
@@ -35,12 +36,12 @@ class ViewsWidget(Container):
                                   value=saved.get("high_pass", 2.0))
         self.apply_btn = PushButton(text="Use these views (adds mask layers)")
         self.preview_btn = PushButton(text="High-pass preview")
-        self.status = Label(value="")
+        self.status = wrapped_label()
         self.apply_btn.changed.connect(self.apply)
         self.preview_btn.changed.connect(self.preview)
         self.extend([self.image[1], self.pixel[1], self.tilt[1], self.image[2], self.pixel[2],
-                     self.tilt[2], self.axis, self.apply_btn, self.sigma, self.preview_btn,
-                     self.status])
+                     self.tilt[2], self.axis, self.apply_btn, self.sigma, self.preview_btn])
+        self.native.layout().addWidget(self.status.native)
         napari_viewer.layers.events.inserted.connect(self._refresh)
         napari_viewer.layers.events.removed.connect(self._refresh)
         self._refresh()
