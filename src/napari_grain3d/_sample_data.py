@@ -11,7 +11,7 @@ def grain_boundary_sample():
     meta = {"pixel_size_A": P, "tilt_deg": sv.view.tilt_deg, "probe": sv.probe.to_dict(),
             "source": "napari-grain3d synthetic sample"}
     return [(sv.view.image, {"name": "grain boundary (synthetic)", "scale": (P, P),
-                             "units": ("angstrom", "angstrom"), "metadata": meta}, "image")]
+                             "metadata": meta}, "image")]
 
 
 def grain_boundary_pair():
@@ -25,6 +25,5 @@ def grain_boundary_pair():
         meta = {"pixel_size_A": P, "tilt_deg": sv.view.tilt_deg, "axis_deg": pair.axis_deg,
                 "grain3d_view": k, "source": "napari-grain3d synthetic sample pair"}
         out.append((sv.view.image, {"name": f"sample view {k} ({sv.view.tilt_deg:g}°)",
-                                    "scale": (P, P), "units": ("angstrom", "angstrom"),
-                                    "metadata": meta}, "image"))
+                                    "scale": (P, P), "metadata": meta}, "image"))
     return out

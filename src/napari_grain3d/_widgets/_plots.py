@@ -80,7 +80,9 @@ def wrapped_label():
     """A magicgui Label that wraps, so long messages never widen the dock."""
     from magicgui.widgets import Label
 
+    from qtpy.QtWidgets import QSizePolicy
+
     lab = Label(value="")
     lab.native.setWordWrap(True)
-    lab.native.setMinimumWidth(10)
+    lab.native.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Preferred)
     return lab
