@@ -131,9 +131,13 @@ def _affine(src, dst):
     return sol[:2].T, sol[2]
 
 
-def _defects(net: Network):
+def _defects(net: Network, eligible):
+    """Centres and sizes of the non-hexagonal rings made only of eligible,
+    fully bonded atoms: rings cut by the image edge or a mask are not defects."""
+    coord = net.coordination
     sizes = net.ring_sizes
-    keep = sizes != 6
+    keep = np.array([len(r) != 6 and eligible[r].all() and (coord[r] == 3).all()
+                     for r in net.rings], bool).reshape(-1)
     return net.ring_centres[keep], sizes[keep]
 
 
@@ -145,7 +149,9 @@ def _anchor_map(d1, s1, d2, s2, C, rng, tol_A, scale_range, max_pairs, max_hypot
     tree2 = cKDTree(d2)
     i1, j1 = np.triu_indices(len(d1), 1)
     sep1 = np.linalg.norm(c1[i1] - c1[j1], axis=1)
-    use = sep1 > 4.0
+    # neighbouring rings (≥ 2.4 Å apart) can anchor: a lone Stone–Wales defect has
+    # nothing farther; the refit on all matched rings then fixes the far field
+    use = sep1 > 2.0
     i1, j1, sep1 = i1[use], j1[use], sep1[use]
     if len(i1) > max_pairs:
         # far-apart pairs pin the rotation best
@@ -231,8 +237,8 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         M0, t0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
         n_anchor, margin, ambiguous, anchor_seeds = 0, 0, False, None
     else:
-        d1, s1 = _defects(net1)
-        d2, s2 = _defects(net2)
+        d1, s1 = _defects(net1, el1)
+        d2, s2 = _defects(net2, el2)
         maps = _anchor_map(d1, s1, d2, s2, C, rng, 1.2, scale_range, max_pairs,
                            max_hypotheses)
         if not maps:
@@ -253,28 +259,39 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         cands.sort(key=lambda c: (-c[0], -c[1]))
         # the final judge is the network: a map that only lines up one grain's
         # lattice (a symmetry of it) stops growing at the boundary
+        # ... and by the defects: rings of view 1 whose partners form a ring of the
+        # same size in view 2 (a lattice vector off lines up the hexagons but not
+        # the defects)
+        rings2 = {frozenset(r.tolist()): len(r) for r in net2.rings}
+        defect_rings = [r for r in net1.rings if len(r) != 6 and el1[r].all()]
         grown = []
         for c in cands[:8]:
             seeds = d1[c[4]] if c[4].any() else None
-            grown.append((len(_grow(p1, p2, net1, net2, el1, el2, c[2], c[3], tol_A, u,
-                                    drift_A, seeds)),) + c)
-        grown.sort(key=lambda c: (-c[0], -c[1], -c[2]))
-        cands = [c[1:] for c in grown] + cands[8:]
+            pr = _grow(p1, p2, net1, net2, el1, el2, c[2], c[3], tol_A, u, drift_A, seeds)
+            grown.append((_ring_agreement(pr, defect_rings, rings2, len(p1)), len(pr), pr)
+                         + c)
+        grown.sort(key=lambda c: (-c[0], -c[1], -c[3]))
+        best_rings, n_grown, best_pairs = grown[0][:3]
+        cands = [c[3:] for c in grown] + cands[8:]
         atoms_hit, score, M0, t0, hit = cands[0]
-        # the best map that is really different (moves the centre by > a bond)
-        centre = p1.mean(axis=0)
-        second, second_atoms = 0, 0
-        for ah, sc, M_, t_, _ in cands[1:]:
-            if np.linalg.norm(M_ @ centre + t_ - (M0 @ centre + t0)) > 1.4:
-                second, second_atoms = sc, ah
+        # the best rival, one that pairs the atoms differently: ambiguous if its
+        # defects agree as well and it grows nearly as far
+        best_set = set(map(tuple, best_pairs.tolist()))
+        second_rings, second_grown = None, 0
+        for g in grown[1:]:
+            common = sum(tuple(q) in best_set for q in g[2].tolist())
+            if common < 0.5 * max(len(g[2]), 1):
+                second_rings, second_grown = g[0], g[1]
                 break
-        n_anchor, margin = int(score), int(score - second)
-        ambiguous = second_atoms >= 0.95 * atoms_hit and margin < 2
+        n_anchor = int(best_rings)
+        margin = int(best_rings - (second_rings if second_rings is not None else 0))
+        ambiguous = (second_rings is not None and second_rings >= best_rings
+                     and second_grown >= 0.9 * n_grown) or best_rings <= 0
         if ambiguous:
             warnings.append(
-                f"identification ambiguous: the best map anchors {score} defects and "
-                f"{atoms_hit} atoms, another one {second} and {second_atoms}; the boundary "
-                f"may be periodic. Check the pairs.")
+                f"identification ambiguous: the best map agrees on {best_rings} defect rings "
+                f"over {n_grown} atoms, another one on {second_rings} over {second_grown} "
+                f"(a periodic boundary, or too few defects). Check the pairs.")
         anchor_seeds = d1[hit] if hit.any() else None
 
     pairs = _grow(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u, drift_A, anchor_seeds)
@@ -395,6 +412,21 @@ def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, u, drift_A, seed_points=None,
                 queue.append(a2)
     i = np.nonzero(part1 >= 0)[0]
     return np.c_[i, part1[i]].astype(int)
+
+
+def _ring_agreement(pairs, defect_rings, rings2, n1):
+    """Defect rings of view 1 mapped onto a ring of the same size in view 2.
+    (Not penalised when they are not: where bonds are near the 2 Å cut-off the
+    two projections can close different rings.)"""
+    part = -np.ones(n1, int)
+    part[pairs[:, 0]] = pairs[:, 1]
+    score = 0
+    for r in defect_rings:
+        q = part[r]
+        if (q < 0).any():
+            continue
+        score += rings2.get(frozenset(q.tolist())) == len(r)
+    return score
 
 
 def _has_matched_neighbour(i, adj, part):

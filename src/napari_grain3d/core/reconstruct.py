@@ -700,6 +700,17 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
                         f"pixel sizes given ({view1.pixel_size:.4g}, {view2.pixel_size:.4g} Å) "
                         f"are inconsistent; view 2's is about "
                         f"{view2.pixel_size * g2.scale:.4g} Å")
+    d_axis = (g2.axis_deg - s.axis_deg + 180.0) % 360.0 - 180.0
+    if abs(d_axis) > 15:
+        raise ReconstructionError(
+            f"the refined tilt axis ({g2.axis_deg:.1f}°) is {abs(d_axis):.0f}° from the nominal "
+            f"{s.axis_deg}°: the identification is almost surely wrong (a lattice symmetry), "
+            f"or the axis given is. Check --tilt-axis; with tilt_gauge='nominal' the axis is "
+            f"held.")
+    if abs(d_axis) > 5:
+        warnings.append(f"refined tilt axis {g2.axis_deg:.2f}° is {abs(d_axis):.1f}° from the "
+                        f"nominal {s.axis_deg}° (a mean slope of the sample along the axis "
+                        f"does this in the 'level' gauge; see docs/conventions.md)")
     if abs(g2.tilt_deg - s.tilt2_deg) > 3:
         warnings.append(f"refined tilt {g2.tilt_deg:.2f}° is far from the nominal "
                         f"{s.tilt2_deg}°: check the tilt values and their signs")
