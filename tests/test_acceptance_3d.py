@@ -27,6 +27,8 @@ AXIS, TILT2 = 80.0, 20.0
 V2 = dict(shift_A=(1.5, -2.0), rotation_deg=3.0, scale=1.01)
 PEAK = 10.0
 START = FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=1.0e4)), seed=1)
+TRUE_GEOMETRY = (ViewGeometry(0.0, AXIS), ViewGeometry(TILT2, AXIS, V2["rotation_deg"],
+                                                       V2["scale"], V2["shift_A"]))
 
 
 def structure(kind):
@@ -74,9 +76,7 @@ def test_accuracy_at_the_paper_noise_level(case):
     truth, ok = truth_for_model(rec.model, rec.model1.positions, st.positions, 0.0, AXIS)
     assert ok.mean() > 0.99
     dev = deviation_3d(rec.model.positions[ok], truth[ok])
-    geoms = (ViewGeometry(0.0, AXIS), ViewGeometry(TILT2, AXIS, V2["rotation_deg"],
-                                                   V2["scale"], V2["shift_A"]))
-    lim = noise_limit_3d(sv, truth[ok], geoms)
+    lim = noise_limit_3d(sv, truth[ok], TRUE_GEOMETRY)
     print(f"\n{kind}: {dev['n_atoms']} atoms, matched "
           f"{rec.model.params['identification']['matched_fraction']:.3f}; mean deviation "
           f"in-plane {dev['mean_in_plane_A']:.4f} Å (limit {lim['mean_in_plane_A']:.4f}), "
@@ -126,9 +126,7 @@ def test_three_times_worse_noise_within_1_3_of_the_limit_detection_given():
                                 tolerance_A=0.71)
     assert ok.mean() > 0.97
     dev = deviation_3d(m3.positions[ok], truth[ok])
-    geoms = (ViewGeometry(0.0, AXIS), ViewGeometry(TILT2, AXIS, V2["rotation_deg"],
-                                                   V2["scale"], V2["shift_A"]))
-    lim = noise_limit_3d(sv, truth[ok], geoms)
+    lim = noise_limit_3d(sv, truth[ok], TRUE_GEOMETRY)
     print(f"\n3× noise: {dev['n_atoms']} atoms; in-plane {dev['mean_in_plane_A']:.4f} Å "
           f"(limit {lim['mean_in_plane_A']:.4f}, ratio "
           f"{dev['mean_in_plane_A'] / lim['mean_in_plane_A']:.2f}), out-of-plane "

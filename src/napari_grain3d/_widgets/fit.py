@@ -16,7 +16,7 @@ from magicgui.widgets import (
 )
 from napari.utils.notifications import show_error, show_info
 
-from ..core.fit2d import FitSettings, iter_fit_atoms_2d
+from ..core.fit2d import FitSettings, iter_fit_atoms_2d, relay
 from ..core.simulate import simulate_image
 from ..core.types import Aberrations, ProbeParams
 from ._layers import atoms_features, points_from_model, positions_from_points, upsert
@@ -38,14 +38,7 @@ def _fit_each(views, settings, inits):
     for k, v in views.items():
         s = settings if inits.get(k) is None else replace(settings, init=inits[k],
                                                             max_rounds=0)
-        gen = iter_fit_atoms_2d(v, s)
-        while True:
-            try:
-                p = next(gen)
-            except StopIteration as stop:
-                out[k] = stop.value
-                break
-            yield k, p
+        out[k] = yield from relay(iter_fit_atoms_2d(v, s), lambda p, k=k: (k, p))
     return out
 
 

@@ -1123,10 +1123,11 @@ def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
     params = s.to_dict()
     params.update(mode=mode, noise_model=prob.noise, pixel_size_A=prob.P,
                   image_shape=list(prob.data.shape), n_valid_pixels=prob.n_valid)
-    # graphene's 1.42 Å bond checks the pixel size the user gave
+    # graphene's 1.42 Å bond checks the pixel size the user gave; the longest of
+    # an atom's three bonds, as a tilt shortens only those across its axis
     if len(pos) > 10:
-        d, _ = cKDTree(pos).query(pos, 2)
-        nn = float(np.median(d[:, 1]) * prob.P)
+        d, _ = cKDTree(pos).query(pos, 4)
+        nn = float(np.median(d[:, 3]) * prob.P)
         params["median_nearest_neighbour_A"] = nn
         if abs(nn / BOND_A - 1) > 0.03:
             params["warning"] = (f"nearest neighbours measure {nn:.3f} Å, not graphene's "
@@ -1138,6 +1139,17 @@ def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
         pixel_size=prob.P, image_shape=tuple(prob.data.shape),
         aberration_uncertainty=probe_sig, sigma=float(sigma), trace=trace, params=params,
         runtime_s=time.perf_counter() - t0)
+
+
+def relay(gen, report):
+    """Run the generator ``gen`` inside another: yield ``report(v)`` for each of
+    its values and return its return value (``x = yield from relay(g, f)``)."""
+    while True:
+        try:
+            v = next(gen)
+        except StopIteration as stop:
+            return stop.value
+        yield report(v)
 
 
 def _drive(gen, progress=None):

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .analysis import BoundaryReport, analyze_boundary
-from .fit2d import FitSettings, Progress, _drive, iter_fit_atoms_2d
+from .fit2d import FitSettings, Progress, _drive, iter_fit_atoms_2d, relay
 from .identify import Identification
 from .reconstruct import ReconstructSettings, iter_reconstruct_3d
 from .types import Model2D, Model3D, View
@@ -61,27 +61,15 @@ def iter_reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_
     for k, (v, m) in enumerate(((view1, model1), (view2, model2)), 1):
         if m is None:
             t = time.perf_counter()
-            gen = iter_fit_atoms_2d(v, fs)
-            while True:
-                try:
-                    p = next(gen)
-                except StopIteration as stop:
-                    m = stop.value
-                    break
-                yield replace(p, phase=f"fit2d view {k}", message=f"view {k}: {p.message}",
-                              fraction=(k - 1 + np.nan_to_num(p.fraction)) * 0.4)
+            m = yield from relay(iter_fit_atoms_2d(v, fs), lambda p, k=k: replace(
+                p, phase=f"fit2d view {k}", message=f"view {k}: {p.message}",
+                fraction=(k - 1 + np.nan_to_num(p.fraction)) * 0.4))
             timings[f"fit2d_view{k}"] = time.perf_counter() - t
         models.append(m)
     rs = settings or ReconstructSettings(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg,
                                          axis_deg=axis_deg, seed=seed)
-    gen = iter_reconstruct_3d(view1, models[0], view2, models[1], rs)
-    while True:
-        try:
-            p = next(gen)
-        except StopIteration as stop:
-            m3 = stop.value
-            break
-        yield replace(p, fraction=0.8 + 0.15 * np.nan_to_num(p.fraction))
+    m3 = yield from relay(iter_reconstruct_3d(view1, models[0], view2, models[1], rs),
+                          lambda p: replace(p, fraction=0.8 + 0.15 * np.nan_to_num(p.fraction)))
     timings.update(m3.timings_s)
     t = time.perf_counter()
     report = analyze_boundary(m3.positions)

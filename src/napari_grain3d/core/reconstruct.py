@@ -41,7 +41,7 @@ import numpy as np
 from scipy import sparse
 
 from . import fit2d as _f
-from .fit2d import FitSettings, Progress, _drive, _global_images, _gn_weights, _pcg
+from .fit2d import FitSettings, Progress, _drive, _global_images, _gn_weights, _pcg, relay
 from .geometry import view_matrix
 from .identify import Identification, eligible_atoms, identify_atoms
 from .network import bond_network
@@ -612,15 +612,11 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
     t1 = time.perf_counter()
     n_outliers = 0
     for attempt in range(2):
-        gen = _iter_phase1(geom, th0, obs, w, F, free, s.max_iter_positions, trace1, t0)
-        while True:
-            try:
-                chi2 = next(gen)
-            except StopIteration as stop:
-                th, r = stop.value
-                break
-            yield Progress("positions", len(trace1.step), chi2, len(pairs), 0.1,
-                           f"phase 1: χ² {chi2:.4g} over {4 * len(pairs)} coordinates")
+        th, r = yield from relay(
+            _iter_phase1(geom, th0, obs, w, F, free, s.max_iter_positions, trace1, t0),
+            lambda chi2: Progress("positions", len(trace1.step), chi2, len(pairs), 0.1,
+                                  f"phase 1: χ² {chi2:.4g} over {4 * len(pairs)} "
+                                  f"coordinates"))
         per_atom = _phase1_residual(geom, th, obs, w, F)[0].reshape(2, -1, 2)
         per_atom = np.sum(per_atom**2, axis=(0, 2))
         bad = per_atom > s.outlier_chi2
@@ -662,15 +658,10 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
         t2 = time.perf_counter()
         views = [_ImageView(view1, model1, i1, s.fit_aberrations),
                  _ImageView(view2, model2, i2, s.fit_aberrations)]
-        gen = _iter_phase2(views, geom, th, r, free, Lz, F, s.max_iter_images, trace2, t0)
-        while True:
-            try:
-                L = next(gen)
-            except StopIteration as stop:
-                th, r = stop.value
-                break
-            yield Progress("images", len(trace2.step), L, len(pairs), 0.5,
-                           f"phase 2: image error {L:.6g}")
+        th, r = yield from relay(
+            _iter_phase2(views, geom, th, r, free, Lz, F, s.max_iter_images, trace2, t0),
+            lambda L: Progress("images", len(trace2.step), L, len(pairs), 0.5,
+                               f"phase 2: image error {L:.6g}"))
         timings["phase2_images"] = time.perf_counter() - t2
 
     # uncertainties: the two-view Cramér–Rao limit from both 2D fits
