@@ -4,7 +4,7 @@
 images), sample tilts 0° and 20° about an axis at 80°, view 2 re-found 3°
 rotated, 1 % magnified and shifted.  The dose is set so that one view's
 in-plane Cramér–Rao limit is ≈ 0.06 Å per coordinate; "3× worse" has a ninth
-of the counts.  Limits are computed at the truth (probe known) and printed
+of the dose (peak and background), so the limits are three times larger.  Limits are computed at the truth (probe known) and printed
 beside the results (run with ``-s``).
 """
 
@@ -46,9 +46,9 @@ def structure(kind):
     return st
 
 
-def views(st, peak, seed=0):
+def views(st, peak, seed=0, background=3.0):
     kw = dict(shape=(N_PX, N_PX), pixel_size=P, probe=SAMPLE_PROBE, axis_deg=AXIS,
-              peak_counts=peak)
+              peak_counts=peak, background=background)
     return (synthetic_view(st, tilt_deg=0.0, seed=seed + 1, **kw),
             synthetic_view(st, tilt_deg=TILT2, seed=seed + 2, **V2, **kw))
 
@@ -106,16 +106,45 @@ def test_mirrored_tilt_fails_the_accuracy_test(case):
     assert dev["mean_out_of_plane_A"] > 0.23
 
 
-def test_three_times_worse_noise_within_1_3_of_the_limit_detection_given():
-    """A ninth of the counts (peak ≈ 1.1 counts): σ ≈ 0.2 Å per coordinate.  At
-    that dose neither the atoms nor the probe can be found from the images
-    alone (from an empty start the networks break up; refining the probe from
-    the true start loses a quarter of the atoms, see the issue note), so here
-    the 2D fits start from the true atoms with the probe known and held, and
-    only refine the positions.  The identification and both 3D phases run as
-    usual: what is tested is the two-view reconstruction against its limit."""
-    st = structure("kink")
-    sv = views(st, PEAK / 9.0, seed=10)
+@pytest.mark.parametrize("kind", ["kink", "bump"])
+def test_three_times_worse_noise_within_1_3_of_the_limit(kind):
+    """A ninth of the dose (peak ≈ 1.1, background 0.33 counts), so every
+    Cramér–Rao limit is three times larger (≈ 0.17 Å per coordinate), the whole
+    pipeline from the images.  The 2D fits then miss or invent ~10 % of the
+    atoms; the kinked boundary still anchors the identification, the bump's one
+    Stone–Wales defect may not: then the reconstruction must refuse clearly,
+    never return a wrong model."""
+    st = structure(kind)
+    sv = views(st, PEAK / 9.0, seed=10, background=3.0 / 9.0)
+    models = [fit_atoms_2d(s.view, START) for s in sv]
+    try:
+        m3 = reconstruct_3d(sv[0].view, models[0], sv[1].view, models[1], tilt1_deg=0.0,
+                            tilt2_deg=TILT2, axis_deg=AXIS, seed=1)
+    except (ReconstructionError, IdentificationError) as exc:
+        print(f"\n3× noise, {kind}: refused: {exc}")
+        assert kind == "bump", "the kinked boundary must reconstruct at this noise"
+        return
+    # nearest true atom within half a bond: at this noise 0.5 Å would drop real ones
+    truth, ok = truth_for_model(m3, models[0].positions, st.positions, 0.0, AXIS,
+                                tolerance_A=0.71)
+    assert ok.mean() > 0.95
+    dev = deviation_3d(m3.positions[ok], truth[ok])
+    lim = noise_limit_3d(sv, truth[ok], TRUE_GEOMETRY)
+    print(f"\n3× noise, {kind}: {dev['n_atoms']} atoms; in-plane {dev['mean_in_plane_A']:.4f} Å "
+          f"(limit {lim['mean_in_plane_A']:.4f}, ratio "
+          f"{dev['mean_in_plane_A'] / lim['mean_in_plane_A']:.2f}), out-of-plane "
+          f"{dev['mean_out_of_plane_A']:.4f} Å (limit {lim['mean_out_of_plane_A']:.4f}, ratio "
+          f"{dev['mean_out_of_plane_A'] / lim['mean_out_of_plane_A']:.2f})")
+    assert dev["mean_in_plane_A"] <= 1.3 * lim["mean_in_plane_A"]
+    assert dev["mean_out_of_plane_A"] <= 1.3 * lim["mean_out_of_plane_A"]
+
+
+def test_three_times_worse_noise_bump_detection_given():
+    """The bump at a ninth of the dose with its 2D fits started from the true
+    atoms and the probe known and held (only positions refined): the two-view
+    reconstruction itself against its limit, where detection is the weak link."""
+    st = structure("bump")
+    sv = views(st, PEAK / 9.0, seed=10, background=3.0 / 9.0)
     models = [fit_atoms_2d(s.view, FitSettings(probe=SAMPLE_PROBE, init=s.truth_A,
                                                max_rounds=0, fit_aberrations=False,
                                                fit_source_size=False, seed=1)) for s in sv]

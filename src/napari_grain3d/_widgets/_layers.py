@@ -13,9 +13,11 @@ from ..core.types import Model2D, Model3D, View
 def upsert(viewer, name, kind, data, **kwargs):
     """Update the layer called ``name`` in place (data, features, scale, …) or
     add it: rerunning a stage never piles up duplicates."""
+    import napari.layers
+
     if name in viewer.layers:
         layer = viewer.layers[name]
-        if layer._type_string == kind:
+        if isinstance(layer, getattr(napari.layers, kind.capitalize())):
             with layer.events.blocker_all():
                 for key in ("scale", "translate"):
                     if key in kwargs:

@@ -47,7 +47,9 @@ class ViewsWidget(Container):
         self._refresh()
 
     def _image_names(self, _=None):
-        return [ly.name for ly in self.viewer.layers if ly._type_string == "image"
+        from napari.layers import Image
+
+        return [ly.name for ly in self.viewer.layers if isinstance(ly, Image)
                 and ly.ndim == 2 and not ly.name.startswith(("simulated", "residual",
                                                                "high-pass"))]
 
