@@ -34,3 +34,15 @@ def test_read_image_errors(tmp_path):
     (tmp_path / "x.xyz").write_text("1")
     with pytest.raises(ValueError, match="rosettasciio|reader"):
         gio.read_image(tmp_path / "x.xyz")
+
+
+def test_atomic_writes_have_ordinary_permissions(tmp_path):
+    import os
+    import stat
+
+    from napari_grain3d.core.io import atomic_write_text
+
+    atomic_write_text(tmp_path / "a.txt", "x")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE((tmp_path / "a.txt").stat().st_mode) == 0o666 & ~umask
