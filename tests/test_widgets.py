@@ -126,6 +126,15 @@ def test_pipeline_through_the_widgets(make_napari_viewer, qtbot, small_pair, tmp
     names = {ly.name for ly in viewer2.layers}
     assert {"img1", "img2", atoms_name(1), atoms_name(2), ATOMS_3D} <= names
     assert len(viewer2.layers[atoms_name(1)].data) == len(viewer.layers[atoms_name(1)].data)
+    # ... and the 3D stage runs on it without refitting
+    w2 = dock_all(viewer2)
+    assert w2[ViewsWidget].tilt[2].value == pytest.approx(small_pair.tilt2_deg)
+    w2[ViewsWidget].image[1].value, w2[ViewsWidget].image[2].value = "img1", "img2"
+    w2[ViewsWidget].apply()
+    w2[ReconstructWidget].run()
+    wait(qtbot, w2[ReconstructWidget])
+    m2 = session(viewer2).model3d
+    assert m2 is not None and abs(m2.n_atoms - m.n_atoms) <= 0.02 * m.n_atoms
 
 
 def test_edits_survive_refine_and_cancel_keeps_the_last_state(make_napari_viewer, qtbot,

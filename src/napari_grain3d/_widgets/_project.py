@@ -97,8 +97,13 @@ def read_analysis(folder) -> list:
         if v.get("atoms"):
             f = pd.read_csv(root / v["atoms"])
             rc = np.c_[f["y_A"], f["x_A"]] / P
+            # the fit's probe and parameters travel with the atoms, so the 3D
+            # stage can run on a reopened analysis without refitting
+            pmeta = {"grain3d_fit": v.get("fit"), "pixel_size_A": P,
+                     "image_shape": list(np.load(root / v["image"], mmap_mode="r").shape)}
             layers.append((rc, {"name": atoms_name(int(k)), "scale": (P, P), "features": f,
-                                "face_color": "orange", "size": 0.8 / P}, "points"))
+                                "face_color": "orange", "size": 0.8 / P,
+                                "metadata": pmeta}, "points"))
     if (root / "model.extxyz").exists():
         layers += read_extxyz(root / "model.extxyz")
     return layers
@@ -117,3 +122,26 @@ def read_extxyz(path) -> list:
                                  "face_colormap": "viridis",
                                  "face_contrast_limits": (float(lo), float(max(hi, lo + 1e-3))),
                                  "size": 0.7}, "points")]
+
+
+def model_from_layer(layer):
+    """The :class:`Model2D` of a reopened analysis: atoms as in the layer, the
+    fit's probe, scale and background from its metadata; None if unknown."""
+    from ..core.types import Model2D, ProbeParams
+
+    meta = layer.metadata or {}
+    fit = meta.get("grain3d_fit")
+    if not fit:
+        return None
+    P = float(meta["pixel_size_A"])
+    f = layer.features
+    xy = np.asarray(layer.data, float)[:, ::-1] * P
+    n = len(xy)
+    if len(f) != n or not {"sigma_x_A", "sigma_y_A", "intensity"} <= set(f.columns):
+        return None
+    return Model2D(positions=xy, intensities=np.asarray(f["intensity"], float),
+                   uncertainties=np.c_[f["sigma_x_A"], f["sigma_y_A"]].astype(float),
+                   Z=np.asarray(f.get("Z", pd.Series(np.full(n, 6))), int),
+                   probe=ProbeParams(**fit["probe"]), background=float(fit["background"]),
+                   scale=float(fit["scale"]), pixel_size=P,
+                   image_shape=tuple(meta["image_shape"]), params=dict(fit["params"]))

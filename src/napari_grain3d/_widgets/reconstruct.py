@@ -54,6 +54,10 @@ class ReconstructWidget(Container):
             views = current_views(self.viewer)
             for k in (1, 2):
                 m = s.models.get(k)
+                if m is None and atoms_name(k) in self.viewer.layers:
+                    from ._project import model_from_layer
+
+                    m = s.models[k] = model_from_layer(self.viewer.layers[atoms_name(k)])
                 if m is None:
                     raise ValueError(f"fit the atoms of view {k} first")
                 d = np.asarray(self.viewer.layers[atoms_name(k)].data)
