@@ -106,6 +106,23 @@ def test_mirrored_tilt_fails_the_accuracy_test(case):
     assert dev["mean_out_of_plane_A"] > 0.23
 
 
+def assert_within_1_3_of_the_limit(m3, models, st, sv, label, min_found):
+    """Mean deviations after rigid alignment within 1.3× of the two-view limit."""
+    # nearest true atom within half a bond: at this noise 0.5 Å would drop real ones
+    truth, ok = truth_for_model(m3, models[0].positions, st.positions, 0.0, AXIS,
+                                tolerance_A=0.71)
+    assert ok.mean() > min_found
+    dev = deviation_3d(m3.positions[ok], truth[ok])
+    lim = noise_limit_3d(sv, truth[ok], TRUE_GEOMETRY)
+    print(f"\n{label}: {dev['n_atoms']} atoms; in-plane {dev['mean_in_plane_A']:.4f} Å "
+          f"(limit {lim['mean_in_plane_A']:.4f}, ratio "
+          f"{dev['mean_in_plane_A'] / lim['mean_in_plane_A']:.2f}), out-of-plane "
+          f"{dev['mean_out_of_plane_A']:.4f} Å (limit {lim['mean_out_of_plane_A']:.4f}, ratio "
+          f"{dev['mean_out_of_plane_A'] / lim['mean_out_of_plane_A']:.2f})")
+    assert dev["mean_in_plane_A"] <= 1.3 * lim["mean_in_plane_A"]
+    assert dev["mean_out_of_plane_A"] <= 1.3 * lim["mean_out_of_plane_A"]
+
+
 @pytest.mark.parametrize("kind", ["kink", "bump"])
 def test_three_times_worse_noise_within_1_3_of_the_limit(kind):
     """A ninth of the dose (peak ≈ 1.1, background 0.33 counts), so every
@@ -124,19 +141,7 @@ def test_three_times_worse_noise_within_1_3_of_the_limit(kind):
         print(f"\n3× noise, {kind}: refused: {exc}")
         assert kind == "bump", "the kinked boundary must reconstruct at this noise"
         return
-    # nearest true atom within half a bond: at this noise 0.5 Å would drop real ones
-    truth, ok = truth_for_model(m3, models[0].positions, st.positions, 0.0, AXIS,
-                                tolerance_A=0.71)
-    assert ok.mean() > 0.95
-    dev = deviation_3d(m3.positions[ok], truth[ok])
-    lim = noise_limit_3d(sv, truth[ok], TRUE_GEOMETRY)
-    print(f"\n3× noise, {kind}: {dev['n_atoms']} atoms; in-plane {dev['mean_in_plane_A']:.4f} Å "
-          f"(limit {lim['mean_in_plane_A']:.4f}, ratio "
-          f"{dev['mean_in_plane_A'] / lim['mean_in_plane_A']:.2f}), out-of-plane "
-          f"{dev['mean_out_of_plane_A']:.4f} Å (limit {lim['mean_out_of_plane_A']:.4f}, ratio "
-          f"{dev['mean_out_of_plane_A'] / lim['mean_out_of_plane_A']:.2f})")
-    assert dev["mean_in_plane_A"] <= 1.3 * lim["mean_in_plane_A"]
-    assert dev["mean_out_of_plane_A"] <= 1.3 * lim["mean_out_of_plane_A"]
+    assert_within_1_3_of_the_limit(m3, models, st, sv, f"3× noise, {kind}", min_found=0.95)
 
 
 def test_three_times_worse_noise_bump_detection_given():
@@ -150,16 +155,5 @@ def test_three_times_worse_noise_bump_detection_given():
                                                fit_source_size=False, seed=1)) for s in sv]
     m3 = reconstruct_3d(sv[0].view, models[0], sv[1].view, models[1], tilt1_deg=0.0,
                         tilt2_deg=TILT2, axis_deg=AXIS, seed=1, fit_aberrations=False)
-    # nearest true atom within half a bond: at this noise 0.5 Å would drop real ones
-    truth, ok = truth_for_model(m3, models[0].positions, st.positions, 0.0, AXIS,
-                                tolerance_A=0.71)
-    assert ok.mean() > 0.97
-    dev = deviation_3d(m3.positions[ok], truth[ok])
-    lim = noise_limit_3d(sv, truth[ok], TRUE_GEOMETRY)
-    print(f"\n3× noise: {dev['n_atoms']} atoms; in-plane {dev['mean_in_plane_A']:.4f} Å "
-          f"(limit {lim['mean_in_plane_A']:.4f}, ratio "
-          f"{dev['mean_in_plane_A'] / lim['mean_in_plane_A']:.2f}), out-of-plane "
-          f"{dev['mean_out_of_plane_A']:.4f} Å (limit {lim['mean_out_of_plane_A']:.4f}, ratio "
-          f"{dev['mean_out_of_plane_A'] / lim['mean_out_of_plane_A']:.2f})")
-    assert dev["mean_in_plane_A"] <= 1.3 * lim["mean_in_plane_A"]
-    assert dev["mean_out_of_plane_A"] <= 1.3 * lim["mean_out_of_plane_A"]
+    assert_within_1_3_of_the_limit(m3, models, st, sv, "3× noise, detection given",
+                                   min_found=0.97)

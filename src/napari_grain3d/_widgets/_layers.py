@@ -76,6 +76,12 @@ def points_from_model(model: Model2D) -> np.ndarray:
     return model.positions_px[:, ::-1].copy()
 
 
+def points_edited(points_layer, model: Model2D) -> bool:
+    """Has the user added, deleted or moved atoms since ``model`` was shown?"""
+    d = np.asarray(points_layer.data)
+    return d.shape != (model.n_atoms, 2) or not np.allclose(d, points_from_model(model))
+
+
 def positions_from_points(points_layer, pixel_size) -> np.ndarray:
     """(N, 2) ``(x, y)`` Å of whatever the Points layer holds now (the user's edits)."""
     d = np.asarray(points_layer.data, float).reshape(-1, 2)

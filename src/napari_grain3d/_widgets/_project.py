@@ -87,8 +87,9 @@ def read_analysis(folder) -> list:
         P = float(v["pixel_size"])
         meta = {"pixel_size_A": P, "tilt_deg": v["tilt_deg"], "axis_deg": info["axis_deg"],
                 "grain3d_view": int(k)}
-        layers.append((np.load(root / v["image"]), {"name": v["layer"], "scale": (P, P),
-                                                    "metadata": meta}, "image"))
+        image = np.load(root / v["image"])
+        layers.append((image, {"name": v["layer"], "scale": (P, P), "metadata": meta},
+                       "image"))
         shapes = v.get("mask_shapes") or []
         layers.append(([np.asarray(s["vertices"]) for s in shapes],
                        {"name": mask_name(int(k)), "scale": (P, P),
@@ -100,7 +101,7 @@ def read_analysis(folder) -> list:
             # the fit's probe and parameters travel with the atoms, so the 3D
             # stage can run on a reopened analysis without refitting
             pmeta = {"grain3d_fit": v.get("fit"), "pixel_size_A": P,
-                     "image_shape": list(np.load(root / v["image"], mmap_mode="r").shape)}
+                     "image_shape": list(image.shape)}
             layers.append((rc, {"name": atoms_name(int(k)), "scale": (P, P), "features": f,
                                 "face_color": "orange", "size": 0.8 / P,
                                 "metadata": pmeta}, "points"))

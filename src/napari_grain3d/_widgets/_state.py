@@ -46,6 +46,11 @@ def mask_name(k):
     return f"mask view {k}"
 
 
+def mask_layer(viewer, k):
+    """View k's mask Shapes layer, or None if there is none."""
+    return viewer.layers[mask_name(k)] if mask_name(k) in viewer.layers else None
+
+
 def atoms_name(k):
     return f"atoms view {k}"
 
@@ -111,7 +116,6 @@ def current_views(viewer, which=(1, 2)):
         if v["layer"] not in viewer.layers:
             raise ValueError(f"the image layer '{v['layer']}' of view {k} is gone: pick the "
                              f"views again")
-        shapes = viewer.layers[mask_name(k)] if mask_name(k) in viewer.layers else None
         out[k] = view_from_layers(viewer.layers[v["layer"]], v["pixel_size"], v["tilt_deg"],
-                                  shapes, name=f"view {k}")
+                                  mask_layer(viewer, k), name=f"view {k}")
     return out

@@ -19,7 +19,8 @@ from napari.utils.notifications import show_error, show_info
 from ..core.fit2d import FitSettings, iter_fit_atoms_2d, relay
 from ..core.simulate import simulate_image
 from ..core.types import Aberrations, ProbeParams
-from ._layers import atoms_features, points_from_model, positions_from_points, upsert
+from ._layers import (atoms_features, points_edited, points_from_model,
+                      positions_from_points, upsert)
 from ._plots import PlotCanvas, plot_traces, wrapped_label
 from ._state import (
     atoms_name,
@@ -94,8 +95,7 @@ class FitWidget(Container):
         name = atoms_name(k)
         if m is None or name not in self.viewer.layers:
             return False
-        d = np.asarray(self.viewer.layers[name].data)
-        return d.shape != (m.n_atoms, 2) or not np.allclose(d, points_from_model(m))
+        return points_edited(self.viewer.layers[name], m)
 
     # ---------------------------------------------------------------- running
     def run(self, refine=False):

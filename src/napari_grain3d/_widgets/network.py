@@ -4,12 +4,13 @@ coordination in the features, and the atoms identified in both views."""
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 from magicgui.widgets import Container, PushButton
 from napari.utils.notifications import show_error, show_info
 
 from ..core.identify import eligible_atoms, identify_atoms
 from ..core.network import bond_network
-from ._layers import bond_vectors2d, positions_from_points
+from ._layers import bond_vectors2d, positions_from_points, upsert
 from ._plots import wrapped_label
 from ._state import atoms_name, bonds_name, current_views, session
 
@@ -57,8 +58,6 @@ class NetworkWidget(Container):
             layer = self.viewer.layers[atoms_name(k)]
             odd = net.non_hexagonal()
             f = layer.features.copy() if len(layer.features) == len(pos[k]) else None
-            import pandas as pd
-
             f = f if f is not None else pd.DataFrame(index=range(len(pos[k])))
             f["coordination"] = net.coordination
             f["ring_sizes"] = [",".join(map(str, r)) for r in net.atom_ring_sizes()]
@@ -68,8 +67,6 @@ class NetworkWidget(Container):
             colour = np.where(odd[:, None], ODD, HEX)
             colour[partner[k] < 0] = UNMATCHED
             layer.face_color = colour
-            from ._layers import upsert
-
             upsert(self.viewer, bonds_name(k), "vectors", bond_vectors2d(pos[k], net.bonds, P),
                    scale=(P, P), edge_width=0.15 / P, edge_color="white", vector_style="line",
                    opacity=0.7)

@@ -8,7 +8,7 @@ from magicgui.widgets import CheckBox, ComboBox, Container, PushButton
 from napari.utils.notifications import show_error, show_info
 
 from ..core.reconstruct import iter_reconstruct_3d
-from ._layers import bond_vectors3d, points3d, points_from_model, upsert
+from ._layers import bond_vectors3d, points3d, points_edited, upsert
 from ._plots import PlotCanvas, plot_colorbar, plot_traces, wrapped_label
 from ._state import (
     ATOMS_3D,
@@ -60,8 +60,7 @@ class ReconstructWidget(Container):
                     m = s.models[k] = model_from_layer(self.viewer.layers[atoms_name(k)])
                 if m is None:
                     raise ValueError(f"fit the atoms of view {k} first")
-                d = np.asarray(self.viewer.layers[atoms_name(k)].data)
-                if d.shape != (m.n_atoms, 2) or not np.allclose(d, points_from_model(m)):
+                if points_edited(self.viewer.layers[atoms_name(k)], m):
                     raise ValueError(f"the atoms of view {k} were edited: press 'Refine from "
                                      f"current points' in Fit atoms first")
         except (ValueError, KeyError) as exc:

@@ -9,7 +9,7 @@ from napari.utils.notifications import show_error, show_info
 from ..core.prepare import high_pass
 from ._layers import pixel_size_of, upsert, view_from_layers
 from ._plots import wrapped_label
-from ._state import load_settings, mask_name, save_settings, session
+from ._state import load_settings, mask_layer, mask_name, save_settings, session
 
 
 class ViewsWidget(Container):
@@ -86,10 +86,9 @@ class ViewsWidget(Container):
             if not self.pixel[k].value:
                 raise ValueError(f"the pixel size of view {k} is missing: type it in Å per "
                                  f"pixel (field of view / number of pixels)")
-            shapes = (self.viewer.layers[mask_name(k)] if mask_name(k) in self.viewer.layers
-                      else None)
             out[k] = view_from_layers(self.viewer.layers[name], self.pixel[k].value,
-                                      self.tilt[k].value, shapes, name=f"view {k}")
+                                      self.tilt[k].value, mask_layer(self.viewer, k),
+                                      name=f"view {k}")
         if self.image[1].value == self.image[2].value:
             raise ValueError("views 1 and 2 are the same layer: pick the two images")
         return out

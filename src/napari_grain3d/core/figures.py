@@ -13,22 +13,36 @@ __all__ = ["fit2d_figure", "reconstruction_figure"]
 _PHASE_COLOURS = {"init": "0.5", "structure": "k", "aberration": "tab:red", "refine": "tab:blue"}
 
 
-def fit2d_figure(view, model, path, truth_A=None, crop_A=25.0):
-    """Image with fitted atoms, a zoom, and σ against step coloured by phase."""
-    import io
-
+def _figure(figsize):
+    """A matplotlib Figure on the Agg backend (no GUI needed)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
 
+    return Figure(figsize=figsize, dpi=110)
+
+
+def _save(fig, path) -> Path:
+    """Lay out and write ``fig`` as PNG to ``path``, atomically."""
+    import io
+
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    atomic_write_bytes(Path(path), buf.getvalue())
+    return Path(path)
+
+
+def fit2d_figure(view, model, path, truth_A=None, crop_A=25.0):
+    """Image with fitted atoms, a zoom, and σ against step coloured by phase."""
     from .prepare import high_pass
 
     P = view.pixel_size
     img = high_pass(view.image, P, mask=view.mask)
     H, W = view.shape
     ext = (-0.5 * P, (W - 0.5) * P, (H - 0.5) * P, -0.5 * P)
-    fig = Figure(figsize=(15, 5), dpi=110)
+    fig = _figure((15, 5))
     ax = fig.subplots(1, 3)
     lo, hi = np.nanpercentile(img, [1, 99.5])
     for a, zoom in ((ax[0], False), (ax[1], True)):
@@ -63,27 +77,17 @@ def fit2d_figure(view, model, path, truth_A=None, crop_A=25.0):
     ax[2].set_ylabel("σ")
     ax[2].legend(fontsize=8)
     ax[2].set_title("convergence")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    atomic_write_bytes(Path(path), buf.getvalue())
-    return Path(path)
+    return _save(fig, path)
 
 
 def reconstruction_figure(rec, path):
     """Top view coloured by z with bonds, side view across the boundary, z
     along the boundary, and the σ traces of both 3D phases."""
-    import io
-
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     from matplotlib.collections import LineCollection
-    from matplotlib.figure import Figure
 
     m, rep = rec.model, rec.report
     r = m.positions
-    fig = Figure(figsize=(16, 4.6), dpi=110)
+    fig = _figure((16, 4.6))
     ax = fig.subplots(1, 4)
     lo, hi = np.percentile(r[:, 2], [1, 99])
     if len(m.bonds):
@@ -121,8 +125,4 @@ def reconstruction_figure(rec, path):
     ax[3].set_yscale("log")
     ax[3].legend(fontsize=8)
     ax[3].set_title("3D convergence")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    atomic_write_bytes(Path(path), buf.getvalue())
-    return Path(path)
+    return _save(fig, path)

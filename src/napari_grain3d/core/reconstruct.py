@@ -173,7 +173,6 @@ class _Geometry:
         return D1, D2
 
     def views(self, th):
-        M1, M2 = self.matrices(th)
         g1 = ViewGeometry(self.tilt1, float(th[1]))
         g2 = ViewGeometry(float(th[0]), float(th[1]), float(th[2]), float(np.exp(th[3])),
                           (float(th[4]), float(th[5])))
