@@ -1,0 +1,78 @@
+"""Settings of the 2D fit."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..probe import PROBE_PARAM_KEYS
+from ..types import ProbeParams
+
+N_PROBE = len(PROBE_PARAM_KEYS)
+BOND_A = 1.42             # C–C bond: the spacing split and push moves assume
+
+
+@dataclass
+class FitSettings:
+    """Parameters of the 2D fit (lengths in Å).
+
+    Attributes
+    ----------
+    probe : starting :class:`ProbeParams` (voltage, aperture, aberrations,
+        source size).  ``C30`` stays fixed.
+    init : ``"peaks"`` (matched-filter peaks), ``"empty"`` (no atoms, as in
+        the paper) or an (N, 2) array of ``(x, y)`` positions in Å.
+    noise : ``"auto"``, ``"poisson"`` (raw counts) or ``"gaussian"``.
+    r_cut_A, r_nbr_A : the paper's move radius and merge radius.
+    fit_aberrations, fit_source_size : refine the probe.
+    per_atom_intensity : refine one intensity per atom; by default one scale
+        times ``Z**gamma`` (for an all-carbon sheet the extra freedom only lets
+        an atom swallow a neighbour at low dose).
+    gamma : exponent of the ``Z**gamma`` contrast.
+    radius_A, oversample : footprint radius and table oversampling.
+    max_rounds : structure/refinement rounds at most.
+    uniform_trials : uniformly placed trials per round (the paper's proposals).
+    aberration_trials : stochastic aberration trials per round.
+    refine_maxiter : Gauss–Newton iterations per refinement.
+    seed : random seed; the same seed gives the same result.
+    high_pass_A : if set, fit the high-pass filtered image (Gaussian of this
+        width in Å subtracted, as the paper does for experimental images with
+        long-range intensity variations); the noise model is then Gaussian.
+        Leave unset for raw counts, whose statistics the filter would destroy.
+    """
+
+    probe: ProbeParams = field(default_factory=ProbeParams)
+    init: object = "peaks"
+    noise: str = "auto"
+    r_cut_A: float = 0.5
+    r_nbr_A: float = 1.0
+    fit_aberrations: bool = True
+    fit_source_size: bool = True
+    per_atom_intensity: bool = False
+    gamma: float = 1.6
+    radius_A: float = 2.5
+    oversample: int = 8
+    max_rounds: int = 4
+    uniform_trials: int = 2000
+    aberration_trials: int = 30
+    refine_maxiter: int = 6
+    seed: int = 0
+    high_pass_A: float | None = None
+
+    def __post_init__(self):
+        if isinstance(self.probe, dict):
+            self.probe = ProbeParams(**self.probe)
+        if self.noise not in ("auto", "poisson", "gaussian"):
+            raise ValueError(f"noise must be 'auto', 'poisson' or 'gaussian', got {self.noise!r}")
+        if not 0 < self.r_cut_A <= 0.5:
+            raise ValueError(f"r_cut_A must be in (0, 0.5] Å (paper), got {self.r_cut_A}")
+        if not 0 < self.r_nbr_A <= 1.0:
+            raise ValueError(f"r_nbr_A must be in (0, 1] Å (paper), got {self.r_nbr_A}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["probe"] = self.probe.to_dict()
+        if not isinstance(self.init, str):
+            d["init"] = f"given positions ({len(np.asarray(self.init))} atoms)"
+        return d

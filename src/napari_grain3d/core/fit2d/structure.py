@@ -1,0 +1,264 @@
+"""The stochastic structure phase: the paper's move/add/merge rule, priced locally,
+plus removal, split and push moves."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import ndimage as ndi
+from scipy.spatial import cKDTree
+
+from .. import _kernels
+from .problem import _Problem, _find_peaks
+from .settings import BOND_A
+
+SPLIT_ABOVE = 0.9        # atoms brighter than this × median are tried as two
+
+
+class _Structure:
+    """Mutable atom list with the current model image, for stochastic trials."""
+
+    def __init__(self, prob: _Problem, table, pos, amp, bg, rng):
+        self.prob, self.table, self.rng = prob, table, rng
+        self.pos = [tuple(p) for p in np.asarray(pos, float).reshape(-1, 2)]
+        self.amp = list(np.asarray(amp, float))
+        self.model = prob.model(np.asarray(pos, float).reshape(-1, 2),
+                                np.asarray(amp, float), bg, table)
+        self.sigma = prob.loss(self.model)
+        self.r_cut = prob.s.r_cut_A / prob.P
+        self.r_nbr = prob.s.r_nbr_A / prob.P
+        self.accepted = {"add": 0, "move": 0, "merge": 0, "remove": 0}
+        self.changed_in_field = 0      # adds, merges and removals inside the image
+
+    def _in_field(self, xy):
+        H, W = self.prob.data.shape
+        return -0.5 <= xy[0] <= W - 0.5 and -0.5 <= xy[1] <= H - 0.5
+
+    def _delta(self, pos, amp, apply):
+        t, p = self.table, self.prob
+        return _kernels.local_delta(
+            self.model, p.data, p.valid, np.asarray(pos, float).reshape(-1, 2),
+            np.asarray(amp, float), t.T, t.oversample, t.radius, p.poisson, apply)
+
+    def _tree(self):
+        return cKDTree(np.asarray(self.pos)) if self.pos else None
+
+    def typical_amp(self):
+        return float(np.median(self.amp)) if self.amp else None
+
+    def trial_at(self, xy, amp_new, tree=None, push_to=None):
+        """The paper's rule at position ``xy``; returns True if accepted.  With
+        ``push_to`` (pixels), an add that the merge rule turns down is tried
+        once more with the neighbour pushed out to that distance."""
+        tree = tree if tree is not None else self._tree()
+        xy = (float(xy[0]), float(xy[1]))
+        j = None
+        if tree is not None:
+            d, j = tree.query(xy)
+            if not np.isfinite(d) or d > self.r_cut or j >= len(self.pos):
+                j = None
+        changes_pos, changes_amp = [], []
+        if j is not None:                       # move atom j to xy
+            kind = "move"
+            changes_pos += [self.pos[j], xy]
+            changes_amp += [-self.amp[j], self.amp[j]]
+            a_here = self.amp[j]
+            exclude = {j}
+        else:
+            kind = "add"
+            changes_pos.append(xy)
+            changes_amp.append(amp_new)
+            a_here = amp_new
+            exclude = set()
+        # merge with a neighbour closer than r_nbr: the pair becomes one atom
+        k = None
+        if tree is not None:
+            for kk in tree.query_ball_point(xy, self.r_nbr):
+                if kk not in exclude and kk < len(self.pos):
+                    k = kk
+                    break
+        if k is not None:
+            kind = "merge"
+            mid = ((xy[0] + self.pos[k][0]) / 2, (xy[1] + self.pos[k][1]) / 2)
+            a_mid = max(a_here, self.amp[k])
+            changes_pos = changes_pos[:-1] + [self.pos[k], mid]
+            changes_amp = changes_amp[:-1] + [-self.amp[k], a_mid]
+        dL = self._delta(changes_pos, changes_amp, False)
+        if dL < 0:
+            self._delta(changes_pos, changes_amp, True)
+            self.sigma += dL
+            if kind == "move":
+                self.pos[j] = xy
+            elif kind == "add":
+                self.pos.append(xy)
+                self.amp.append(amp_new)
+            else:
+                if j is not None:
+                    drop = sorted({j, k}, reverse=True)
+                else:
+                    drop = [k]
+                for d_ in drop:
+                    del self.pos[d_]
+                    del self.amp[d_]
+                self.pos.append(mid)
+                self.amp.append(a_mid)
+            self.accepted[kind] += 1
+            if kind != "move" and self._in_field(xy):
+                self.changed_in_field += 1
+            return True
+        if push_to is not None and kind == "merge" and j is None:
+            return self._add_and_push(xy, amp_new, push_to, tree)
+        return False
+
+    def _add_and_push(self, xy, amp_new, dist, tree):
+        """Add an atom at ``xy`` and push every atom closer than 0.85·``dist``
+        out to ``dist`` from it: where neighbours have drifted into the hole
+        of a missing atom, the merge rule alone would never let it back in."""
+        near = [k for k in tree.query_ball_point(xy, 0.85 * dist) if k < len(self.pos)]
+        change, amps, moved = [xy], [amp_new], []
+        for k in near:
+            pk = self.pos[k]
+            v = np.array([pk[0] - xy[0], pk[1] - xy[1]])
+            n = np.hypot(*v)
+            if n == 0:
+                return False
+            new_k = (xy[0] + v[0] / n * dist, xy[1] + v[1] / n * dist)
+            # the neighbours had taken the missing atom's intensity: reset it
+            change += [pk, new_k]
+            amps += [-self.amp[k], amp_new]
+            moved.append((k, new_k))
+        dL = self._delta(change, amps, False)
+        if dL >= 0:
+            return False
+        self._delta(change, amps, True)
+        self.sigma += dL
+        for k, new_k in moved:
+            self.pos[k] = new_k
+            self.amp[k] = amp_new
+        self.pos.append(xy)
+        self.amp.append(amp_new)
+        self.accepted["add"] += 1
+        self.changed_in_field += self._in_field(xy)
+        return True
+
+    def try_remove(self, j):
+        dL = self._delta([self.pos[j]], [-self.amp[j]], False)
+        if dL < 0:
+            self._delta([self.pos[j]], [-self.amp[j]], True)
+            self.sigma += dL
+            self.changed_in_field += self._in_field(self.pos[j])
+            del self.pos[j]
+            del self.amp[j]
+            self.accepted["remove"] += 1
+            return True
+        return False
+
+    def try_split(self, j, a_new, half_sep, n_dir=6):
+        """Replace atom j by two atoms ``2·half_sep`` apart through its place,
+        in the best of ``n_dir`` directions, if that lowers the error.  The
+        paper's merge rule can never undo a pair that the start fused into
+        one atom; this move can."""
+        c = self.pos[j]
+        best = (0.0, None)
+        for k in range(n_dir):
+            ang = np.pi * k / n_dir
+            u = (half_sep * math.cos(ang), half_sep * math.sin(ang))
+            p1 = (c[0] + u[0], c[1] + u[1])
+            p2 = (c[0] - u[0], c[1] - u[1])
+            dL = self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], False)
+            if dL < best[0]:
+                best = (dL, (p1, p2))
+        if best[1] is None:
+            return False
+        p1, p2 = best[1]
+        self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], True)
+        self.sigma += best[0]
+        del self.pos[j]
+        del self.amp[j]
+        self.pos += [p1, p2]
+        self.amp += [a_new, a_new]
+        self.accepted["split"] = self.accepted.get("split", 0) + 1
+        self.changed_in_field += self._in_field(c)
+        return True
+
+    def arrays(self):
+        return np.asarray(self.pos, float).reshape(-1, 2), np.asarray(self.amp, float)
+
+
+def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
+    """One stochastic structure round; yields progress; returns new (pos, amp, changed)."""
+    st = _Structure(prob, table, pos, amp, bg, rng)
+    H, W = prob.data.shape
+    a0 = st.typical_amp() or default_amp
+    # 1. atoms the data do not support (from the end, so indices stay valid)
+    for j in range(len(st.pos) - 1, -1, -1):
+        st.try_remove(j)
+    yield st
+    # 1b. atoms brighter than one: try two atoms a bond apart in their place
+    amps = np.asarray(st.amp)
+    bright = np.nonzero(amps > SPLIT_ABOVE * np.median(amps))[0] if len(amps) else []
+    for j in sorted(bright, reverse=True):
+        st.try_split(int(j), a0, 0.5 * BOND_A / prob.P)
+    # 2. residual-guided trials: where the data exceed the model by an atom
+    rows, cols, vals = _find_peaks(prob, prob.data - st.model, min_sep_A=0.7)
+    tree = st._tree()
+    bond_px = BOND_A / prob.P
+    for rr, cc in zip(rows[vals > 0.3 * a0 * table.peak], cols[vals > 0.3 * a0 * table.peak]):
+        if st.trial_at((cc, rr), a0, tree, push_to=bond_px):
+            tree = st._tree()
+    yield st
+    # 2b. three atoms closer than 1.9 Å to each other (a three-membered ring,
+    # which sp² carbon does not form) usually surround a missing atom whose
+    # neighbours drifted into its hole: try it at their centroid
+    pos_now, _ = st.arrays()
+    if len(pos_now) >= 3:
+        tri_tree = cKDTree(pos_now)
+        pairs = tri_tree.query_pairs(1.9 / prob.P)
+        nb = {}
+        for a_, b_ in pairs:
+            nb.setdefault(a_, set()).add(b_)
+            nb.setdefault(b_, set()).add(a_)
+        triangles = {tuple(sorted((a_, b_, c_))) for a_, b_ in pairs
+                     for c_ in nb[a_] & nb[b_]}
+        cents = [pos_now[list(t)].mean(axis=0) for t in triangles]
+        tree = st._tree()
+        for c in cents:
+            if st.trial_at(tuple(c), a0, tree, push_to=bond_px):
+                tree = st._tree()
+    yield st
+    # 3. the paper's uniform trials over the field and, with a density that
+    # finds the atoms just outside it (they image into the edge pixels), over
+    # a band one footprint radius wide around it
+    R = table.radius
+    band_area = 2 * R * (H + W + 2 * R)
+    n_band = int(n_uniform * band_area / (H * W)) * 20
+    xs = np.r_[rng.uniform(-0.5, W - 0.5, n_uniform), rng.uniform(-R, W - 1 + R, n_band)]
+    ys = np.r_[rng.uniform(-0.5, H - 0.5, n_uniform), rng.uniform(-R, H - 1 + R, n_band)]
+    in_band = np.r_[np.zeros(n_uniform, bool), np.ones(n_band, bool)]
+    outside = (xs < -0.5) | (xs > W - 0.5) | (ys < -0.5) | (ys > H - 0.5)
+    keep = ~in_band | outside
+    tree = st._tree()
+    for x_, y_, band in zip(xs[keep], ys[keep], in_band[keep]):
+        if st.trial_at((x_, y_), a0, tree, push_to=None if band else bond_px):
+            tree = st._tree()
+    yield st
+    return st
+
+
+def _drop_outside(prob, pos, amp):
+    """Drop atoms the data cannot see: centres more than a footprint radius
+    outside the field or from any valid pixel, or with no intensity left.
+    Edge atoms stay: they image into the field (the paper keeps them as
+    background)."""
+    H, W = prob.data.shape
+    if not len(pos):
+        return pos, amp
+    m = prob.s.radius_A / prob.P
+    inside = ((pos[:, 0] >= -m) & (pos[:, 0] <= W - 1 + m)
+              & (pos[:, 1] >= -m) & (pos[:, 1] <= H - 1 + m))
+    near = ndi.maximum_filter(prob.valid, size=2 * int(round(m)) + 1)
+    ri = np.clip(np.round(pos[:, 1]).astype(int), 0, H - 1)
+    ci = np.clip(np.round(pos[:, 0]).astype(int), 0, W - 1)
+    keep = inside & near[ri, ci] & (amp > 1e-3 * max(np.median(amp), 1e-12))
+    return pos[keep], amp[keep]

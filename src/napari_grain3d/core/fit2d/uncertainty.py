@@ -1,0 +1,75 @@
+"""Cramér–Rao uncertainties of the 2D fit from the Fisher information."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .. import _kernels
+from ..probe import PROBE_PARAM_KEYS
+from .refine import _global_images, _GNSystem, _pcg
+from .settings import N_PROBE
+
+UNCERTAINTY_RTOL = 3e-3   # CG tolerance of the Schur solves (their error enters squared)
+
+
+def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
+    """Cramér–Rao standard deviations: per atom (col, row) and of the probe params."""
+    table = prob.table(pvec, derivatives=True)
+    pos = np.ascontiguousarray(pos, float)
+    amp = np.ascontiguousarray(amp, float)
+    model = prob.model(pos, amp, bg, table)
+    iv = prob.inv_var(model, pos, amp)
+    N = len(pos)
+    S, R = table.oversample, table.radius
+    tree = cKDTree(pos)
+    nbrs = tree.query_ball_point(pos, r_local_A / prob.P)
+    ptr = np.zeros(N + 1, np.int64)
+    ptr[1:] = np.cumsum([len(n) for n in nbrs])
+    idx = np.fromiter((k for n in nbrs for k in sorted(n)), np.int64, count=ptr[-1])
+    blocks = np.zeros((ptr[-1], 3, 3))
+    _kernels.fisher_blocks(pos, amp, table.T, table.Tx, table.Ty, S, R, iv, ptr, idx, blocks)
+    lookup = {}
+    for i in range(N):
+        for p in range(ptr[i], ptr[i + 1]):
+            lookup[(i, int(idx[p]))] = p
+    sig = np.full((N, 2), np.nan)
+    for i in range(N):
+        local = idx[ptr[i]:ptr[i + 1]]
+        m = len(local)
+        F = np.zeros((3 * m, 3 * m))
+        for a, ia in enumerate(local):
+            for b, ib in enumerate(local):
+                p = lookup.get((int(ia), int(ib)))
+                if p is not None:
+                    F[3 * a:3 * a + 3, 3 * b:3 * b + 3] = blocks[p]
+        a = int(np.nonzero(local == i)[0][0])
+        F[np.diag_indices_from(F)] += 1e-12 * (np.trace(F) / len(F) + 1e-300)
+        try:
+            C = np.linalg.inv(F)
+            sig[i] = np.sqrt(np.abs(np.diag(C)[3 * a:3 * a + 2]))
+        except np.linalg.LinAlgError:
+            pass
+    probe_sig = {}
+    if with_probe:
+        # Exact Schur complement of the atoms (coupled to each other through
+        # overlapping footprints): the probe's uncertainty includes every
+        # collective atom motion that mimics it (coma looks like a shift).
+        G = _global_images(prob, pos, amp, table, np.ones(N_PROBE, bool), True, None)
+        fisher = _GNSystem(prob, pos, amp, table, G, iv, np.zeros_like(model), True,
+                           floor_scale=1e-6)
+        M = fisher.atom_preconditioner()
+        rhs = fisher.H_ga.reshape(N, len(G), 3).transpose(1, 0, 2).reshape(len(G), -1)
+        X = _pcg(fisher.atom_matvec, M, rhs, 60, UNCERTAINTY_RTOL)          # (ng, 3N)
+        Sg = fisher.H_gg - rhs @ X.T
+        try:
+            cov = np.linalg.inv(0.5 * (Sg + Sg.T))
+            keys = ("background",) + PROBE_PARAM_KEYS
+            probe_sig = {k_: float(np.sqrt(abs(v))) for k_, v in zip(keys, np.diag(cov))}
+            # positions inherit the globals' uncertainty through their coupling
+            Xa = X.T.reshape(N, 3, len(G))[:, :2, :]
+            extra = np.einsum("nag,gh,nah->na", Xa, cov, Xa)
+            sig = np.sqrt(sig**2 + extra)
+        except np.linalg.LinAlgError:
+            probe_sig = {}
+    return sig * prob.P, probe_sig
