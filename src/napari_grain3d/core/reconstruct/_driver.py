@@ -1,0 +1,251 @@
+"""The driver: identification, phase 1, phase 2, uncertainties and the Model3D."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from ..fit2d import Progress, _drive, relay
+from ..identify import Identification, eligible_atoms, identify_atoms
+from ..network import bond_network
+from ..types import FitTrace, Model2D, Model3D, View
+from ._phase1 import _Geometry, _gauge_rows, _iter_phase1, _phase1_residual, _solve_atoms
+from ._phase2 import _ImageView, _iter_phase2, _laplacian
+from ._settings import N_GEOM, ReconstructionError, ReconstructSettings
+
+
+def _check_views(view1, model1, view2, model2):
+    for k, (v, m) in enumerate(((view1, model1), (view2, model2)), 1):
+        if not isinstance(v, View):
+            raise TypeError(f"view{k} must be a napari_grain3d View")
+        if not isinstance(m, Model2D):
+            raise TypeError(f"model{k} must be the Model2D fitted to view {k}")
+        if tuple(m.image_shape) != tuple(v.shape) or not np.isclose(m.pixel_size,
+                                                                    v.pixel_size):
+            raise ReconstructionError(
+                f"model{k} was fitted to a {m.image_shape} image at {m.pixel_size} Å/px, "
+                f"but view{k} is {v.shape} at {v.pixel_size} Å/px: pass the view the model "
+                f"was fitted to")
+
+
+def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model2D,
+                        settings: ReconstructSettings | None = None,
+                        identification: Identification | None = None, **kwargs):
+    """Generator form of :func:`reconstruct_3d`: yields :class:`Progress`,
+    returns the :class:`Model3D`."""
+    s = settings or ReconstructSettings()
+    if kwargs:
+        s = replace(s, **kwargs)
+    _check_views(view1, model1, view2, model2)
+    t0 = time.perf_counter()
+    timings = {}
+    warnings = []
+
+    # identification
+    el1 = eligible_atoms(model1.positions, view1.pixel_size, view1.shape, view1.valid, s.edge_A)
+    el2 = eligible_atoms(model2.positions, view2.pixel_size, view2.shape, view2.valid, s.edge_A)
+    net1 = bond_network(model1.positions)
+    if identification is None:
+        net2 = bond_network(model2.positions)
+        # a mapped bond's end moves by the noise of four coordinates
+        sig = float(np.nanmedian(np.r_[model1.uncertainties.ravel(),
+                                       model2.uncertainties.ravel()]))
+        sig = sig if np.isfinite(sig) else 0.05
+        tol = s.identify_tol_A or float(np.clip(6 * sig, 0.45, 1.0))
+        identification = identify_atoms(
+            model1.positions, model2.positions, s.tilt1_deg, s.tilt2_deg, s.axis_deg,
+            net1, net2, el1, el2, tol_A=tol, seed=s.seed,
+            drift_A=max(1.0, 5 * np.sqrt(2) * sig))
+    idn = identification
+    warnings += idn.warnings
+    if idn.matched_fraction < s.min_matched_fraction:
+        raise ReconstructionError(
+            f"identification failed: only {idn.matched_fraction:.0%} of the atoms in the "
+            f"overlap of the two views were identified (at least "
+            f"{s.min_matched_fraction:.0%} needed). Check the tilts and axis, the masks, and "
+            f"that the 2D models are clean (spurious atoms break the bond network).")
+    pairs = idn.pairs[el1[idn.pairs[:, 0]] & el2[idn.pairs[:, 1]]]
+    if len(pairs) < s.min_pairs:
+        raise ReconstructionError(
+            f"only {len(pairs)} atoms are identified in both views (at least {s.min_pairs} "
+            f"needed): do the views show the same area, and are the nominal tilts and axis "
+            f"right?")
+    timings["identify"] = time.perf_counter() - t0
+    yield Progress("identify", 0, float("nan"), len(pairs), 0.05,
+                   f"{len(pairs)} atoms identified ({idn.matched_fraction:.1%} of the overlap)")
+
+    i1, i2 = pairs[:, 0], pairs[:, 1]
+    obs = (model1.positions[i1], model2.positions[i2])
+    w = []
+    for m, i in ((model1, i1), (model2, i2)):
+        sig = np.asarray(m.uncertainties, float)[i]
+        sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
+        w.append(1.0 / sig**2)
+    F = _gauge_rows(obs[0], s.tilt_gauge == "level")
+    geom = _Geometry(s.tilt1_deg)
+    # start: nominal tilt and axis, view 2's rotation/scale/shift from the identification
+    th0 = np.array([s.tilt2_deg, s.axis_deg, idn.rotation_deg, np.log(idn.scale),
+                    *idn.shift_A])
+    free = np.full(N_GEOM, s.refine_geometry)
+    if s.tilt_gauge == "nominal":
+        free[:2] = False
+    trace1, trace2 = FitTrace(), FitTrace()
+
+    # phase 1; then atoms whose two views disagree (a wrong partner) go to the
+    # background and phase 1 runs again without them
+    t1 = time.perf_counter()
+    n_outliers = 0
+    for attempt in range(2):
+        th, r = yield from relay(
+            _iter_phase1(geom, th0, obs, w, F, free, s.max_iter_positions, trace1, t0),
+            lambda chi2: Progress("positions", len(trace1.step), chi2, len(pairs), 0.1,
+                                  f"phase 1: χ² {chi2:.4g} over {4 * len(pairs)} "
+                                  f"coordinates"))
+        per_atom = _phase1_residual(geom, th, obs, w, F)[0].reshape(2, -1, 2)
+        per_atom = np.sum(per_atom**2, axis=(0, 2))
+        bad = per_atom > s.outlier_chi2
+        if attempt or not bad.any() or bad.mean() > 0.2:
+            break
+        n_outliers = int(bad.sum())
+        keep = ~bad
+        pairs, i1, i2 = pairs[keep], i1[keep], i2[keep]
+        obs = (obs[0][keep], obs[1][keep])
+        w = [w[0][keep], w[1][keep]]
+        F = _gauge_rows(obs[0], s.tilt_gauge == "level")
+        th0 = th
+    timings["phase1_positions"] = time.perf_counter() - t1
+    chi2_1 = float(trace1.sigma[-1])
+    # 4 coordinates per atom fix 3: one redundant number per atom (its position
+    # along the tilt axis, the same in both views) measures the consistency
+    red = chi2_1 / max(len(pairs) - N_GEOM, 1)
+    if red > s.max_reduced_chi2:
+        raise ReconstructionError(
+            f"the two 2D models are not two views of one 3D structure: the reduced χ² of "
+            f"phase 1 is {red:.3g} (≈ 1 or less expected; the along-axis positions disagree "
+            f"by {np.sqrt(red):.2g}× their noise). The identification is probably wrong (views "
+            f"that do not overlap, a periodic boundary, inconsistent pixel sizes) or the tilt "
+            f"axis is off; check --tilt-axis, --pixel-size2 and the identified pairs.")
+    if n_outliers:
+        warnings.append(f"{n_outliers} identified atoms disagreed between the views by more "
+                        f"than {np.sqrt(s.outlier_chi2):.0f}σ and were left out of the model")
+
+    # phase 2
+    bonds = _model_bonds(net1, i1)
+    Lz = None
+    if s.prior == "bending":
+        # in the loss's units: deviance, or squared counts for Gaussian noise
+        var = [1.0 if m.params.get("noise_model") == "poisson" else
+               m.sigma / max(m.params.get("n_valid_pixels", 1), 1) for m in (model1, model2)]
+        Lz = _laplacian(len(r), bonds, s.prior_sigma_A / np.sqrt(np.mean(var)))
+    views = None
+    if s.image_phase:
+        t2 = time.perf_counter()
+        views = [_ImageView(view1, model1, i1, s.fit_aberrations),
+                 _ImageView(view2, model2, i2, s.fit_aberrations)]
+        th, r = yield from relay(
+            _iter_phase2(views, geom, th, r, free, Lz, F, s.max_iter_images, trace2, t0),
+            lambda L: Progress("images", len(trace2.step), L, len(pairs), 0.5,
+                               f"phase 2: image error {L:.6g}"))
+        timings["phase2_images"] = time.perf_counter() - t2
+
+    # uncertainties: the two-view Cramér–Rao limit from both 2D fits
+    _, H = _solve_atoms(geom, th, obs, w, F)
+    cov = np.linalg.inv(H)
+    unc = np.sqrt(np.einsum("nii->ni", cov))
+    g1, g2 = geom.views(th)
+    residuals = {}
+    for k, (g, o, m, vw) in enumerate(((g1, obs[0], model1, view1), (g2, obs[1], model2,
+                                                                        view2)), 1):
+        d = g.project(r) - o
+        res = dict(position_rms_A=float(np.sqrt(np.mean(d**2))),
+                   position_chi2_per_coord=float(np.mean(d**2 * w[k - 1])))
+        if views is not None:
+            v = views[k - 1]
+            M, t = (g.matrix(), np.asarray(g.shift_A))
+            res["image_sigma"] = float(v.loss(M, t, r))
+            res["image_sigma_2d_fit"] = float(m.sigma)
+            res["n_valid_pixels"] = int(v.prob.n_valid)
+            res["noise_model"] = v.prob.noise
+        residuals[f"view{k}"] = res
+    residuals["phase1_chi2"] = chi2_1
+    residuals["phase1_reduced_chi2"] = red
+    residuals["n_outliers"] = n_outliers
+    if abs(g2.scale - 1) > 0.05:
+        warnings.append(f"view 2 appears magnified {g2.scale:.3f}× relative to view 1: the "
+                        f"pixel sizes given ({view1.pixel_size:.4g}, {view2.pixel_size:.4g} Å) "
+                        f"are inconsistent; view 2's is about "
+                        f"{view2.pixel_size * g2.scale:.4g} Å")
+    d_axis = (g2.axis_deg - s.axis_deg + 180.0) % 360.0 - 180.0
+    if abs(d_axis) > 15:
+        raise ReconstructionError(
+            f"the refined tilt axis ({g2.axis_deg:.1f}°) is {abs(d_axis):.0f}° from the nominal "
+            f"{s.axis_deg}°: the identification is almost surely wrong (a lattice symmetry), "
+            f"or the axis given is. Check --tilt-axis; with tilt_gauge='nominal' the axis is "
+            f"held.")
+    if abs(d_axis) > 5:
+        warnings.append(f"refined tilt axis {g2.axis_deg:.2f}° is {abs(d_axis):.1f}° from the "
+                        f"nominal {s.axis_deg}° (a mean slope of the sample along the axis "
+                        f"does this in the 'level' gauge; see docs/conventions.md)")
+    if abs(g2.tilt_deg - s.tilt2_deg) > 3:
+        warnings.append(f"refined tilt {g2.tilt_deg:.2f}° is far from the nominal "
+                        f"{s.tilt2_deg}°: check the tilt values and their signs")
+    probes = [v.prob.probe_from(v.pvec) for v in views] if views else [model1.probe,
+                                                                       model2.probe]
+    params = s.to_dict()
+    params.update(identification=idn.summary(), n_model_atoms=int(len(r)),
+                  n_background_view1=int(model1.n_atoms - len(r)),
+                  n_background_view2=int(model2.n_atoms - len(r)),
+                  gauge=("least-squares plane of z over view 1's (x, y) is z = 0; tilt2 and "
+                         "axis refined" if s.tilt_gauge == "level" else
+                         "mean z = 0; tilt2 and axis held at nominal, mean slope measured"),
+                  pixel_size1_A=view1.pixel_size, pixel_size2_A=view2.pixel_size)
+    timings["total"] = time.perf_counter() - t0
+    model = Model3D(
+        positions=r, uncertainties=unc, Z=np.asarray(model1.Z)[i1], index1=i1, index2=i2,
+        bonds=bonds, geometry1=g1, geometry2=g2, probes=probes,
+        backgrounds=[v.bg for v in views] if views else [model1.background, model2.background],
+        scales=[v.scale for v in views] if views else [model1.scale, model2.scale],
+        trace1=trace1, trace2=trace2, residuals=residuals, timings_s=timings,
+        params=params, warnings=warnings, runtime_s=timings["total"])
+    yield Progress("done", 0, float(trace2.sigma[-1] if trace2.sigma else chi2_1), len(r), 1.0,
+                   f"3D model of {len(r)} atoms")
+    return model
+
+
+def _model_bonds(net, index):
+    """Bonds of the view-1 network between model atoms, in model indices."""
+    where = -np.ones(net.n_atoms, int)
+    where[index] = np.arange(len(index))
+    b = where[net.bonds]
+    return b[(b >= 0).all(axis=1)]
+
+
+def reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model2D,
+                   settings: ReconstructSettings | None = None,
+                   identification: Identification | None = None, progress=None,
+                   **kwargs) -> Model3D:
+    """Reconstruct the 3D atom positions from two views and their 2D models.
+
+    Parameters
+    ----------
+    view1, view2 : the two :class:`View` s (images, pixel sizes, masks).
+    model1, model2 : their :class:`Model2D` from :func:`fit_atoms_2d`.
+    settings : :class:`ReconstructSettings` (nominal tilts and axis, …);
+        keyword arguments override its fields.
+    identification : a ready :class:`Identification` (e.g. corrected by hand);
+        found by :func:`identify_atoms` if not given.
+    progress : optional callable receiving each :class:`Progress`.
+
+    Returns
+    -------
+    Model3D
+
+    Examples
+    --------
+    >>> m3 = reconstruct_3d(v1, fit_atoms_2d(v1), v2, fit_atoms_2d(v2),
+    ...                     tilt1_deg=0, tilt2_deg=20, axis_deg=90)   # doctest: +SKIP
+    """
+    return _drive(iter_reconstruct_3d(view1, model1, view2, model2, settings,
+                                      identification, **kwargs), progress)

@@ -1,0 +1,143 @@
+"""Phase 1: the 3D atoms and the view geometry against both 2D models."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..geometry import view_matrix
+from ..types import ViewGeometry
+from ._settings import N_GEOM
+
+
+class _Geometry:
+    """θ = (β2, φ, ψ2, ln s2, t2x, t2y) with β1 fixed; projection matrices and
+    their derivatives."""
+
+    def __init__(self, tilt1):
+        self.tilt1 = float(tilt1)
+
+    def matrices(self, th):
+        M1 = view_matrix(self.tilt1, th[1])
+        M2 = view_matrix(th[0], th[1], th[2], np.exp(th[3]))
+        return M1, M2
+
+    def shifts(self, th):
+        return np.zeros(2), np.asarray(th[4:6], float)
+
+    def derivatives(self, th):
+        """dM1/dθ_j, dM2/dθ_j for the four angle-like parameters (2, 3) each."""
+        h = np.array([1e-4, 1e-4, 1e-4, 1e-6])
+        d1, d2 = [], []
+        for j in range(4):
+            tp, tm = np.array(th, float), np.array(th, float)
+            tp[j] += h[j]
+            tm[j] -= h[j]
+            (a1, a2), (b1, b2) = self.matrices(tp), self.matrices(tm)
+            d1.append((a1 - b1) / (2 * h[j]))
+            d2.append((a2 - b2) / (2 * h[j]))
+        return d1, d2
+
+    def point_jacobians(self, th, r):
+        """D_k (N, 2, 6): derivative of each atom's projection in view k w.r.t. θ."""
+        d1, d2 = self.derivatives(th)
+        N = len(r)
+        D1, D2 = np.zeros((N, 2, N_GEOM)), np.zeros((N, 2, N_GEOM))
+        for j in range(4):
+            D1[:, :, j] = r @ d1[j].T
+            D2[:, :, j] = r @ d2[j].T
+        D2[:, 0, 4] = D2[:, 1, 5] = 1.0
+        return D1, D2
+
+    def views(self, th):
+        g1 = ViewGeometry(self.tilt1, float(th[1]))
+        g2 = ViewGeometry(float(th[0]), float(th[1]), float(th[2]), float(np.exp(th[3])),
+                          (float(th[4]), float(th[5])))
+        return g1, g2
+
+
+def _gauge_rows(xy, level=True):
+    """Rows (3, N) of the gauge: Σ z = Σ z x̃ = Σ z ỹ = 0 (x̃, ỹ view-1 positions,
+    centred and scaled); only the first without ``level``."""
+    c = xy - xy.mean(axis=0)
+    c = c / max(float(np.std(c)), 1e-9)
+    rows = np.vstack([np.ones(len(xy)), c[:, 0], c[:, 1]]) if level else np.ones((1, len(xy)))
+    return rows / np.sqrt(len(xy))
+
+
+# --------------------------------------------------------------------------
+# phase 1: against the 2D positions
+
+
+def _solve_atoms(geom, th, obs, w, F):
+    """Atoms for a given geometry: per-atom weighted least squares with the
+    gauge rows ``F`` (3, N) on z as exact constraints.  Returns (r, H)."""
+    (M1, M2), (t1, t2) = geom.matrices(th), geom.shifts(th)
+    H = np.zeros((len(obs[0]), 3, 3))
+    b = np.zeros((len(obs[0]), 3))
+    for M, t, o, wk in ((M1, t1, obs[0], w[0]), (M2, t2, obs[1], w[1])):
+        H += np.einsum("ka,nk,kb->nab", M, wk, M)
+        b += np.einsum("ka,nk,nk->na", M, wk, o - t)
+    Hinv = np.linalg.inv(H)
+    r = np.einsum("nab,nb->na", Hinv, b)
+    G = (F * Hinv[:, 2, 2]) @ F.T
+    lam = np.linalg.solve(G, F @ r[:, 2])
+    r = r - Hinv[:, :, 2] * (F.T @ lam)[:, None]
+    return r, H
+
+
+def _phase1_residual(geom, th, obs, w, F):
+    r, _ = _solve_atoms(geom, th, obs, w, F)
+    (M1, M2), (t1, t2) = geom.matrices(th), geom.shifts(th)
+    res = [np.sqrt(w[0]) * (r @ M1.T + t1 - obs[0]), np.sqrt(w[1]) * (r @ M2.T + t2 - obs[1])]
+    return np.concatenate([x.ravel() for x in res]), r
+
+
+def _iter_phase1(geom, th, obs, w, F, free, max_iter, trace, t0):
+    """Levenberg–Marquardt over the free geometry numbers; yields the χ²."""
+    th = np.array(th, float)
+    # the paper's start: view 1's 2D model as a flat sheet (z = 0)
+    (M1, M2), (t1, t2) = geom.matrices(th), geom.shifts(th)
+    flat = np.c_[np.linalg.solve(M1[:, :2], (obs[0] - t1).T).T, np.zeros(len(obs[0]))]
+    res0 = np.concatenate([(np.sqrt(w[0]) * (flat @ M1.T + t1 - obs[0])).ravel(),
+                           (np.sqrt(w[1]) * (flat @ M2.T + t2 - obs[1])).ravel()])
+    trace.record(0, float(res0 @ res0), "flat start", len(flat), time.perf_counter() - t0)
+    res, r = _phase1_residual(geom, th, obs, w, F)
+    chi2 = float(res @ res)
+    trace.record(0, chi2, "positions", len(r), time.perf_counter() - t0)
+    yield chi2
+    steps = np.array([1e-3, 1e-3, 1e-3, 1e-6, 1e-4, 1e-4])
+    lam = 1e-3
+    idx = np.nonzero(free)[0]
+    for it in range(1, max_iter + 1):
+        if len(idx) == 0:
+            break
+        J = np.zeros((len(res), len(idx)))
+        for c, j in enumerate(idx):
+            tp, tm = th.copy(), th.copy()
+            tp[j] += steps[j]
+            tm[j] -= steps[j]
+            J[:, c] = (_phase1_residual(geom, tp, obs, w, F)[0]
+                       - _phase1_residual(geom, tm, obs, w, F)[0]) / (2 * steps[j])
+        A = J.T @ J
+        g = J.T @ res
+        improved = False
+        for _ in range(8):
+            d = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+            tn = th.copy()
+            tn[idx] += d
+            rn, r_new = _phase1_residual(geom, tn, obs, w, F)
+            c2 = float(rn @ rn)
+            if c2 < chi2:
+                improved = True
+                gain = chi2 - c2
+                th, res, r, chi2 = tn, rn, r_new, c2
+                lam = max(lam / 4, 1e-9)
+                break
+            lam *= 8
+        trace.record(it, chi2, "positions", len(r), time.perf_counter() - t0)
+        yield chi2
+        if not improved or gain < 1e-6 * max(chi2, 1.0):
+            break
+    return th, r

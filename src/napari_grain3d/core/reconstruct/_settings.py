@@ -1,0 +1,85 @@
+"""Settings and errors of the 3D reconstruction."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+N_GEOM = 6      # β2, φ, ψ2, ln s2, t2x, t2y
+
+
+class ReconstructionError(ValueError):
+    """The two views cannot give a 3D model."""
+
+
+@dataclass
+class ReconstructSettings:
+    """Parameters of the 3D reconstruction (degrees and Å).
+
+    Attributes
+    ----------
+    tilt1_deg, tilt2_deg : nominal sample tilts of the two views.
+    axis_deg : nominal tilt axis, from +x toward +y in view 1's frame.
+    refine_geometry : refine β2, φ and view 2's rotation, scale and shift.
+    image_phase : run phase 2 (fit against both images).
+    fit_aberrations : refine each view's probe in phase 2.
+    edge_A : atoms closer than this to an image edge or a masked pixel are
+        background, not model (their positions are poorly pinned).
+    min_pairs : fewer identified atoms than this is an error.
+    min_matched_fraction : identifying fewer of the atoms in the overlap than
+        this is a failed identification (an error, not a flat model).
+    outlier_chi2 : an atom whose four projected coordinates miss their 2D
+        positions by more than this χ² is a wrong partner (left out).
+    max_reduced_chi2 : above this reduced χ² of phase 1 the two models cannot
+        be one structure seen twice: an error.
+    max_iter_positions, max_iter_images : iteration caps of the two phases.
+    prior : ``None`` (default) or ``"bending"``: a penalty on each atom's
+        height above the mean of its bonded neighbours (the discrete
+        Laplacian of z, graphene's bending energy), of width ``prior_sigma_A``.
+    tilt_gauge : ``"level"`` (refine β2 and φ, the atoms' best-fit plane is
+        z = 0) or ``"nominal"`` (hold β2 and φ, measure the mean slope); see
+        the module notes for why both cannot be had.
+    identify_tol_A : how far a mapped bond may miss its partner (Å); by default
+        from the 2D models' uncertainties (0.45 Å at low noise, up to 1 Å).
+    seed : for the identification's RANSAC.
+    """
+
+    tilt1_deg: float = 0.0
+    tilt2_deg: float = 20.0
+    axis_deg: float = 0.0
+    refine_geometry: bool = True
+    image_phase: bool = True
+    fit_aberrations: bool = True
+    edge_A: float = 1.5
+    min_pairs: int = 20
+    min_matched_fraction: float = 0.5
+    outlier_chi2: float = 25.0
+    max_reduced_chi2: float = 4.0
+    max_iter_positions: int = 50
+    max_iter_images: int = 12
+    prior: str | None = None
+    prior_sigma_A: float = 0.1
+    identify_tol_A: float | None = None
+    tilt_gauge: str = "level"
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("tilt1_deg", "tilt2_deg", "axis_deg"):
+            v = getattr(self, name)
+            if not np.isfinite(v):
+                raise ValueError(f"{name} must be a finite angle in degrees, got {v!r}")
+        if abs(self.tilt1_deg) >= 80 or abs(self.tilt2_deg) >= 80:
+            raise ValueError("tilts must be within ±80° (the projection degenerates)")
+        if abs(self.tilt2_deg - self.tilt1_deg) < 1.0:
+            raise ValueError(
+                f"the tilts differ by {abs(self.tilt2_deg - self.tilt1_deg):.2g}°: two views "
+                f"at (nearly) the same tilt have no parallax and give no heights. Image the "
+                f"second view at a different tilt (the paper uses ~20°).")
+        if self.tilt_gauge not in ("level", "nominal"):
+            raise ValueError(f"tilt_gauge must be 'level' or 'nominal', got {self.tilt_gauge!r}")
+        if self.prior not in (None, "bending"):
+            raise ValueError(f"prior must be None or 'bending', got {self.prior!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
