@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from napari_grain3d.core.compare import deviation_3d
-from napari_grain3d.core.geometry import project, rotation_about_axis
+from napari_grain3d.core.geometry import mean_slope, project, rotation_about_axis
 from napari_grain3d.core.identify import IdentificationError
 from napari_grain3d.core.reconstruct import (ReconstructionError, ReconstructSettings,
                                              reconstruct_3d)
@@ -83,7 +83,8 @@ def test_exact_positions_give_the_exact_structure_nominal_gauge(kinked):
 
 def test_level_gauge_refines_tilt_and_axis(kinked):
     truth, m1, m2 = pair(kinked)
-    m3 = run(m1, m2, tilt2_deg=21.0, axis_deg=31.0)      # nominal values a degree off
+    m3 = run(m1, m2, tilt2_deg=21.0, axis_deg=31.0,      # nominal values a degree off
+             tilt_gauge="level")
     # the truth is level over all atoms, the gauge over the model's: close, not equal
     dev = deviation_3d(m3.positions, truth[m3.index1])
     assert dev["mean_in_plane_A"] < 2e-3 and dev["mean_out_of_plane_A"] < 0.05
@@ -164,5 +165,37 @@ def test_nominal_gauge_measures_a_real_sample_slope(kinked):
                        align=False)
     assert dev["mean_out_of_plane_A"] < 1e-4 and dev["mean_in_plane_A"] < 1e-4
     assert m3.geometry2.tilt_deg == 20.0 and m3.geometry2.axis_deg == 30.0
-    lev = run(m1, m2, tilt2_deg=20.0)
+    lev = run(m1, m2, tilt2_deg=20.0, tilt_gauge="level")
     assert abs(lev.geometry2.tilt_deg - 20.0) > 1.0     # absorbed the slope
+
+
+def test_prior_gauge_measures_the_slope_and_keeps_the_goniometer_tilt(kinked):
+    # the default gauge: a 5° slope (rotated, so bonds keep their length) about an
+    # axis neither along nor across the tilt axis is measured, not levelled away
+    tilted = kinked @ rotation_about_axis(5.0, 75.0).T
+    truth, m1, m2 = pair(tilted - tilted.mean(axis=0))
+    m3 = run(m1, m2, tilt2_deg=20.0)
+    assert m3.params["tilt_gauge"] == "prior"
+    t = truth[m3.index1] - [0, 0, truth[m3.index1, 2].mean()]
+    dev = deviation_3d(m3.positions, t, align=False)
+    assert dev["mean_out_of_plane_A"] < 1e-3 and dev["mean_in_plane_A"] < 1e-4
+    assert abs(m3.geometry2.tilt_deg - 20.0) < 0.01
+    sl = m3.params["sample_slope"]
+    true_sl = mean_slope(t, 30.0)
+    assert sl["measured"] and abs(sl["steepest_deg"] - true_sl["steepest_deg"]) < 0.01
+    assert 4.0 < sl["steepest_deg"] < 6.0
+    assert abs(sl["across_axis_deg"] - true_sl["across_axis_deg"]) < 0.01
+    # the positions cannot tell a slope across the axis from a tilt error: the
+    # tilt's uncertainty is the goniometer's, and the slope's too
+    assert m3.params["tilt2_sd_deg"] == pytest.approx(0.5, rel=0.05)
+    assert sl["across_axis_sd_deg"] == pytest.approx(0.5, rel=0.05)
+
+
+def test_prior_gauge_pulls_a_wrong_nominal_tilt_no_further_than_the_data_allow(kinked):
+    # nominal 1° off, stated accuracy 0.5°: the positions carry no information on
+    # the gauge, so the tilt stays at the nominal (a limitation, stated here)
+    truth, m1, m2 = pair(kinked)
+    m3 = run(m1, m2, tilt2_deg=21.0, tilt_accuracy_deg=0.5)
+    assert abs(m3.geometry2.tilt_deg - 21.0) < 0.05
+    with pytest.raises(ValueError, match="tilt_accuracy_deg"):
+        ReconstructSettings(tilt_accuracy_deg=0.0)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["rotation_about_axis", "in_plane", "view_matrix", "project",
-           "flat_compression"]
+           "flat_compression", "mean_slope"]
 
 
 def rotation_about_axis(tilt_deg: float, axis_deg: float) -> np.ndarray:
@@ -56,3 +56,26 @@ def flat_compression(tilt1_deg: float, tilt2_deg: float, axis_deg: float) -> np.
     v = np.array([-u[1], u[0]])
     ratio = np.cos(np.radians(tilt2_deg)) / np.cos(np.radians(tilt1_deg))
     return np.outer(u, u) + ratio * np.outer(v, v)
+
+
+def mean_slope(positions, axis_deg: float = 0.0) -> dict:
+    """Mean slope of a sheet: the least-squares plane ``z = c + gx x + gy y``
+    of 3D positions (N, 3) in Å.
+
+    Returns the slopes in degrees, ``atan`` of the plane's gradient along x,
+    along y, across the tilt axis (along ``v = (−sin φ, cos φ)``) and along it
+    (``u = (cos φ, sin φ)``), and the steepest slope and its direction
+    (degrees from +x toward +y, uphill).
+    """
+    r = np.asarray(positions, dtype=float)
+    if r.ndim != 2 or r.shape[1] != 3 or len(r) < 3:
+        raise ValueError(f"positions must have shape (N >= 3, 3), got {r.shape}")
+    c = r - r.mean(axis=0)
+    g = np.linalg.lstsq(c[:, :2], c[:, 2], rcond=None)[0]
+    phi = np.radians(axis_deg)
+    u = np.array([np.cos(phi), np.sin(phi)])
+    v = np.array([-u[1], u[0]])
+    deg = lambda t: float(np.degrees(np.arctan(t)))  # noqa: E731
+    return {"x_deg": deg(g[0]), "y_deg": deg(g[1]), "across_axis_deg": deg(g @ v),
+            "along_axis_deg": deg(g @ u), "steepest_deg": deg(np.hypot(*g)),
+            "steepest_direction_deg": float(np.degrees(np.arctan2(g[1], g[0])))}

@@ -8,10 +8,12 @@ from dataclasses import replace
 import numpy as np
 
 from ..fit2d import Progress, _drive, relay
+from ..geometry import mean_slope
 from ..identify import Identification, eligible_atoms, identify_atoms
 from ..network import bond_network
 from ..types import FitTrace, Model2D, Model3D, View
-from ._phase1 import _Geometry, _gauge_rows, _iter_phase1, _phase1_residual, _solve_atoms
+from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_residual,
+                      _solve_atoms, bond_check, geometry_covariance)
 from ._phase2 import _ImageView, _iter_phase2, _laplacian
 from ._settings import N_GEOM, ReconstructionError, ReconstructSettings
 
@@ -93,13 +95,20 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
         free[:2] = False
     trace1, trace2 = FitTrace(), FitTrace()
 
+    def gauge_terms(th_start):
+        """The 'prior' gauge's terms for the current atoms (None otherwise)."""
+        if s.tilt_gauge != "prior" or not s.refine_geometry:
+            return None
+        return GaugeTerms(s.tilt2_deg, s.axis_deg, s.tilt_accuracy_deg, s.axis_accuracy_deg)
+
     # phase 1; then atoms whose two views disagree (a wrong partner) go to the
     # background and phase 1 runs again without them
     t1 = time.perf_counter()
     n_outliers = 0
     for attempt in range(2):
+        terms = gauge_terms(th0)
         th, r = yield from relay(
-            _iter_phase1(geom, th0, obs, w, F, free, s.max_iter_positions, trace1, t0),
+            _iter_phase1(geom, th0, obs, w, F, free, s.max_iter_positions, trace1, t0, terms),
             lambda chi2: Progress("positions", len(trace1.step), chi2, len(pairs), 0.1,
                                   f"phase 1: χ² {chi2:.4g} over {4 * len(pairs)} "
                                   f"coordinates"))
@@ -116,7 +125,9 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
         F = _gauge_rows(obs[0], s.tilt_gauge == "level")
         th0 = th
     timings["phase1_positions"] = time.perf_counter() - t1
-    chi2_1 = float(trace1.sigma[-1])
+    res1 = _phase1_residual(geom, th, obs, w, F)[0]
+    chi2_1 = float(res1 @ res1)
+    cov_geom = geometry_covariance(geom, th, obs, w, F, free, terms)
     # 4 coordinates per atom fix 3: one redundant number per atom (its position
     # along the tilt axis, the same in both views) measures the consistency
     red = chi2_1 / max(len(pairs) - N_GEOM, 1)
@@ -139,13 +150,18 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
         var = [1.0 if m.params.get("noise_model") == "poisson" else
                m.sigma / max(m.params.get("n_valid_pixels", 1), 1) for m in (model1, model2)]
         Lz = _laplacian(len(r), bonds, s.prior_sigma_A / np.sqrt(np.mean(var)))
+    # the images carry no information on the gauge either: in the 'prior' gauge
+    # β2 and φ stay where phase 1 (positions, goniometer, bonds) put them
+    free2 = free.copy()
+    if terms is not None:
+        free2[:2] = False
     views = None
     if s.image_phase:
         t2 = time.perf_counter()
         views = [_ImageView(view1, model1, i1, s.fit_aberrations),
                  _ImageView(view2, model2, i2, s.fit_aberrations)]
         th, r = yield from relay(
-            _iter_phase2(views, geom, th, r, free, Lz, F, s.max_iter_images, trace2, t0),
+            _iter_phase2(views, geom, th, r, free2, Lz, F, s.max_iter_images, trace2, t0),
             lambda L: Progress("images", len(trace2.step), L, len(pairs), 0.5,
                                f"phase 2: image error {L:.6g}"))
         timings["phase2_images"] = time.perf_counter() - t2
@@ -193,13 +209,33 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
                         f"{s.tilt2_deg}°: check the tilt values and their signs")
     probes = [v.prob.probe_from(v.pvec) for v in views] if views else [model1.probe,
                                                                        model2.probe]
+    sd = np.sqrt(np.diag(cov_geom)[:2])
+    slope = mean_slope(r, g2.axis_deg)
+    slope.update(measured=s.tilt_gauge != "level",
+                 across_axis_sd_deg=float(sd[0]) if terms is not None else None,
+                 along_axis_sd_deg=(float(sd[1] * abs(np.tan(np.radians(g2.tilt_deg))))
+                                    if terms is not None else None))
+    if terms is not None:
+        d_tilt = g2.tilt_deg - s.tilt2_deg
+        if abs(d_tilt) > 2 * s.tilt_accuracy_deg:
+            warnings.append(f"the positions moved the tilt to {g2.tilt_deg:.2f}°, "
+                            f"{abs(d_tilt) / s.tilt_accuracy_deg:.1f}× the stated accuracy "
+                            f"(±{s.tilt_accuracy_deg:g}°) from the nominal {s.tilt2_deg:g}°: "
+                            f"check the nominal tilt, or state its accuracy (--tilt-accuracy)")
+    gauge = {"level": "least-squares plane of z over view 1's (x, y) is z = 0; tilt2 and axis "
+                      "refined; the sample's mean slope is assumed zero",
+             "nominal": "mean z = 0; tilt2 and axis held at nominal, mean slope measured",
+             "prior": f"mean z = 0; tilt2 and axis refined within the goniometer's accuracy "
+                      f"(±{s.tilt_accuracy_deg:g}°, ±{s.axis_accuracy_deg:g}°)"
+                      + "; mean slope measured"}[s.tilt_gauge]
     params = s.to_dict()
     params.update(identification=idn.summary(), n_model_atoms=int(len(r)),
                   n_background_view1=int(model1.n_atoms - len(r)),
                   n_background_view2=int(model2.n_atoms - len(r)),
-                  gauge=("least-squares plane of z over view 1's (x, y) is z = 0; tilt2 and "
-                         "axis refined" if s.tilt_gauge == "level" else
-                         "mean z = 0; tilt2 and axis held at nominal, mean slope measured"),
+                  gauge=gauge, sample_slope=slope,
+                  tilt2_sd_deg=float(sd[0]) if np.isfinite(sd[0]) else None,
+                  axis_sd_deg=float(sd[1]) if np.isfinite(sd[1]) else None,
+                  bonds_3d=bond_check(r, cov, bonds, obs[0]),
                   pixel_size1_A=view1.pixel_size, pixel_size2_A=view2.pixel_size)
     timings["total"] = time.perf_counter() - t0
     model = Model3D(

@@ -37,9 +37,13 @@ class ReconstructSettings:
     prior : ``None`` (default) or ``"bending"``: a penalty on each atom's
         height above the mean of its bonded neighbours (the discrete
         Laplacian of z, graphene's bending energy), of width ``prior_sigma_A``.
-    tilt_gauge : ``"level"`` (refine β2 and φ, the atoms' best-fit plane is
-        z = 0) or ``"nominal"`` (hold β2 and φ, measure the mean slope); see
-        the module notes for why both cannot be had.
+    tilt_gauge : how the two-view gauge is fixed (see the package notes):
+        ``"prior"`` (refine β2 and φ within the goniometer's stated accuracy;
+        the mean slope is measured), ``"level"`` (refine β2 and φ, the atoms' best-fit plane is
+        z = 0) or ``"nominal"`` (hold β2 and φ, measure the mean slope).
+    tilt_accuracy_deg, axis_accuracy_deg : the goniometer's accuracy (1 sd) of
+        the nominal tilt difference and of the tilt axis's direction in the
+        image, for the ``"prior"`` gauge.
     identify_tol_A : how far a mapped bond may miss its partner (Å); by default
         from the 2D models' uncertainties (0.45 Å at low noise, up to 1 Å).
     seed : for the identification's RANSAC.
@@ -61,7 +65,9 @@ class ReconstructSettings:
     prior: str | None = None
     prior_sigma_A: float = 0.1
     identify_tol_A: float | None = None
-    tilt_gauge: str = "level"
+    tilt_gauge: str = "prior"
+    tilt_accuracy_deg: float = 0.5
+    axis_accuracy_deg: float = 1.0
     seed: int = 0
 
     def __post_init__(self):
@@ -76,8 +82,15 @@ class ReconstructSettings:
                 f"the tilts differ by {abs(self.tilt2_deg - self.tilt1_deg):.2g}°: two views "
                 f"at (nearly) the same tilt have no parallax and give no heights. Image the "
                 f"second view at a different tilt (the paper uses ~20°).")
-        if self.tilt_gauge not in ("level", "nominal"):
-            raise ValueError(f"tilt_gauge must be 'level' or 'nominal', got {self.tilt_gauge!r}")
+        if self.tilt_gauge not in ("prior", "level", "nominal"):
+            raise ValueError(f"tilt_gauge must be 'prior', 'level' or 'nominal', got "
+                             f"{self.tilt_gauge!r}")
+        for name in ("tilt_accuracy_deg", "axis_accuracy_deg"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive angle in degrees (the "
+                                 f"goniometer's 1-sd accuracy), got {v!r}; use "
+                                 f"tilt_gauge='nominal' to hold the nominal values exactly")
         if self.prior not in (None, "bending"):
             raise ValueError(f"prior must be None or 'bending', got {self.prior!r}")
 
