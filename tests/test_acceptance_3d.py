@@ -13,6 +13,7 @@ import pytest
 
 from napari_grain3d.core.compare import deviation_3d, noise_limit_3d, truth_for_model
 from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
+from napari_grain3d.core.geometry import mean_slope, rotation_about_axis
 from napari_grain3d.core.identify import IdentificationError
 from napari_grain3d.core.pipeline import reconstruct_pair
 from napari_grain3d.core.reconstruct import ReconstructionError, reconstruct_3d
@@ -157,3 +158,59 @@ def test_three_times_worse_noise_bump_detection_given():
                         tilt2_deg=TILT2, axis_deg=AXIS, seed=1, fit_aberrations=False)
     assert_within_1_3_of_the_limit(m3, models, st, sv, "3× noise, detection given",
                                    min_found=0.97)
+
+
+def sloped_rippled_kink(slope_deg=5.0, ripple_rms_A=0.35, seed=4):
+    """The kinked boundary with grain planes rippled (four plane waves of 15–30 Å
+    wavelength, ``ripple_rms_A`` rms) and the whole field of view sloped by
+    ``slope_deg``, a rotation (bond lengths kept) about an in-plane axis 30° from
+    the tilt axis, so the slope is mostly across it, where two views cannot tell
+    it from a tilt error."""
+    st = structure("kink")
+    rng = np.random.default_rng(seed)
+    xy = st.positions[:, :2]
+    z = np.zeros(len(xy))
+    for _ in range(4):
+        k = rng.normal(size=2)
+        k *= 2 * np.pi / rng.uniform(15.0, 30.0) / np.linalg.norm(k)
+        z += np.cos(xy @ k + rng.uniform(0, 2 * np.pi))
+    st.positions[:, 2] += z * ripple_rms_A / z.std()
+    c = st.positions.mean(axis=0)
+    st.positions[:] = (st.positions - c) @ rotation_about_axis(slope_deg, AXIS + 30.0).T + c
+    st.positions[:, 2] -= st.positions[:, 2].mean()
+    return st
+
+
+def test_sloped_rippled_boundary_within_1_15_of_the_limit_with_the_default_gauge():
+    """A field of view sloped by 5° and rippled (0.35 Å rms): the default gauge
+    ('prior': the goniometer's tilt within ±0.5°) measures the slope and stays
+    within 1.15× of the two-view limit; the 'level' gauge, which assumes a level
+    field, takes the slope for a tilt change and scales the heights (the control
+    that this case tells the gauges apart).  2D detection and probe given, so the
+    gauge alone is tested (≈ 30 s)."""
+    st = sloped_rippled_kink()
+    sv = views(st, PEAK)
+    models = [fit_atoms_2d(s.view, FitSettings(probe=SAMPLE_PROBE, init=s.truth_A,
+                                               max_rounds=0, fit_aberrations=False,
+                                               fit_source_size=False, seed=1)) for s in sv]
+    ratios = {}
+    for gauge in ("prior", "level"):
+        kw = {} if gauge == "prior" else dict(tilt_gauge=gauge)
+        m3 = reconstruct_3d(sv[0].view, models[0], sv[1].view, models[1], tilt1_deg=0.0,
+                            tilt2_deg=TILT2, axis_deg=AXIS, seed=1, fit_aberrations=False, **kw)
+        truth, ok = truth_for_model(m3, models[0].positions, st.positions, 0.0, AXIS)
+        assert ok.mean() > 0.99
+        dev = deviation_3d(m3.positions[ok], truth[ok])
+        lim = noise_limit_3d(sv, truth[ok], TRUE_GEOMETRY)
+        ratios[gauge] = (dev["mean_in_plane_A"] / lim["mean_in_plane_A"],
+                         dev["mean_out_of_plane_A"] / lim["mean_out_of_plane_A"])
+        sl = m3.params["sample_slope"]
+        print(f"\nsloped 5°, rippled: gauge {m3.params['tilt_gauge']}: ratios in-plane "
+              f"{ratios[gauge][0]:.3f}, out-of-plane {ratios[gauge][1]:.3f}; tilt "
+              f"{m3.geometry2.tilt_deg:.2f}°, measured slope {sl['steepest_deg']:.2f}°")
+        if gauge == "prior":
+            assert m3.params["tilt_gauge"] == "prior"     # the default
+            true_slope = mean_slope(truth[ok], AXIS)["steepest_deg"]
+            assert abs(sl["steepest_deg"] - true_slope) < 0.5
+            assert max(ratios[gauge]) <= 1.15
+    assert ratios["level"][0] > ratios["prior"][0] + 0.15
