@@ -82,3 +82,48 @@ def test_topology_catches_a_wrong_partner(kinked):
     kept, n_rej = _check_topology(pairs, n1, n2)
     assert n_rej >= 2
     assert not np.isin(pairs[[a, b], 0], kept[:, 0]).any()
+
+
+def _vacancy(size=60.0):
+    g = graphene((size, size))
+    xy = g.positions[:, :2]
+    k = np.argmin(np.sum((xy - size / 2) ** 2, axis=1))
+    return g.__class__(np.delete(g.positions, k, axis=0), 6, {})
+
+
+def test_a_single_vacancy_registers_the_views():
+    # nothing but three 2-bonded atoms and a 12-ring tell the lattice shifts apart
+    p1, p2, i1, i2 = two_views(_vacancy(), rot=-2.0, shift=(1.5, 2.0))
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+    assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
+    assert idn.matched_fraction >= 0.99 and not idn.ambiguous
+    assert idn.method == "marker atoms" and idn.anchor_margin > 3
+
+
+@pytest.mark.parametrize("theta", [5.1, 13.2, 27.8])
+def test_boundaries_of_any_angle_register(theta):
+    # low-angle boundaries are isolated dislocation cores; periodic along the
+    # line, where the larger overlap decides
+    st = add_kink(grain_boundary(theta, size=(60.0, 60.0)), 10.0)
+    p1, p2, i1, i2 = two_views(st)
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+    assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
+    assert idn.n_pairs >= 0.99 * len(np.intersect1d(i1, i2))
+    assert idn.matched_fraction >= 0.99
+
+
+def test_symmetric_defect_takes_the_small_rotation():
+    # a Stone–Wales defect looks the same turned by 180°: both maps fit, the
+    # microscope's small rotation is taken and the tie is reported
+    st = add_stone_wales(graphene((60.0, 60.0)), centre=(30.0, 30.0))
+    p1, p2, i1, i2 = two_views(st, rot=2.0)
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+    assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
+    assert abs(idn.rotation_deg - 2.0) < 0.3
+    assert idn.ambiguous and idn.warnings
+
+
+def test_periodic_message_names_the_problem():
+    p1, p2, *_ = two_views(graphene((40.0, 40.0)))
+    with pytest.raises(IdentificationError, match="periodic|non-periodic"):
+        identify_atoms(p1, p2, 0.0, 20.0, 30.0)

@@ -2,14 +2,15 @@
 
 Two steps, as robust as the lattice allows:
 
-1. **The map between the views.**  A lattice repeats itself, so atoms alone
-   fix the map only up to a lattice vector; what does not repeat are the
-   defects.  The non-hexagonal rings of both networks are matched by RANSAC
-   over pairs of rings of the same sizes, with the view-2 frame a similarity
-   (rotation, magnification, shift, all unknown) of view 1 compressed across
-   the tilt axis by ``cos β2 / cos β1`` (the nominal tilts, the only guess).
-2. **Atoms by their place in the network.**  From seed atoms near matched
-   defects, matches spread along bonds: a neighbour of a matched atom can only
+1. **The map between the views** (:mod:`register`).  The tilt geometry
+   predicts it up to view 2's rotation, magnification and shift; the lattice
+   fixes the rotation modulo 60° and the magnification; whatever does not
+   repeat (atoms of any non-hexagonal ring, atoms with other than three bonds:
+   defects, boundaries, vacancies, mask edges), seen in either view, votes for
+   the shift.  Each candidate is grown along the bonds (step 2) and judged by
+   the atoms it leaves unmatched or unlike their partner.
+2. **Atoms by their place in the network.**  From seed atoms that the map puts
+   on atoms, matches spread along bonds: a neighbour of a matched atom can only
    match a neighbour of its partner, in the direction of the mapped bond.
    Smooth parallax (height differences) never accumulates, because only
    bond vectors are compared, and a wrong match is caught when the bonds of
@@ -32,6 +33,8 @@ from scipy.spatial import cKDTree
 
 from .geometry import flat_compression
 from .network import Network, bond_network
+from .register import (candidate_maps, covered_by, interior_atoms, judge, marker_atoms,
+                       register_views)
 
 __all__ = ["Identification", "IdentificationError", "identify_atoms", "eligible_atoms"]
 
@@ -53,11 +56,14 @@ class Identification:
         tilt compression is taken out).
     matched_fraction : matched atoms / atoms eligible in the overlap of both views.
     unmatched1, unmatched2 : eligible atoms in the overlap that found no partner.
-    n_anchors : defect rings matched between the views.
-    anchor_margin : anchors of the best map minus those of the best map that
-        differs from it by more than a bond: small means ambiguous.
-    ambiguous : the defects did not single out one map (periodic boundary,
-        too few defects).
+    n_anchors : marker atoms (non-hexagonal rings, other than three bonds)
+        matched to marker atoms: what registered the views.
+    anchor_margin : how much worse (atoms unmatched or unlike their partner)
+        the best rival map is, the rival pairing the atoms differently;
+        ``inf`` when no rival was found. Small means ambiguous.
+    ambiguous : the markers did not single out one map (a periodic boundary,
+        a symmetric defect); the smaller rotation was taken.
+    method : how the views were registered (``"marker atoms"`` or ``"guess"``).
     warnings : what a user should know about this result.
     """
 
@@ -70,8 +76,9 @@ class Identification:
     unmatched1: np.ndarray
     unmatched2: np.ndarray
     n_anchors: int
-    anchor_margin: int
+    anchor_margin: float
     ambiguous: bool
+    method: str = "marker atoms"
     n_rejected: int = 0
     warnings: list = field(default_factory=list)
     params: dict = field(default_factory=dict)
@@ -87,7 +94,9 @@ class Identification:
                     rotation_deg=self.rotation_deg, scale=self.scale,
                     shift_A=[float(v) for v in self.shift_A],
                     matrix=np.asarray(self.matrix).tolist(),
-                    n_anchors=self.n_anchors, anchor_margin=self.anchor_margin,
+                    registered_by=self.method, n_anchors=self.n_anchors,
+                    anchor_margin=(None if not np.isfinite(self.anchor_margin)
+                                   else float(self.anchor_margin)),
                     ambiguous=self.ambiguous, n_rejected=self.n_rejected,
                     warnings=list(self.warnings))
 
@@ -131,64 +140,11 @@ def _affine(src, dst):
     return sol[:2].T, sol[2]
 
 
-def _defects(net: Network, eligible):
-    """Centres and sizes of the non-hexagonal rings made only of eligible,
-    fully bonded atoms: rings cut by the image edge or a mask are not defects."""
-    coord = net.coordination
-    sizes = net.ring_sizes
-    keep = np.array([len(r) != 6 and eligible[r].all() and (coord[r] == 3).all()
-                     for r in net.rings], bool).reshape(-1)
-    return net.ring_centres[keep], sizes[keep]
-
-
-def _anchor_map(d1, s1, d2, s2, C, rng, tol_A, scale_range, max_pairs, max_hypotheses):
-    """RANSAC over pairs of same-size defect rings; returns the best maps."""
-    if len(d1) < 2 or len(d2) < 2:
-        return []
-    c1 = d1 @ C.T          # view 1 compressed as a flat sheet would be in view 2
-    tree2 = cKDTree(d2)
-    i1, j1 = np.triu_indices(len(d1), 1)
-    sep1 = np.linalg.norm(c1[i1] - c1[j1], axis=1)
-    # neighbouring rings (≥ 2.4 Å apart) can anchor: a lone Stone–Wales defect has
-    # nothing farther; the refit on all matched rings then fixes the far field
-    use = sep1 > 2.0
-    i1, j1, sep1 = i1[use], j1[use], sep1[use]
-    if len(i1) > max_pairs:
-        # far-apart pairs pin the rotation best
-        pick = rng.choice(len(i1), max_pairs, replace=False, p=sep1 / sep1.sum())
-        i1, j1, sep1 = i1[pick], j1[pick], sep1[pick]
-    k2, l2 = np.nonzero(~np.eye(len(d2), dtype=bool))
-    sep2 = np.linalg.norm(d2[k2] - d2[l2], axis=1)
-    hyps = []
-    for a, b, sp in zip(i1, j1, sep1):
-        ok = (s2[k2] == s1[a]) & (s2[l2] == s1[b])
-        ratio = sep2 / sp
-        ok &= (ratio > scale_range[0]) & (ratio < scale_range[1])
-        hyps += [(a, b, k, l) for k, l in zip(k2[ok], l2[ok])]
-    if len(hyps) > max_hypotheses:
-        hyps = [hyps[i] for i in rng.choice(len(hyps), max_hypotheses, replace=False)]
-    results = {}
-    for a, b, k, l in hyps:
-        M, t = _similarity(c1[[a, b]], d2[[k, l]])
-        mapped = c1 @ M.T + t
-        dist, nn = tree2.query(mapped, distance_upper_bound=tol_A)
-        hit = np.isfinite(dist) & (s2[np.minimum(nn, len(d2) - 1)] == s1)
-        score = int(hit.sum())
-        if score < 2:
-            continue
-        key = (int(round(t[0] / 1.0)), int(round(t[1] / 1.0)),
-               int(round(np.degrees(np.arctan2(M[1, 0], M[0, 0])))))
-        if key not in results or results[key][0] < score:
-            results[key] = (score, M, t, hit, nn)
-    return sorted(results.values(), key=lambda r: -r[0])
-
-
 def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
                    axis_deg: float, network1: Network | None = None,
                    network2: Network | None = None, eligible1=None, eligible2=None,
                    guess=None, tol_A: float = 0.45, seed: int = 0,
-                   scale_range=(0.9, 1.1), max_pairs: int = 200,
-                   max_hypotheses: int = 20000, drift_A: float = 1.0) -> Identification:
+                   scale_range=(0.9, 1.1), drift_A: float = 1.0) -> Identification:
     """Find the same atoms in two 2D models of one sample seen at two tilts.
 
     Parameters
@@ -201,10 +157,9 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     guess : optional ``(matrix, shift)`` map view 1 → view 2 in Å, used instead
         of the defect anchors (e.g. for pristine lattices, which have none).
     tol_A : how far (Å) a mapped bond may miss its partner.
-    seed : for the RANSAC draws.
+    seed : kept for reproducible calls (the registration is deterministic).
     scale_range : magnification of view 2 relative to view 1 that is searched
         (the pixel sizes are known to a few per cent).
-    max_pairs, max_hypotheses : RANSAC budget.
     drift_A : largest difference (Å) of an atom's along-axis coordinate in the
         two views (under the current map) that a match may have.
 
@@ -229,71 +184,57 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     net2 = network2 or bond_network(p2)
     el1 = np.ones(len(p1), bool) if eligible1 is None else np.asarray(eligible1, bool)
     el2 = np.ones(len(p2), bool) if eligible2 is None else np.asarray(eligible2, bool)
-    rng = np.random.default_rng(seed)
     C = flat_compression(tilt1_deg, tilt2_deg, axis_deg)
     u = np.array([np.cos(np.radians(axis_deg)), np.sin(np.radians(axis_deg))])
     warnings = []
+    m1, m2 = marker_atoms(net1, p1), marker_atoms(net2, p2)
+    in1, in2 = interior_atoms(p1), interior_atoms(p2)
+    rival = None
     if guess is not None:
         M0, t0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
-        n_anchor, margin, ambiguous, anchor_seeds = 0, 0, False, None
+        n_anchor, margin, ambiguous, method = 0, 0, False, "guess"
     else:
-        d1, s1 = _defects(net1, el1)
-        d2, s2 = _defects(net2, el2)
-        maps = _anchor_map(d1, s1, d2, s2, C, rng, 1.2, scale_range, max_pairs,
-                           max_hypotheses)
-        if not maps:
+        cands = candidate_maps(p1, p2, net1, net2, el1, el2, C, scale_range, m1, m2)
+        if not cands:
             raise IdentificationError(
-                f"no common defects found to anchor the views (non-hexagonal rings: "
-                f"{len(d1)} in view 1, {len(d2)} in view 2). A pristine lattice repeats "
-                f"itself, so the shift between the views is undetermined: pass "
-                f"guess=(matrix, shift) or check that both views show the same area.")
-        # the candidates, refit on every defect they match (two rings alone leave
-        # the far field off) and judged by how many atoms they put on atoms: noise
-        # makes spurious rings, but not a lattice that lands on the other view's
-        tree2 = cKDTree(p2[el2])
-        cands = []
-        for score, Ms, t_, hit, nn in maps[:40]:
-            Ms, t_ = _similarity(d1[hit] @ C.T, d2[nn[hit]])
-            d, _ = tree2.query(p1[el1] @ (Ms @ C).T + t_)
-            cands.append((int(np.sum(d < tol_A)), score, Ms @ C, t_, hit))
-        cands.sort(key=lambda c: (-c[0], -c[1]))
-        # the final judge is the network: a map that only lines up one grain's
-        # lattice (a symmetry of it) stops growing at the boundary
-        # ... and by the defects: rings of view 1 whose partners form a ring of the
-        # same size in view 2 (a lattice vector off lines up the hexagons but not
-        # the defects)
-        rings2 = {frozenset(r.tolist()): len(r) for r in net2.rings}
-        defect_rings = [r for r in net1.rings if len(r) != 6 and el1[r].all()]
-        grown = []
-        for c in cands[:8]:
-            seeds = d1[c[4]] if c[4].any() else None
-            pr = _grow(p1, p2, net1, net2, el1, el2, c[2], c[3], tol_A, u, drift_A, seeds)
-            grown.append((_ring_agreement(pr, defect_rings, rings2, len(p1)), len(pr), pr)
-                         + c)
-        grown.sort(key=lambda c: (-c[0], -c[1], -c[3]))
-        best_rings, n_grown, best_pairs = grown[0][:3]
-        cands = [c[3:] for c in grown] + cands[8:]
-        atoms_hit, score, M0, t0, hit = cands[0]
-        # the best rival, one that pairs the atoms differently: ambiguous if its
-        # defects agree as well and it grows nearly as far
-        best_set = set(map(tuple, best_pairs.tolist()))
-        second_rings, second_grown = None, 0
-        for g in grown[1:]:
-            common = sum(tuple(q) in best_set for q in g[2].tolist())
-            if common < 0.5 * max(len(g[2]), 1):
-                second_rings, second_grown = g[0], g[1]
-                break
-        n_anchor = int(best_rings)
-        margin = int(best_rings - (second_rings if second_rings is not None else 0))
-        ambiguous = (second_rings is not None and second_rings >= best_rings
-                     and second_grown >= 0.9 * n_grown) or best_rings <= 0
-        if ambiguous:
-            warnings.append(
-                f"identification ambiguous: the best map agrees on {best_rings} defect rings "
-                f"over {n_grown} atoms, another one on {second_rings} over {second_grown} "
-                f"(a periodic boundary, or too few defects). Check the pairs.")
-        anchor_seeds = d1[hit] if hit.any() else None
+                f"nothing non-periodic to register the views on: no marker atoms (atoms of "
+                f"non-hexagonal rings, or with other than three bonds, away from the field "
+                f"edge) line up between the views ({int(m1.sum())} in view 1, "
+                f"{int(m2.sum())} in view 2). A pristine lattice repeats itself, so the "
+                f"shift between the views is undetermined: pass guess=(matrix, shift), or "
+                f"check that both views show the same area.")
 
+        def grow(M, t):
+            return _grow(p1, p2, net1, net2, el1, el2, M, t, tol_A, u, drift_A)
+
+        def covered(M, t):
+            inv = np.linalg.inv(M)
+            return (covered_by(p2[el2], p1 @ M.T + t) & el1,
+                    covered_by(p1[el1], (p2 - t) @ inv.T) & el2)
+
+        best, rival, ties = register_views(
+            cands, grow, lambda c, pr: judge(c, pr, p1, p2, el1, el2, m1, m2, covered, in1, in2))
+        why = _periodic(best, ties)
+        if why:
+            raise IdentificationError(
+                f"the overlap of the two views looks periodic: {why} (marker atoms — of "
+                f"non-hexagonal rings, or with other than three bonds — {int(m1.sum())} in "
+                f"view 1, {int(m2.sum())} in view 2). A pristine lattice repeats itself, so "
+                f"the shift between the views is undetermined: pass guess=(matrix, shift), "
+                f"or check that both views show the same area.")
+        M0, t0 = best.matrix, best.shift
+        n_anchor = best.n_marker_agree
+        margin = float("inf") if rival is None else rival.score
+        ambiguous = bool(ties)
+        method = "marker atoms"
+        if ambiguous:
+            r = ties[0]
+            warnings.append(
+                f"identification ambiguous: another map (rotation {r.rotation_deg:.1f}°, "
+                f"shift {r.shift[0]:.1f}, {r.shift[1]:.1f} Å) gets within {r.score:+.0f} atoms "
+                f"as many right (a periodic boundary, or a symmetric defect). The smaller "
+                f"rotation and the larger overlap were taken; check the pairs.")
+    anchor_seeds = None
     pairs = _grow(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u, drift_A, anchor_seeds)
     if len(pairs) < 3:
         raise IdentificationError(
@@ -326,9 +267,9 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
             f"probably inconsistent (check --pixel-size2), or the views do not overlap")
 
     # eligible atoms that should have a partner: mapped into the other's eligible hull
-    in2 = _inside(p2[el2], p1 @ M.T + t) & el1
+    in2 = covered_by(p2[el2], p1 @ M.T + t) & el1
     inv = np.linalg.inv(M)
-    in1 = _inside(p1[el1], (p2 - t) @ inv.T) & el2
+    in1 = covered_by(p1[el1], (p2 - t) @ inv.T) & el2
     m1 = np.zeros(len(p1), bool)
     m1[pairs[:, 0]] = True
     m2 = np.zeros(len(p2), bool)
@@ -341,19 +282,31 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         pairs=pairs, matrix=M, shift_A=t, rotation_deg=rot, scale=scale,
         matched_fraction=frac, unmatched1=np.nonzero(in2 & ~m1)[0],
         unmatched2=np.nonzero(in1 & ~m2)[0], n_anchors=n_anchor, anchor_margin=margin,
-        ambiguous=ambiguous, n_rejected=n_rej, warnings=warnings,
+        ambiguous=ambiguous, method=method, n_rejected=n_rej, warnings=warnings,
         params=dict(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg, axis_deg=axis_deg,
                     tol_A=tol_A, seed=seed, scale_range=list(scale_range), drift_A=drift_A,
                     along_axis_rms_A=along_rms,
                     guess=None if guess is None else "given"))
 
 
-def _inside(ref, pts, r_A=1.6):
-    """Points within ``r_A`` of some reference point (inside its covered area)."""
-    if len(ref) == 0:
-        return np.zeros(len(pts), bool)
-    d, _ = cKDTree(ref).query(pts)
-    return d < r_A
+def _periodic(best, ties, min_agree=4):
+    """Why the registration is undetermined, or ``""``: no marker lines up, or
+    maps tie along two directions (a 2D-periodic overlap; ties along one
+    direction are a periodic boundary, which the larger overlap settles)."""
+    if best is None:
+        return "no candidate map put atoms on atoms"
+    if best.n_marker_agree < min_agree:
+        return f"the best map lines up only {best.n_marker_agree} marker atoms"
+    same = [c.shift - best.shift for c in ties
+            if abs((c.rotation_deg - best.rotation_deg + 180) % 360 - 180) < 2.0]
+    for a in range(len(same)):
+        for b in range(a):
+            ua, ub = same[a], same[b]
+            cross = abs(ua[0] * ub[1] - ua[1] * ub[0])
+            if cross > np.sin(np.radians(20)) * np.linalg.norm(ua) * np.linalg.norm(ub):
+                return ("maps shifted along two directions fit as well as the best "
+                        f"({len(same)} ties)")
+    return ""
 
 
 def _along_axis(p1, p2, M, t, u):
@@ -412,21 +365,6 @@ def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, u, drift_A, seed_points=None,
                 queue.append(a2)
     i = np.nonzero(part1 >= 0)[0]
     return np.c_[i, part1[i]].astype(int)
-
-
-def _ring_agreement(pairs, defect_rings, rings2, n1):
-    """Defect rings of view 1 mapped onto a ring of the same size in view 2.
-    (Not penalised when they are not: where bonds are near the 2 Å cut-off the
-    two projections can close different rings.)"""
-    part = -np.ones(n1, int)
-    part[pairs[:, 0]] = pairs[:, 1]
-    score = 0
-    for r in defect_rings:
-        q = part[r]
-        if (q < 0).any():
-            continue
-        score += rings2.get(frozenset(q.tolist())) == len(r)
-    return score
 
 
 def _has_matched_neighbour(i, adj, part):
