@@ -1,0 +1,360 @@
+"""Held-out-style two-view set (issue 8): relaxed structures imaged by abTEM.
+
+For each structure, two clean MAADF images are simulated with abTEM
+(``validation/abtem_stem.py``) and cached under ``--out`` (default
+``validation/out/heldout/``); noise is drawn later by
+``validation/validate_heldout.py``.
+
+Imaging (the acceptance of issue 8): 200×200 px at 0.16 Å, 60 kV, 30 mrad
+(abTEM's soft aperture edge), MAADF 60–200 mrad, one slice per scan tile with
+the tile's height as a defocus offset (a tilted sample is not all in focus),
+Lobato potential, no frozen phonons, no source size (applied with the noise).
+View 1 at 0°; view 2 tilted 20° about an axis at 15°, shifted by a few Å,
+re-found 1.5° rotated and 0.6 % magnified.  Each view has its own residual
+aberrations of a corrected probe, drawn per pair and view from a fixed seed:
+|C10| 2–5 nm, C12 2–5 nm, C21 and C23 10–40 nm, C30 1–10 µm (log-uniform),
+random angles; focus set on the mean height of the field.
+
+Geometry (docs/conventions.md): view k sees ``p = A_k P(R_u(β_k) r) + t_k``.
+The atoms handed to abTEM for view 2 are ``R_u(β2) r`` from
+:func:`napari_grain3d.core.geometry.rotation_about_axis`, rotated by ψ2 in the
+plane; the magnification s2 is a scan step of ``P / s2`` on the sample and the
+shift ``t2 / s2``.  Every image is checked against
+:func:`napari_grain3d.core.geometry.project`: the project's fast model at the
+projected true atoms must fit the abTEM image with a sub-pixel shift below
+0.05 Å with r > 0.9, with view 2's axis mirrored (−15°) it must fit clearly
+worse (r lower by > 0.05) and with its tilt mirrored not better (a mirrored
+tilt only moves atoms off z = 0).  The model's footprint there is the probe
+intensity point-reflected (|ψ(−r)|²), which is what a scanned probe images:
+for coma and 3-fold astigmatism this differs from the project's documented
+footprint |ψ(r)|² (recorded as ``unreflected_best_shift_A``).
+
+Structures: every ``*.extxyz`` in ``--structures`` (default
+``validation/out/structures``; ASE extended XYZ in Å, ``info`` keys ``kind``,
+``theta_deg``, ``kink_deg``), plus the pristine lattice ``periodic`` (which the
+pipeline must refuse).  With ``--builders`` (or when the folder is empty) the
+project's unrelaxed builders (``core/structures.py``) stand in.  Periodic cells
+(``pbc``) are repeated to cover the field; a finite structure must cover the
+field and 4 Å beyond it in both views, or the script says so and stops.
+
+    python validation/heldout_set.py [--structures DIR] [--out DIR] [--pairs NAME ...]
+        [--builders] [--force] [--list]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.dont_write_bytecode = True
+
+from napari_grain3d.core import geometry  # noqa: E402
+from napari_grain3d.core.probe import footprint_table  # noqa: E402
+from napari_grain3d.core.simulate import render  # noqa: E402
+from napari_grain3d.core.structures import (Structure, add_kink, add_stone_wales,  # noqa: E402
+                                            grain_boundary, graphene)
+from napari_grain3d.core.types import Aberrations, ProbeParams  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+N_PX = 200
+PIXEL_A = 0.16
+TILT1, TILT2, AXIS = 0.0, 20.0, 15.0
+V2 = dict(rotation_deg=1.5, scale=1.006, shift_A=(2.3, -1.7))
+PAD_PX = 4            # simulated beyond the field, cropped after the source blur
+MARGIN_A = 4.0        # abTEM tile margin; atoms must reach this far beyond the scan
+BUILDER_SIDE_A = 58.0
+
+
+# --------------------------------------------------------------------------- #
+# Structures
+# --------------------------------------------------------------------------- #
+def builder_structures() -> dict:
+    """Unrelaxed stand-ins made with the project's builders (Å)."""
+    S = BUILDER_SIDE_A
+    out = {}
+    for (n, m), kink, sw in (((3, 2), 6.0, False), ((5, 1), 0.0, True),
+                             ((2, 1), 10.0, True), ((3, 1), 4.0, False)):
+        st = grain_boundary(lattice_vector=(n, m), size=(S, S))
+        if sw:
+            st = add_stone_wales(st, centre=(0.3 * S, 0.6 * S))
+        if kink:
+            st = add_kink(st, kink)
+        st.info.update(kind="grain_boundary", kink_deg=kink, source="builder")
+        out[f"gb_{st.info['theta_deg']:.1f}_builder_kink{kink:g}"] = st
+    # sloped (5° across the tilt axis) and rippled (≥ 0.3 Å rms) boundary
+    st = grain_boundary(lattice_vector=(5, 3), size=(S, S))
+    x, y = st.positions[:, 0], st.positions[:, 1]
+    st.positions[:, 2] += (0.35 * np.sin(2 * np.pi * x / 23.0 + 0.4)
+                           + 0.3 * np.sin(2 * np.pi * y / 17.0 + 1.1))
+    c = np.array([S / 2, S / 2, 0.0])
+    st.positions = (st.positions - c) @ geometry.rotation_about_axis(5.0, AXIS).T + c
+    st.info.update(kind="grain_boundary", kink_deg=0.0, slope_deg=5.0, source="builder")
+    out["gb_sloped_rippled_builder"] = st
+    # a stand-in for the ad-dimer: Stone–Wales defect under a 2.4 Å bump, no boundary
+    from napari_grain3d.core.structures import add_bump
+    st = add_bump(add_stone_wales(graphene((S, S), 7.0), centre=(S / 2, S / 2)), 2.4, 2.5,
+                  centre=(S / 2, S / 2))
+    st.info.update(kind="addimer_standin", source="builder")
+    out["addimer_builder"] = st
+    return out
+
+
+def periodic_structure() -> Structure:
+    st = graphene((BUILDER_SIDE_A, BUILDER_SIDE_A), 11.0)
+    st.info.update(kind="pristine", source="builder")
+    return st
+
+
+def read_structure(path: Path) -> Structure:
+    """An extxyz file as a :class:`Structure`, periodic cells repeated to cover
+    the field."""
+    from ase.io import read
+
+    atoms = read(path, format="extxyz")
+    need = N_PX * PIXEL_A + 2 * (MARGIN_A + 6.0)
+    if atoms.pbc[:2].any():
+        cell = atoms.cell.lengths()
+        reps = [max(1, math.ceil(need / cell[i])) + (1 if atoms.pbc[i] else 0)
+                if atoms.pbc[i] else 1 for i in range(2)] + [1]
+        atoms = atoms.repeat(reps)
+    info = {k: (v.item() if hasattr(v, "item") else v) for k, v in atoms.info.items()}
+    info["source"] = str(path)
+    return Structure(atoms.get_positions(), atoms.get_atomic_numbers(), info)
+
+
+def collect_structures(folder: Path, builders: bool) -> dict:
+    files = sorted(folder.glob("*.extxyz")) if folder.is_dir() else []
+    if builders or not files:
+        sts = builder_structures()
+    else:
+        sts = {f.stem: read_structure(f) for f in files}
+    sts["periodic"] = periodic_structure()
+    return sts
+
+
+def place(st: Structure) -> Structure:
+    """Centre the structure's atoms on the field (x, y) and its field's mean height on z = 0."""
+    pos = st.positions.copy()
+    lo, hi = pos[:, :2].min(axis=0), pos[:, :2].max(axis=0)
+    centre = np.array([(N_PX - 1) / 2 * PIXEL_A] * 2)
+    pos[:, :2] += centre - (lo + hi) / 2
+    inside = np.all((pos[:, :2] > -0.5 * PIXEL_A) & (pos[:, :2] < (N_PX - 0.5) * PIXEL_A), 1)
+    pos[:, 2] -= pos[inside, 2].mean()
+    return Structure(pos, st.Z, dict(st.info))
+
+
+# --------------------------------------------------------------------------- #
+# Views
+# --------------------------------------------------------------------------- #
+def view_geometries() -> list[dict]:
+    return [dict(tilt_deg=TILT1, axis_deg=AXIS, rotation_deg=0.0, scale=1.0, shift_A=(0.0, 0.0)),
+            dict(tilt_deg=TILT2, axis_deg=AXIS, **V2)]
+
+
+def draw_aberrations(name: str, k: int) -> Aberrations:
+    """Residual aberrations of a corrected probe, fixed per pair and view."""
+    rng = np.random.default_rng(zlib.crc32(f"{name}/view{k}".encode()))
+    ang = rng.uniform(0, 360, 3)
+    return Aberrations(C10=float(rng.choice([-1, 1]) * rng.uniform(20, 50)),
+                       C12=float(rng.uniform(20, 50)), phi12=float(ang[0]),
+                       C21=float(rng.uniform(100, 400)), phi21=float(ang[1]),
+                       C23=float(rng.uniform(100, 400)), phi23=float(ang[2]),
+                       C30=float(10 ** rng.uniform(4, 5)))
+
+
+def microscope_frame(positions, g):
+    """Atoms as abTEM sees them for view geometry ``g``: ``(x, y)`` physical on
+    a scan of step ``P/s`` whose pixel (col, row) is the image's, z along the beam."""
+    r = np.asarray(positions, float) @ geometry.rotation_about_axis(g["tilt_deg"],
+                                                                    g["axis_deg"]).T
+    q = r[:, :2] @ geometry.in_plane(g["rotation_deg"]).T
+    xy = q + np.asarray(g["shift_A"]) / g["scale"]
+    # check: s·xy is exactly geometry.project (the conventions), to rounding
+    p = geometry.project(positions, g["tilt_deg"], g["axis_deg"], g["shift_A"],
+                         g["rotation_deg"], g["scale"])
+    assert np.allclose(g["scale"] * xy, p, atol=1e-9)
+    return np.c_[xy, r[:, 2]]
+
+
+def coverage_gap(xy, step_A, n_px, margin_A):
+    """Largest distance (Å) from a point of the scan + margin to the nearest atom."""
+    g = np.arange(-margin_A, n_px * step_A + margin_A, 0.5)
+    X, Y = np.meshgrid(g, g)
+    d, _ = cKDTree(xy).query(np.c_[X.ravel(), Y.ravel()])
+    return float(d.max())
+
+
+def _best_shift(image, truth_px, ab):
+    table = footprint_table(ProbeParams(aberrations=ab, source_sigma_A=0.0), PIXEL_A)
+
+    def cost(d):
+        m = render(image.shape, truth_px + d / PIXEL_A, 1.0, table, 0.0)
+        return -np.corrcoef(m.ravel(), image.ravel())[0, 1]
+
+    opt = minimize(cost, np.zeros(2), method="Nelder-Mead",
+                   options=dict(xatol=1e-4, fatol=1e-7, initial_simplex=[[0, 0], [0.03, 0],
+                                                                          [0, 0.03]]))
+    return -opt.fun, [float(v) for v in opt.x]
+
+
+def point_reflected(ab: Aberrations) -> Aberrations:
+    """The aberrations whose probe intensity is ``|ψ(−r)|²``: odd orders negated.
+
+    A STEM image of a point scatterer at r_j is ``|ψ(r_j − r)|²`` over probe
+    positions r, the probe intensity point-reflected; even aberrations (C10,
+    C12, C30) give a centrosymmetric probe, coma and 3-fold do not."""
+    return Aberrations(**{**ab.to_dict(), "C21": -ab.C21, "C23": -ab.C23})
+
+
+def projection_check(image, truth_px, ab: Aberrations, mirrored_px=None, axis_px=None):
+    """Fit the project's fast model at the projected true atoms to an abTEM image.
+
+    The model's footprint is the point-reflected probe (see
+    :func:`point_reflected`).  Returns the Pearson r, the best common
+    sub-pixel shift (Å) of the atoms, the r of mirrored-tilt and mirrored-axis
+    controls, and the
+    best shift with the unreflected probe (the footprint as documented)."""
+    out = dict(unreflected_best_shift_A=_best_shift(image, truth_px, ab)[1])
+    table = footprint_table(ProbeParams(aberrations=point_reflected(ab), source_sigma_A=0.0),
+                            PIXEL_A)
+
+    def fit(px):
+        m = render(image.shape, px, 1.0, table, 0.0)
+        A = np.c_[m.ravel(), np.ones(m.size)]
+        c, *_ = np.linalg.lstsq(A, image.ravel(), rcond=None)
+        return A @ c
+
+    def cost(d):
+        return -np.corrcoef(fit(truth_px + d / PIXEL_A), image.ravel())[0, 1]
+
+    opt = minimize(cost, np.zeros(2), method="Nelder-Mead",
+                   options=dict(xatol=1e-4, fatol=1e-7, initial_simplex=[[0, 0], [0.03, 0],
+                                                                          [0, 0.03]]))
+    out.update(r_at_truth=-cost(np.zeros(2)), r_best=-opt.fun,
+               best_shift_A=[float(v) for v in opt.x])
+    if mirrored_px is not None:
+        out["r_mirrored_tilt"] = float(np.corrcoef(fit(mirrored_px), image.ravel())[0, 1])
+    if axis_px is not None:
+        out["r_mirrored_axis"] = float(np.corrcoef(fit(axis_px), image.ravel())[0, 1])
+    return out
+
+
+def simulate_pair(name, st, outdir: Path, args, log):
+    from abtem_stem import maadf_image
+
+    st = place(st)
+    geoms = view_geometries()
+    rec = dict(name=name, info=st.info, n_atoms=len(st), pixel_size_A=PIXEL_A,
+               shape=[N_PX, N_PX], pad_px=PAD_PX, views=[])
+    for k, g in enumerate(geoms, 1):
+        ab = draw_aberrations(name, k)
+        mf = microscope_frame(st.positions, g)
+        step = PIXEL_A / g["scale"]
+        gap = coverage_gap(mf[:, :2], step, N_PX, MARGIN_A + PAD_PX * step)
+        if gap > 3.0:     # rings up to ~12 atoms, but no vacuum at the edges
+            raise SystemExit(f"{name}: view {k}: the structure leaves a {gap:.1f} Å hole "
+                             f"within {MARGIN_A} Å of the field; give a larger structure "
+                             f"(field {N_PX * PIXEL_A:.0f} Å, tilted 20°)")
+        truth_A = geometry.project(st.positions, g["tilt_deg"], g["axis_deg"], g["shift_A"],
+                                   g["rotation_deg"], g["scale"])
+        in_field = mf[:, :2] / step
+        in_field = np.all((in_field > -0.5) & (in_field < N_PX - 0.5), axis=1)
+        z_ref = float(mf[in_field, 2].mean())
+        pos = mf + np.array([PAD_PX * step, PAD_PX * step, 0.0])
+        log(f"  {name} view {k}: {len(st)} atoms, C10 {ab.C10:+.0f} C12 {ab.C12:.0f} "
+            f"C21 {ab.C21:.0f} C23 {ab.C23:.0f} Å, C30 {ab.C30 / 1e4:.2f} µm")
+        img, info = maadf_image(pos, st.Z, (N_PX + 2 * PAD_PX,) * 2, step, ab, z_ref=z_ref,
+                                tile_px=args.tile_px, margin_A=MARGIN_A,
+                                pot_sampling=args.pot_sampling)
+        np.save(outdir / f"view{k}_clean_padded.npy", img)
+        crop = img[PAD_PX:-PAD_PX, PAD_PX:-PAD_PX]
+        mir = wax = None
+        if k == 2:     # controls: the tilt mirrored (differs only by z), the axis mirrored
+            mir = geometry.project(st.positions, -g["tilt_deg"], g["axis_deg"], g["shift_A"],
+                                   g["rotation_deg"], g["scale"]) / PIXEL_A
+            wax = geometry.project(st.positions, g["tilt_deg"], -g["axis_deg"], g["shift_A"],
+                                   g["rotation_deg"], g["scale"]) / PIXEL_A
+        chk = projection_check(crop, truth_A / PIXEL_A, ab, mir, wax)
+        ok = (math.hypot(*chk["best_shift_A"]) < 0.05 and chk["r_at_truth"] > 0.9
+              and (mir is None or (chk["r_mirrored_tilt"] <= chk["r_at_truth"]
+                                   and chk["r_mirrored_axis"] < chk["r_at_truth"] - 0.05)))
+        chk["passed"] = bool(ok)
+        log(f"    abTEM {info['time_s']:.0f} s; projection check: r {chk['r_at_truth']:.4f}, "
+            f"best shift ({chk['best_shift_A'][0]:+.3f}, {chk['best_shift_A'][1]:+.3f}) Å"
+            + (f", mirrored tilt r {chk['r_mirrored_tilt']:.4f}, mirrored axis r "
+               f"{chk['r_mirrored_axis']:.4f}" if mir is not None else "")
+            + ("" if ok else "  FAILED"))
+        if not ok:
+            raise SystemExit(f"{name} view {k}: the abTEM image does not match "
+                             f"geometry.project ({chk}); a frame or sign slip")
+        rec["views"].append(dict(geometry={**g, "shift_A": list(g["shift_A"])},
+                                 aberrations=ab.to_dict(), z_ref_A=z_ref, abtem=info,
+                                 projection_check=chk, clean_file=f"view{k}_clean_padded.npy",
+                                 detected_fraction_mean=float(crop.mean())))
+    np.savez_compressed(outdir / "truth.npz", positions=st.positions, Z=st.Z)
+    (outdir / "pair.json").write_text(json.dumps(rec, indent=2, default=_plain))
+    return rec
+
+
+def _plain(o):
+    if isinstance(o, (np.generic,)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--structures", type=Path, default=HERE / "out" / "structures")
+    ap.add_argument("--out", type=Path, default=HERE / "out" / "heldout")
+    ap.add_argument("--pairs", nargs="*", default=None, help="only these pair names")
+    ap.add_argument("--builders", action="store_true",
+                    help="use the project's unrelaxed builders instead of --structures")
+    ap.add_argument("--force", action="store_true", help="re-simulate cached pairs")
+    ap.add_argument("--list", action="store_true", help="list the pairs and stop")
+    ap.add_argument("--tile-px", type=int, default=40)
+    ap.add_argument("--pot-sampling", type=float, default=0.075,
+                    help="potential sampling, Å (0.075 reaches 216 mrad after "
+                         "anti-aliasing, beyond the 200 mrad detector)")
+    ap.add_argument("--precision", choices=["float32", "float64"], default="float32")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+
+    def log(msg):
+        print(f"[{time.perf_counter() - t0:7.0f} s] {msg}", flush=True)
+
+    sts = collect_structures(args.structures, args.builders)
+    names = [n for n in sts if args.pairs is None or n in args.pairs]
+    if args.list:
+        for n in names:
+            print(n, len(sts[n]), {k: sts[n].info.get(k) for k in ("kind", "theta_deg",
+                                                                   "kink_deg")})
+        return
+    from abtem_stem import configure_abtem
+    abtem = configure_abtem(precision=args.precision)
+    log(f"abTEM {abtem.__version__}; pairs: {', '.join(names)}")
+    for n in names:
+        d = args.out / n
+        if (d / "pair.json").exists() and not args.force:
+            log(f"  {n}: cached")
+            continue
+        d.mkdir(parents=True, exist_ok=True)
+        t = time.perf_counter()
+        simulate_pair(n, sts[n], d, args, log)
+        log(f"  {n}: done in {time.perf_counter() - t:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

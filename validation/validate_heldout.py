@@ -1,0 +1,440 @@
+"""Score the pipeline on the held-out abTEM set (issue 8 acceptance).
+
+Reads the clean abTEM images that ``validation/heldout_set.py`` cached under
+``--heldout`` (default ``validation/out/heldout/<pair>/``), and for every pair
+and noise draw:
+
+1. blurs the clean image by a Gaussian source of ``--source-sigma`` (0.3 Å)
+   standard deviation (abTEM has no source size), crops the padding, and draws
+   counts = Poisson(dose × detected fraction) at ``--dose`` 15,000 e/px; the
+   noisy images are saved as ``view{1,2}.npy`` in the run folder;
+2. runs ``grain3d reconstruct view1.npy view2.npy --pixel-size 0.16 --tilt1 0
+   --tilt2 20 --tilt-axis 15 --seed DRAW`` exactly as a user would (default
+   options; nominal pixel size, tilts and axis), in a subprocess, timed;
+3. scores its outputs (``atoms_view*.csv``, ``model.extxyz``,
+   ``report.json``) against the true structure:
+
+* 2D, per view: recall and precision within 0.5 Å of the true projected
+  positions ≥ 0.5 Å inside the field (``compare.detection_score``); the mean
+  position deviation |Δ| of the matched atoms against the mean of the fit's
+  own Cramér–Rao prediction ``E|Δ| = sqrt(π/2 · mean(σx², σy²))`` per atom (as
+  ``tests/test_acceptance_2d.py``).  Targets: recall ≥ 99.8 %, ratio ≤ 1.2.
+* 3D: the mean in-plane and out-of-plane deviation after rigid alignment
+  (``compare.truth_for_model`` + ``compare.deviation_3d``) against the two-view
+  limit at the truth (``compare.noise_limit_3d`` with the true geometry, the
+  true probe — point-reflected, see ``heldout_set.point_reflected`` — and the
+  dose, atom intensity and background of the project's model fitted to the
+  clean abTEM image at the true atoms).  Targets ≤ 1.15×.  Also the limit from
+  the model's own ``sigma_xyz`` (Monte Carlo after the same alignment), for
+  reference.  Recall ≥ 99 %: true atoms inside the overlap of both fields that
+  have a model atom (matched through view 1 within 0.5 Å).  No interior atom
+  missing: true atoms ≥ 3 Å inside both fields with no model atom within 0.7 Å
+  (x, y of view 1).  ``matched_fraction`` (report.json) ≥ 99 %.  θ within 0.5°
+  and α within 1° of the structure's; no boundary (θ None) where it has none.
+  For the ad-dimer every atom more than 1 Å above the mean plane must be in the
+  model.  The pristine ``periodic`` pair must be refused (non-zero exit with a
+  message); any other refusal fails every criterion of that run.
+
+Prints one table (rows: pair × draw) with PASS/FAIL per criterion, and the
+wall time per run; writes ``scores.csv`` and ``scores.json`` into
+``--heldout``.  ``--rescore`` scores existing runs without re-running the
+pipeline (after the CLI changed, run without it).
+
+    python validation/validate_heldout.py [--heldout DIR] [--pairs NAME ...]
+        [--draws 3] [--dose 15000] [--source-sigma 0.3] [--rescore]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import subprocess
+import sys
+import time
+import zlib
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.dont_write_bytecode = True
+
+from napari_grain3d.core import geometry  # noqa: E402
+from napari_grain3d.core.compare import (detection_score, deviation_3d, in_field,  # noqa: E402
+                                         truth_for_model)
+from napari_grain3d.core.types import Aberrations, ProbeParams, ViewGeometry  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+TOL_2D, TOL_MISSING, EDGE_A = 0.5, 0.7, 3.0
+TARGETS = dict(recall_2d=0.998, ratio_2d=1.2, ratio_3d=1.15, recall_3d=0.99,
+               matched_fraction=0.99, theta_deg=0.5, kink_deg=1.0)
+
+
+# --------------------------------------------------------------------------- #
+# Inputs
+# --------------------------------------------------------------------------- #
+def load_pair(d: Path):
+    rec = json.loads((d / "pair.json").read_text())
+    t = np.load(d / "truth.npz")
+    clean = [np.load(d / v["clean_file"]) for v in rec["views"]]
+    return rec, t["positions"], t["Z"], clean
+
+
+def geometries(rec):
+    return [ViewGeometry(g["tilt_deg"], g["axis_deg"], g["rotation_deg"], g["scale"],
+                         tuple(g["shift_A"])) for g in (v["geometry"] for v in rec["views"])]
+
+
+def noisy_images(rec, clean, name, draw, dose, source_sigma_A):
+    """Source blur, crop, Poisson counts; deterministic per (pair, draw)."""
+    pad = rec["pad_px"]
+    P = rec["pixel_size_A"]
+    out, expected = [], []
+    for k, img in enumerate(clean, 1):
+        blurred = gaussian_filter(img, source_sigma_A / P, mode="nearest") if source_sigma_A else img
+        lam = dose * blurred[pad:-pad, pad:-pad]
+        rng = np.random.default_rng(zlib.crc32(f"{name}/draw{draw}/view{k}".encode()))
+        out.append(rng.poisson(lam).astype(np.float64))
+        expected.append(lam)
+    return out, expected
+
+
+# --------------------------------------------------------------------------- #
+# Running the CLI
+# --------------------------------------------------------------------------- #
+def run_cli(rundir: Path, rec, seed: int):
+    exe = Path(sys.executable).parent / "grain3d"
+    g2 = rec["views"][1]["geometry"]
+    cmd = [str(exe), "reconstruct", str(rundir / "view1.npy"), str(rundir / "view2.npy"),
+           "--pixel-size", f"{rec['pixel_size_A']:g}", "--tilt1", "0",
+           "--tilt2", f"{g2['tilt_deg']:g}", "--tilt-axis", f"{g2['axis_deg']:g}",
+           "--seed", str(seed), "-o", str(rundir / "out"), "-q"]
+    t = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    status = dict(command=" ".join(cmd[1:]), returncode=p.returncode, wall_s=wall,
+                  stdout=p.stdout[-4000:], stderr=p.stderr[-4000:])
+    (rundir / "cli.json").write_text(json.dumps(status, indent=2))
+    return status
+
+
+def read_outputs(outdir: Path):
+    from ase.io import read
+
+    def atoms(k):
+        a = np.genfromtxt(outdir / f"atoms_view{k}.csv", delimiter=",", names=True)
+        a = np.atleast_1d(a)
+        return (np.c_[a["x_A"], a["y_A"]], np.c_[a["sigma_x_A"], a["sigma_y_A"]])
+
+    m = read(outdir / "model.extxyz", format="extxyz")
+    model = SimpleNamespace(positions=m.get_positions(), sigma=m.arrays.get("sigma_xyz"),
+                            index1=m.arrays["index_view1"].astype(int),
+                            index2=m.arrays["index_view2"].astype(int))
+    report = json.loads((outdir / "report.json").read_text())
+    return atoms(1), atoms(2), model, report
+
+
+# --------------------------------------------------------------------------- #
+# Scoring
+# --------------------------------------------------------------------------- #
+def score_2d(truth_A, found, sigma, P, shape):
+    ds = detection_score(truth_A, found, P, shape, tolerance_A=TOL_2D)
+    pairs = ds.match.pairs
+    sel = in_field(truth_A[pairs[:, 0]], P, shape, 0.5)
+    err = ds.match.errors[sel]
+    crb = sigma[pairs[sel, 1]]
+    mean_err = float(np.mean(np.hypot(*err.T))) if len(err) else float("nan")
+    mean_crb = float(np.mean(np.sqrt(np.pi / 2 * np.mean(crb**2, axis=1)))) if len(err) \
+        else float("nan")
+    return dict(recall=ds.recall, precision=ds.precision, n_truth=ds.n_truth,
+                n_found=ds.n_found, mean_dev_A=mean_err, mean_crlb_A=mean_crb,
+                ratio=mean_err / mean_crb)
+
+
+def true_views(rec, truth, Z, expected, geoms):
+    """SyntheticView-like records for ``compare.noise_limit_3d``: the true
+    probe, and one atom intensity and a background fitted (linear least
+    squares) to the noise-free image at the true atoms."""
+    from heldout_set import point_reflected
+
+    from napari_grain3d.core.probe import footprint_table
+    from napari_grain3d.core.simulate import render
+    from napari_grain3d.core.types import View
+
+    P = rec["pixel_size_A"]
+    out = []
+    for v, g, lam in zip(rec["views"], geoms, expected):
+        probe = ProbeParams(aberrations=point_reflected(Aberrations(**v["aberrations"])),
+                            source_sigma_A=rec["source_sigma_A"])
+        px = g.project(truth) / P
+        H, W = lam.shape
+        r = 2.5 / P + 2
+        near = ((px[:, 0] > -r) & (px[:, 0] < W - 1 + r) & (px[:, 1] > -r)
+                & (px[:, 1] < H - 1 + r))
+        px = px[near]
+        table = footprint_table(probe, P)
+        m = render(lam.shape, px, 1.0, table, 0.0)
+        A = np.c_[m.ravel(), np.ones(m.size)]
+        (s, b), *_ = np.linalg.lstsq(A, lam.ravel(), rcond=None)
+        out.append(SimpleNamespace(view=View(lam, P), probe=probe, truth_px=px,
+                                   truth_A=px * P, amplitudes=np.full(len(px), s),
+                                   background=float(b), model_fit=dict(scale=s, background=b)))
+    return out
+
+
+def mc_limit(truth, sig, n=100, seed=0):
+    rng = np.random.default_rng(seed)
+    ip, oop = [], []
+    for _ in range(n):
+        d = deviation_3d(truth + rng.normal(size=truth.shape) * sig, truth)
+        ip.append(d["mean_in_plane_A"])
+        oop.append(d["mean_out_of_plane_A"])
+    return float(np.mean(ip)), float(np.mean(oop))
+
+
+def plane_residual(pos):
+    A = np.c_[pos[:, 0], pos[:, 1], np.ones(len(pos))]
+    c, *_ = np.linalg.lstsq(A, pos[:, 2], rcond=None)
+    return pos[:, 2] - A @ c
+
+
+def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
+    P = rec["pixel_size_A"]
+    shape = tuple(rec["shape"])
+    geoms = geometries(rec)
+    info = rec["info"]
+    kind = str(info.get("kind", ""))
+    periodic = kind == "pristine"
+    row = dict(pair=name, kind=kind, returncode=status["returncode"], wall_s=status["wall_s"])
+    refused = status["returncode"] != 0
+    if refused:
+        msg = (status["stderr"].strip().splitlines() or ["(no message)"])[-1]
+        row.update(refused=True, message=msg[:300])
+        row["pass_refusal"] = periodic
+        return row
+    row["refused"] = False
+    row["pass_refusal"] = not periodic
+    (a1, s1), (a2, s2), model, report = read_outputs(outdir)
+    t2d = [g.project(truth) for g in geoms]
+    for k, (found, sig) in enumerate(((a1, s1), (a2, s2)), 1):
+        sc = score_2d(t2d[k - 1], found, sig, P, shape)
+        row.update({f"v{k}_{key}": val for key, val in sc.items()})
+    # 3D
+    truth_m, ok = truth_for_model(model, a1, truth, geoms[0].tilt_deg, geoms[0].axis_deg,
+                                  tolerance_A=TOL_2D)
+    row["n_model"] = int(len(model.positions))
+    row["n_model_matched"] = int(ok.sum())
+    dev = deviation_3d(model.positions[ok], truth_m[ok])
+    row.update(in_plane_A=dev["mean_in_plane_A"], out_of_plane_A=dev["mean_out_of_plane_A"])
+    try:
+        from napari_grain3d.core.compare import noise_limit_3d
+
+        lim = noise_limit_3d(true_views(rec, truth, Z, expected, geoms), truth_m[ok], geoms)
+        row.update(limit_in_plane_A=lim["mean_in_plane_A"],
+                   limit_out_of_plane_A=lim["mean_out_of_plane_A"])
+    except Exception as exc:       # noqa: BLE001 - the table says what happened
+        row.update(limit_error=f"{type(exc).__name__}: {exc}", limit_in_plane_A=float("nan"),
+                   limit_out_of_plane_A=float("nan"))
+    row["ratio_in_plane"] = row["in_plane_A"] / row["limit_in_plane_A"]
+    row["ratio_out_of_plane"] = row["out_of_plane_A"] / row["limit_out_of_plane_A"]
+    if model.sigma is not None:
+        mi, mo = mc_limit(truth_m[ok], model.sigma[ok])
+        row.update(model_sigma_limit_in_plane_A=mi, model_sigma_limit_out_of_plane_A=mo)
+    # overlap: true atoms inside both fields
+    in1 = in_field(t2d[0], P, shape, 0.5)
+    in2 = in_field(t2d[1], P, shape, 0.5)
+    overlap = in1 & in2
+    _, nn = cKDTree(geometry.project(truth, geoms[0].tilt_deg, geoms[0].axis_deg)).query(
+        a1[model.index1])
+    d1 = np.hypot(*(a1[model.index1] - t2d[0][nn]).T)
+    have = np.zeros(len(truth), bool)
+    have[nn[d1 < TOL_2D]] = True
+    row["n_overlap"] = int(overlap.sum())
+    row["recall_3d"] = float(have[overlap].mean()) if overlap.any() else float("nan")
+    interior = in_field(t2d[0], P, shape, EDGE_A) & in_field(t2d[1], P, shape, EDGE_A)
+    dm, _ = cKDTree(model.positions[:, :2]).query(t2d[0][interior])
+    row["n_interior"] = int(interior.sum())
+    row["interior_missing"] = int((dm > TOL_MISSING).sum())
+    row["matched_fraction"] = report.get("matched_fraction")
+    row["theta_deg"] = report.get("theta_deg")
+    row["kink_deg"] = report.get("kink_angle_deg")
+    row["true_theta_deg"] = info.get("theta_deg")
+    row["true_kink_deg"] = info.get("kink_deg")
+    row["tilt2_refined_deg"] = report.get("tilt2_deg")
+    row["registration"] = json.dumps(report.get("identification", {}).get("registration"))[:200] \
+        if isinstance(report.get("identification"), dict) else None
+    if "addimer" in name or "addimer" in kind:
+        res = plane_residual(truth[overlap])
+        bump = np.flatnonzero(overlap)[res > 1.0]
+        row["n_bump"] = int(len(bump))
+        row["bump_missing"] = int((~have[bump]).sum())
+    row["warnings"] = "; ".join(report.get("warnings", []))[:300]
+    return row
+
+
+def judge(row):
+    """PASS/FAIL per criterion (None = not applicable)."""
+    T = TARGETS
+    periodic = row["kind"] == "pristine"
+    j = {"refusal": row["pass_refusal"]}
+    if row["refused"]:
+        if not periodic:
+            for k in ("recall_2d", "ratio_2d", "ratio_3d", "recall_3d", "matched", "interior",
+                      "theta", "kink"):
+                j[k] = False
+        return j
+    if periodic:
+        return j
+    f = lambda v: v is not None and isinstance(v, (int, float)) and math.isfinite(v)  # noqa
+    j["recall_2d"] = all(f(row[f"v{k}_recall"]) and row[f"v{k}_recall"] >= T["recall_2d"]
+                         for k in (1, 2))
+    j["ratio_2d"] = all(f(row[f"v{k}_ratio"]) and row[f"v{k}_ratio"] <= T["ratio_2d"]
+                        for k in (1, 2))
+    j["ratio_3d"] = (f(row["ratio_in_plane"]) and f(row["ratio_out_of_plane"])
+                     and row["ratio_in_plane"] <= T["ratio_3d"]
+                     and row["ratio_out_of_plane"] <= T["ratio_3d"])
+    j["recall_3d"] = f(row["recall_3d"]) and row["recall_3d"] >= T["recall_3d"]
+    j["matched"] = f(row["matched_fraction"]) and row["matched_fraction"] >= T["matched_fraction"]
+    j["interior"] = row["interior_missing"] == 0
+    has_gb = row["true_theta_deg"] is not None
+    if has_gb:
+        j["theta"] = f(row["theta_deg"]) and abs(row["theta_deg"] - row["true_theta_deg"]) <= \
+            T["theta_deg"]
+        tk = row["true_kink_deg"] or 0.0
+        j["kink"] = f(row["kink_deg"]) and abs(row["kink_deg"] - tk) <= T["kink_deg"]
+    else:
+        j["theta"] = row["theta_deg"] is None and row["kink_deg"] is None
+        j["kink"] = None
+    if "n_bump" in row:
+        j["bump"] = row["bump_missing"] == 0 and row["n_bump"] > 0
+    return j
+
+
+# --------------------------------------------------------------------------- #
+def _fmt(v, spec, width):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "—".rjust(width)
+    return format(v, spec).rjust(width)
+
+
+def print_table(rows):
+    def pf(j, k):
+        v = j.get(k)
+        return "  n/a" if v is None else (" PASS" if v else " FAIL")
+
+    print("\nHeld-out abTEM set: grain3d reconstruct with default options "
+          "(2D recall ≥ 99.8 %, |Δ|/CRLB ≤ 1.2; 3D dev/limit ≤ 1.15, recall ≥ 99 %, "
+          "matched ≥ 99 %, no interior atom missing, θ ± 0.5°, α ± 1°)")
+    head = (f"{'pair':<28}{'dr':>3}{'rec1':>7}{'rec2':>7}{'prec1':>7}{'prec2':>7}"
+            f"{'r2D1':>6}{'r2D2':>6}{'ip Å':>7}{'×lim':>6}{'oop Å':>7}{'×lim':>6}"
+            f"{'rec3D':>7}{'match':>7}{'miss':>5}{'θ':>7}{'θtrue':>7}{'α':>6}{'αtrue':>6}"
+            f"{'wall s':>7}  verdicts")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        j = r["judge"]
+        v = " ".join(f"{k}:{pf(j, k).strip()}" for k in j)
+        if r["refused"]:
+            print(f"{r['pair']:<28}{r['draw']:>3}  REFUSED ({r['wall_s']:.0f} s): "
+                  f"{r['message'][:110]}   {v}")
+            continue
+        print(f"{r['pair']:<28}{r['draw']:>3}"
+              f"{_fmt(100 * r['v1_recall'], '.2f', 7)}{_fmt(100 * r['v2_recall'], '.2f', 7)}"
+              f"{_fmt(100 * r['v1_precision'], '.2f', 7)}{_fmt(100 * r['v2_precision'], '.2f', 7)}"
+              f"{_fmt(r['v1_ratio'], '.2f', 6)}{_fmt(r['v2_ratio'], '.2f', 6)}"
+              f"{_fmt(r['in_plane_A'], '.3f', 7)}{_fmt(r['ratio_in_plane'], '.2f', 6)}"
+              f"{_fmt(r['out_of_plane_A'], '.3f', 7)}{_fmt(r['ratio_out_of_plane'], '.2f', 6)}"
+              f"{_fmt(100 * r['recall_3d'], '.1f', 7)}"
+              f"{_fmt(None if r['matched_fraction'] is None else 100 * r['matched_fraction'], '.1f', 7)}"
+              f"{r['interior_missing']:>5}{_fmt(r['theta_deg'], '.2f', 7)}"
+              f"{_fmt(r['true_theta_deg'], '.2f', 7)}{_fmt(r['kink_deg'], '.1f', 6)}"
+              f"{_fmt(r['true_kink_deg'], '.1f', 6)}{r['wall_s']:>7.0f}  {v}")
+    print("\nrec = 2D recall (%), prec = precision (%), r2D = mean |Δ| / mean Cramér–Rao "
+          "E|Δ|, ip/oop = mean in-plane / out-of-plane deviation after rigid alignment, "
+          "×lim = over compare.noise_limit_3d at the truth; rec3D = true atoms of the overlap "
+          "in the model (%); match = matched_fraction (%); miss = interior atoms with no "
+          "model atom within 0.7 Å; wall = grain3d reconstruct wall time")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--heldout", type=Path, default=HERE / "out" / "heldout")
+    ap.add_argument("--pairs", nargs="*", default=None)
+    ap.add_argument("--draws", type=int, default=3)
+    ap.add_argument("--dose", type=float, default=15000.0, help="electrons per pixel")
+    ap.add_argument("--source-sigma", type=float, default=0.3,
+                    help="Gaussian source size (standard deviation, Å) applied to the "
+                         "clean images")
+    ap.add_argument("--rescore", action="store_true",
+                    help="score existing runs only (do not run grain3d)")
+    args = ap.parse_args(argv)
+    pairs = sorted(p.parent.name for p in args.heldout.glob("*/pair.json"))
+    if args.pairs:
+        pairs = [p for p in pairs if p in args.pairs]
+    if not pairs:
+        raise SystemExit(f"no simulated pairs in {args.heldout}: run "
+                         f"validation/heldout_set.py first")
+    rows = []
+    t0 = time.perf_counter()
+    for name in pairs:
+        d = args.heldout / name
+        rec, truth, Z, clean = load_pair(d)
+        rec["source_sigma_A"] = args.source_sigma
+        for draw in range(args.draws):
+            rundir = d / f"draw{draw}"
+            rundir.mkdir(exist_ok=True)
+            noisy, expected = noisy_images(rec, clean, name, draw, args.dose, args.source_sigma)
+            if args.rescore and (rundir / "cli.json").exists():
+                status = json.loads((rundir / "cli.json").read_text())
+            else:
+                for k, img in enumerate(noisy, 1):
+                    np.save(rundir / f"view{k}.npy", img)
+                print(f"[{time.perf_counter() - t0:6.0f} s] {name} draw {draw}: grain3d "
+                      f"reconstruct ...", flush=True)
+                status = run_cli(rundir, rec, seed=draw)
+            try:
+                row = score_run(name, rec, truth, Z, noisy, expected, rundir / "out", status)
+            except Exception as exc:      # noqa: BLE001 - a broken output is a result too
+                row = dict(pair=name, kind=str(rec["info"].get("kind")), refused=True,
+                           returncode=status["returncode"], wall_s=status["wall_s"],
+                           message=f"scoring failed: {type(exc).__name__}: {exc}",
+                           pass_refusal=False)
+            row["draw"] = draw
+            row["judge"] = judge(row)
+            rows.append(row)
+            print(f"[{time.perf_counter() - t0:6.0f} s]   {name} draw {draw}: "
+                  f"rc {status['returncode']}, {status['wall_s']:.0f} s, "
+                  + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in row["judge"].items()
+                              if v is not None), flush=True)
+    print_table(rows)
+    meta = dict(dose_e_per_px=args.dose, source_sigma_A=args.source_sigma, draws=args.draws,
+                targets=TARGETS, wall_s=time.perf_counter() - t0)
+    (args.heldout / "scores.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=2,
+                                                         default=_plain))
+    keys = sorted({k for r in rows for k in r if k != "judge"})
+    with open(args.heldout / "scores.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        jkeys = sorted({k for r in rows for k in r["judge"]})
+        w.writerow(keys + [f"pass_{k}" for k in jkeys])
+        for r in rows:
+            w.writerow([r.get(k) for k in keys] + [r["judge"].get(k) for k in jkeys])
+    print(f"\nwrote {args.heldout / 'scores.csv'} and scores.json "
+          f"({time.perf_counter() - t0:.0f} s)")
+
+
+def _plain(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+if __name__ == "__main__":
+    main()
