@@ -1,8 +1,14 @@
 """``grain3d``: the command line over the public API.
 
-    grain3d fit2d IMAGE --pixel-size P [--mask MASK] [--seed S] -o OUTDIR
+    grain3d fit2d IMAGE --pixel-size P [--mask auto|none|MASK] [--seed S] -o OUTDIR
     grain3d reconstruct VIEW1 VIEW2 --pixel-size P [--pixel-size2 P2] --tilt1 B1
-            --tilt2 B2 --tilt-axis PHI [--mask1 M1] [--mask2 M2] [--seed S] -o OUTDIR
+            --tilt2 B2 --tilt-axis PHI [--mask1 auto|none|M1] [--mask2 ...] [--seed S] -o OUTDIR
+
+Before fitting, each image is prepared from what it shows (and every decision
+printed and recorded): the pixel size is checked on graphene's lattice
+(``--pixel-size-from``), bright contamination is masked (``--mask auto``), and
+the background handling and noise model follow from the intensities
+(``--high-pass auto``).
     grain3d demo [-o OUTDIR]
 
 Lengths in Å, angles in degrees; the tilt axis is measured from +x (columns)
@@ -44,32 +50,105 @@ def _probe_from(args) -> ProbeParams:
                        source_sigma_A=args.source_sigma)
 
 
+def _high_pass(text):
+    """``--high-pass``: ``auto`` (decided from the image), ``none`` or a width in Å."""
+    t = str(text).strip().lower()
+    if t in ("auto", "none"):
+        return t
+    try:
+        v = float(t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--high-pass must be 'auto', 'none' or a width in Å, got {text!r}")
+    if not (np.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"--high-pass must be >= 0 Å, got {text!r}")
+    return "none" if v == 0 else v
+
+
 def _settings_from(args) -> FitSettings:
     return FitSettings(probe=_probe_from(args), init=args.init, noise=args.noise,
-                       fit_aberrations=not args.no_fit_aberrations, seed=args.seed,
-                       high_pass_A=args.high_pass)
+                       fit_aberrations=not args.no_fit_aberrations, seed=args.seed)
+
+
+def _add_preparation_args(p, masks):
+    """The options of the preparation before the fit, shared by fit2d and reconstruct."""
+    g = p.add_argument_group("preparation (decided from the image unless given)")
+    for flag in masks:
+        g.add_argument(flag, default="auto", metavar="auto|none|FILE",
+                       help="contamination mask: 'auto' (default) suggests one from the image, "
+                            "'none' masks nothing, or a .npy/TIFF of the image's shape "
+                            "(true = excluded); NaN pixels are always masked")
+    g.add_argument("--pixel-size-from", choices=["lattice", "given"], default="lattice",
+                   help="'lattice' (default): measure the pixel size on graphene's lattice "
+                        "and use it where the given one is more than 2 %% off; 'given': "
+                        "keep the given one")
+    g.add_argument("--high-pass", type=_high_pass, default="auto", metavar="auto|none|SIGMA_A",
+                   help="'auto' (default): raw counts are fitted raw (Poisson), other "
+                        "intensities or a slow background high-pass filtered at 2 Å "
+                        "(Gaussian noise); 'none' fits the raw image; a number is the "
+                        "filter width in Å")
+
+
+def _mask_arg(value, shape):
+    """``auto`` / ``none`` / a file → what :func:`prepare_view` takes."""
+    if value in (None, "none", "auto"):
+        return value or "none"
+    return read_mask(value, shape)
+
+
+def _write_mask(mask, path):
+    """The mask used, as ``.npy`` (true = excluded), written atomically."""
+    import io
+
+    from .core.io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    np.save(buf, np.zeros((0, 0), bool) if mask is None else np.asarray(mask, bool))
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+def _say(lines):
+    """Each preparation decision on the terminal (not only in fit.json)."""
+    for line in lines:
+        print(line, file=sys.stderr)
 
 
 def _progress(quiet):
     t0 = time.perf_counter()
 
     def report(p):
-        if not quiet:
+        if p.phase == "prepare":               # decisions, printed even with -q
+            print(p.message, file=sys.stderr)
+        elif not quiet:
             print(f"  [{time.perf_counter() - t0:6.1f} s] {p.phase:<10} σ = {p.sigma:12.1f}  "
                   f"atoms = {p.n_atoms:5d}  {p.message}", file=sys.stderr)
     return report
 
 
 def cmd_fit2d(args) -> int:
+    from .core.prepare import prepare_view
+
     image = read_image(args.image)
-    mask = read_mask(args.mask, np.shape(image)) if args.mask else None
-    view = View(image, args.pixel_size, mask=mask, name=Path(args.image).name)
-    model = fit_atoms_2d(view, _settings_from(args), progress=_progress(args.quiet))
-    paths = write_model2d(model, args.output, extra={
+    mask = _mask_arg(args.mask, np.shape(image))
+    view = View(image, args.pixel_size, mask=None if isinstance(mask, str) else mask,
+                tilt_deg=args.tilt, name=Path(args.image).name)
+    prep = prepare_view(view, _settings_from(args), axis_deg=args.tilt_axis,
+                        pixel_size_from=args.pixel_size_from, mask=mask,
+                        background=args.high_pass)
+    _say(prep.messages)
+    model = fit_atoms_2d(prep.view, prep.settings, progress=_progress(args.quiet))
+    out = Path(args.output)
+    paths = write_model2d(model, out, extra={
         "command": "grain3d fit2d", "image": str(args.image),
-        "mask": str(args.mask) if args.mask else None})
+        "mask": args.mask if args.mask in ("auto", "none") else str(args.mask),
+        "mask_file": "mask.npy", "preparation": prep.record})
+    paths["mask"] = _write_mask(prep.view.mask if prep.view.mask is not None
+                                else np.zeros(view.shape, bool), out / "mask.npy")
     print(f"{model.n_atoms} atoms, residual {model.sigma:.1f} "
-          f"({model.params['noise_model']}), {model.runtime_s:.1f} s -> {paths['atoms']}")
+          f"({model.params['noise_model']}), pixel size {prep.view.pixel_size:.5f} Å "
+          f"({prep.record['pixel_size']['from']}), {100 * prep.record['mask']['masked_fraction']:.1f} % "
+          f"masked, {model.runtime_s:.1f} s -> {paths['atoms']}")
     return 0
 
 
@@ -78,20 +157,28 @@ def cmd_reconstruct(args) -> int:
     from .core.pipeline import reconstruct_pair
     from .core.reconstruct import ReconstructSettings
 
-    views = []
+    views, auto = [], []
     for k, (img, msk, P) in enumerate(((args.view1, args.mask1, args.pixel_size),
                                        (args.view2, args.mask2,
                                         args.pixel_size2 or args.pixel_size)), 1):
         image = read_image(img)
-        mask = read_mask(msk, np.shape(image)) if msk else None
+        mask = _mask_arg(msk, np.shape(image))
+        auto.append(mask == "auto" if isinstance(mask, str) else False)
         tilt = args.tilt1 if k == 1 else args.tilt2
-        views.append(View(image, P, mask=mask, tilt_deg=tilt, name=Path(img).name))
+        views.append(View(image, P, mask=None if isinstance(mask, str) else mask,
+                          tilt_deg=tilt, name=f"view {k}"))
     settings = ReconstructSettings(tilt1_deg=args.tilt1, tilt2_deg=args.tilt2,
                                    axis_deg=args.tilt_axis, seed=args.seed,
                                    image_phase=not args.no_image_phase, prior=args.prior)
     rec = reconstruct_pair(*views, settings=settings, seed=args.seed,
-                           fit_settings=_settings_from(args), progress=_progress(args.quiet))
+                           fit_settings=_settings_from(args), progress=_progress(args.quiet),
+                           pixel_size_from=args.pixel_size_from, auto_mask=tuple(auto),
+                           background=args.high_pass)
     paths = write_reconstruction(rec, args.output)
+    for k, v in ((1, rec.view1), (2, rec.view2)):
+        paths[f"mask{k}"] = _write_mask(v.mask if v.mask is not None
+                                        else np.zeros(v.shape, bool),
+                                        Path(args.output) / f"mask_view{k}.npy")
     _print_summary(rec)
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
@@ -178,18 +265,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     f = sub.add_parser("fit2d", help="fit atoms (and the probe) to one image")
     f.add_argument("image", help="2D image: .npy or TIFF (other formats via rosettasciio)")
-    f.add_argument("--pixel-size", type=float, required=True, help="Å per pixel")
-    f.add_argument("--mask", help=".npy or TIFF of the same shape, true = excluded")
+    f.add_argument("--pixel-size", type=float, required=True,
+                   help="nominal Å per pixel (field of view / pixels); checked on the lattice")
+    f.add_argument("--tilt", type=float, default=0.0,
+                   help="sample tilt of the image, ° (its foreshortening is undone when the "
+                        "lattice is measured)")
+    f.add_argument("--tilt-axis", type=float, default=0.0,
+                   help="tilt axis, ° from +x (columns) toward +y (rows)")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("-o", "--output", required=True, help="output folder")
     f.add_argument("--init", choices=["peaks", "empty"], default="peaks",
                    help="start from image peaks (default) or from no atoms (paper)")
     f.add_argument("--noise", choices=["auto", "poisson", "gaussian"], default="auto",
                    help="noise model: Poisson for raw counts, Gaussian otherwise (auto)")
-    f.add_argument("--high-pass", type=float, default=None, metavar="SIGMA_A",
-                   help="fit the image high-pass filtered at this width (Å), for experimental "
-                        "images with long-range intensity variations (Gaussian noise model)")
-    f.add_argument("-q", "--quiet", action="store_true")
+    f.add_argument("-q", "--quiet", action="store_true", help="no progress (decisions are "
+                   "still printed)")
+    _add_preparation_args(f, ["--mask"])
     _add_probe_args(f)
     f.set_defaults(func=cmd_fit2d)
 
@@ -203,18 +294,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--tilt2", type=float, required=True, help="sample tilt of image 2, °")
     r.add_argument("--tilt-axis", type=float, required=True,
                    help="tilt axis in image 1, ° from +x (columns) toward +y (rows)")
-    r.add_argument("--mask1", help="mask of image 1 (.npy/TIFF, true = excluded)")
-    r.add_argument("--mask2", help="mask of image 2")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("-o", "--output", required=True, help="output folder")
     r.add_argument("--init", choices=["peaks", "empty"], default="peaks")
     r.add_argument("--noise", choices=["auto", "poisson", "gaussian"], default="auto")
-    r.add_argument("--high-pass", type=float, default=None, metavar="SIGMA_A")
     r.add_argument("--prior", choices=["bending"], default=None,
                    help="optional physical prior on the heights (off by default)")
     r.add_argument("--no-image-phase", action="store_true",
                    help="stop after phase 1 (fit to the 2D positions only)")
     r.add_argument("-q", "--quiet", action="store_true")
+    _add_preparation_args(r, ["--mask1", "--mask2"])
     _add_probe_args(r)
     r.set_defaults(func=cmd_reconstruct)
 

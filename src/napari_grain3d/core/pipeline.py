@@ -12,6 +12,7 @@ import numpy as np
 from .analysis import BoundaryReport, analyze_boundary
 from .fit2d import FitSettings, Progress, _drive, iter_fit_atoms_2d, relay
 from .identify import Identification
+from .prepare import prepare_view
 from .reconstruct import ReconstructSettings, iter_reconstruct_3d
 from .types import Model2D, Model3D, View
 
@@ -31,6 +32,7 @@ class Reconstruction:
     identification: Identification | None = None
     timings_s: dict = field(default_factory=dict)
     runtime_s: float = 0.0
+    preparation: list = field(default_factory=list)   # per view, see prepare_view
 
 
 def _as_view(image, pixel_size, mask, tilt, name):
@@ -46,22 +48,42 @@ def iter_reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_
                           axis_deg=0.0, *, pixel_size2=None, mask1=None, mask2=None,
                           seed=0, fit_settings: FitSettings | None = None,
                           settings: ReconstructSettings | None = None,
-                          model1: Model2D | None = None, model2: Model2D | None = None):
+                          model1: Model2D | None = None, model2: Model2D | None = None,
+                          prepare: bool = True, pixel_size_from: str = "lattice",
+                          auto_mask=True, background="auto"):
     """Generator form of :func:`reconstruct_pair`: yields :class:`Progress`
-    (phases ``fit2d view 1``, ``fit2d view 2``, ``identify``, ``positions``,
-    ``images``, ``analyze``), returns a :class:`Reconstruction`."""
+    (phases ``prepare``, ``fit2d view 1``, ``fit2d view 2``, ``identify``,
+    ``positions``, ``images``, ``analyze``), returns a :class:`Reconstruction`."""
     t0 = time.perf_counter()
     view1 = _as_view(image1, pixel_size, mask1, tilt1_deg, "view 1")
     view2 = _as_view(image2, pixel_size if pixel_size2 is None else pixel_size2, mask2,
                      tilt2_deg, "view 2")
     fs = fit_settings or FitSettings()
     fs = replace(fs, seed=seed)
-    timings = {}
+    axis = settings.axis_deg if settings is not None else axis_deg
+    views, view_fs, preps = [view1, view2], [fs, fs], []
+    auto = tuple(auto_mask) if isinstance(auto_mask, (tuple, list)) else (auto_mask,) * 2
+    if prepare:
+        t = time.perf_counter()
+        for k, m in ((1, model1), (2, model2)):
+            if m is not None:       # a ready model is in its own view's Å: keep that view
+                continue
+            prep = prepare_view(views[k - 1], fs, axis_deg=axis,
+                                pixel_size_from=pixel_size_from,
+                                mask="auto" if auto[k - 1] else "none", background=background)
+            views[k - 1], view_fs[k - 1] = prep.view, prep.settings
+            preps.append(dict(view=k, **prep.record))
+            for msg in prep.messages:
+                yield Progress("prepare", 0, float("nan"), 0, 0.0, msg)
+        timings = {"prepare": time.perf_counter() - t}
+    else:
+        timings = {}
+    view1, view2 = views
     models = []
     for k, (v, m) in enumerate(((view1, model1), (view2, model2)), 1):
         if m is None:
             t = time.perf_counter()
-            m = yield from relay(iter_fit_atoms_2d(v, fs), lambda p, k=k: replace(
+            m = yield from relay(iter_fit_atoms_2d(v, view_fs[k - 1]), lambda p, k=k: replace(
                 p, phase=f"fit2d view {k}", message=f"view {k}: {p.message}",
                 fraction=(k - 1 + np.nan_to_num(p.fraction)) * 0.4))
             timings[f"fit2d_view{k}"] = time.perf_counter() - t
@@ -77,7 +99,8 @@ def iter_reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_
     yield Progress("analyze", 0, float("nan"), m3.n_atoms, 1.0,
                    "θ = " + ("absent" if report.theta_deg is None else f"{report.theta_deg:.2f}°"))
     return Reconstruction(view1, view2, models[0], models[1], m3, report,
-                          timings_s=timings, runtime_s=time.perf_counter() - t0)
+                          timings_s=timings, runtime_s=time.perf_counter() - t0,
+                          preparation=preps)
 
 
 def reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_deg=20.0,
@@ -94,6 +117,13 @@ def reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_deg=2
     fit_settings : :class:`FitSettings` for both 2D fits.
     settings : :class:`ReconstructSettings` (overrides the tilts and axis).
     model1, model2 : ready 2D models (e.g. edited by hand) instead of fitting.
+    prepare : decide from each image, before its fit, what the defaults of
+        ``grain3d`` decide (:func:`~napari_grain3d.core.prepare.prepare_view`):
+    pixel_size_from : ``"lattice"`` (default: the pixel size measured on
+        graphene's lattice where the given one is > 2 % off) or ``"given"``.
+    auto_mask : add the suggested contamination mask to each view's mask (a
+        bool, or one per view).
+    background : ``"auto"``, ``"none"`` or a high-pass width (Å).
     progress : optional callable receiving each :class:`Progress`.
 
     Returns
@@ -134,6 +164,7 @@ def report_dict(rec: Reconstruction) -> dict:
         "warnings": list(m.warnings),
         "analysis": rep.to_dict(),
         "identification": idn,
+        "preparation": list(rec.preparation),
         "traces": {"phase1_positions": m.trace1.to_dict(), "phase2_images": m.trace2.to_dict()},
         "views": [{"pixel_size_A": v.pixel_size, "shape": list(v.shape),
                    "n_masked_pixels": int((~v.valid).sum()), "n_atoms_2d": mm.n_atoms,
