@@ -244,6 +244,9 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     M, t = _affine(p1[pairs[:, 0]], p2[pairs[:, 1]])
     # second pass with the fitted map picks up islands cut off by masks
     pairs = _grow(p1, p2, net1, net2, el1, el2, M, t, tol_A, u, drift_A, None, pairs)
+    # atoms the bonds did not reach (a bond missing in one view's network):
+    # placed from their matched neighbours, wherever they are
+    pairs = _fill_holes(p1, p2, el1, el2, M, t, tol_A, u, drift_A, pairs)
     pairs, n_rej = _check_topology(pairs, net1, net2)
     M, t = _affine(p1[pairs[:, 0]], p2[pairs[:, 1]])
     # the along-axis test with the final map: outliers are wrong partners
@@ -342,7 +345,7 @@ def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, u, drift_A, seed_points=None,
         if not ok[i]:
             continue
         j = nn[i]
-        if part1[i] < 0 and part2[j] < 0:
+        if part1[i] < 0 and part2[j] < 0 and _bonds_agree(i, j, p1, p2, adj1, adj2, M, tol):
             if seed_points is not None or not _has_matched_neighbour(i, adj1, part1):
                 part1[i], part2[j] = j, i
                 queue.append(i)
@@ -365,6 +368,50 @@ def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, u, drift_A, seed_points=None,
                 queue.append(a2)
     i = np.nonzero(part1 >= 0)[0]
     return np.c_[i, part1[i]].astype(int)
+
+
+def _fill_holes(p1, p2, el1, el2, M, t, tol, u, drift_A, pairs, r_A=3.0, passes=5):
+    """Match the eligible atoms left out by the growth from the partners of
+    their matched spatial neighbours (within ``r_A``): each neighbour predicts
+    the atom's place in view 2 through the mapped difference vector, and the
+    nearest free eligible view-2 atom within ``tol`` of the mean prediction is
+    taken, if its along-axis coordinate agrees."""
+    part1 = -np.ones(len(p1), int)
+    part2 = -np.ones(len(p2), int)
+    part1[pairs[:, 0]] = pairs[:, 1]
+    part2[pairs[:, 1]] = pairs[:, 0]
+    tree1, tree2 = cKDTree(p1), cKDTree(p2)
+    Minv = np.linalg.inv(M)
+    q1 = p1 @ u
+    q2 = (p2 - t) @ Minv.T @ u
+    for _ in range(passes):
+        added = 0
+        for a in np.nonzero((part1 < 0) & el1)[0]:
+            nb = [n for n in tree1.query_ball_point(p1[a], r_A) if part1[n] >= 0]
+            if len(nb) < 2:
+                continue
+            want = np.mean([p2[part1[n]] + M @ (p1[a] - p1[n]) for n in nb], axis=0)
+            d, b = tree2.query(want)
+            if (d < tol and part2[b] < 0 and el2[b] and abs(q2[b] - q1[a]) < drift_A):
+                part1[a], part2[b] = b, a
+                added += 1
+        if not added:
+            break
+    i = np.nonzero(part1 >= 0)[0]
+    return np.c_[i, part1[i]].astype(int)
+
+
+def _bonds_agree(i, j, p1, p2, adj1, adj2, M, tol, need=2):
+    """A seed must look like its partner up close: at least ``need`` of its
+    mapped bonds end on a neighbour of the partner.  Where the map is off by
+    a bond (far from where it was fitted) the nearest atom is on the other
+    sublattice, whose bonds point the other way."""
+    ok = 0
+    for a2 in adj1[i]:
+        want = p2[j] + M @ (p1[a2] - p1[i])
+        if any(np.linalg.norm(p2[b2] - want) < tol for b2 in adj2[j]):
+            ok += 1
+    return ok >= min(need, len(adj1[i]))
 
 
 def _has_matched_neighbour(i, adj, part):
