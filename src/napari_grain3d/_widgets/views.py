@@ -1,12 +1,17 @@
 """Dock 1, Views: the two images, their pixel sizes, tilts and axis; a Shapes
-layer per view for contamination masks; a high-pass preview."""
+layer per view for contamination masks (with a suggestion from the image, as
+editable polygons); the pixel size checked on graphene's lattice; a high-pass
+preview."""
 
 from __future__ import annotations
 
 from magicgui.widgets import ComboBox, Container, FloatSpinBox, PushButton
 from napari.utils.notifications import show_error, show_info
 
-from ..core.prepare import high_pass
+import numpy as np
+
+from ..core.calibrate import choose_pixel_size, measure_lattice
+from ..core.prepare import contamination_mask, high_pass
 from ._layers import pixel_size_of, upsert, view_from_layers
 from ._plots import wrapped_label
 from ._state import load_settings, mask_layer, mask_name, save_settings, session
@@ -36,11 +41,16 @@ class ViewsWidget(Container):
                                   value=saved.get("high_pass", 2.0))
         self.apply_btn = PushButton(text="Use these views (adds mask layers)")
         self.preview_btn = PushButton(text="High-pass preview")
+        self.suggest_btn = PushButton(text="Suggest contamination mask (editable polygons)")
+        self.lattice_btn = PushButton(text="Check pixel sizes on the lattice")
         self.status = wrapped_label()
         self.apply_btn.changed.connect(self.apply)
         self.preview_btn.changed.connect(self.preview)
+        self.suggest_btn.changed.connect(self.suggest_masks)
+        self.lattice_btn.changed.connect(self.check_lattice)
         self.extend([self.image[1], self.pixel[1], self.tilt[1], self.image[2], self.pixel[2],
-                     self.tilt[2], self.axis, self.apply_btn, self.sigma, self.preview_btn])
+                     self.tilt[2], self.axis, self.apply_btn, self.lattice_btn,
+                     self.suggest_btn, self.sigma, self.preview_btn])
         self.native.layout().addWidget(self.status.native)
         napari_viewer.layers.events.inserted.connect(self._refresh)
         napari_viewer.layers.events.removed.connect(self._refresh)
@@ -104,10 +114,7 @@ class ViewsWidget(Container):
             layer = self.viewer.layers[self.image[k].value]
             layer.scale = (v.pixel_size, v.pixel_size)
             s.views[k] = dict(layer=layer.name, pixel_size=v.pixel_size, tilt_deg=v.tilt_deg)
-            if mask_name(k) not in self.viewer.layers:
-                self.viewer.add_shapes(name=mask_name(k), scale=(v.pixel_size, v.pixel_size),
-                                       face_color=[1, 1, 1, 0.35], edge_color="white",
-                                       ndim=2)
+            self._mask_layer(k, v.pixel_size)
         s.axis_deg = self.axis.value
         save_settings("views", {"tilt1": self.tilt[1].value, "tilt2": self.tilt[2].value,
                                 "axis": self.axis.value, "high_pass": self.sigma.value})
@@ -126,3 +133,68 @@ class ViewsWidget(Container):
             hp = high_pass(v.image, v.pixel_size, self.sigma.value or 2.0, mask=v.mask)
             upsert(self.viewer, f"high-pass view {k}", "image", hp,
                    scale=(v.pixel_size, v.pixel_size), colormap="gray", visible=True)
+
+    def _mask_layer(self, k, pixel_size):
+        layer = mask_layer(self.viewer, k)
+        if layer is None:
+            layer = self.viewer.add_shapes(name=mask_name(k), scale=(pixel_size, pixel_size),
+                                           face_color=[1, 1, 1, 0.35], edge_color="white",
+                                           ndim=2)
+        return layer
+
+    def suggest_masks(self, _=None):
+        """Add the suggested contamination mask of each view to its Shapes layer
+        as polygons, which the user edits (or deletes) before fitting."""
+        try:
+            views = self.views()
+        except ValueError as exc:
+            show_error(str(exc))
+            return
+        said = []
+        for k, v in views.items():
+            auto = contamination_mask(v.image, v.pixel_size, mask=v.mask)
+            if v.mask is not None:
+                auto &= ~v.mask
+            polys = mask_polygons(auto)
+            if polys:
+                layer = self._mask_layer(k, v.pixel_size)
+                layer.add_polygons(polys)
+            said.append(f"view {k}: {len(polys)} polygon(s), {100 * auto.mean():.1f} % of "
+                        f"the image")
+        self.status.value = ("suggested contamination: " + "; ".join(said)
+                             + " (edit or delete them on the mask layers)")
+        show_info(self.status.value)
+
+    def check_lattice(self, _=None):
+        """Measure each view's pixel size on graphene's lattice (the tilt's
+        foreshortening undone) and use it where the typed one is > 2 % off."""
+        try:
+            views = self.views()
+        except ValueError as exc:
+            show_error(str(exc))
+            return
+        said = []
+        for k, v in views.items():
+            cal = measure_lattice(v.image, v.pixel_size, v.tilt_deg, self.axis.value,
+                                  mask=v.mask)
+            P, why = choose_pixel_size(cal)
+            if P != v.pixel_size:
+                self.pixel[k].value = P
+            said.append(f"view {k}: {P:.5f} Å ({why})")
+        self.status.value = "pixel size " + "; ".join(said)
+        show_info(self.status.value)
+
+
+def mask_polygons(mask, tolerance_px: float = 1.0) -> list:
+    """Outlines of a boolean mask as polygons ``(n, 2)`` in (row, col) pixels,
+    the data coordinates of a Shapes layer with ``scale = (P, P)``."""
+    from skimage.measure import approximate_polygon, find_contours
+
+    m = np.pad(np.asarray(mask, bool), 1)      # regions at the edge close there
+    out = []
+    for c in find_contours(m.astype(float), 0.5):
+        c = approximate_polygon(c - 1.0, tolerance_px)
+        c = np.clip(c, -0.5, np.array(mask.shape) - 0.5)
+        if len(c) >= 4:                        # closed: first vertex repeated
+            out.append(c[:-1] if np.allclose(c[0], c[-1]) else c)
+    return out
