@@ -127,3 +127,22 @@ def test_periodic_message_names_the_problem():
     p1, p2, *_ = two_views(graphene((40.0, 40.0)))
     with pytest.raises(IdentificationError, match="periodic|non-periodic"):
         identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+
+
+def test_contamination_edge_registers_a_pristine_lattice():
+    # amorphous contamination sits on the sample: the lattice ends at its edge in
+    # both views, and that edge (not the field's) pins the shift
+    from napari_grain3d.core.geometry import project
+    g = graphene((60.0, 60.0))
+    p1, p2, i1, i2 = two_views(g, rot=-2.0, shift=(1.5, 2.0))
+    blob = np.linalg.norm(g.positions[:, :2] - [22.0, 35.0], axis=1) < 5.0
+    k1, k2 = ~blob[i1], ~blob[i2]
+    p1, i1, p2, i2 = p1[k1], i1[k1], p2[k2], i2[k2]
+    c2 = project(np.array([[22.0, 35.0, 0.0]]), 20.0, 30.0, (1.5, 2.0), -2.0, 1.02)[0]
+    # atoms next to the masked blob are not eligible for the model
+    el1 = np.linalg.norm(p1 - [22.0, 35.0], axis=1) > 6.5
+    el2 = np.linalg.norm(p2 - c2, axis=1) > 6.5
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0, eligible1=el1, eligible2=el2)
+    assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
+    assert el1[idn.pairs[:, 0]].all() and el2[idn.pairs[:, 1]].all()
+    assert idn.matched_fraction >= 0.99

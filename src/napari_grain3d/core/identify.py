@@ -204,16 +204,20 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
                 f"shift between the views is undetermined: pass guess=(matrix, shift), or "
                 f"check that both views show the same area.")
 
+        # registration looks at every atom: the ones next to a mask (excluded
+        # from the model) are what makes contamination an anchor
+        all1, all2 = np.ones(len(p1), bool), np.ones(len(p2), bool)
+
         def grow(M, t):
-            return _grow(p1, p2, net1, net2, el1, el2, M, t, tol_A, u, drift_A)
+            return _grow(p1, p2, net1, net2, all1, all2, M, t, tol_A, u, drift_A)
 
         def covered(M, t):
             inv = np.linalg.inv(M)
-            return (covered_by(p2[el2], p1 @ M.T + t) & el1,
-                    covered_by(p1[el1], (p2 - t) @ inv.T) & el2)
+            return covered_by(p2, p1 @ M.T + t), covered_by(p1, (p2 - t) @ inv.T)
 
         best, rival, ties = register_views(
-            cands, grow, lambda c, pr: judge(c, pr, p1, p2, el1, el2, m1, m2, covered, in1, in2))
+            cands, grow,
+            lambda c, pr: judge(c, pr, p1, p2, all1, all2, m1, m2, covered, in1, in2))
         why = _periodic(best, ties)
         if why:
             raise IdentificationError(
