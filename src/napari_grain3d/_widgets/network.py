@@ -8,7 +8,7 @@ import pandas as pd
 from magicgui.widgets import Container, PushButton
 from napari.utils.notifications import show_error, show_info
 
-from ..core.identify import eligible_atoms, identify_atoms
+from ..core.identify import eligible_atoms, identify_atoms, registration_text
 from ..core.network import bond_network
 from ._layers import bond_vectors2d, positions_from_points, upsert
 from ._plots import wrapped_label
@@ -73,6 +73,7 @@ class NetworkWidget(Container):
         self.status.value = (f"rings view 1 {nets[1].ring_size_counts()}; "
                              f"{idn.n_pairs} atoms identified ({idn.matched_fraction:.1%} of "
                              f"the overlap), {len(idn.unmatched1)} / {len(idn.unmatched2)} "
-                             f"unmatched (blue). Non-hexagonal ring atoms in red."
+                             f"unmatched (blue). Non-hexagonal ring atoms in red.\n"
+                             f"{registration_text(idn)}"
                              + ("".join(f"\n⚠ {w}" for w in idn.warnings)))
         show_info(f"{idn.n_pairs} atoms identified in both views")

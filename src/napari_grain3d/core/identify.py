@@ -36,7 +36,8 @@ from .network import Network, bond_network
 from .register import (candidate_maps, covered_by, interior_atoms, judge, marker_atoms,
                        register_views)
 
-__all__ = ["Identification", "IdentificationError", "identify_atoms", "eligible_atoms"]
+__all__ = ["Identification", "IdentificationError", "identify_atoms", "eligible_atoms",
+           "registration_text"]
 
 
 class IdentificationError(ValueError):
@@ -94,11 +95,24 @@ class Identification:
                     rotation_deg=self.rotation_deg, scale=self.scale,
                     shift_A=[float(v) for v in self.shift_A],
                     matrix=np.asarray(self.matrix).tolist(),
-                    registered_by=self.method, n_anchors=self.n_anchors,
+                    registered_by=self.method, registration=registration_text(self),
+                    n_anchors=self.n_anchors,
                     anchor_margin=(None if not np.isfinite(self.anchor_margin)
                                    else float(self.anchor_margin)),
                     ambiguous=self.ambiguous, n_rejected=self.n_rejected,
                     warnings=list(self.warnings))
+
+
+def registration_text(idn: Identification) -> str:
+    """One line on how the views were registered and how sure that is."""
+    if idn.method == "guess":
+        return "views registered by the map given (guess)"
+    sure = ("unique" if not np.isfinite(idn.anchor_margin) else
+            f"the next best map pairs atoms differently and gets "
+            f"{idn.anchor_margin:+.0f} atoms more wrong")
+    return (f"views registered on {idn.n_anchors} marker atoms (defects, boundary, "
+            f"vacancies, mask edges) lined up in both; {sure}"
+            + ("; ambiguous, see the warning" if idn.ambiguous else ""))
 
 
 def eligible_atoms(positions_A, pixel_size, shape, valid=None, edge_A=1.5):
