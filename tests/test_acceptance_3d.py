@@ -214,3 +214,82 @@ def test_sloped_rippled_boundary_within_1_15_of_the_limit_with_the_default_gauge
             assert abs(sl["steepest_deg"] - true_slope) < 0.5
             assert max(ratios[gauge]) <= 1.15
     assert ratios["level"][0] > ratios["prior"][0] + 0.15
+
+
+@pytest.fixture(scope="module")
+def given_kink():
+    """The kinked boundary at the paper's dose, 2D fits from the true atoms with
+    the probe known (positions refined): what the 3D phase is given."""
+    st = structure("kink")
+    sv = views(st, PEAK)
+    models = [fit_atoms_2d(s.view, FitSettings(probe=SAMPLE_PROBE, init=s.truth_A,
+                                               max_rounds=0, fit_aberrations=False,
+                                               fit_source_size=False, seed=1)) for s in sv]
+    return st, sv, models
+
+
+def _edit(m, keep=None, add=None):
+    """A copy of a Model2D with atoms left out (``keep`` mask) or one added."""
+    from dataclasses import replace
+
+    if keep is not None:
+        return replace(m, positions=m.positions[keep], intensities=m.intensities[keep],
+                       uncertainties=m.uncertainties[keep], Z=m.Z[keep])
+    return replace(m, positions=np.vstack([m.positions, add]),
+                   intensities=np.r_[m.intensities, np.median(m.intensities)],
+                   uncertainties=np.vstack([m.uncertainties, np.median(m.uncertainties, 0)]),
+                   Z=np.r_[m.Z, 6])
+
+
+@pytest.mark.parametrize("missed_in", [1, 2])
+def test_an_interior_atom_one_view_missed_is_added_in_3d(given_kink, missed_in):
+    st, sv, models = given_kink
+    k = missed_in - 1
+    i = int(np.argmin(np.linalg.norm(models[k].positions - [20.0, 20.0], axis=1)))
+    true_xy = sv[k].truth_A[np.argmin(np.linalg.norm(sv[k].truth_A - models[k].positions[i],
+                                                     axis=1))]
+    g = TRUE_GEOMETRY[k]
+    true_r = st.positions[np.argmin(np.linalg.norm(g.project(st.positions) - true_xy, axis=1))]
+    keep = np.ones(models[k].n_atoms, bool)
+    keep[i] = False
+    ms = list(models)
+    ms[k] = _edit(models[k], keep=keep)
+    m3 = reconstruct_3d(sv[0].view, ms[0], sv[1].view, ms[1], tilt1_deg=0.0, tilt2_deg=TILT2,
+                        axis_deg=AXIS, seed=1, fit_aberrations=False)
+    add = m3.params["added_atoms"]
+    # the model, rigidly aligned on the truth of all its atoms
+    truth, ok = truth_for_model(m3, ms[0].positions, st.positions, 0.0, AXIS)
+    assert ok.mean() > 0.99
+    from napari_grain3d.core.compare import rigid_align
+    aligned = np.full_like(m3.positions, np.nan)
+    aligned[ok] = rigid_align(m3.positions[ok], truth[ok])
+    d = np.linalg.norm(aligned - true_r, axis=1)
+    j = int(np.nanargmin(d))
+    print(f"\nmissed in view {missed_in}: {add['n_added']} added of {add['n_proposed']} "
+          f"proposed; the missed atom's 3D error {d[j]:.3f} Å (σz {m3.uncertainties[j, 2]:.3f})")
+    assert j in add["model_indices"]
+    assert (m3.index1, m3.index2)[k][j] == -1
+    assert d[j] < 3 * np.linalg.norm(m3.uncertainties[j])
+
+
+def test_a_spurious_atom_in_one_view_is_not_added(given_kink):
+    st, sv, models = given_kink
+    # a noise "atom" at the emptiest point near the centre of view 1: a hexagon's centre
+    from scipy.spatial import cKDTree
+    g = np.stack(np.meshgrid(np.linspace(17, 23, 61), np.linspace(17, 23, 61)), -1)
+    g = g.reshape(-1, 2)
+    dist, _ = cKDTree(models[0].positions).query(g)
+    fake = g[np.argmax(dist)]
+    assert dist.max() > 1.2
+    m1 = _edit(models[0], add=fake)
+    m3 = reconstruct_3d(sv[0].view, m1, sv[1].view, models[1], tilt1_deg=0.0,
+                        tilt2_deg=TILT2, axis_deg=AXIS, seed=1, fit_aberrations=False)
+    add = m3.params["added_atoms"]
+    props = [p for p in add["proposals"] if p["view"] == 1 and p["index"] == m1.n_atoms - 1]
+    print(f"\nspurious atom: proposed {len(props)}, gains "
+          f"{[(round(p['gain_view1'], 1), round(p['gain_view2'], 1)) for p in props]}")
+    assert len(props) == 1 and not props[0]["accepted"]
+    assert props[0]["gain_view2"] < 0                 # view 2's image has nothing there
+    assert m1.n_atoms - 1 not in set(m3.index1)
+    p1 = m3.geometry1.project(m3.positions)
+    assert np.min(np.linalg.norm(p1 - fake, axis=1)) > 0.9

@@ -67,15 +67,19 @@ simulation and the Å conversion of view-1 errors.  So the main run fits
 view 1 at view 0's pixel size.  A diagnostic run at the nominal 0.1953 Å/px
 is included (skip with ``--no-nominal-fov``) and shows what happens then.
 
-Refined axis: with the default ``tilt_gauge="level"`` the axis refines to
+Gauges: the default is ``tilt_gauge="prior"`` (tilt and axis within the
+goniometer's stated accuracy, the sample's mean slope measured); the script
+also runs ``"nominal"`` and ``"level"`` on the same 2D models.  With
+``tilt_gauge="level"`` the axis refines to
 ≈ −85.5°, not −90°.  That comes from the gauge, not from an error in the
 data or the convention: their MASTER's best-fit plane slopes 1.44° along the
 axis (dz/dy = 0.025), and the level gauge absorbs a slope along the axis into
 φ and ψ (to first order only).  ``gauge_check`` fits our geometry to their own
 noise-free projections (SEEN lines) in that gauge and gets the same numbers
 (17.09°, −85.46°, ψ 0.23°), with 0.008 Å rms left over (0.039 Å with φ held
-at −90°).  The ``tilt_gauge="nominal"`` variant holds β2 and φ and reproduces
-their heights without any detrending.
+at −90°).  The ``"nominal"`` and ``"prior"`` gauges keep β2 and φ at (or
+within the stated accuracy of) the file's values and reproduce their heights
+without any detrending.
 
 Result when this was written (package at d73ea63 plus work in progress):
 1095 atoms matched, r(z) 0.991, mean |Δz| 0.089 Å, in-plane 0.032 Å; mirrored
@@ -248,6 +252,8 @@ def main(argv=None):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    ap.add_argument("--pixel-size-from", choices=["lattice", "given"], default=None,
+                    help="the pipeline's pixel-size choice (default: the pipeline's default)")
     ap.add_argument("--no-nominal-fov", action="store_true",
                     help="skip the diagnostic run with view 1 at the nominal 5.0 nm")
     a = ap.parse_args(argv)
@@ -325,8 +331,12 @@ def main(argv=None):
     v1, v2 = View(img0, P0, name="CH view 0"), View(img1, P0, name="CH view 1")
     print(f"\nmain run: both views at {P0:.5f} Å/px, tilt1 = 0, tilt2 = {tilt2:+.3f}°, "
           f"axis = {axis:.3f}° (fitting both views, then 3D)…", flush=True)
+    extra = {} if a.pixel_size_from is None else dict(pixel_size_from=a.pixel_size_from)
     rec = reconstruct_pair(v1, v2, tilt1_deg=0.0, tilt2_deg=tilt2, axis_deg=axis,
-                           fit_settings=fs, seed=0)
+                           fit_settings=fs, seed=0, **extra)
+    # the views as the pipeline prepared them (pixel size, mask): the 2D models' own
+    v1p, v2p = rec.view1, rec.view2
+    print(f"  prepared pixel sizes: view 0 {v1p.pixel_size:.5f}, view 1 {v2p.pixel_size:.5f} Å/px")
     m3 = rec.model
     idn = m3.params["identification"]
     g2 = m3.geometry2
@@ -376,34 +386,40 @@ def main(argv=None):
         "tilt2_nominal_deg": tilt2, "axis_nominal_deg": axis,
         "runtime_s": rec.runtime_s, "timings_s": rec.timings_s,
         "warnings": list(m3.warnings), "ours_z": ours_stats, "fit2d": fit2d,
-        "residuals": m3.residuals,
+        "residuals": m3.residuals, "tilt_gauge": m3.params.get("tilt_gauge"),
+        "sample_slope": m3.params.get("sample_slope"),
     }
 
-    # ---- variant: tilt_gauge="nominal" (β2, φ held at the file's values) ---------
-    print("\nvariant: tilt_gauge='nominal' (tilt and axis held, mean slope measured)…",
-          flush=True)
-    try:
-        from napari_grain3d.core.reconstruct import ReconstructSettings
+    # ---- variants: the other gauges (same 2D models) ------------------------------
+    from napari_grain3d.core.reconstruct import ReconstructSettings
 
-        rs_nom = ReconstructSettings(tilt1_deg=0.0, tilt2_deg=tilt2, axis_deg=axis, seed=0,
-                                     tilt_gauge="nominal")
-        rec_g = reconstruct_pair(v1, v2, tilt1_deg=0.0, tilt2_deg=tilt2, axis_deg=axis,
-                                 fit_settings=fs, seed=0, model1=rec.model1,
-                                 model2=rec.model2, settings=rs_nom)
-        og, tg, _ = match_to_master(rec_g, X[:, :2] + T0, X)
-        gauge_cmp = compare_heights(og, tg)
-        gauge_cmp.update(tilt2_refined_deg=rec_g.model.geometry2.tilt_deg,
+    variants = {}
+    for gauge, what in (("nominal", "tilt and axis held, mean slope measured"),
+                        ("level", "tilt and axis refined, the sample's mean plane levelled")):
+        print(f"\nvariant: tilt_gauge='{gauge}' ({what})…", flush=True)
+        try:
+            rs_g = ReconstructSettings(tilt1_deg=0.0, tilt2_deg=tilt2, axis_deg=axis, seed=0,
+                                       tilt_gauge=gauge)
+            rec_g = reconstruct_pair(v1p, v2p, tilt1_deg=0.0, tilt2_deg=tilt2, axis_deg=axis,
+                                     fit_settings=fs, seed=0, model1=rec.model1,
+                                     model2=rec.model2, settings=rs_g)
+            og, tg, _ = match_to_master(rec_g, X[:, :2] + T0, X)
+            cmp_g = compare_heights(og, tg)
+            cmp_g.update(tilt2_refined_deg=rec_g.model.geometry2.tilt_deg,
                          axis_refined_deg=rec_g.model.geometry2.axis_deg,
+                         sample_slope=rec_g.model.params.get("sample_slope"),
                          runtime_s=rec_g.runtime_s, warnings=list(rec_g.model.warnings))
-    except (TypeError, ValueError, ReconstructionError) as e:
-        gauge_cmp = {"error": f"{type(e).__name__}: {e}"}
-        print(f"  failed: {gauge_cmp['error']}")
+        except (TypeError, ValueError, ReconstructionError) as e:
+            cmp_g = {"error": f"{type(e).__name__}: {e}"}
+            print(f"  failed: {cmp_g['error']}")
+        variants[gauge] = cmp_g
+    gauge_cmp = variants["nominal"]
 
     # ---- control (b): the opposite tilt sign, same 2D models --------------------
     print(f"\ncontrol: reconstruction with the opposite tilt sign (tilt2 = {-tilt2:+.3f}°)…",
           flush=True)
     try:
-        rec_b = reconstruct_pair(v1, v2, tilt1_deg=0.0, tilt2_deg=-tilt2, axis_deg=axis,
+        rec_b = reconstruct_pair(v1p, v2p, tilt1_deg=0.0, tilt2_deg=-tilt2, axis_deg=axis,
                                  fit_settings=fs, seed=0, model1=rec.model1,
                                  model2=rec.model2)
         ob, tb, _ = match_to_master(rec_b, X[:, :2] + T0, X)
@@ -481,8 +497,9 @@ def main(argv=None):
 
     total = time.perf_counter() - t_start
     # ---- table ---------------------------------------------------------------------
-    rows = [("ours (tilt +, z as derived)", main_cmp),
-            ("ours, tilt_gauge='nominal'", gauge_cmp),
+    rows = [(f"ours, default ('{m3.params['tilt_gauge']}')", main_cmp),
+            ("ours, tilt_gauge='nominal'", variants["nominal"]),
+            ("ours, tilt_gauge='level'", variants["level"]),
             ("control a: our z → −z", mirror_cmp),
             ("control b: tilt sign flipped", flip_cmp)]
     print("\n" + "=" * 96)
@@ -514,7 +531,7 @@ def main(argv=None):
     print("=" * 96)
 
     res = {**out, "convention": conv, "truth": truth_stats, "main": result_main,
-           "variant_tilt_gauge_nominal": gauge_cmp, "control_mirrored_z": mirror_cmp, "control_flipped_tilt": flip_cmp,
+           "variant_tilt_gauge_nominal": gauge_cmp, "variant_tilt_gauge_level": variants["level"], "control_mirrored_z": mirror_cmp, "control_flipped_tilt": flip_cmp,
            "diagnostic_nominal_fov_view1": nominal, "fit_settings": fs.to_dict(),
            "script_runtime_s": total}
     od = Path(a.out)

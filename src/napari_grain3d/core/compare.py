@@ -152,7 +152,11 @@ def truth_for_model(model3d, model1_positions, structure_positions, tilt1_deg, a
     from .geometry import project
 
     p1 = project(structure_positions, tilt1_deg, axis_deg)
-    d, nn = cKDTree(p1).query(np.asarray(model1_positions)[model3d.index1])
+    idx = np.asarray(model3d.index1)
+    q = np.asarray(model1_positions)[np.maximum(idx, 0)]
+    if (idx < 0).any():         # added in 3D, not in view 1's 2D model: its projection
+        q[idx < 0] = model3d.geometry1.project(model3d.positions[idx < 0])
+    d, nn = cKDTree(p1).query(q)
     return np.asarray(structure_positions)[nn], d < tolerance_A
 
 

@@ -198,7 +198,8 @@ def write_reconstruction(rec, outdir) -> dict:
     idx = []
     for mm, ii in ((rec.model1, m.index1), (rec.model2, m.index2)):
         k = np.full(mm.n_atoms, -1)
-        k[ii] = np.arange(len(ii))
+        ok = np.asarray(ii) >= 0         # −1: added in 3D, not in this view's 2D model
+        k[np.asarray(ii)[ok]] = np.arange(len(ii))[ok]
         idx.append(k)
     texts = {
         "model": ("model.extxyz", extxyz_text(m, {k: report[k] for k in (

@@ -266,7 +266,8 @@ class Model3D:
     uncertainties : (N, 3) standard deviations of ``(x, y, z)`` in Å (the
         two-view Cramér–Rao limit from both 2D fits).
     Z : (N,) atomic numbers.
-    index1, index2 : (N,) the atom's index in the view-1 and view-2 2D models.
+    index1, index2 : (N,) the atom's index in the view-1 and view-2 2D models
+        (−1 for an atom added in 3D that this view's 2D model lacks).
     bonds : (M, 2) bonds between model atoms (from view 1's network).
     geometry1, geometry2 : refined :class:`ViewGeometry` of each view.
     probes, backgrounds, scales : per view, after the image phase.

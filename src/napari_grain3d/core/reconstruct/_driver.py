@@ -14,6 +14,7 @@ from ..network import bond_network
 from ..types import FitTrace, Model2D, Model3D, View
 from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_residual,
                       _solve_atoms, bond_check, geometry_covariance)
+from ._add_atoms import propose_atoms
 from ._phase2 import _ImageView, _iter_phase2, _laplacian
 from ._settings import N_GEOM, ReconstructionError, ReconstructSettings
 
@@ -166,15 +167,55 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
                                f"phase 2: image error {L:.6g}"))
         timings["phase2_images"] = time.perf_counter() - t2
 
-    # uncertainties: the two-view Cramér–Rao limit from both 2D fits
-    _, H = _solve_atoms(geom, th, obs, w, F)
+    # atoms one view missed: proposed in 3D, kept where both images need them
+    n_pairs = len(r)
+    added = None
+    obs_all, w_all = obs, w
+    if views is not None and s.add_atoms:
+        t3 = time.perf_counter()
+        nets = (net1, bond_network(model2.positions))
+        props = propose_atoms(views, geom, th, r, (model1, model2), (i1, i2), nets,
+                              (view1, view2), s.edge_A, s.add_atoms_min_gain)
+        acc = [p for p in props if p["accepted"]]
+        if acc:
+            r = np.vstack([r, [p["position_A"] for p in acc]])
+            a1 = [p["index"] if p["view"] == 1 else p["partner"] for p in acc]
+            a2 = [p["index"] if p["view"] == 2 else p["partner"] for p in acc]
+            i1, i2 = np.r_[i1, a1].astype(int), np.r_[i2, a2].astype(int)
+            states = [(v.pvec, v.bg, v.scale) for v in views]
+            views = [_ImageView(view1, model1, i1, s.fit_aberrations),
+                     _ImageView(view2, model2, i2, s.fit_aberrations)]
+            for v, st in zip(views, states):
+                v.pvec, v.bg, v.scale = st
+            M1_, M2_ = geom.matrices(th)
+            F = _gauge_rows(r @ M1_.T + geom.shifts(th)[0], s.tilt_gauge == "level")
+            bonds = _bonds_with_added(bonds, r, n_pairs)
+            if Lz is not None:
+                Lz = _laplacian(len(r), bonds, s.prior_sigma_A / np.sqrt(np.mean(var)))
+            th, r = yield from relay(
+                _iter_phase2(views, geom, th, r, free2, Lz, F, min(6, s.max_iter_images),
+                             trace2, t0, label="images, atoms added"),
+                lambda L: Progress("images", len(trace2.step), L, len(r), 0.9,
+                                   f"phase 2 with {len(acc)} atoms added: image error {L:.6g}"))
+            obs_all, w_all = _pseudo_observations(geom, th, r, obs, w, (model1, model2),
+                                                  (i1, i2), n_pairs)
+        added = dict(n_added=len(acc), model_indices=list(range(n_pairs, len(r))),
+                     n_added_from_view1=sum(p["view"] == 1 and p["partner"] < 0 for p in acc),
+                     n_added_from_view2=sum(p["view"] == 2 for p in acc),
+                     n_added_seen_in_both=sum(p["partner"] >= 0 for p in acc),
+                     n_proposed=len(props), min_gain=s.add_atoms_min_gain, proposals=props)
+        timings["add_atoms"] = time.perf_counter() - t3
+
+    # uncertainties: the two-view Cramér–Rao limit from both 2D fits (an added
+    # atom's missing view counts as that view's median atom)
+    _, H = _solve_atoms(geom, th, obs_all, w_all, F)
     cov = np.linalg.inv(H)
     unc = np.sqrt(np.einsum("nii->ni", cov))
     g1, g2 = geom.views(th)
     residuals = {}
     for k, (g, o, m, vw) in enumerate(((g1, obs[0], model1, view1), (g2, obs[1], model2,
                                                                         view2)), 1):
-        d = g.project(r) - o
+        d = g.project(r[:n_pairs]) - o
         res = dict(position_rms_A=float(np.sqrt(np.mean(d**2))),
                    position_chi2_per_coord=float(np.mean(d**2 * w[k - 1])))
         if views is not None:
@@ -230,16 +271,20 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
                       + "; mean slope measured"}[s.tilt_gauge]
     params = s.to_dict()
     params.update(identification=idn.summary(), n_model_atoms=int(len(r)),
-                  n_background_view1=int(model1.n_atoms - len(r)),
-                  n_background_view2=int(model2.n_atoms - len(r)),
+                  n_background_view1=int(model1.n_atoms - np.sum(i1 >= 0)),
+                  n_background_view2=int(model2.n_atoms - np.sum(i2 >= 0)),
                   gauge=gauge, sample_slope=slope,
                   tilt2_sd_deg=float(sd[0]) if np.isfinite(sd[0]) else None,
                   axis_sd_deg=float(sd[1]) if np.isfinite(sd[1]) else None,
-                  bonds_3d=bond_check(r, cov, bonds, obs[0]),
+                  bonds_3d=bond_check(r[:n_pairs], cov[:n_pairs], bonds[(bonds < n_pairs).all(1)],
+                                      obs[0]),
+                  added_atoms=added,
                   pixel_size1_A=view1.pixel_size, pixel_size2_A=view2.pixel_size)
     timings["total"] = time.perf_counter() - t0
     model = Model3D(
-        positions=r, uncertainties=unc, Z=np.asarray(model1.Z)[i1], index1=i1, index2=i2,
+        positions=r, uncertainties=unc, index1=i1, index2=i2,
+        Z=np.where(i1 >= 0, np.asarray(model1.Z)[np.maximum(i1, 0)],
+                   np.asarray(model2.Z)[np.maximum(i2, 0)]),
         bonds=bonds, geometry1=g1, geometry2=g2, probes=probes,
         backgrounds=[v.bg for v in views] if views else [model1.background, model2.background],
         scales=[v.scale for v in views] if views else [model1.scale, model2.scale],
@@ -248,6 +293,38 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
     yield Progress("done", 0, float(trace2.sigma[-1] if trace2.sigma else chi2_1), len(r), 1.0,
                    f"3D model of {len(r)} atoms")
     return model
+
+
+def _bonds_with_added(bonds, r, n_old, max_A=1.8):
+    """The model's bonds plus, for each added atom, up to three to its nearest
+    atoms within ``max_A`` in 3D."""
+    from scipy.spatial import cKDTree
+
+    new = []
+    tree = cKDTree(r)
+    for a in range(n_old, len(r)):
+        d, j = tree.query(r[a], k=4, distance_upper_bound=max_A)
+        new += [(min(a, b), max(a, b)) for dd, b in zip(d[1:], j[1:]) if np.isfinite(dd)]
+    if not new:
+        return bonds
+    b = np.unique(np.vstack([np.sort(bonds, axis=1).reshape(-1, 2), new]), axis=0)
+    return b.astype(int)
+
+
+def _pseudo_observations(geom, th, r, obs, w, models, indices, n_old):
+    """obs and weights extended to added atoms for the covariance only: a view
+    that has the atom gives its 2D σ, a view that lacks it its median atom's."""
+    (M1, M2), (t1, t2) = geom.matrices(th), geom.shifts(th)
+    o_new, w_new = [], []
+    for k, (M, t, m, idx) in enumerate(zip((M1, M2), (t1, t2), models, indices)):
+        sig_all = np.asarray(m.uncertainties, float)
+        med = np.nanmedian(sig_all, axis=0)
+        ii = idx[n_old:]
+        sig = np.where((ii >= 0)[:, None], sig_all[np.maximum(ii, 0)], med)
+        sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
+        o_new.append(np.vstack([obs[k], r[n_old:] @ M.T + t]))
+        w_new.append(np.vstack([w[k], 1.0 / sig**2]))
+    return tuple(o_new), w_new
 
 
 def _model_bonds(net, index):

@@ -16,7 +16,8 @@ from ._settings import N_GEOM
 
 class _ImageView:
     """One view's image model for phase 2: the model atoms (moved from 3D)
-    first, then the background atoms (fixed at their 2D positions)."""
+    first, then the background atoms (fixed at their 2D positions).  A model
+    atom with index −1 is not in this view's 2D model (added in 3D)."""
 
     def __init__(self, view: View, model: Model2D, index, fit_probe: bool):
         p = model.params
@@ -29,7 +30,7 @@ class _ImageView:
         self.P = view.pixel_size
         self.index = np.asarray(index)
         bgmask = np.ones(model.n_atoms, bool)
-        bgmask[self.index] = False
+        bgmask[self.index[self.index >= 0]] = False
         self.bg_px = np.ascontiguousarray(model.positions_px[bgmask])
         self.N = len(self.index)
         n_all = self.N + len(self.bg_px)
@@ -222,7 +223,7 @@ def _total_loss(views, geom, th, r, states, Lz, rho, F):
     return sum(Ls) + extra, Ls
 
 
-def _iter_phase2(views, geom, th, r, free_geom, Lz, F, max_iter, trace, t0):
+def _iter_phase2(views, geom, th, r, free_geom, Lz, F, max_iter, trace, t0, label="images"):
     """Joint LM over 3D atoms, geometry and both views' globals; yields σ."""
     r = np.array(r, float)
     th = np.array(th, float)
@@ -238,7 +239,7 @@ def _iter_phase2(views, geom, th, r, free_geom, Lz, F, max_iter, trace, t0):
         rho = J.rho
         L = J.loss + rho * float(np.sum((F @ r[:, 2]) ** 2))
         if L_prev is None:
-            trace.record(0, L, "images", N, time.perf_counter() - t0)
+            trace.record(0, L, label, N, time.perf_counter() - t0)
             yield L
         tol = 1.0 if all(v.prob.poisson for v in views) else L / sum(
             v.prob.n_valid for v in views)
@@ -261,7 +262,7 @@ def _iter_phase2(views, geom, th, r, free_geom, Lz, F, max_iter, trace, t0):
             lam *= 8
         if not improved:
             break
-        trace.record(it + 1, L_prev, "images", N, time.perf_counter() - t0)
+        trace.record(it + 1, L_prev, label, N, time.perf_counter() - t0)
         yield L_prev
         if gain < tol or max_step < 0.002:
             break

@@ -41,6 +41,12 @@ class ReconstructSettings:
         ``"prior"`` (refine β2 and φ within the goniometer's stated accuracy;
         the mean slope is measured), ``"level"`` (refine β2 and φ, the atoms' best-fit plane is
         z = 0) or ``"nominal"`` (hold β2 and φ, measure the mean slope).
+    add_atoms : after phase 2, propose each atom that one view's 2D model has
+        and the 3D model lacks (inside both fields, away from edges and masks)
+        as a 3D atom, and keep it where both images support it.
+    add_atoms_min_gain : how much the image loss of the view that missed the
+        atom must drop (noise units: deviance, or χ² for Gaussian noise) for
+        it to be kept; 25 is a 5σ effect, far below a real carbon atom's.
     tilt_accuracy_deg, axis_accuracy_deg : the goniometer's accuracy (1 sd) of
         the nominal tilt difference and of the tilt axis's direction in the
         image, for the ``"prior"`` gauge.
@@ -66,6 +72,8 @@ class ReconstructSettings:
     prior_sigma_A: float = 0.1
     identify_tol_A: float | None = None
     tilt_gauge: str = "prior"
+    add_atoms: bool = True
+    add_atoms_min_gain: float = 25.0
     tilt_accuracy_deg: float = 0.5
     axis_accuracy_deg: float = 1.0
     seed: int = 0

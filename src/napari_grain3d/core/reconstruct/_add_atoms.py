@@ -1,0 +1,204 @@
+"""Atoms that one view's 2D model missed, added in 3D where both images need them.
+
+Beyond the paper, which never adds atoms in 3D.  After phase 2, every atom of
+one view's 2D model that is not in the 3D model, well inside its own image
+(``eligible``) and predicted well inside the other image, is proposed:
+
+* its height is the mean height of its bonded neighbours in that view's
+  network that are model atoms (else of the model atoms within 3 Å);
+* its x, y are its 2D position back-projected from that view at that height;
+* if the other view has an unidentified atom within 0.7 Å of the predicted
+  position, the two are taken as one atom seen twice.
+
+The proposal's 3D position is refined against both images (the rest held),
+and it is kept when the images' loss (deviance, or χ² for Gaussian noise, so
+in noise units) drops by at least ``add_atoms_min_gain`` in the view that did
+not have it, and the view that had it is not worse by more than 3σ (its 2D
+position is now a projection).  A noise blob fitted as an atom in one view
+fails: the other image has nothing there, and an atom of a carbon's
+intensity costs far more than it gains.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.spatial import cKDTree
+
+from ..identify import eligible_atoms
+from ..simulate import render
+
+PAIR_RADIUS_A = 0.7     # an unidentified atom of the other view this close is the same atom
+MIN_SEPARATION_A = 0.9  # closer than this to a model atom in 3D: a duplicate
+VIEW_COST_MAX = 9.0     # 3σ: the view that saw it may not object more than this
+
+
+def _units(v, loss):
+    """The loss's noise unit: 1 for the deviance, σ² per pixel for least squares."""
+    return 1.0 if v.prob.poisson else max(loss / max(v.prob.n_valid, 1), 1e-300)
+
+
+class _Local:
+    """One view's image model around a proposal: the current model image plus
+    or minus single atoms, and the loss on a window (exact: nothing else
+    changes outside the footprints)."""
+
+    def __init__(self, v, M, t, r):
+        self.v, self.M, self.t = v, M, t
+        pos, amp, table, model = v.state(M, t, r, derivs=False)
+        self.base, self.table = model, table
+        self.amp = float(v.scale * v.Zg[0])
+        self.rad = int(np.ceil(table.radius)) + 2
+
+    def window(self, pts_px, slack_px):
+        p = np.asarray(pts_px, float).reshape(-1, 2)
+        H, W = self.base.shape
+        lo = np.floor(p.min(axis=0) - self.rad - slack_px).astype(int)
+        hi = np.ceil(p.max(axis=0) + self.rad + slack_px).astype(int) + 1
+        c0, r0 = max(lo[0], 0), max(lo[1], 0)
+        c1, r1 = min(hi[0], W), min(hi[1], H)
+        return r0, r1, c0, c1
+
+    def loss(self, win, add_px=(), remove_px=()):
+        r0, r1, c0, c1 = win
+        img = self.base[r0:r1, c0:c1].copy()
+        off = np.array([c0, r0], float)
+        for sign, pts in ((1.0, add_px), (-1.0, remove_px)):
+            pts = np.asarray(pts, float).reshape(-1, 2)
+            if len(pts):
+                img += sign * render(img.shape, pts - off, self.amp, self.table, 0.0)
+        prob = self.v.prob
+        d, ok = prob.data[r0:r1, c0:c1], prob.valid[r0:r1, c0:c1]
+        if prob.poisson:
+            m = np.maximum(img, 1e-9)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                term = np.where(d > 0, d * np.log(d / m), 0.0) - (d - m)
+            return 2.0 * float(np.sum(term[ok]))
+        res = np.where(ok, img - d, 0.0)
+        return float(np.sum(res * res))
+
+
+def propose_atoms(views, geom, th, r, models, indices, networks, valid_views, edge_A,
+                  min_gain):
+    """Test every one-view atom as a 3D atom; return the accepted ones.
+
+    Parameters
+    ----------
+    views : the two phase-2 image views (their current probe/scale/background).
+    geom, th : the geometry parameterisation and its values.
+    r : (N, 3) model atoms.
+    models, indices : the two Model2D and the model atoms' index in each.
+    networks : each view's bond network (of all its 2D atoms).
+    valid_views : the two :class:`View` (shape, pixel size, valid pixels).
+    edge_A : atoms closer than this to an edge or mask are not proposed.
+    min_gain : the loss drop (noise units) the other view must show.
+
+    Returns
+    -------
+    list of dict, one per tested proposal: ``view`` (1 or 2, the view that saw
+    it), ``index`` (its 2D index there), ``partner`` (the other view's 2D index,
+    or −1), ``position_A`` (refined 3D), ``gain`` per view, ``accepted``.
+    """
+    Ms, ts = geom.matrices(th), geom.shifts(th)
+    loc = [_Local(v, M, t, r) for v, M, t in zip(views, Ms, ts)]
+    units = [_units(v, v.prob.loss(lc.base)) for v, lc in zip(views, loc)]
+    out = []
+    for k in (0, 1):
+        j = 1 - k
+        mk, mj = models[k], models[j]
+        in_model = [np.zeros(m.n_atoms, bool) for m in models]
+        for m, idx, flag in zip(models, indices, in_model):
+            flag[idx[idx >= 0]] = True
+        where_k = -np.ones(mk.n_atoms, int)
+        ok_idx = indices[k] >= 0
+        where_k[indices[k][ok_idx]] = np.nonzero(ok_idx)[0]
+        vk, vj = valid_views[k], valid_views[j]
+        el = eligible_atoms(mk.positions, vk.pixel_size, vk.shape, vk.valid, edge_A)
+        cand = np.nonzero(el & ~in_model[k])[0]
+        if not len(cand):
+            continue
+        proj_k = r @ Ms[k].T + ts[k]
+        tree_k = cKDTree(proj_k)
+        free_j = np.nonzero(~in_model[j])[0]
+        tree_free_j = cKDTree(mj.positions[free_j]) if len(free_j) else None
+        # background rows: model k's atoms not in the model, in order
+        nbrs = _neighbours(networks[k], mk.n_atoms)
+        for c in cand:
+            zs = [r[where_k[b], 2] for b in nbrs[c] if where_k[b] >= 0]
+            if not zs:
+                near = tree_k.query_ball_point(mk.positions[c], 3.0)
+                zs = [r[i, 2] for i in near]
+            if not zs:
+                continue
+            z = float(np.mean(zs))
+            M, t = Ms[k], ts[k]
+            xy = np.linalg.solve(M[:, :2], mk.positions[c] - t - M[:, 2] * z)
+            r_c = np.r_[xy, z]
+            pj = Ms[j] @ r_c + ts[j]
+            if not eligible_atoms(pj[None], vj.pixel_size, vj.shape, vj.valid, edge_A)[0]:
+                continue
+            partner = -1
+            if tree_free_j is not None:
+                d, i = tree_free_j.query(pj)
+                if d < PAIR_RADIUS_A:
+                    partner = int(free_j[i])
+            if partner >= 0 and k == 1:
+                continue            # a pair is proposed once, from view 1
+            # what the status quo has: the atom as view k's background; the partner as j's
+            removes = [[], []]
+            removes[k] = [mk.positions_px[c]]
+            if partner >= 0:
+                removes[j] = [mj.positions_px[partner]]
+            P = [views[0].P, views[1].P]
+            wins = [loc[v].window(np.vstack([(Ms[v] @ r_c + ts[v]) / P[v]] + removes[v]),
+                                  1.0 / P[v]) for v in (0, 1)]
+            L0 = [loc[v].loss(wins[v]) / units[v] for v in (0, 1)]
+
+            def loss(x, removes=removes, wins=wins, r_c=r_c):
+                # the windows hold a footprint moved up to 1 Å in projection
+                if np.linalg.norm(x - r_c) > 1.0:
+                    return [1e12, 1e12]
+                return [loc[v].loss(wins[v], [(Ms[v] @ x + ts[v]) / P[v]], removes[v])
+                        / units[v] for v in (0, 1)]
+
+            res = minimize(lambda x: sum(loss(x)), r_c, method="Nelder-Mead",
+                           options=dict(initial_simplex=r_c + np.vstack([np.zeros(3),
+                                                                         0.25 * np.eye(3)]),
+                                        xatol=0.005, fatol=0.05, maxfev=150))
+            L1 = loss(res.x)
+            gain = [L0[v] - L1[v] for v in (0, 1)]
+            dup = float(np.min(np.linalg.norm(r - res.x, axis=1))) < MIN_SEPARATION_A
+            if partner >= 0:        # seen twice: the 3D atom must not contradict either view
+                accepted = min(gain) >= -VIEW_COST_MAX
+            else:
+                accepted = gain[j] >= min_gain and gain[k] >= -VIEW_COST_MAX
+            out.append(dict(view=k + 1, index=int(c), partner=partner,
+                            position_A=[float(v) for v in res.x],
+                            start_A=[float(v) for v in r_c],
+                            gain_view1=float(gain[0]), gain_view2=float(gain[1]),
+                            accepted=bool(accepted and not dup), duplicate=bool(dup)))
+    return _resolve(out)
+
+
+def _neighbours(net, n):
+    nb = [[] for _ in range(n)]
+    for a, b in np.asarray(net.bonds).reshape(-1, 2):
+        nb[a].append(b)
+        nb[b].append(a)
+    return nb
+
+
+def _resolve(props):
+    """Accepted proposals closer than MIN_SEPARATION_A to each other are one
+    atom: keep the one with the larger total gain."""
+    acc = sorted((p for p in props if p["accepted"]),
+                 key=lambda p: -(p["gain_view1"] + p["gain_view2"]))
+    kept = []
+    for p in acc:
+        if any(np.linalg.norm(np.subtract(p["position_A"], q["position_A"])) < MIN_SEPARATION_A
+               for q in kept):
+            p["accepted"] = False
+            p["duplicate"] = True
+        else:
+            kept.append(p)
+    return props
