@@ -60,3 +60,101 @@ def test_bump_height():
     st = add_bump(graphene((40.0, 40.0)), 3.0, 5.0, centre=(20.0, 20.0))
     assert st.positions[:, 2].max() == pytest.approx(3.0, abs=0.1)
     assert st.info["bump_height_A"] == 3.0
+
+
+# --- periodic starting geometries for relaxation -------------------------------------------
+
+from napari_grain3d.core.network import bond_network  # noqa: E402
+from napari_grain3d.core.structures import (add_dimer, add_flower, add_vacancy,  # noqa: E402
+                                            fold_periodic, graphene_cell, periodic_images,
+                                            tilt_bicrystal)
+
+
+def periodic_nn(st, k=3):
+    L = np.asarray(st.info["cell_A"])
+    xy = np.mod(st.positions[:, :2] - st.info.get("cell_origin_A", [0, 0]), L)
+    d, _ = cKDTree(xy, boxsize=L).query(xy, k + 1)
+    return xy, d[:, 1:]
+
+
+def rings_in_cell(st, region=None):
+    L = np.asarray(st.info["cell_A"])
+    o = np.asarray(st.info.get("cell_origin_A", [0.0, 0.0]))
+    net = bond_network(periodic_images(st, 8.0).positions[:, :2])
+    c = net.ring_centres
+    keep = np.all((c - o >= 0) & (c - o < L), axis=1)
+    if region is not None:
+        keep &= region(c)
+    u, n = np.unique(net.ring_sizes[keep], return_counts=True)
+    return dict(zip(u.tolist(), n.tolist()))
+
+
+def test_graphene_cell_is_periodic():
+    g = graphene_cell((30.0, 30.0))
+    _, d = periodic_nn(g)
+    assert np.allclose(d, CC_BOND, atol=1e-9)              # every atom 3 bonds, across faces too
+    assert rings_in_cell(g) == {6: len(g) // 2}            # one hexagon per two atoms
+
+
+@pytest.mark.parametrize("nm,theta", [((2, 1), 21.787), ((3, 2), 13.174), ((3, 1), 27.796),
+                                      ((7, 6), 5.086)])
+def test_tilt_bicrystal_periodic_grains_and_theta(nm, theta):
+    st = tilt_bicrystal(nm, width_A=60.0, min_length_A=40.0)
+    W, Ly = st.info["cell_A"]
+    assert st.info["theta_deg"] == pytest.approx(theta, abs=1e-3)
+    period = 2.46 * np.sqrt(nm[0] ** 2 + nm[0] * nm[1] + nm[1] ** 2)
+    assert Ly / period == pytest.approx(round(Ly / period), abs=1e-9) and Ly >= 40.0
+    xy, d = periodic_nn(st)
+    # away from both seams each grain is perfect graphene, also across the y faces
+    interior = (np.abs(xy[:, 0] - W / 4) < 8) | (np.abs(xy[:, 0] - 3 * W / 4) < 8)
+    assert np.allclose(d[interior], CC_BOND, atol=1e-6)
+    assert d[:, 0].min() >= 1.1                            # overlapping atoms removed
+    # grain orientations differ by θ (bond directions mod 60°)
+    tree = cKDTree(xy, boxsize=[W, Ly])
+
+    def orientation(sel):
+        _, j = tree.query(xy[sel], 2)
+        v = xy[j[:, 1]] - xy[sel]
+        v -= np.array([W, Ly]) * np.round(v / [W, Ly])
+        return np.median(np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 60)
+
+    diff = abs(orientation(np.abs(xy[:, 0] - W / 4) < 8)
+               - orientation(np.abs(xy[:, 0] - 3 * W / 4) < 8)) % 60
+    assert min(diff, 60 - diff) == pytest.approx(theta, abs=0.5)
+    # density: the atom count of two perfect grains, less the few removed at the seams
+    assert len(st) == pytest.approx(W * Ly * 4 / (np.sqrt(3) * 2.46**2), rel=0.03)
+
+
+def test_tilt_bicrystal_refuses_no_boundary():
+    with pytest.raises(ValueError, match="no boundary"):
+        tilt_bicrystal((2, 2))
+
+
+def test_fold_periodic_is_isometric_with_the_kink():
+    st = tilt_bicrystal((2, 1), width_A=60.0, min_length_A=20.0)
+    f = fold_periodic(st, 10.0)
+    W = st.info["cell_A"][0]
+    assert f.info["cell_A"][0] == pytest.approx(W * np.cos(np.radians(5.0)))
+    # bonds keep their 3D lengths (in-grain) and the grains meet at 10°
+    xb = f.info["boundary_x"]
+    left = (f.positions[:, 0] < xb - 3) & (f.positions[:, 0] > xb - 12)
+    right = (f.positions[:, 0] > xb + 3) & (f.positions[:, 0] < xb + 12)
+    sl = np.polyfit(f.positions[left, 0], f.positions[left, 2], 1)[0]
+    sr = np.polyfit(f.positions[right, 0], f.positions[right, 2], 1)[0]
+    assert np.degrees(np.arctan(sl) - np.arctan(sr)) == pytest.approx(10.0, abs=1e-6)
+    d, _ = cKDTree(f.positions[left | right]).query(f.positions[left | right], 2)
+    assert np.median(d[:, 1]) == pytest.approx(CC_BOND, abs=1e-9)
+
+
+def test_addimer_vacancy_flower_topology():
+    g = graphene_cell((30.0, 30.0))
+    n = len(g)
+    ad = add_dimer(g)
+    assert len(ad) == n + 2
+    assert rings_in_cell(ad) == {5: 2, 6: n // 2 - 3, 7: 2}      # I2(7557): 3 hexagons → 4 rings
+    vac = add_vacancy(g)
+    assert len(vac) == n - 1
+    assert rings_in_cell(vac) == {6: n // 2 - 3, 12: 1}          # unrelaxed: three hexagons open
+    fl = add_flower(g)
+    assert len(fl) == n
+    assert rings_in_cell(fl) == {5: 6, 6: n // 2 - 12, 7: 6}     # six 5–7 pairs around a hexagon

@@ -12,7 +12,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 __all__ = ["Structure", "graphene", "grain_boundary", "misorientation_of",
-           "add_kink", "add_bump", "add_stone_wales"]
+           "add_kink", "add_bump", "add_stone_wales", "graphene_cell", "tilt_bicrystal",
+           "fold_periodic", "periodic_images", "add_dimer", "add_vacancy", "add_flower"]
 
 A_GRAPHENE = 2.46          # lattice constant, Å
 CC_BOND = A_GRAPHENE / math.sqrt(3)
@@ -165,4 +166,217 @@ def add_stone_wales(structure: Structure, centre=None) -> Structure:
         d = xy[k] - m
         s.positions[k, :2] = m + np.array([-d[1], d[0]])
     s.info.setdefault("stone_wales", []).append([float(m[0]), float(m[1])])
+    return s
+
+
+# --------------------------------------------------------------------------
+# Periodic starting geometries for relaxation (see core/relax.py)
+# --------------------------------------------------------------------------
+
+def periodic_images(structure: Structure, margin_A: float, cell=None) -> Structure:
+    """The atoms of a cell periodic in x and y plus their images within
+    ``margin_A`` outside it (so that rings across the cell's faces close).
+
+    ``cell`` defaults to ``structure.info["cell_A"]`` (``[Lx, Ly]``, from the
+    cell's low corner ``info["cell_origin_A"]``, default the atoms' minimum).
+    ``info["image_of"]`` gives, for every atom, the index of its original.
+    """
+    L = np.asarray(structure.info["cell_A"] if cell is None else cell, float)
+    pos = structure.positions
+    o = np.asarray(structure.info.get("cell_origin_A", pos[:, :2].min(axis=0)), float)
+    reps, idx = [], []
+    for i in (-1, 0, 1):
+        for j in (-1, 0, 1):
+            p = pos.copy()
+            p[:, :2] += [i * L[0], j * L[1]]
+            rel = p[:, :2] - o
+            keep = np.all((rel >= -margin_A) & (rel < L + margin_A), axis=1)
+            reps.append(p[keep])
+            idx.append(np.flatnonzero(keep))
+    info = dict(structure.info, image_of=np.concatenate(idx).tolist())
+    return Structure(np.vstack(reps), structure.Z[np.concatenate(idx)], info)
+
+
+def _wrapped_unique(pts, L, origin, d_min):
+    """Wrap 2D points into the cell and drop one of every pair closer than
+    ``d_min`` (periodic minimum image); later points are dropped first."""
+    rel = np.mod(pts - origin, L)
+    tree = cKDTree(rel, boxsize=L)
+    drop = np.zeros(len(rel), bool)
+    for i, j in sorted(tree.query_pairs(d_min), key=lambda p: -max(p)):
+        if not (drop[i] or drop[j]):
+            drop[max(i, j)] = True
+    return rel[~drop] + origin, int(drop.sum())
+
+
+def graphene_cell(min_size=(48.0, 48.0), angle_deg: float = 0.0) -> Structure:
+    """Flat graphene in a rectangular cell periodic in x and y (zigzag along x),
+    at least ``min_size`` Å; ``info["cell_A"]`` is the cell."""
+    if angle_deg != 0.0:
+        raise NotImplementedError("only angle_deg=0 gives a rectangular periodic cell")
+    a, h = A_GRAPHENE, A_GRAPHENE * math.sqrt(3)
+    nx, ny = math.ceil(min_size[0] / a), math.ceil(min_size[1] / h)
+    basis = np.array([[0, 0], [a / 2, h / 6], [a / 2, h / 2], [0, 2 * h / 3]]) + [a / 4, h / 12]
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    cells = np.c_[i.ravel() * a, j.ravel() * h]
+    pts = (cells[:, None, :] + basis[None]).reshape(-1, 2)
+    info = {"kind": "graphene", "cell_A": [nx * a, ny * h], "cell_origin_A": [0.0, 0.0]}
+    return Structure(np.c_[pts, np.zeros(len(pts))], 6, info)
+
+
+def tilt_bicrystal(lattice_vector=(2, 1), width_A: float = 80.0, min_length_A: float = 48.0,
+                   shift_along_A: float = 0.0, remove_below_A: float = 1.1) -> Structure:
+    """Periodic symmetric tilt bicrystal with sharp seams, for relaxation.
+
+    The cell is periodic in x and y.  The left grain (rotated by +θ/2) fills
+    ``[0, W/2)``, the right grain (−θ/2) ``[W/2, W)``; so the cell holds two
+    boundaries along y: the central one at ``x = W/2`` (``info["boundary_x"]``)
+    and its partner at ``x = 0 ≡ W``, half a cell away.  Two boundaries in a
+    periodic cell avoid free edges (which reconstruct and bend) and fixed ones
+    (which strain the grains); the partner is far from the central one.
+
+    Parameters
+    ----------
+    lattice_vector : ``(n, m)``: the boundary runs along ``n a1 + m a2`` of the
+        left grain and ``m a1 + n a2`` of the right one; both have the length
+        ``|v| = a √(n² + nm + m²)``, the period along y; θ is
+        :func:`misorientation_of`.
+    width_A : W, the cell's length across the boundaries.
+    min_length_A : the cell's length along y is the smallest multiple of ``|v|``
+        that is at least this.
+    shift_along_A : rigid shift of the right grain along y (another seam).
+    remove_below_A : of two atoms closer than this across a seam, one is removed.
+    """
+    n, m = (int(v) for v in lattice_vector)
+    if n < 0 or m < 0 or n + m == 0 or n == m:
+        raise ValueError(f"lattice_vector must be two different non-negative integers, got "
+                         f"{lattice_vector!r} ((n, n) is no boundary)")
+    theta = misorientation_of(n, m)
+    ang = math.degrees(math.atan2(m * math.sqrt(3) / 2, n + m / 2))
+    rot = 30.0 - ang           # brings n a1 + m a2 onto y (mod 60°) in the left grain
+    period = A_GRAPHENE * math.sqrt(n * n + n * m + m * m)
+    Ly = period * max(1, math.ceil(min_length_A / period - 1e-9))
+    W = float(width_A)
+    # a generic offset keeps atoms off the cell faces
+    left = _lattice(rot, 0.0, W / 2, -Ly, 2 * Ly, origin=(0.0137, 0.0291))
+    right = _lattice(-rot, W / 2, W, -Ly, 2 * Ly, origin=(0.0137, 0.0291 + shift_along_A))
+    left = left[(left[:, 1] >= 0) & (left[:, 1] < Ly)]
+    right = right[(right[:, 1] >= 0) & (right[:, 1] < Ly)]
+    pts, removed = _wrapped_unique(np.vstack([left, right]), np.array([W, Ly]),
+                                   np.zeros(2), remove_below_A)
+    info = {"kind": "grain_boundary", "theta_deg": float(theta),
+            "lattice_vector": [n, m], "boundary_x": W / 2, "boundaries_x": [0.0, W / 2],
+            "boundary_direction_deg": 90.0, "angle_left_deg": rot, "angle_right_deg": -rot,
+            "period_along_A": period, "cell_A": [W, Ly], "cell_origin_A": [0.0, 0.0],
+            "seam": "sharp", "removed_atoms": removed}
+    return Structure(np.c_[pts, np.zeros(len(pts))], 6, info)
+
+
+def fold_periodic(structure: Structure, kink_deg: float) -> Structure:
+    """Fold a periodic bicrystal into a triangular wave along x, a roof at the
+    central boundary (``info["boundary_x"]``) and a valley at its partner half a
+    cell away, so each boundary is kinked by ``kink_deg``; isometric.  The
+    cell shrinks along x by cos(α/2)."""
+    s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
+    W, Ly = s.info["cell_A"]
+    xb = s.info["boundary_x"]
+    half = math.radians(kink_deg) / 2
+    dx = (s.positions[:, 0] - xb + W / 2) % W - W / 2      # in [-W/2, W/2)
+    s.positions[:, 0] = xb + dx * math.cos(half)
+    s.positions[:, 2] += -np.abs(dx) * math.sin(half)
+    s.positions[:, 2] -= s.positions[:, 2].mean()
+    o = s.info.get("cell_origin_A", [0.0, 0.0])
+    s.info.update(kink_deg=float(kink_deg), kink_line_x=float(xb),
+                  cell_A=[W * math.cos(half), Ly],
+                  cell_origin_A=[xb - (xb - o[0]) * math.cos(half), o[1]],
+                  boundaries_x=[float(xb - W / 2 * math.cos(half)), float(xb)])
+    return s
+
+
+def _hexagon_centre_near(xy, point):
+    """Centre of the hexagon nearest ``point`` in a pristine lattice."""
+    tree = cKDTree(xy)
+    _, near = tree.query(point, 3)
+    # the centre of a hexagon is CC_BOND from six atoms; try candidates around the nearest atom
+    p = xy[near[0]]
+    best, bd = None, np.inf
+    for k in range(6):
+        ang = math.radians(30 + 60 * k)
+        c = p + CC_BOND * np.array([math.cos(ang), math.sin(ang)])
+        d, _ = tree.query(c)
+        if d > 0.9 * CC_BOND and np.linalg.norm(c - point) < bd:
+            best, bd = c, np.linalg.norm(c - point)
+    return best
+
+
+def add_dimer(structure: Structure, centre=None, seed: int = 0) -> Structure:
+    """Integrate a C₂ ad-dimer into the lattice (the inverse Stone–Wales
+    defect, I₂(7557)): two atoms inserted across the hexagon nearest ``centre``,
+    bonded to each other and to the two ends of two opposite bonds, which are
+    opened; the hexagon becomes two pentagons sharing the dimer, the two
+    hexagons beyond the opened bonds heptagons.  The start is slightly raised
+    (it buckles out of plane when relaxed)."""
+    s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
+    xy = s.positions[:, :2]
+    c = _hexagon_centre_near(xy, xy.mean(axis=0) if centre is None else np.asarray(centre))
+    d = xy - c
+    r = np.hypot(d[:, 0], d[:, 1])
+    ring = np.flatnonzero(np.abs(r - CC_BOND) < 0.1)
+    if len(ring) != 6:
+        raise ValueError("no pristine hexagon at the requested centre for the ad-dimer")
+    # dimer along the direction of a bond midpoint of this hexagon
+    ang = np.arctan2(d[ring, 1], d[ring, 0])
+    mids = np.sort(ang)
+    axis_ang = (mids[0] + mids[1]) / 2
+    u = np.array([math.cos(axis_ang), math.sin(axis_ang)])
+    v = np.array([-u[1], u[0]])
+    for i in ring:
+        along = d[i] @ u
+        if abs(abs(along) - CC_BOND * math.sqrt(3) / 2) < 0.1:
+            # ends of the two bonds that open: pushed apart across the axis
+            s.positions[i, :2] += 0.5 * np.sign(d[i] @ v) * v
+    rng = np.random.default_rng(seed)
+    new = np.array([np.r_[c + 0.72 * u, 0.3], np.r_[c - 0.72 * u, 0.3]])
+    s.positions[:, 2] += 0.3 * np.exp(-r**2 / (2 * 3.0**2)) + rng.normal(0, 0.01, len(s))
+    s.positions = np.vstack([s.positions, new])
+    s.Z = np.r_[s.Z, 6, 6]
+    s.info.update(kind="addimer", defect_centre=[float(c[0]), float(c[1])])
+    return s
+
+
+def add_vacancy(structure: Structure, centre=None, seed: int = 0) -> Structure:
+    """Remove the atom nearest ``centre``; small random heights break the
+    mirror symmetry so the relaxation can find the 5–9 reconstruction."""
+    s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
+    xy = s.positions[:, :2]
+    c = xy.mean(axis=0) if centre is None else np.asarray(centre, float)
+    k = int(np.argmin(np.sum((xy - c) ** 2, axis=1)))
+    rng = np.random.default_rng(seed)
+    site = s.positions[k, :2].copy()
+    keep = np.ones(len(s), bool)
+    keep[k] = False
+    s = Structure(s.positions[keep], s.Z[keep], s.info)
+    near = np.linalg.norm(s.positions[:, :2] - site, axis=1) < 2.0
+    s.positions[near, :2] += rng.normal(0, 0.05, (near.sum(), 2))
+    s.positions[:, 2] += rng.normal(0, 0.01, len(s))
+    s.info.update(kind="vacancy", defect_centre=[float(site[0]), float(site[1])])
+    return s
+
+
+def add_flower(structure: Structure, centre=None) -> Structure:
+    """Rotate the 24 atoms of the coronene unit around the hexagon nearest
+    ``centre`` by 30° (the flower defect of Cockayne et al. 2011: a central
+    hexagon ringed by six pentagon–heptagon pairs once relaxed)."""
+    s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
+    xy = s.positions[:, :2]
+    c = _hexagon_centre_near(xy, xy.mean(axis=0) if centre is None else np.asarray(centre))
+    d = xy - c
+    r = np.hypot(d[:, 0], d[:, 1])
+    core = r < CC_BOND * math.sqrt(7) + 0.1            # 6 + 6 + 12 atoms
+    if core.sum() != 24:
+        raise ValueError("no pristine coronene unit at the requested centre for the flower")
+    t = math.radians(30.0)
+    R = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+    s.positions[core, :2] = c + d[core] @ R.T
+    s.info.update(kind="flower", defect_centre=[float(c[0]), float(c[1])])
     return s
