@@ -169,7 +169,10 @@ def cmd_reconstruct(args) -> int:
                           tilt_deg=tilt, name=f"view {k}"))
     settings = ReconstructSettings(tilt1_deg=args.tilt1, tilt2_deg=args.tilt2,
                                    axis_deg=args.tilt_axis, seed=args.seed,
-                                   image_phase=not args.no_image_phase, prior=args.prior)
+                                   image_phase=not args.no_image_phase, prior=args.prior,
+                                   tilt_gauge=args.tilt_gauge,
+                                   tilt_accuracy_deg=args.tilt_accuracy,
+                                   add_atoms=not args.no_add_atoms)
     rec = reconstruct_pair(*views, settings=settings, seed=args.seed,
                            fit_settings=_settings_from(args), progress=_progress(args.quiet),
                            pixel_size_from=args.pixel_size_from, auto_mask=tuple(auto),
@@ -195,6 +198,14 @@ def _print_summary(rec):
           f"axis {g2.axis_deg:.2f}°; θ = {fmt(r.theta_deg, '°')}, α = "
           f"{fmt(r.kink_angle_deg, '°')}, Δz = {fmt(r.delta_z_A, ' Å')}, "
           f"σz = {r.sigma_z_A:.2f} Å; {rec.runtime_s:.1f} s")
+    sl, add = m.params.get("sample_slope"), m.params.get("added_atoms")
+    if sl:
+        print(f"mean slope of the sample: {sl['x_deg']:+.2f}° along x, {sl['y_deg']:+.2f}° along "
+              f"y ({'measured' if sl['measured'] else 'assumed level'}, gauge "
+              f"'{m.params.get('tilt_gauge')}')")
+    if add and add["n_added"]:
+        print(f"{add['n_added']} atoms added in 3D that one view's 2D fit missed "
+              f"(of {add['n_proposed']} proposed)")
     for w in m.warnings:
         print(f"warning: {w}", file=sys.stderr)
 
@@ -302,6 +313,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="optional physical prior on the heights (off by default)")
     r.add_argument("--no-image-phase", action="store_true",
                    help="stop after phase 1 (fit to the 2D positions only)")
+    r.add_argument("--tilt-gauge", choices=["prior", "level", "nominal"], default="prior",
+                   help="what fixes the two-view gauge (tilt vs. height scale and slope): "
+                        "the goniometer within --tilt-accuracy (prior, default), a level "
+                        "field of view (level), or the nominal tilt and axis held (nominal)")
+    r.add_argument("--tilt-accuracy", type=float, default=0.5, metavar="DEG",
+                   help="the goniometer's accuracy of the tilt difference, ° (1 sd; 0.5)")
+    r.add_argument("--no-add-atoms", action="store_true",
+                   help="do not add atoms that one view's 2D fit missed where both images "
+                        "need them")
     r.add_argument("-q", "--quiet", action="store_true")
     _add_preparation_args(r, ["--mask1", "--mask2"])
     _add_probe_args(r)

@@ -4,7 +4,7 @@ Vectors layer of bonds coloured by z, the viewer in 3D; both σ traces."""
 from __future__ import annotations
 
 import numpy as np
-from magicgui.widgets import CheckBox, ComboBox, Container, PushButton
+from magicgui.widgets import CheckBox, ComboBox, Container, FloatSpinBox, PushButton
 from napari.utils.notifications import show_error, show_info
 
 from ..core.reconstruct import iter_reconstruct_3d
@@ -29,8 +29,17 @@ class ReconstructWidget(Container):
         self.viewer = napari_viewer
         self.session = session(napari_viewer)
         saved = load_settings("reconstruct")
-        self.gauge = ComboBox(label="tilt gauge", choices=["level", "nominal"],
-                              value=saved.get("gauge", "level"))
+        gauges = ["prior", "level", "nominal"]
+        self.gauge = ComboBox(label="tilt gauge", choices=gauges,
+                              value=saved.get("gauge") if saved.get("gauge") in gauges
+                              else "prior",
+                              tooltip="prior: the goniometer's tilt within its accuracy, "
+                                      "the sample's mean slope measured; level: the field "
+                                      "of view assumed level; nominal: tilt and axis held")
+        self.tilt_accuracy = FloatSpinBox(label="tilt accuracy (°)", min=0.01, max=10.0,
+                                          step=0.1, value=saved.get("tilt_accuracy", 0.5))
+        self.add_atoms = CheckBox(text="add atoms one view missed",
+                                  value=saved.get("add_atoms", True))
         self.image_phase = CheckBox(text="phase 2: fit both images",
                                     value=saved.get("image_phase", True))
         self.prior = CheckBox(text="bending prior (off by default)",
@@ -41,7 +50,8 @@ class ReconstructWidget(Container):
         self.plot = PlotCanvas()
         self.run_btn.changed.connect(self.run)
         self.cancel_btn.changed.connect(self.cancel)
-        self.extend([self.gauge, self.image_phase, self.prior, self.run_btn, self.cancel_btn])
+        self.extend([self.gauge, self.tilt_accuracy, self.image_phase, self.add_atoms,
+                     self.prior, self.run_btn, self.cancel_btn])
         self.native.layout().addWidget(self.status.native)
         self.colorbar = PlotCanvas(height=0.9)
         self.native.layout().addWidget(self.colorbar)
@@ -69,10 +79,14 @@ class ReconstructWidget(Container):
         kw = dict(tilt1_deg=views[1].tilt_deg, tilt2_deg=views[2].tilt_deg,
                   axis_deg=s.axis_deg, tilt_gauge=self.gauge.value,
                   image_phase=self.image_phase.value,
-                  prior="bending" if self.prior.value else None)
+                  prior="bending" if self.prior.value else None,
+                  tilt_accuracy_deg=float(self.tilt_accuracy.value),
+                  add_atoms=self.add_atoms.value)
         save_settings("reconstruct", {"gauge": self.gauge.value,
                                       "image_phase": self.image_phase.value,
-                                      "prior": self.prior.value})
+                                      "prior": self.prior.value,
+                                      "tilt_accuracy": float(self.tilt_accuracy.value),
+                                      "add_atoms": self.add_atoms.value})
         from ._worker import run_generator
 
         self.cancel_btn.enabled, self.run_btn.enabled = True, False
@@ -111,8 +125,15 @@ class ReconstructWidget(Container):
         self.viewer.dims.ndisplay = 3
         self.viewer.reset_view()
         g = m.geometry2
+        sl, add = m.params.get("sample_slope"), m.params.get("added_atoms")
+        extra = ""
+        if sl:
+            extra += (f"; mean slope {sl['x_deg']:+.2f}° (x), {sl['y_deg']:+.2f}° (y)"
+                      + ("" if sl["measured"] else " assumed"))
+        if add and add["n_added"]:
+            extra += f"; {add['n_added']} atoms added in 3D"
         self.status.value = (f"{m.n_atoms} atoms; tilt {g.tilt_deg:.2f}°, axis "
-                             f"{g.axis_deg:.2f}°, z {lo:.2f} … {hi:.2f} Å (colour)"
+                             f"{g.axis_deg:.2f}°, z {lo:.2f} … {hi:.2f} Å (colour)" + extra
                              + "".join(f"\n⚠ {w}" for w in m.warnings))
         plot_traces(self.plot, [m.trace1, m.trace2], "phase 1 (positions), phase 2 (images)")
         plot_colorbar(self.colorbar, lo, hi)
