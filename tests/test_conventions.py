@@ -40,3 +40,21 @@ def test_fitted_positions_are_in_angstrom_x_along_columns(small_gb, small_gb_fit
     assert 0 <= c < m.image_shape[1] and 0 <= r < m.image_shape[0]
     d = np.hypot(*(small_gb.truth_A - [x, y]).T).min()
     assert d < 0.3
+
+
+def test_mean_slope_is_the_rotation_that_made_it():
+    from napari_grain3d.core.geometry import mean_slope
+
+    rng = np.random.default_rng(0)
+    flat = np.c_[rng.uniform(-20, 20, (400, 2)), np.zeros(400)]
+    # right-handed rotation by +5° about +x lifts +y: z = y tan 5°
+    sl = mean_slope(flat @ rotation_about_axis(5.0, 0.0).T, axis_deg=0.0)
+    assert sl["y_deg"] == pytest.approx(5.0, abs=1e-9) and abs(sl["x_deg"]) < 1e-9
+    # about the tilt axis itself the sheet slopes across it, not along it
+    assert sl["across_axis_deg"] == pytest.approx(5.0, abs=1e-9)
+    assert abs(sl["along_axis_deg"]) < 1e-9
+    assert sl["steepest_direction_deg"] == pytest.approx(90.0)
+    # about +y: z = −x tan 5°, downhill toward +x
+    sl = mean_slope(flat @ rotation_about_axis(5.0, 90.0).T, axis_deg=0.0)
+    assert sl["x_deg"] == pytest.approx(-5.0, abs=1e-9)
+    assert sl["along_axis_deg"] == pytest.approx(-5.0, abs=1e-9)

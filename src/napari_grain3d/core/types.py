@@ -261,8 +261,8 @@ class Model3D:
     ----------
     positions : (N, 3) ``(x, y, z)`` Å in the sample frame at zero tilt, x/y
         aligned with view 1 (with β1 = 0 an atom's x, y are where it sits in
-        view 1); with the default gauge the least-squares plane of the heights
-        is z = 0 (see :mod:`napari_grain3d.core.reconstruct`).
+        view 1); the mean height is 0, and in the ``"level"`` gauge also the
+        heights' least-squares plane (see :mod:`napari_grain3d.core.reconstruct`).
     uncertainties : (N, 3) standard deviations of ``(x, y, z)`` in Å (the
         two-view Cramér–Rao limit from both 2D fits).
     Z : (N,) atomic numbers.

@@ -13,9 +13,14 @@ v·r`` gives the same two images); a slope along the axis is, to first order,
 a change of φ and ψ.  So the tilt angle and the axis cannot both be refined
 and the sample's mean slope be measured.  ``tilt_gauge`` picks one:
 
-* ``"level"`` (default): the least-squares plane of the heights over view 1's
-  (x, y) is z = 0; β2 and φ are refined (relative to the sample's mean plane).
-  A sample whose mean plane is tilted by γ across the axis in view 1 comes out
+* ``"prior"`` (default): β2 and φ are refined with Gaussian priors at the
+  goniometer's values (``tilt_accuracy_deg``, ``axis_accuracy_deg``); only
+  the mean height is fixed (Σz = 0) and the mean slopes are measured.  The
+  positions say nothing along the gauge, so β2 stays at its nominal value and
+  the slope across the axis is known to about the tilt's accuracy.
+* ``"level"``: the least-squares plane of the heights over view 1's (x, y)
+  is z = 0; β2 and φ are refined (relative to the sample's mean plane).  A
+  sample whose mean plane is tilted by γ across the axis in view 1 comes out
   level, with its heights scaled by about ``sin β/sin(β + γ)``.
 * ``"nominal"``: β2 and φ are held at the goniometer's values; only the mean
   height is fixed (Σz = 0) and the mean slopes are measured.
@@ -30,6 +35,9 @@ and the sample's mean slope be measured.  ``tilt_gauge`` picks one:
   only one view kept as fixed background.  Joint Gauss–Newton over all 3D
   positions, the geometry and each view's globals, solved matrix-free by
   preconditioned CG (the same machinery as the 2D refinement).
+* **Atoms one view missed** (beyond the paper): after phase 2, atoms of one
+  2D model that the 3D model lacks are proposed in 3D and kept where both
+  images need them (:mod:`._add_atoms`); phase 2 then runs again.
 """
 
 from ._driver import iter_reconstruct_3d, reconstruct_3d
