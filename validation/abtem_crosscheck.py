@@ -84,6 +84,9 @@ from napari_grain3d.core.probe import footprint_table, probe_wave  # noqa: E402
 from napari_grain3d.core.simulate import render  # noqa: E402
 from napari_grain3d.core.types import Aberrations, ProbeParams  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from abtem_stem import abtem_probe, configure_abtem  # noqa: E402
+
 A_GRAPHENE = 2.46          # lattice constant, Å
 VOLTAGE_KV = 60.0
 SEMIANGLE_MRAD = 30.0
@@ -137,27 +140,8 @@ def periodic_images(xy, L, n=1):
 # --------------------------------------------------------------------------- #
 # abTEM
 # --------------------------------------------------------------------------- #
-def abtem_aberrations(ab: Aberrations) -> dict:
-    """Project aberrations (Å, degrees) -> abTEM's polar dict (Å, radians)."""
-    return {"C10": ab.C10, "C12": ab.C12, "phi12": math.radians(ab.phi12),
-            "C21": ab.C21, "phi21": math.radians(ab.phi21),
-            "C23": ab.C23, "phi23": math.radians(ab.phi23), "C30": ab.C30}
-
-
-def configure_abtem():
-    import abtem
-    import dask
-
-    dask.config.set(scheduler="synchronous")                   # one core
-    abtem.config.set({"device": "cpu", "precision": "float64", "fftw.threads": 1,
-                      "diagnostics.progress_bar": False})
-    return abtem
-
-
-def abtem_probe(ab: Aberrations, soft=True, **grid):
-    import abtem
-    return abtem.Probe(semiangle_cutoff=SEMIANGLE_MRAD, energy=VOLTAGE_KV * 1e3,
-                       soft=soft, aberrations=abtem_aberrations(ab), **grid)
+# The abTEM set-up, aberration mapping and probe live in abtem_stem.py (shared
+# with heldout_set.py): configure_abtem, abtem_aberrations, abtem_probe.
 
 
 def probe_check(cases, extent=40.0, spacing=0.05):

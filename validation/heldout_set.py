@@ -116,20 +116,28 @@ def periodic_structure() -> Structure:
 
 
 def read_structure(path: Path) -> Structure:
-    """An extxyz file as a :class:`Structure`, periodic cells repeated to cover
-    the field."""
+    """An extxyz file as a :class:`Structure`.  The field is centred on the
+    cell's centre (where the relaxation script puts the feature); periodic
+    directions (``pbc``) are repeated once on each side to cover the field."""
     from ase.io import read
 
     atoms = read(path, format="extxyz")
-    need = N_PX * PIXEL_A + 2 * (MARGIN_A + 6.0)
-    if atoms.pbc[:2].any():
-        cell = atoms.cell.lengths()
-        reps = [max(1, math.ceil(need / cell[i])) + (1 if atoms.pbc[i] else 0)
-                if atoms.pbc[i] else 1 for i in range(2)] + [1]
-        atoms = atoms.repeat(reps)
+    pos, Z = atoms.get_positions(), atoms.get_atomic_numbers()
+    L = np.diag(np.asarray(atoms.cell))[:2]
+    if np.all(L > 0):
+        centre = np.asarray(atoms.cell)[:2, :2].sum(axis=0) / 2
+    else:
+        centre = (pos[:, :2].min(axis=0) + pos[:, :2].max(axis=0)) / 2
+    for i in range(2):
+        if atoms.pbc[i]:
+            e = np.asarray(atoms.cell)[i]
+            pos = np.concatenate([pos + n * e for n in (-1, 0, 1)])
+            Z = np.concatenate([Z] * 3)
+    need = N_PX * PIXEL_A / 2 + MARGIN_A + 10.0
+    keep = np.all(np.abs(pos[:, :2] - centre) < need, axis=1)
     info = {k: (v.item() if hasattr(v, "item") else v) for k, v in atoms.info.items()}
-    info["source"] = str(path)
-    return Structure(atoms.get_positions(), atoms.get_atomic_numbers(), info)
+    info.update(source=str(path), field_centre_A=[float(c) for c in centre])
+    return Structure(pos[keep], Z[keep], info)
 
 
 def collect_structures(folder: Path, builders: bool) -> dict:
@@ -146,8 +154,9 @@ def place(st: Structure) -> Structure:
     """Centre the structure's atoms on the field (x, y) and its field's mean height on z = 0."""
     pos = st.positions.copy()
     lo, hi = pos[:, :2].min(axis=0), pos[:, :2].max(axis=0)
+    here = np.asarray(st.info.get("field_centre_A", (lo + hi) / 2), float)
     centre = np.array([(N_PX - 1) / 2 * PIXEL_A] * 2)
-    pos[:, :2] += centre - (lo + hi) / 2
+    pos[:, :2] += centre - here
     inside = np.all((pos[:, :2] > -0.5 * PIXEL_A) & (pos[:, :2] < (N_PX - 0.5) * PIXEL_A), 1)
     pos[:, 2] -= pos[inside, 2].mean()
     return Structure(pos, st.Z, dict(st.info))

@@ -27,7 +27,8 @@ and noise draw:
   clean abTEM image at the true atoms).  Targets ≤ 1.15×.  Also the limit from
   the model's own ``sigma_xyz`` (Monte Carlo after the same alignment), for
   reference.  Recall ≥ 99 %: true atoms inside the overlap of both fields that
-  have a model atom (matched through view 1 within 0.5 Å).  No interior atom
+  have a model atom (matched through view 1 within 0.5 Å); "inside" is ≥ 0.5 Å
+  from both fields' edges, as for the 2D recall (also shown ≥ 2 Å inside).  No interior atom
   missing: true atoms ≥ 3 Å inside both fields with no model atom within 0.7 Å
   (x, y of view 1).  ``matched_fraction`` (report.json) ≥ 99 %.  θ within 0.5°
   and α within 1° of the structure's; no boundary (θ None) where it has none.
@@ -37,8 +38,9 @@ and noise draw:
 
 Prints one table (rows: pair × draw) with PASS/FAIL per criterion, and the
 wall time per run; writes ``scores.csv`` and ``scores.json`` into
-``--heldout``.  ``--rescore`` scores existing runs without re-running the
-pipeline (after the CLI changed, run without it).
+``--heldout``.  ``--rescore`` reuses the runs that exist (``cli.json``) and runs
+only the missing ones; without it every run is repeated (do that after the
+pipeline changed).
 
     python validation/validate_heldout.py [--heldout DIR] [--pairs NAME ...]
         [--draws 3] [--dose 15000] [--source-sigma 0.3] [--rescore]
@@ -114,10 +116,18 @@ def run_cli(rundir: Path, rec, seed: int):
            "--pixel-size", f"{rec['pixel_size_A']:g}", "--tilt1", "0",
            "--tilt2", f"{g2['tilt_deg']:g}", "--tilt-axis", f"{g2['axis_deg']:g}",
            "--seed", str(seed), "-o", str(rundir / "out"), "-q"]
+    # the working tree changes under a long run: record what ran
+    git = ["git", "-C", str(HERE.parent)]
+    commit = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    dirty = subprocess.run(git + ["status", "--porcelain", "--", "src"], capture_output=True,
+                           text=True).stdout.split("\n")
     t = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t
     status = dict(command=" ".join(cmd[1:]), returncode=p.returncode, wall_s=wall,
+                  commit=commit, uncommitted_src=[d.strip() for d in dirty if d.strip()],
+                  finished_utc=time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
                   stdout=p.stdout[-4000:], stderr=p.stderr[-4000:])
     (rundir / "cli.json").write_text(json.dumps(status, indent=2))
     return status
@@ -256,6 +266,8 @@ def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
     have[nn[d1 < TOL_2D]] = True
     row["n_overlap"] = int(overlap.sum())
     row["recall_3d"] = float(have[overlap].mean()) if overlap.any() else float("nan")
+    inner = in_field(t2d[0], P, shape, 2.0) & in_field(t2d[1], P, shape, 2.0)
+    row["recall_3d_inner"] = float(have[inner].mean()) if inner.any() else float("nan")
     interior = in_field(t2d[0], P, shape, EDGE_A) & in_field(t2d[1], P, shape, EDGE_A)
     dm, _ = cKDTree(model.positions[:, :2]).query(t2d[0][interior])
     row["n_interior"] = int(interior.sum())
@@ -332,7 +344,7 @@ def print_table(rows):
           "matched ≥ 99 %, no interior atom missing, θ ± 0.5°, α ± 1°)")
     head = (f"{'pair':<28}{'dr':>3}{'rec1':>7}{'rec2':>7}{'prec1':>7}{'prec2':>7}"
             f"{'r2D1':>6}{'r2D2':>6}{'ip Å':>7}{'×lim':>6}{'oop Å':>7}{'×lim':>6}"
-            f"{'rec3D':>7}{'match':>7}{'miss':>5}{'θ':>7}{'θtrue':>7}{'α':>6}{'αtrue':>6}"
+            f"{'rec3D':>7}{'in2Å':>6}{'match':>7}{'miss':>5}{'θ':>7}{'θtrue':>7}{'α':>6}{'αtrue':>6}"
             f"{'wall s':>7}  verdicts")
     print(head)
     print("-" * len(head))
@@ -349,7 +361,7 @@ def print_table(rows):
               f"{_fmt(r['v1_ratio'], '.2f', 6)}{_fmt(r['v2_ratio'], '.2f', 6)}"
               f"{_fmt(r['in_plane_A'], '.3f', 7)}{_fmt(r['ratio_in_plane'], '.2f', 6)}"
               f"{_fmt(r['out_of_plane_A'], '.3f', 7)}{_fmt(r['ratio_out_of_plane'], '.2f', 6)}"
-              f"{_fmt(100 * r['recall_3d'], '.1f', 7)}"
+              f"{_fmt(100 * r['recall_3d'], '.1f', 7)}{_fmt(100 * r['recall_3d_inner'], '.1f', 6)}"
               f"{_fmt(None if r['matched_fraction'] is None else 100 * r['matched_fraction'], '.1f', 7)}"
               f"{r['interior_missing']:>5}{_fmt(r['theta_deg'], '.2f', 7)}"
               f"{_fmt(r['true_theta_deg'], '.2f', 7)}{_fmt(r['kink_deg'], '.1f', 6)}"
@@ -357,7 +369,8 @@ def print_table(rows):
     print("\nrec = 2D recall (%), prec = precision (%), r2D = mean |Δ| / mean Cramér–Rao "
           "E|Δ|, ip/oop = mean in-plane / out-of-plane deviation after rigid alignment, "
           "×lim = over compare.noise_limit_3d at the truth; rec3D = true atoms of the overlap "
-          "in the model (%); match = matched_fraction (%); miss = interior atoms with no "
+          "(≥ 0.5 Å inside both fields) in the model (%), the criterion; in2Å = the same ≥ 2 Å "
+          "inside; match = matched_fraction (%); miss = interior atoms with no "
           "model atom within 0.7 Å; wall = grain3d reconstruct wall time")
 
 
@@ -372,7 +385,7 @@ def main(argv=None):
                     help="Gaussian source size (standard deviation, Å) applied to the "
                          "clean images")
     ap.add_argument("--rescore", action="store_true",
-                    help="score existing runs only (do not run grain3d)")
+                    help="reuse existing runs (run grain3d only where none exists)")
     args = ap.parse_args(argv)
     pairs = sorted(p.parent.name for p in args.heldout.glob("*/pair.json"))
     if args.pairs:
@@ -382,11 +395,14 @@ def main(argv=None):
                          f"validation/heldout_set.py first")
     rows = []
     t0 = time.perf_counter()
-    for name in pairs:
-        d = args.heldout / name
-        rec, truth, Z, clean = load_pair(d)
-        rec["source_sigma_A"] = args.source_sigma
-        for draw in range(args.draws):
+    data = {}
+    for draw in range(args.draws):          # every pair's first draw first
+        for name in pairs:
+            d = args.heldout / name
+            if name not in data:
+                data[name] = load_pair(d)
+                data[name][0]["source_sigma_A"] = args.source_sigma
+            rec, truth, Z, clean = data[name]
             rundir = d / f"draw{draw}"
             rundir.mkdir(exist_ok=True)
             noisy, expected = noisy_images(rec, clean, name, draw, args.dose, args.source_sigma)
@@ -412,6 +428,7 @@ def main(argv=None):
                   f"rc {status['returncode']}, {status['wall_s']:.0f} s, "
                   + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in row["judge"].items()
                               if v is not None), flush=True)
+    rows.sort(key=lambda r: (r["pair"], r["draw"]))
     print_table(rows)
     meta = dict(dose_e_per_px=args.dose, source_sigma_A=args.source_sigma, draws=args.draws,
                 targets=TARGETS, wall_s=time.perf_counter() - t0)
