@@ -1,0 +1,327 @@
+"""Energy minimisation (and short annealing) of carbon structures with LCBOP.
+
+The paper relaxes its structures with the LCBOP bond-order potential in LAMMPS
+until the forces are below 1e-3 eV/Å and the borders are strain free.  This
+module does the same through LAMMPS's Python module, which comes with the
+optional ``relax`` extra (``pip install 'napari-grain3d[relax]'``, i.e. the
+``lammps`` wheel with MPICH from the package index; that wheel has
+``pair_style lcbop`` and ships ``C.lcbop``).  No environment variable is needed:
+the MPI library that the wheel links against is located and preloaded here.
+
+Units are LAMMPS ``metal``: Å, eV, ps, K, bar.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .structures import Structure
+
+__all__ = ["lammps_available", "lcbop_potential_file", "relax_lcbop"]
+
+_INSTALL_HINT = ("LCBOP relaxation needs LAMMPS's Python module: "
+                 "pip install 'napari-grain3d[relax]' (or pip install 'lammps[mpi]').")
+_MASS_C = 12.011
+_BAR_A_TO_N_PER_M = 1e-5       # 1 bar × 1 Å of box height, as a 2D stress in N/m
+
+
+def _preload_mpi():
+    """Load the MPICH that the ``lammps`` wheel links against (``libmpi.so.12``).
+
+    The wheel's ``liblammps.so`` only searches its own folders, and the
+    ``mpich`` wheel installs ``libmpi`` into ``<prefix>/lib``; loading it here
+    with global symbols lets ``liblammps.so`` resolve it without LD_LIBRARY_PATH.
+    """
+    candidates = []
+    try:
+        import importlib.metadata as md
+
+        for f in md.files("mpich") or []:
+            if Path(str(f)).name.startswith("libmpi.so"):
+                candidates.append(Path(f.locate()).resolve())
+    except Exception:      # mpich not installed as a wheel: try the usual places
+        pass
+    for prefix in {sys.prefix, sys.base_prefix}:
+        candidates += sorted(Path(prefix, "lib").glob("libmpi.so*"))
+    for c in sorted(set(candidates), key=lambda p: (len(p.name), str(p))):
+        if c.is_file():
+            try:
+                ctypes.CDLL(str(c), mode=ctypes.RTLD_GLOBAL)
+                return str(c)
+            except OSError:
+                continue
+    return None
+
+
+def _lammps_module():
+    try:
+        import lammps
+    except ImportError as e:
+        raise ImportError(_INSTALL_HINT) from e
+    _preload_mpi()
+    return lammps
+
+
+def lammps_available() -> bool:
+    """True when a LAMMPS with ``pair_style lcbop`` can be started here."""
+    try:
+        lmp = _new_lammps()
+    except Exception:
+        return False
+    try:
+        return "lcbop" in lmp.available_styles("pair")
+    finally:
+        lmp.close()
+
+
+def _new_lammps():
+    lammps = _lammps_module()
+    try:
+        return lammps.lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite"])
+    except OSError as e:
+        raise ImportError(f"LAMMPS's library could not be loaded ({e}). Reinstall it with its "
+                          "MPI: pip install 'napari-grain3d[relax]'.") from e
+
+
+def lcbop_potential_file() -> str:
+    """Path of ``C.lcbop``: the one shipped in the ``lammps`` wheel, else in
+    ``$LAMMPS_POTENTIALS``."""
+    lammps = _lammps_module()
+    places = [Path(lammps.__file__).parent / "share" / "lammps" / "potentials"]
+    if os.environ.get("LAMMPS_POTENTIALS"):
+        places.append(Path(os.environ["LAMMPS_POTENTIALS"]))
+    for p in places:
+        if (p / "C.lcbop").is_file():
+            return str(p / "C.lcbop")
+    raise FileNotFoundError(f"C.lcbop not found in {', '.join(map(str, places))}; reinstall "
+                            "the lammps wheel or point LAMMPS_POTENTIALS at a folder with it.")
+
+
+def _mask(n, sel, name):
+    if sel is None:
+        return np.zeros(n, bool)
+    sel = np.asarray(sel)
+    if sel.dtype == bool:
+        if sel.shape != (n,):
+            raise ValueError(f"{name} as a mask must have shape ({n},), got {sel.shape}")
+        return sel.copy()
+    m = np.zeros(n, bool)
+    m[sel.astype(int)] = True
+    return m
+
+
+def relax_lcbop(structure: Structure, cell=None, *, fixed=None, fixed_z=None,
+                relax_cell: str = "none", anneal_ps: float = 0.0,
+                temperature_K: float = 2500.0, cool_ps: float | None = None,
+                slab_half_A: float | None = 1.5, timestep_fs: float = 0.5,
+                fmax_eV_A: float = 1e-3, stress_tol_N_m: float = 0.01,
+                max_steps: int = 50000, seed: int = 1, progress=None) -> Structure:
+    """Minimise a carbon structure with LCBOP (optionally after annealing it).
+
+    Parameters
+    ----------
+    structure : carbon atoms (Å).  Other elements are refused.
+    cell : ``(Lx, Ly)`` in Å for a cell periodic in x and y (the atoms are
+        wrapped into ``[0, Lx) × [0, Ly)`` shifted to the structure's own
+        origin), or ``None`` for a finite flake in vacuum.  z is never periodic.
+    fixed : indices or (N,) bool mask of atoms held in place (x, y and z).
+    fixed_z : atoms whose z is held while x, y relax.
+    relax_cell : ``"none"``, ``"xy"``, ``"x"`` or ``"y"``: also relax the
+        periodic cell lengths until the in-plane stress is below
+        ``stress_tol_N_m`` (needs ``cell``), so that the borders are strain free.
+    anneal_ps : if > 0, first run this many ps of MD at ``temperature_K``
+        (Nosé–Hoover on the free atoms), then cool linearly to 300 K over
+        ``cool_ps`` (default ``anneal_ps / 2``), then minimise.
+    slab_half_A : during the MD the atoms are kept between reflecting walls at
+        ``z0 ± slab_half_A`` (z0 = mean height), so the hot sheet cannot crumple;
+        ``None`` for no walls.  The minimisation is always unconstrained in z.
+    timestep_fs : MD time step.
+    fmax_eV_A : target of the largest force on a free atom (eV/Å).
+    stress_tol_N_m : target of the in-plane 2D stress when relaxing the cell.
+    max_steps : cap on minimiser iterations (per round; up to 6 rounds).
+    seed : velocity seed of the MD.
+    progress : optional callable ``progress(message: str)``.
+
+    Returns
+    -------
+    Structure
+        The relaxed atoms, continuous with the input (not wrapped), and in
+        ``info``: ``cell_A`` (relaxed ``[Lx, Ly]`` or absent for a flake),
+        ``relax`` = dict(potential, energy_eV, fmax_eV_A, stress_N_m,
+        converged, anneal_ps, temperature_K, steps, wall_s).
+
+    Raises
+    ------
+    ImportError
+        When LAMMPS's Python module is not installed (names the extra).
+    """
+    t0 = time.perf_counter()
+    say = progress or (lambda msg: None)
+    pos0 = np.asarray(structure.positions, float)
+    n = len(pos0)
+    if n == 0:
+        raise ValueError("structure has no atoms to relax")
+    if np.any(structure.Z != 6):
+        raise ValueError("relax_lcbop handles carbon only (LCBOP); the structure has "
+                         f"elements {sorted(set(structure.Z.tolist()))}")
+    if relax_cell not in ("none", "xy", "x", "y"):
+        raise ValueError(f"relax_cell must be 'none', 'xy', 'x' or 'y', got {relax_cell!r}")
+    if relax_cell != "none" and cell is None:
+        raise ValueError("relax_cell needs a periodic cell: pass cell=(Lx, Ly)")
+    hold = _mask(n, fixed, "fixed")
+    hold_z = _mask(n, fixed_z, "fixed_z") & ~hold
+    potfile = lcbop_potential_file()
+    lmp = _new_lammps()
+    try:
+        zc = float(pos0[:, 2].mean())
+        zlo, zhi = pos0[:, 2].min() - 30.0, pos0[:, 2].max() + 30.0
+        if cell is not None:
+            Lx, Ly = (float(c) for c in cell)
+            lo = np.array([pos0[:, 0].min(), pos0[:, 1].min()])
+            lo -= 0.01           # no atom exactly on the low face
+            hi = lo + [Lx, Ly]
+            start = pos0.copy()
+            start[:, :2] = lo + np.mod(pos0[:, :2] - lo, [Lx, Ly])
+            boundary = "p p f"
+        else:
+            lo = pos0[:, :2].min(axis=0) - 30.0
+            hi = pos0[:, :2].max(axis=0) + 30.0
+            start = pos0.copy()
+            boundary = "f f f"
+        cmds = [
+            "units metal", "atom_style atomic", "atom_modify map array sort 0 0.0",
+            f"boundary {boundary}",
+            f"region box block {lo[0]} {hi[0]} {lo[1]} {hi[1]} {zlo} {zhi}",
+            "create_box 1 box", f"mass 1 {_MASS_C}",
+        ]
+        for c in cmds:
+            lmp.command(c)
+        lmp.create_atoms(n, list(range(1, n + 1)), [1] * n, start.ravel().tolist())
+        lmp.commands_list([
+            "pair_style lcbop", f"pair_coeff * * {potfile} C",
+            "neighbor 1.0 bin", "neigh_modify delay 0 every 1 check yes",
+            "thermo 0",
+        ])
+        _group(lmp, "held", hold)
+        _group(lmp, "heldz", hold_z)
+        free_mask = ~hold
+        _group(lmp, "free", free_mask)
+        if hold.any():
+            lmp.command("fix hold held setforce 0.0 0.0 0.0")
+        if hold_z.any():
+            lmp.command("fix holdz heldz setforce NULL NULL 0.0")
+        if anneal_ps > 0:
+            dt = timestep_fs / 1000.0
+            cool = anneal_ps / 2 if cool_ps is None else cool_ps
+            n_hot, n_cool = int(round(anneal_ps / dt)), int(round(cool / dt))
+            lmp.command(f"timestep {dt}")
+            lmp.command(f"velocity free create {temperature_K} {seed} mom yes rot no dist gaussian")
+            if hold.any():
+                lmp.command("velocity held set 0.0 0.0 0.0")
+            if hold_z.any():
+                lmp.command("velocity heldz set NULL NULL 0.0")
+            if slab_half_A is not None:
+                lmp.command(f"fix slab all wall/reflect zlo {zc - slab_half_A} "
+                            f"zhi {zc + slab_half_A}")
+            tdamp = 100 * dt
+            say(f"annealing {n} atoms at {temperature_K:g} K for {anneal_ps:g} ps")
+            lmp.command(f"fix md free nvt temp {temperature_K} {temperature_K} {tdamp}")
+            lmp.command(f"run {n_hot}")
+            lmp.command("unfix md")
+            if n_cool > 0:
+                say(f"cooling to 300 K over {cool:g} ps")
+                lmp.command(f"fix md free nvt temp {temperature_K} 300.0 {tdamp}")
+                lmp.command(f"run {n_cool}")
+                lmp.command("unfix md")
+            if slab_half_A is not None:
+                lmp.command("unfix slab")
+            lmp.command("velocity all set 0.0 0.0 0.0")
+        lmp.command("min_modify norm max")
+        lmp.command("timestep 0.001")        # FIRE's initial step; it grows to 10×
+        Lz = zhi - zlo
+        fmax = stress = math.inf
+        for rnd in range(6):
+            # CG converges the soft out-of-plane modes of a sheet in far fewer
+            # steps than FIRE; FIRE finishes where CG's line search stalls
+            if relax_cell != "none":
+                dims = {"xy": "x 0.0 y 0.0 couple none", "x": "x 0.0", "y": "y 0.0"}[relax_cell]
+                lmp.command(f"fix br all box/relax {dims} vmax 0.001 nreset 50")
+            lmp.command("min_style cg")
+            lmp.command(f"minimize 0.0 {fmax_eV_A} {max_steps} {10 * max_steps}")
+            if relax_cell != "none":
+                lmp.command("unfix br")
+            if _fmax(lmp, n, hold, hold_z) > fmax_eV_A:
+                lmp.command("min_style fire")
+                lmp.command(f"minimize 0.0 {fmax_eV_A} {max_steps} {10 * max_steps}")
+            fmax = _fmax(lmp, n, hold, hold_z)
+            lmp.command("run 0")
+            if cell is not None:
+                pxx, pyy = lmp.get_thermo("pxx"), lmp.get_thermo("pyy")
+                active = {"xy": (pxx, pyy), "x": (pxx,), "y": (pyy,), "none": ()}[relax_cell]
+                stress = max([abs(p) * Lz * _BAR_A_TO_N_PER_M for p in active], default=0.0)
+                pxy = (pxx * Lz * _BAR_A_TO_N_PER_M, pyy * Lz * _BAR_A_TO_N_PER_M)
+            else:
+                stress, pxy = 0.0, None
+            say(f"round {rnd + 1}: max force {fmax:.2e} eV/Å, stress {stress:.3g} N/m, "
+                f"step {int(lmp.get_thermo('step'))}, {time.perf_counter() - t0:.0f} s")
+            if fmax <= fmax_eV_A and stress <= stress_tol_N_m:
+                break
+        energy = float(lmp.get_thermo("pe"))
+        steps = int(lmp.get_thermo("step"))
+        x = _gather(lmp, "x", n)
+        boxlo, boxhi = lmp.extract_box()[:2]
+    finally:
+        lmp.close()
+    if cell is not None:
+        L = np.array([Lx, Ly])
+        Lnew = np.array([boxhi[0] - boxlo[0], boxhi[1] - boxlo[1]])
+        # the cell's dilation moves each atom affinely about the low corner; the
+        # rest is a small move, taken as its minimum image
+        expect = np.asarray(boxlo[:2]) + (start[:, :2] - lo) * (Lnew / L)
+        d = x[:, :2] - expect
+        d -= Lnew * np.round(d / Lnew)
+        out = x.copy()
+        out[:, :2] = np.asarray(boxlo[:2]) + (pos0[:, :2] - lo) * (Lnew / L) + d
+    else:
+        out = x
+    info = dict(structure.info)
+    if cell is not None:
+        info["cell_A"] = [float(Lnew[0]), float(Lnew[1])]
+    info["relax"] = dict(potential="LCBOP (Los & Fasolino 2003), LAMMPS", energy_eV=energy,
+                         fmax_eV_A=fmax, stress_N_m=pxy and [float(p) for p in pxy],
+                         converged=bool(fmax <= fmax_eV_A and stress <= stress_tol_N_m),
+                         anneal_ps=float(anneal_ps),
+                         temperature_K=float(temperature_K) if anneal_ps > 0 else None,
+                         relax_cell=relax_cell, n_fixed=int(hold.sum()),
+                         steps=int(steps), wall_s=time.perf_counter() - t0)
+    return Structure(out, structure.Z.copy(), info)
+
+
+def _group(lmp, name, mask):
+    ids = np.flatnonzero(mask) + 1
+    if len(ids) == 0:
+        lmp.command(f"group {name} empty")
+        return
+    # long id lists go through a file-less chunked definition
+    for k in range(0, len(ids), 2000):
+        lmp.command(f"group {name} id " + " ".join(map(str, ids[k:k + 2000])))
+
+
+def _fmax(lmp, n, hold, hold_z):
+    """Largest force on a free atom (eV/Å), held components left out."""
+    f = _gather(lmp, "f", n)
+    f[hold] = 0.0
+    f[hold_z, 2] = 0.0
+    return float(np.sqrt((f**2).sum(axis=1)).max())
+
+
+def _gather(lmp, name, n):
+    data = lmp.gather_atoms(name, 1, 3)
+    return np.ctypeslib.as_array(data, shape=(n * 3,)).reshape(n, 3).astype(float).copy()
