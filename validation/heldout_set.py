@@ -135,7 +135,8 @@ def read_structure(path: Path) -> Structure:
             Z = np.concatenate([Z] * 3)
     need = N_PX * PIXEL_A / 2 + MARGIN_A + 10.0
     keep = np.all(np.abs(pos[:, :2] - centre) < need, axis=1)
-    info = {k: (v.item() if hasattr(v, "item") else v) for k, v in atoms.info.items()}
+    info = {k: (v.item() if getattr(v, "size", 0) == 1 else
+                (v.tolist() if hasattr(v, "tolist") else v)) for k, v in atoms.info.items()}
     info.update(source=str(path), field_centre_A=[float(c) for c in centre])
     return Structure(pos[keep], Z[keep], info)
 

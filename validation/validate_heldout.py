@@ -109,6 +109,9 @@ def noisy_images(rec, clean, name, draw, dose, source_sigma_A):
 # --------------------------------------------------------------------------- #
 # Running the CLI
 # --------------------------------------------------------------------------- #
+_BROKEN_TREE = ("SyntaxError", "IndentationError", "ImportError", "ModuleNotFoundError")
+
+
 def run_cli(rundir: Path, rec, seed: int):
     exe = Path(sys.executable).parent / "grain3d"
     g2 = rec["views"][1]["geometry"]
@@ -122,15 +125,43 @@ def run_cli(rundir: Path, rec, seed: int):
                             text=True).stdout.strip()
     dirty = subprocess.run(git + ["status", "--porcelain", "--", "src"], capture_output=True,
                            text=True).stdout.split("\n")
-    t = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.perf_counter() - t
+    for attempt in range(12):
+        t = time.perf_counter()
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - t
+        # other people edit the tree while this runs: a half-written module is
+        # not a result; wait for it to be whole again
+        if p.returncode == 0 or not any(e in p.stderr for e in _BROKEN_TREE):
+            break
+        print(f"    the package did not import ({p.stderr.strip().splitlines()[-1][:120]}); "
+              f"retrying in 60 s", flush=True)
+        time.sleep(60)
     status = dict(command=" ".join(cmd[1:]), returncode=p.returncode, wall_s=wall,
                   commit=commit, uncommitted_src=[d.strip() for d in dirty if d.strip()],
                   finished_utc=time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
                   stdout=p.stdout[-4000:], stderr=p.stderr[-4000:])
     (rundir / "cli.json").write_text(json.dumps(status, indent=2))
     return status
+
+
+def run_fit2d(rundir: Path, rec, seed: int):
+    """``grain3d fit2d`` on each view, for the 2D scores of a refused pair."""
+    exe = Path(sys.executable).parent / "grain3d"
+    for k in (1, 2):
+        out = rundir / f"fit2d_view{k}"
+        if (out / "atoms.csv").exists():
+            continue
+        cmd = [str(exe), "fit2d", str(rundir / f"view{k}.npy"), "--pixel-size",
+               f"{rec['pixel_size_A']:g}", "--seed", str(seed), "-o", str(out), "-q"]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        if p.returncode != 0:
+            print(f"    grain3d fit2d view {k} failed: {p.stderr.strip()[-200:]}", flush=True)
+
+
+def read_fit2d(rundir: Path, k: int):
+    a = np.atleast_1d(np.genfromtxt(rundir / f"fit2d_view{k}" / "atoms.csv", delimiter=",",
+                                    names=True))
+    return np.c_[a["x_A"], a["y_A"]], np.c_[a["sigma_x_A"], a["sigma_y_A"]]
 
 
 def read_outputs(outdir: Path):
@@ -224,8 +255,17 @@ def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
     refused = status["returncode"] != 0
     if refused:
         msg = (status["stderr"].strip().splitlines() or ["(no message)"])[-1]
-        row.update(refused=True, message=msg[:300])
+        crashed = "Traceback (most recent call last)" in status["stderr"]
+        row.update(refused=True, crashed=crashed,
+                   message=("CRASHED: " if crashed else "") + msg[:300])
         row["pass_refusal"] = periodic
+        if (outdir.parent / "fit2d_view2" / "atoms.csv").exists():
+            geoms = geometries(rec)
+            for k in (1, 2):
+                found, sig = read_fit2d(outdir.parent, k)
+                sc = score_2d(geoms[k - 1].project(truth), found, sig, P, shape)
+                row.update({f"v{k}_{key}": val for key, val in sc.items()})
+            row["scores_2d_from"] = "grain3d fit2d (the pair was refused)"
         return row
     row["refused"] = False
     row["pass_refusal"] = not periodic
@@ -294,15 +334,20 @@ def judge(row):
     T = TARGETS
     periodic = row["kind"] == "pristine"
     j = {"refusal": row["pass_refusal"]}
+    f = lambda v: v is not None and isinstance(v, (int, float)) and math.isfinite(v)  # noqa
     if row["refused"]:
         if not periodic:
             for k in ("recall_2d", "ratio_2d", "ratio_3d", "recall_3d", "matched", "interior",
                       "theta", "kink"):
                 j[k] = False
+            if "v1_recall" in row:      # the 2D fits alone, from grain3d fit2d
+                j["recall_2d"] = all(f(row[f"v{k}_recall"]) and
+                                     row[f"v{k}_recall"] >= T["recall_2d"] for k in (1, 2))
+                j["ratio_2d"] = all(f(row[f"v{k}_ratio"]) and row[f"v{k}_ratio"] <= T["ratio_2d"]
+                                    for k in (1, 2))
         return j
     if periodic:
         return j
-    f = lambda v: v is not None and isinstance(v, (int, float)) and math.isfinite(v)  # noqa
     j["recall_2d"] = all(f(row[f"v{k}_recall"]) and row[f"v{k}_recall"] >= T["recall_2d"]
                          for k in (1, 2))
     j["ratio_2d"] = all(f(row[f"v{k}_ratio"]) and row[f"v{k}_ratio"] <= T["ratio_2d"]
@@ -352,8 +397,14 @@ def print_table(rows):
         j = r["judge"]
         v = " ".join(f"{k}:{pf(j, k).strip()}" for k in j)
         if r["refused"]:
-            print(f"{r['pair']:<28}{r['draw']:>3}  REFUSED ({r['wall_s']:.0f} s): "
-                  f"{r['message'][:110]}   {v}")
+            two = ""
+            if "v1_recall" in r:
+                two = (f"{_fmt(100 * r['v1_recall'], '.2f', 7)}{_fmt(100 * r['v2_recall'], '.2f', 7)}"
+                       f"{_fmt(100 * r['v1_precision'], '.2f', 7)}"
+                       f"{_fmt(100 * r['v2_precision'], '.2f', 7)}"
+                       f"{_fmt(r['v1_ratio'], '.2f', 6)}{_fmt(r['v2_ratio'], '.2f', 6)} (fit2d) ")
+            print(f"{r['pair']:<28}{r['draw']:>3}{two}  REFUSED ({r['wall_s']:.0f} s): "
+                  f"{r['message'][:160]}   {v}")
             continue
         print(f"{r['pair']:<28}{r['draw']:>3}"
               f"{_fmt(100 * r['v1_recall'], '.2f', 7)}{_fmt(100 * r['v2_recall'], '.2f', 7)}"
@@ -386,6 +437,9 @@ def main(argv=None):
                          "clean images")
     ap.add_argument("--rescore", action="store_true",
                     help="reuse existing runs (run grain3d only where none exists)")
+    ap.add_argument("--fit2d-on-refusal", choices=["none", "first", "all"], default="first",
+                    help="where grain3d reconstruct refuses, run grain3d fit2d on each view "
+                         "for the 2D scores: never, for the first draw (default), always")
     args = ap.parse_args(argv)
     pairs = sorted(p.parent.name for p in args.heldout.glob("*/pair.json"))
     if args.pairs:
@@ -414,6 +468,12 @@ def main(argv=None):
                 print(f"[{time.perf_counter() - t0:6.0f} s] {name} draw {draw}: grain3d "
                       f"reconstruct ...", flush=True)
                 status = run_cli(rundir, rec, seed=draw)
+            if (status["returncode"] != 0 and rec["info"].get("kind") != "pristine"
+                    and "Traceback" not in status["stderr"]
+                    and (args.fit2d_on_refusal == "all"
+                         or (args.fit2d_on_refusal == "first" and draw == 0))):
+                print(f"    refused; 2D scores from grain3d fit2d per view", flush=True)
+                run_fit2d(rundir, rec, seed=draw)
             try:
                 row = score_run(name, rec, truth, Z, noisy, expected, rundir / "out", status)
             except Exception as exc:      # noqa: BLE001 - a broken output is a result too
