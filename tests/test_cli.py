@@ -151,3 +151,25 @@ def test_reconstruct_bad_input_is_a_clear_error(pair_files, tmp_path, capsys, ex
     assert rc == 2
     assert msg in capsys.readouterr().err.lower()
     assert not (tmp_path / "out" / "report.json").exists()
+
+
+def test_fit2d_prepares_by_itself_and_says_so(image_files, capsys):
+    """A 5 % wrong nominal pixel size is measured on the lattice, used, printed and
+    recorded with the given one; the (empty) auto mask is written next to the atoms."""
+    d, sv = image_files
+    out = d / "out_prep"
+    rc = main(["fit2d", str(d / "img.npy"), "--pixel-size", str(1.05 * P_SMALL), "-o",
+               str(out), "-q"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert "pixel size" in err and "mask auto" in err and "noise model poisson" in err
+    info = json.loads((out / "fit.json").read_text())
+    prep = info["preparation"]
+    assert prep["pixel_size"]["given_A"] == 1.05 * P_SMALL
+    assert prep["pixel_size"]["from"] == "lattice"
+    assert abs(info["pixel_size_A"] / P_SMALL - 1) < 0.005
+    assert f"{info['pixel_size_A']:.5f}" in err and f"{1.05 * P_SMALL:.5f}" in err
+    assert prep["mask"]["source"] == "auto" and prep["mask"]["masked_fraction"] == 0.0
+    assert prep["background"]["high_pass_A"] is None and info["noise_model"] == "poisson"
+    mask = np.load(out / "mask.npy")
+    assert mask.shape == sv.view.shape and not mask.any()

@@ -1,24 +1,23 @@
-"""2D fit on data this project did not make (../shared/data, see its README).
+"""2D fit on data this project did not make (../shared/data, see its README),
+through exactly the default command line: ``grain3d fit2d IMAGE --pixel-size P``.
 
 * AICrystallographer: experimental STEM-HAADF images of graphene grain
   boundaries (512×512, fields of view "about" 4 and 6 nm) with a peer's
   atom positions (AtomNet detections, not ground truth): the fraction of the
   peer's atoms we find within 0.5 Å, and our atoms the peer does not have.
+  The pixel size given is the nominal one (40/512 and 60/512 Å); everything
+  else (the pixel size actually used, the contamination mask, the background
+  handling and the noise model) is what ``grain3d fit2d`` decides by itself and
+  records in ``fit.json["preparation"]``.
 * CH-reconstruction: view 0 of the original authors' simulated noisy pair
   (256×256, 5.959 nm, NaN rows masked) against the authors' own 2D model of
   that view (the ``ATOM id x y w`` lines after ``VIEW 0`` in the .top file).
 
-Images with no counting statistics (normalised, filtered) are fitted with the
-Gaussian noise model; the experimental ones high-pass filtered (2 Å), as the
-paper does, because of their long-range intensity variations, and their
-bright contamination masked (``contamination_mask``: smoothed image more than
-5 robust spreads above its median, grown by 2 Å), as the paper masks by hand.  Their pixel
-size is first the nominal field of view over 512 (the data README says
-"about"), then, if that is more than 2 % off, the one that makes the median
-nearest-neighbour distance of our own first fit graphene's 1.42 Å.  Atoms within 0.5 Å of the field edge or of masked
-pixels are left out of both sides of the comparison.
+Both sides are compared in the same pixel frame (converted to Å with the pixel
+size the fit used), over the valid pixels of the fit (its ``mask.npy`` and NaN
+pixels), leaving out atoms within 0.5 Å of the field edge or of masked pixels.
 
-    python validation/validate_fit2d_external.py [--data ../shared/data] [--out validation/results]
+    python validation/validate_fit2d_external.py [--data ../shared/data] [--out DIR]
 """
 
 from __future__ import annotations
@@ -30,12 +29,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage as ndi
 
+from napari_grain3d.cli import main as grain3d
 from napari_grain3d.core.compare import detection_score
-from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
-from napari_grain3d.core.io import write_model2d
-from napari_grain3d.core.prepare import contamination_mask
-from napari_grain3d.core.types import Aberrations, ProbeParams, View
+from napari_grain3d.core.io import read_atoms_csv
 
 
 def _shared_data(arg):
@@ -63,27 +61,42 @@ def read_top_view(path, view=0):
     return np.array(pts)
 
 
-def compare(name, image, pixel_size, reference_px, settings, out, mask=None):
-    view = View(image, pixel_size, mask=mask, name=name)
+def compare(name, image_path, pixel_size, reference_px, out):
+    """Run the default CLI on one image and score it against the reference."""
+    od = out / name
     t0 = time.perf_counter()
-    model = fit_atoms_2d(view, settings)
+    rc = grain3d(["fit2d", str(image_path), "--pixel-size", repr(pixel_size), "-o", str(od),
+                  "-q"])
     dt = time.perf_counter() - t0
-    ref_A = np.asarray(reference_px, float) * pixel_size
-    ds = detection_score(ref_A, model.positions, pixel_size, view.shape, tolerance_A=0.5,
-                         border_A=0.5, valid=view.valid)
-    write_model2d(model, out / name.replace(" ", "_").replace("(", "").replace(")", ""),
-                  extra={"reference_comparison": ds.as_dict()})
-    row = dict(name=name, shape=list(view.shape), pixel_size_A=pixel_size,
-               n_reference=ds.n_truth, n_found=ds.n_found,
-               found_of_reference=ds.recall, extra_fraction=1 - ds.precision,
-               mean_offset_A=ds.mean_error_A, runtime_s=dt,
-               noise_model=model.params["noise_model"],
-               fitted_probe=model.probe.aberrations.to_dict(),
-               median_nearest_neighbour_A=model.params.get("median_nearest_neighbour_A"),
-               masked_fraction=float(view.mask.mean()) if view.mask is not None else 0.0,
-               source_sigma_A=model.probe.source_sigma_A)
-    print(f"{name:<36}{ds.n_truth:>7}{ds.n_found:>7}{ds.recall:>10.3f}{1 - ds.precision:>9.3f}"
-          f"{ds.mean_error_A:>10.3f}{dt:>8.1f}")
+    if rc != 0:
+        raise RuntimeError(f"grain3d fit2d failed on {image_path} (exit {rc})")
+    info = json.loads((od / "fit.json").read_text())
+    prep = info["preparation"]
+    P = info["pixel_size_A"]
+    image = np.load(image_path) if str(image_path).endswith(".npy") else None
+    shape = tuple(info["image_shape"])
+    valid = ~np.load(od / "mask.npy").astype(bool)
+    if image is not None:
+        valid &= np.isfinite(image)
+    # leave out atoms within 0.5 Å of masked pixels (and of the edge, below)
+    r = max(1, int(round(0.5 / P)))
+    valid = ndi.binary_erosion(valid, iterations=r, border_value=1)
+    found = read_atoms_csv(od / "atoms.csv")[:, :2]
+    ref_A = np.asarray(reference_px, float) * P
+    ds = detection_score(ref_A, found, P, shape, tolerance_A=0.5, border_A=0.5, valid=valid)
+    row = dict(name=name, command=f"grain3d fit2d {image_path} --pixel-size {pixel_size!r}",
+               shape=list(shape), pixel_size_given_A=pixel_size, pixel_size_used_A=P,
+               pixel_size_from=prep["pixel_size"]["from"],
+               lattice=prep["pixel_size"]["lattice"]["message"],
+               masked_fraction=prep["mask"]["masked_fraction"],
+               high_pass_A=prep["background"]["high_pass_A"],
+               background_reason=prep["background"]["reason"], noise_model=info["noise_model"],
+               n_reference=ds.n_truth, n_found=ds.n_found, found_of_reference=ds.recall,
+               extra_fraction=1 - ds.precision, mean_offset_A=ds.mean_error_A, runtime_s=dt,
+               n_atoms_total=info["n_atoms"])
+    print(f"{name:<28}{pixel_size:>9.5f}{P:>9.5f}{100 * row['masked_fraction']:>7.1f}"
+          f"{str(row['high_pass_A']):>6}{ds.n_truth:>6}{ds.n_found:>6}{ds.recall:>9.3f}"
+          f"{1 - ds.precision:>8.3f}{ds.mean_error_A:>9.3f}{dt:>8.1f}", flush=True)
     return row
 
 
@@ -92,6 +105,7 @@ def main(argv=None):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "fit2d_external"))
+    ap.add_argument("--only", default=None, help="run only images whose name contains this")
     a = ap.parse_args(argv)
     data = _shared_data(a.data)
     if data is None:
@@ -99,44 +113,28 @@ def main(argv=None):
         return 0
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"{'image':<36}{'ref':>7}{'found':>7}{'ref found':>10}{'extra':>9}"
-          f"{'offset Å':>10}{'time s':>8}")
+    print(f"{'image':<28}{'P given':>9}{'P used':>9}{'mask%':>7}{'hp Å':>6}{'ref':>6}"
+          f"{'found':>6}{'ref fnd':>9}{'extra':>8}{'offset Å':>9}{'time s':>8}")
     rows = []
-    # experimental HAADF: unknown voltage and dose, normalised intensities
-    start = ProbeParams(voltage_kv=60.0, aberrations=Aberrations(C30=1e4), source_sigma_A=0.4)
     ai = data / "AICrystallographer"
     for stem, fov_nm in (("G-GrainBoundary-4nm", 4.0), ("G-GrainBoundary-6nm", 6.0)):
         img_p, ref_p = ai / f"{stem}.npy", ai / f"{stem}-coord.npy"
-        if not img_p.exists():
+        if not img_p.exists() or (a.only and a.only not in stem):
             continue
-        img = np.load(img_p).astype(float)
         ref = np.load(ref_p, allow_pickle=True).item()[0]
-        ref_px = np.c_[ref[:, 1], ref[:, 0]]                      # (col, row)
-        # long-range intensity variations: fitted high-pass filtered, as in the paper
-        settings = FitSettings(probe=start, noise="gaussian", high_pass_A=2.0, seed=0)
-        P_nominal = fov_nm * 10 / img.shape[1]
-        # bright contamination is masked, as the paper does by hand
-        mask = contamination_mask(img, P_nominal)
-        row = compare(stem, img, P_nominal, ref_px, settings, out, mask=mask)
-        rows.append(row)
-        # the field of view is only "about" right: calibrate the pixel size on
-        # graphene's 1.42 Å bond measured in our own first fit, and fit again
-        P_cal = P_nominal * 1.42 / row["median_nearest_neighbour_A"]
-        if abs(P_cal / P_nominal - 1) > 0.02:
-            rows.append(compare(f"{stem} (P from bonds)", img, P_cal, ref_px, settings, out,
-                                mask=mask))
-    # the authors' simulated pair, view 0
+        ref_px = np.c_[ref[:, 1], ref[:, 0]]                      # (row, col) → (col, row)
+        shape = np.load(img_p, mmap_mode="r").shape
+        rows.append(compare(stem, img_p, fov_nm * 10 / shape[1], ref_px, out))
     ch = data / "CH-reconstruction"
-    if (ch / "noisy_projections.tif").exists():
+    if (ch / "noisy_projections.tif").exists() and (not a.only or a.only in "CH-reconstruction"):
         import tifffile
 
-        pages = tifffile.imread(ch / "noisy_projections.tif")
-        img = np.asarray(pages[0], float)
+        img = np.asarray(tifffile.imread(ch / "noisy_projections.tif")[0], float)
+        page = out / "CH-reconstruction-view0.npy"
+        np.save(page, img)
         fov_A = 59.592619361062305                                   # beamparameters.txt
-        ref_px = read_top_view(ch / "noisy_projections.top", 0)
-        rows.append(compare("CH-reconstruction view 0", img, fov_A / img.shape[1], ref_px,
-                            FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=1e4)),
-                                        noise="gaussian", seed=0), out))
+        rows.append(compare("CH-reconstruction-view0", page, fov_A / img.shape[1],
+                            read_top_view(ch / "noisy_projections.top", 0), out))
     (out / "summary.json").write_text(json.dumps(rows, indent=2))
     print(f"details in {out}")
     return 0

@@ -145,9 +145,10 @@ def cmd_fit2d(args) -> int:
         "mask_file": "mask.npy", "preparation": prep.record})
     paths["mask"] = _write_mask(prep.view.mask if prep.view.mask is not None
                                 else np.zeros(view.shape, bool), out / "mask.npy")
+    rec = prep.record
     print(f"{model.n_atoms} atoms, residual {model.sigma:.1f} "
           f"({model.params['noise_model']}), pixel size {prep.view.pixel_size:.5f} Å "
-          f"({prep.record['pixel_size']['from']}), {100 * prep.record['mask']['masked_fraction']:.1f} % "
+          f"({rec['pixel_size']['from']}), {100 * rec['mask']['masked_fraction']:.1f} % "
           f"masked, {model.runtime_s:.1f} s -> {paths['atoms']}")
     return 0
 

@@ -358,7 +358,7 @@ def choose_pixel_size(cal: LatticeCalibration, pixel_size_from: str = "lattice",
         return P0, f"given ({cal.message})"
     dP = cal.pixel_size_A - P0
     if abs(dP) > tolerance * P0 and abs(dP) > 3 * cal.uncertainty_A:
-        return cal.pixel_size_A, (f"lattice (the given {P0:.5f} Å is "
-                                  f"{100 * -cal.relative_difference / (1 + cal.relative_difference):+.1f} % off)")
+        off = (P0 - cal.pixel_size_A) / cal.pixel_size_A
+        return cal.pixel_size_A, f"lattice (the given {P0:.5f} Å is {100 * off:+.1f} % off)"
     return P0, (f"given (within {100 * tolerance:g} % of the lattice's "
                 f"{cal.pixel_size_A:.5f} ± {cal.uncertainty_A:.5f} Å)")

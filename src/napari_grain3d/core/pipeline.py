@@ -83,7 +83,8 @@ def iter_reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_
     for k, (v, m) in enumerate(((view1, model1), (view2, model2)), 1):
         if m is None:
             t = time.perf_counter()
-            m = yield from relay(iter_fit_atoms_2d(v, view_fs[k - 1]), lambda p, k=k: replace(
+            fit = iter_fit_atoms_2d(v, view_fs[k - 1])
+            m = yield from relay(fit, lambda p, k=k: replace(
                 p, phase=f"fit2d view {k}", message=f"view {k}: {p.message}",
                 fraction=(k - 1 + np.nan_to_num(p.fraction)) * 0.4))
             timings[f"fit2d_view{k}"] = time.perf_counter() - t
