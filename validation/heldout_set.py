@@ -12,8 +12,10 @@ Lobato potential, no frozen phonons, no source size (applied with the noise).
 View 1 at 0°; view 2 tilted 20° about an axis at 15°, shifted by a few Å,
 re-found 1.5° rotated and 0.6 % magnified.  Each view has its own residual
 aberrations of a corrected probe, drawn per pair and view from a fixed seed:
-|C10| 2–5 nm, C12 2–5 nm, C21 and C23 10–40 nm, C30 1–10 µm (log-uniform),
-random angles; focus set on the mean height of the field.
+|C10| and C12 0.5–1.5 nm, C21 and C23 10–40 nm, C30 1–4 µm (log-uniform),
+random angles; focus set on the mean height of the field.  (``--aberrations
+fewnm``: |C10|, C12 2–5 nm and C30 1–10 µm, at which 30 mrad does not resolve
+the lattice.)
 
 Geometry (docs/conventions.md): view k sees ``p = A_k P(R_u(β_k) r) + t_k``.
 The atoms handed to abTEM for view 2 are ``R_u(β2) r`` from
@@ -171,15 +173,29 @@ def view_geometries() -> list[dict]:
             dict(tilt_deg=TILT2, axis_deg=AXIS, **V2)]
 
 
-def draw_aberrations(name: str, k: int) -> Aberrations:
+# Residual aberrations (Å).  The phase each order may add at the 30 mrad aperture
+# edge before the probe visibly degrades (π/4): C10, C12 ≈ 13 Å, C21, C23
+# ≈ 680 Å, C30 ≈ 3 µm.  "A few nm" of defocus and 2-fold astigmatism is 2–4× that:
+# the lattice is then not resolved (--aberrations fewnm makes such a set).
+ABERRATION_RANGES = {
+    "corrected": dict(C10=(5, 15), C12=(5, 15), C21=(100, 400), C23=(100, 400),
+                      C30_um=(1, 4)),
+    "fewnm": dict(C10=(20, 50), C12=(20, 50), C21=(100, 400), C23=(100, 400),
+                  C30_um=(1, 10)),
+}
+
+
+def draw_aberrations(name: str, k: int, kind: str = "corrected") -> Aberrations:
     """Residual aberrations of a corrected probe, fixed per pair and view."""
+    r = ABERRATION_RANGES[kind]
     rng = np.random.default_rng(zlib.crc32(f"{name}/view{k}".encode()))
     ang = rng.uniform(0, 360, 3)
-    return Aberrations(C10=float(rng.choice([-1, 1]) * rng.uniform(20, 50)),
-                       C12=float(rng.uniform(20, 50)), phi12=float(ang[0]),
-                       C21=float(rng.uniform(100, 400)), phi21=float(ang[1]),
-                       C23=float(rng.uniform(100, 400)), phi23=float(ang[2]),
-                       C30=float(10 ** rng.uniform(4, 5)))
+    lo, hi = np.log10(r["C30_um"][0] * 1e4), np.log10(r["C30_um"][1] * 1e4)
+    return Aberrations(C10=float(rng.choice([-1, 1]) * rng.uniform(*r["C10"])),
+                       C12=float(rng.uniform(*r["C12"])), phi12=float(ang[0]),
+                       C21=float(rng.uniform(*r["C21"])), phi21=float(ang[1]),
+                       C23=float(rng.uniform(*r["C23"])), phi23=float(ang[2]),
+                       C30=float(10 ** rng.uniform(lo, hi)))
 
 
 def microscope_frame(positions, g):
@@ -265,9 +281,10 @@ def simulate_pair(name, st, outdir: Path, args, log):
     st = place(st)
     geoms = view_geometries()
     rec = dict(name=name, info=st.info, n_atoms=len(st), pixel_size_A=PIXEL_A,
+               aberration_ranges=args.aberrations,
                shape=[N_PX, N_PX], pad_px=PAD_PX, views=[])
     for k, g in enumerate(geoms, 1):
-        ab = draw_aberrations(name, k)
+        ab = draw_aberrations(name, k, args.aberrations)
         mf = microscope_frame(st.positions, g)
         step = PIXEL_A / g["scale"]
         gap = coverage_gap(mf[:, :2], step, N_PX, MARGIN_A + PAD_PX * step)
@@ -334,6 +351,8 @@ def main(argv=None):
                     help="use the project's unrelaxed builders instead of --structures")
     ap.add_argument("--force", action="store_true", help="re-simulate cached pairs")
     ap.add_argument("--list", action="store_true", help="list the pairs and stop")
+    ap.add_argument("--aberrations", choices=sorted(ABERRATION_RANGES), default="corrected",
+                    help="ranges of the residual aberrations (see ABERRATION_RANGES)")
     ap.add_argument("--tile-px", type=int, default=40)
     ap.add_argument("--pot-sampling", type=float, default=0.075,
                     help="potential sampling, Å (0.075 reaches 216 mrad after "
