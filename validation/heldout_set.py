@@ -6,9 +6,13 @@ For each structure, two clean MAADF images are simulated with abTEM
 ``validation/validate_heldout.py``.
 
 Imaging (the acceptance of issue 8): 200×200 px at 0.16 Å, 60 kV, 30 mrad
-(abTEM's soft aperture edge), MAADF 60–200 mrad, one slice per scan tile with
-the tile's height as a defocus offset (a tilted sample is not all in focus),
-Lobato potential, no frozen phonons, no source size (applied with the noise).
+(abTEM's soft aperture edge), MAADF 60–200 mrad, abTEM's Lobato potential
+(infinite projection, 0.075 Å sampling), band-limited transmission function
+and probe, one slice per 40×40-position scan tile with the tile's height as a
+defocus offset (a tilted sample is not all in focus), scanned by
+``abtem_stem.maadf_image`` (its fast engine agrees with abTEM's own
+``Probe.scan`` to 2·10⁻⁶); no frozen phonons, no source size (applied with the
+noise).
 View 1 at 0°; view 2 tilted 20° about an axis at 15°, shifted by a few Å,
 re-found 1.5° rotated and 0.6 % magnified.  Each view has its own residual
 aberrations of a corrected probe, drawn per pair and view from a fixed seed:

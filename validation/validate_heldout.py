@@ -14,6 +14,10 @@ and noise draw:
 3. scores its outputs (``atoms_view*.csv``, ``model.extxyz``,
    ``report.json``) against the true structure:
 
+Where ``grain3d reconstruct`` refuses a pair, ``grain3d fit2d`` is run on each
+view (first draw by default, ``--fit2d-on-refusal``) so that the 2D scores
+still exist; they are marked as such.
+
 * 2D, per view: recall and precision within 0.5 Å of the true projected
   positions ≥ 0.5 Å inside the field (``compare.detection_score``); the mean
   position deviation |Δ| of the matched atoms against the mean of the fit's
@@ -326,6 +330,10 @@ def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
         row["n_bump"] = int(len(bump))
         row["bump_missing"] = int((~have[bump]).sum())
     row["warnings"] = "; ".join(report.get("warnings", []))[:300]
+    # fitted against true aberrations (the true odd orders are as abTEM's probe)
+    for k, (v, fv) in enumerate(zip(rec["views"], report.get("views", [])), 1):
+        row[f"v{k}_aberrations_true"] = v["aberrations"]
+        row[f"v{k}_aberrations_fitted"] = (fv.get("probe") or {}).get("aberrations")
     return row
 
 
