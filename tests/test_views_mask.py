@@ -29,8 +29,7 @@ def test_suggested_mask_becomes_polygons_in_the_shapes_layer(make_napari_viewer)
     _, w = viewer.window.add_plugin_dock_widget("napari-grain3d", "1. Views")
     assert isinstance(w, ViewsWidget)
     w.image[1].value, w.image[2].value = "dirty", "clean"
-    w.apply()
-    w.suggest_masks()
+    w.apply()                                        # new mask layers start suggested
     dirty, clean = mask_layer(viewer, 1), mask_layer(viewer, 2)
     assert len(dirty.data) >= 1 and set(dirty.shape_type) == {"polygon"}
     assert len(clean.data) == 0                      # a clean lattice: nothing suggested
@@ -41,5 +40,11 @@ def test_suggested_mask_becomes_polygons_in_the_shapes_layer(make_napari_viewer)
     # ... and editable: the view the fit gets carries whatever is left of them
     views = w.views()
     assert views[1].mask[40, 90] and views[2].mask is None
+    # asking again adds nothing where the polygons already are
+    n = len(dirty.data)
+    w.suggest_masks()
+    assert len(dirty.data) == n
     dirty.data = []
     assert w.views()[1].mask is None
+    w.suggest_masks()                                # and brings them back when deleted
+    assert len(dirty.data) >= 1 and w.views()[1].mask[40, 90]

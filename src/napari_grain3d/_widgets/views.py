@@ -110,17 +110,23 @@ class ViewsWidget(Container):
             show_error(str(exc))
             return
         s = self.session
+        said = []
         for k, v in views.items():
             layer = self.viewer.layers[self.image[k].value]
             layer.scale = (v.pixel_size, v.pixel_size)
             s.views[k] = dict(layer=layer.name, pixel_size=v.pixel_size, tilt_deg=v.tilt_deg)
-            self._mask_layer(k, v.pixel_size)
+            if mask_layer(self.viewer, k) is None:
+                # a new mask layer starts with the suggestion (the CLI's --mask auto)
+                self._mask_layer(k, v.pixel_size)
+                said.append(self._suggest(k, v))
         s.axis_deg = self.axis.value
         save_settings("views", {"tilt1": self.tilt[1].value, "tilt2": self.tilt[2].value,
                                 "axis": self.axis.value, "high_pass": self.sigma.value})
         self.status.value = (f"views set: tilts {self.tilt[1].value:g}° / "
-                             f"{self.tilt[2].value:g}°, axis {self.axis.value:g}°; draw "
-                             f"contamination on the mask layers")
+                             f"{self.tilt[2].value:g}°, axis {self.axis.value:g}°; "
+                             + ("suggested contamination: " + "; ".join(said) + "; "
+                                if said else "")
+                             + "edit or draw contamination on the mask layers")
         show_info(self.status.value)
 
     def preview(self, _=None):
@@ -150,20 +156,21 @@ class ViewsWidget(Container):
         except ValueError as exc:
             show_error(str(exc))
             return
-        said = []
-        for k, v in views.items():
-            auto = contamination_mask(v.image, v.pixel_size, mask=v.mask)
-            if v.mask is not None:
-                auto &= ~v.mask
-            polys = mask_polygons(auto)
-            if polys:
-                layer = self._mask_layer(k, v.pixel_size)
-                layer.add_polygons(polys)
-            said.append(f"view {k}: {len(polys)} polygon(s), {100 * auto.mean():.1f} % of "
-                        f"the image")
+        said = [self._suggest(k, v) for k, v in views.items()]
         self.status.value = ("suggested contamination: " + "; ".join(said)
                              + " (edit or delete them on the mask layers)")
         show_info(self.status.value)
+
+    def _suggest(self, k, v):
+        """Put view k's suggested mask (outside what is masked already) into its
+        Shapes layer as polygons; say how much."""
+        auto = contamination_mask(v.image, v.pixel_size, mask=v.mask)
+        if v.mask is not None:
+            auto &= ~v.mask
+        polys = mask_polygons(auto)
+        if polys:
+            self._mask_layer(k, v.pixel_size).add_polygons(polys)
+        return f"view {k}: {len(polys)} polygon(s), {100 * auto.mean():.1f} % of the image"
 
     def check_lattice(self, _=None):
         """Measure each view's pixel size on graphene's lattice (the tilt's

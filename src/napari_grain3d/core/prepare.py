@@ -210,6 +210,18 @@ AUTO_HIGH_PASS_A = 2.0
 SLOW_BACKGROUND_RATIO = 0.15
 
 
+def _raw_counts(image, valid) -> tuple[bool, str]:
+    """Whether the intensities look like raw detector counts, and if not, why."""
+    v = image[valid]
+    if estimate_noise_model(image, valid) != "poisson":
+        return False, ("negative values" if v.min() < 0 else "not integers")
+    top = float(v.max())
+    # an 8- or 16-bit picture scaled for display clips at its top value
+    if top in (255.0, 65535.0) and np.mean(v == top) > 1e-3:
+        return False, f"integers clipped at {top:g} (a display-scaled picture)"
+    return True, ""
+
+
 @dataclass
 class Preparation:
     """A view made ready for its fit, and why it looks the way it does.
@@ -332,7 +344,7 @@ def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
             msgs.append("warning: " + w)
     # 3. background and noise model
     valid = finite & (~used if used is not None else True)
-    counts = estimate_noise_model(view.image, valid) == "poisson"
+    counts, why_not = _raw_counts(view.image, valid)
     slow = slow_background(view.image, P, mask=used)
     if s.high_pass_A:
         hp, why_bg = float(s.high_pass_A), "high-pass as requested"
@@ -346,7 +358,7 @@ def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
             hp = AUTO_HIGH_PASS_A
             why_bg = ("counts with a slow background (slow range "
                       f"{100 * slow['ratio']:.0f} % of the atomic contrast)" if counts else
-                      "intensities are not raw counts")
+                      f"intensities are not raw counts: {why_not}")
     else:
         try:
             hp = float(background)
