@@ -98,3 +98,124 @@ def test_paper_style_loop_only_ever_lowers_sigma():
     assert m.n_atoms > 20
     assert {"structure", "aberration"} <= set(m.trace.phase)
     assert m.params["mode"] == "paper"
+
+
+# --------------------------------------------------------------------------
+# atoms close in projection (issue 8): at an out-of-plane bump (an integrated
+# ad-dimer) an atom sits ~1.05 Å and ~1.27 Å from two neighbours in the
+# untilted view, closer than the probe resolves and near the paper's merge
+# radius; the fit must keep both where the image needs both
+
+
+def close_pair_view(seed, d_near=1.05, d_far=1.27, extra=True, n_px=96):
+    """Flat graphene with one extra atom ``d_near`` from an atom A and
+    ``d_far`` from its bonded neighbour B, at the sample's dose (peak 15
+    counts over 3).  Returns (SyntheticView, E, A, B) with E, A, B in Å."""
+    from scipy.spatial import cKDTree
+
+    from napari_grain3d.core.simulate import synthetic_view
+    from napari_grain3d.core.structures import Structure, graphene
+
+    from conftest import PROBE
+    margin = 3.0
+    fov = n_px * P_SMALL
+    st = graphene((fov + 2 * margin,) * 2, angle_deg=7.0)
+    st.positions[:, :2] -= margin
+    xy = st.positions[:, :2]
+    tree = cKDTree(xy)
+    a = tree.query([fov / 2, fov / 2])[1]
+    b = tree.query(xy[a], 2)[1][1]
+    A, B = xy[a], xy[b]
+    L = np.linalg.norm(B - A)
+    u = (B - A) / L
+    v = np.array([-u[1], u[0]])
+    x = (d_near**2 - d_far**2 + L**2) / (2 * L)
+    E = A + x * u + np.sqrt(d_near**2 - x**2) * v
+    pos = np.vstack([st.positions, [[E[0], E[1], 0.0]]]) if extra else st.positions
+    sv = synthetic_view(Structure(pos, 6), shape=(n_px, n_px), pixel_size=P_SMALL, probe=PROBE,
+                        peak_counts=15.0, background=3.0, seed=seed)
+    return sv, E, A, B
+
+
+def test_close_pair_geometry_is_as_asked():
+    sv, E, A, B = close_pair_view(0)
+    d = np.sort(np.hypot(*(sv.truth_A - E).T))
+    assert d[0] == 0 and d[1:3] == pytest.approx([1.05, 1.27], abs=1e-9)
+    assert d[3] > 1.25          # no third neighbour closer than the second (1.28 Å here)
+
+
+@pytest.mark.parametrize("d_near,d_far,seed", [(1.05, 1.27, 21), (0.8, 1.1, 11)])
+def test_fit_keeps_both_atoms_of_a_close_pair(d_near, d_far, seed):
+    sv, E, A, B = close_pair_view(seed, d_near, d_far)
+    m = fit_atoms_2d(sv.view, FitSettings(probe=START, seed=1))
+    from napari_grain3d.core.compare import match_points
+    mp = match_points(np.array([E, A, B]), m.positions, 0.5)
+    err = dict(zip(mp.pairs[:, 0].tolist(), np.hypot(*mp.errors.T)))
+    assert set(err) == {0, 1, 2}, f"close pair not resolved: matched {sorted(err)}"
+    assert max(err.values()) <= 0.15, err
+    ds = score(sv, m)
+    assert ds.recall >= 0.99 and ds.precision >= 0.99
+    assert m.params["close_pairs"] == "evidence" and "structure_moves" in m.params
+
+
+def _structure_at_truth(sv, drop=None, **kw):
+    """A structure-phase state at the true atoms (optionally one left out)."""
+    from napari_grain3d.core.fit2d import _Problem
+    from napari_grain3d.core.fit2d.structure import _Structure
+
+    prob = _Problem(sv.view, FitSettings(probe=sv.probe, **kw))
+    table = prob.table(prob.probe_vector(sv.probe))
+    keep = np.ones(len(sv.truth_px), bool)
+    if drop is not None:
+        keep[drop] = False
+    st = _Structure(prob, table, sv.truth_px[keep], sv.amplitudes[keep], sv.background,
+                    np.random.default_rng(0))
+    return st, prob
+
+
+def test_pair_move_adds_the_missing_close_atom_only_on_significant_evidence():
+    sv, E, A, B = close_pair_view(21)
+    iE = int(np.argmin(np.hypot(*(sv.truth_A - E).T)))
+    a0 = float(sv.amplitudes[iE])
+    # the close atom missing: an atom next to A at E is needed by the image
+    st, prob = _structure_at_truth(sv, drop=iE)
+    gain0 = st.sigma
+    assert st.try_pair(tuple(E / P_SMALL), a0, st._tree())
+    gain = gain0 - st.sigma
+    assert gain > st.pair_gain
+    new = np.array(st.pos[-1]) * P_SMALL
+    assert np.hypot(*(new - E)) < 0.15
+    # the same move with a threshold above that gain is turned down
+    strict = gain / 3 / st.unit * 1.01
+    st2, _ = _structure_at_truth(sv, drop=iE, pair_significance=strict)
+    assert not st2.try_pair(tuple(E / P_SMALL), a0, st2._tree())
+    # and the paper's rule alone never makes the pair
+    st3, _ = _structure_at_truth(sv, drop=iE, close_pairs="merge")
+    assert not st3.try_pair(tuple(E / P_SMALL), a0, st3._tree())
+
+
+def test_single_atoms_in_noise_are_not_split_or_paired():
+    from napari_grain3d.core.fit2d.structure import SPLIT_HALF_SEPS_A
+
+    sv, E, A, B = close_pair_view(5, extra=False)
+    st, prob = _structure_at_truth(sv)
+    a0 = float(np.median(sv.amplitudes))
+    n = len(st.pos)
+    inside = np.flatnonzero(in_field(sv.truth_A, P_SMALL, sv.view.shape, 0.5))
+    half = [h / P_SMALL for h in SPLIT_HALF_SEPS_A]
+    tree = st._tree()
+    split = [j for j in inside if st.try_split(int(j), a0, half, tree=tree)]
+    rng = np.random.default_rng(1)
+    paired = 0
+    for j in inside:       # a trial atom 0.5–1.2 Å from each atom, in a random direction
+        r, ang = rng.uniform(0.5, 1.2) / P_SMALL, rng.uniform(0, 2 * np.pi)
+        xy = (st.pos[j][0] + r * np.cos(ang), st.pos[j][1] + r * np.sin(ang))
+        paired += st.try_pair(xy, a0, tree)
+    assert split == [] and paired == 0 and len(st.pos) == n
+
+
+def test_close_pair_settings_are_checked():
+    with pytest.raises(ValueError, match="close_pairs"):
+        FitSettings(close_pairs="keep")
+    with pytest.raises(ValueError, match="pair_significance"):
+        FitSettings(pair_significance=-1)

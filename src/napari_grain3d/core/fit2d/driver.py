@@ -35,6 +35,7 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
     rng = np.random.default_rng(s.seed)
     prob = _Problem(view, s)
     trace = FitTrace()
+    moves = {}                 # accepted structure moves, summed over the rounds
     step = 0
     pvec = prob.probe_vector(s.probe)
     table = prob.table(pvec)
@@ -98,6 +99,8 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
             trace.record(step, st.sigma, "structure", len(st.pos), time.perf_counter() - t0)
             yield Progress("structure", step, st.sigma, len(st.pos), (rnd + 0.3) / s.max_rounds)
         n_changed = st.changed_in_field
+        for k_, n_ in st.accepted.items():
+            moves[k_] = moves.get(k_, 0) + n_
         pos, amp = st.arrays()
         pos, amp = _drop_outside(prob, pos, amp)
         if len(pos) == 0:
@@ -149,6 +152,7 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
                        f"mirrored even-aberration branch: Δdeviance {delta:.1f}")
     model = _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode="default")
     model.params.update(branch)
+    model.params["structure_moves"] = moves
     if branch and not branch["even_aberration_sign_determined"] and model.aberration_uncertainty:
         # two modes the data cannot tell apart: the uncertainty of C10 and C12
         # spans both (within-branch sd and half the distance, in quadrature)

@@ -25,6 +25,17 @@ class FitSettings:
         the paper) or an (N, 2) array of ``(x, y)`` positions in Å.
     noise : ``"auto"``, ``"poisson"`` (raw counts) or ``"gaussian"``.
     r_cut_A, r_nbr_A : the paper's move radius and merge radius.
+    close_pairs : ``"evidence"`` (default) or ``"merge"``.  The paper's merge
+        rule is the default move either way; with ``"evidence"`` an atom pair
+        closer than ``r_nbr_A`` (or than the push distance of the hole move)
+        also survives where the image needs both: a split or an added
+        neighbour is kept if it lowers the loss by more than
+        ``pair_significance``.  ``"merge"`` is the rule alone (the earlier
+        behaviour).
+    pair_significance : the loss drop a pair must gain over one atom, in units
+        of the expected χ² change of 3 extra parameters (3 deviance units for
+        counts, 3 σ² for least squares).  The default, 11 (Δχ² ≥ 33), is a
+        5σ test for 3 parameters, so noise alone does not split an atom.
     fit_aberrations, fit_source_size : refine the probe.
     per_atom_intensity : refine one intensity per atom; by default one scale
         times ``Z**gamma`` (for an all-carbon sheet the extra freedom only lets
@@ -47,6 +58,8 @@ class FitSettings:
     noise: str = "auto"
     r_cut_A: float = 0.5
     r_nbr_A: float = 1.0
+    close_pairs: str = "evidence"
+    pair_significance: float = 11.0
     fit_aberrations: bool = True
     fit_source_size: bool = True
     per_atom_intensity: bool = False
@@ -69,6 +82,11 @@ class FitSettings:
             raise ValueError(f"r_cut_A must be in (0, 0.5] Å (paper), got {self.r_cut_A}")
         if not 0 < self.r_nbr_A <= 1.0:
             raise ValueError(f"r_nbr_A must be in (0, 1] Å (paper), got {self.r_nbr_A}")
+        if self.close_pairs not in ("evidence", "merge"):
+            raise ValueError(f"close_pairs must be 'evidence' or 'merge', got {self.close_pairs!r}")
+        if not self.pair_significance >= 0:
+            raise ValueError("pair_significance must be ≥ 0 (units of the χ² change of 3 "
+                             f"parameters), got {self.pair_significance}")
 
     def to_dict(self) -> dict:
         d = asdict(self)

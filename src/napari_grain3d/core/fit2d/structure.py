@@ -1,5 +1,14 @@
 """The stochastic structure phase: the paper's move/add/merge rule, priced locally,
-plus removal, split and push moves."""
+plus removal, split, push and close-pair moves.
+
+The paper merges any two atoms closer than ``r_nbr``.  With
+``close_pairs="evidence"`` that rule stays the default move, but a pair
+closer than it (two atoms overlapping in projection, as at an out-of-plane
+bump) is kept where the image needs both: a split of one atom into two, or
+a neighbour added next to an atom, with the pair's positions polished over
+the pixels they touch, is accepted only if the loss drops by more than
+``pair_significance`` × the expected χ² change of 3 extra parameters.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +16,7 @@ import math
 
 import numpy as np
 from scipy import ndimage as ndi
+from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
 from .. import _kernels
@@ -14,6 +24,10 @@ from .problem import _Problem, _find_peaks
 from .settings import BOND_A
 
 SPLIT_ABOVE = 0.9        # atoms brighter than this × median are tried as two
+PAIR_REACH_A = 0.85 * BOND_A   # a neighbour this close is tried as a pair (the push radius)
+POLISH_A, N_POLISH = 1.6, 3   # neighbours polished with a pair move
+MIN_PAIR_A = 0.5         # closer than this two atoms are one atom of twice the intensity
+SPLIT_HALF_SEPS_A = (0.35, 0.5, 0.5 * BOND_A)   # split pairs 0.7, 1.0 and 1.42 Å apart
 
 
 class _Structure:
@@ -30,6 +44,11 @@ class _Structure:
         self.r_nbr = prob.s.r_nbr_A / prob.P
         self.accepted = {"add": 0, "move": 0, "merge": 0, "remove": 0}
         self.changed_in_field = 0      # adds, merges and removals inside the image
+        self.evidence = prob.s.close_pairs == "evidence"
+        # one degree of freedom's expected χ² change, in loss units: deviance
+        # for counts, the residual variance for least squares
+        self.unit = 1.0 if prob.poisson else self.sigma / max(prob.n_valid, 1)
+        self.pair_gain = 3.0 * prob.s.pair_significance * self.unit
 
     def _in_field(self, xy):
         H, W = self.prob.data.shape
@@ -154,30 +173,118 @@ class _Structure:
             return True
         return False
 
-    def try_split(self, j, a_new, half_sep, n_dir=6):
+    def _polished(self, removed, placed):
+        """Loss change of taking out the atoms ``removed`` (indices) and putting
+        in ``placed`` [(pos, amp)], the placed positions polished (Nelder–Mead,
+        priced over the pixels they touch; none moved by more than 1 Å).
+        Returns (ΔL, positions of ``placed``)."""
+        rp = [self.pos[i] for i in removed]
+        ra = [-self.amp[i] for i in removed]
+        pa = [a for _, a in placed]
+        x0 = np.array([c for q, _ in placed for c in q], float)
+        reach2 = (1.0 / self.prob.P) ** 2
+
+        def f(x):
+            q = x.reshape(-1, 2)
+            if np.any(np.sum((q - x0.reshape(-1, 2)) ** 2, axis=1) > reach2):
+                return 1e300
+            return self._delta(rp + [tuple(r) for r in q], ra + pa, False)
+
+        step = 0.1 / self.prob.P
+        simplex = x0 + np.vstack([np.zeros(len(x0)), step * np.eye(len(x0))])
+        res = minimize(f, x0, method="Nelder-Mead",
+                       options=dict(initial_simplex=simplex, xatol=0.01, fatol=0.1 * self.unit,
+                                    maxfev=150 * len(x0), adaptive=True))
+        f0 = f(x0)
+        x, dL = (res.x, float(res.fun)) if res.fun < f0 else (x0, float(f0))
+        return dL, [(float(a), float(b)) for a, b in x.reshape(-1, 2)]
+
+    def _neighbours(self, points, exclude, tree):
+        """Up to :data:`N_POLISH` atoms within :data:`POLISH_A` of ``points``
+        (they drift into the place of an atom the model lacks), nearest first."""
+        d, i = tree.query(np.asarray(points, float), N_POLISH + len(exclude) + 1,
+                          distance_upper_bound=POLISH_A / self.prob.P)
+        best = {}
+        for dd, ii in zip(d.ravel(), i.ravel()):
+            if np.isfinite(dd) and ii < len(self.pos) and ii not in exclude:
+                best[int(ii)] = min(dd, best.get(int(ii), np.inf))
+        return sorted(best, key=best.get)[:N_POLISH]
+
+    def _significant(self, dL, p1, p2):
+        """Does the image need both atoms of a pair (``close_pairs="evidence"``)?"""
+        sep = math.hypot(p1[0] - p2[0], p1[1] - p2[1]) * self.prob.P
+        return dL < -self.pair_gain and sep >= MIN_PAIR_A
+
+    def _replace(self, removed, placed, new_pos, dL):
+        """Commit :meth:`_polished`'s move: ``placed[i]`` takes the slot of
+        ``removed[i]`` and the rest are appended, so no index shifts."""
+        self._delta([self.pos[i] for i in removed] + new_pos,
+                    [-self.amp[i] for i in removed] + [a for _, a in placed], True)
+        self.sigma += dL
+        for n, i in enumerate(removed):
+            self.pos[i], self.amp[i] = new_pos[n], placed[n][1]
+        self.pos += new_pos[len(removed):]
+        self.amp += [a for _, a in placed[len(removed):]]
+
+    def try_pair(self, xy, a_new, tree):
+        """Add an atom at ``xy`` next to its nearest atom (closer than
+        :data:`PAIR_REACH_A`, where the merge and push rules would not let it
+        in), it and its neighbours polished; kept if the image needs both
+        (:meth:`_significant`).  Only with ``close_pairs="evidence"``."""
+        if not self.evidence or tree is None:
+            return False
+        xy = (float(xy[0]), float(xy[1]))
+        d, k = tree.query(xy)
+        if k >= len(self.pos) or not MIN_PAIR_A <= d * self.prob.P < PAIR_REACH_A:
+            return False
+        removed = [int(k)] + self._neighbours([xy, self.pos[k]], {int(k)}, tree)
+        placed = [(self.pos[i], self.amp[i]) for i in removed] + [(xy, a_new)]
+        dL, new_pos = self._polished(removed, placed)
+        if not self._significant(dL, new_pos[0], new_pos[-1]):
+            return False
+        self._replace(removed, placed, new_pos, dL)
+        self.accepted["pair"] = self.accepted.get("pair", 0) + 1
+        self.changed_in_field += self._in_field(new_pos[-1])
+        return True
+
+    def try_split(self, j, a_new, half_seps, n_dir=6, tree=None):
         """Replace atom j by two atoms ``2·half_sep`` apart through its place,
-        in the best of ``n_dir`` directions, if that lowers the error.  The
+        in the best of ``n_dir`` directions and the given ``half_seps``
+        (pixels), if that lowers the error (with ``close_pairs="evidence"``:
+        significantly, after polishing the pair and its neighbours).  The
         paper's merge rule can never undo a pair that the start fused into
         one atom; this move can."""
         c = self.pos[j]
         best = (0.0, None)
-        for k in range(n_dir):
-            ang = np.pi * k / n_dir
-            u = (half_sep * math.cos(ang), half_sep * math.sin(ang))
-            p1 = (c[0] + u[0], c[1] + u[1])
-            p2 = (c[0] - u[0], c[1] - u[1])
-            dL = self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], False)
-            if dL < best[0]:
-                best = (dL, (p1, p2))
+        for half_sep in half_seps:
+            for k in range(n_dir):
+                ang = np.pi * k / n_dir
+                u = (half_sep * math.cos(ang), half_sep * math.sin(ang))
+                p1 = (c[0] + u[0], c[1] + u[1])
+                p2 = (c[0] - u[0], c[1] - u[1])
+                dL = self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], False)
+                if dL < best[0]:
+                    best = (dL, (p1, p2))
         if best[1] is None:
             return False
-        p1, p2 = best[1]
-        self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], True)
-        self.sigma += best[0]
-        del self.pos[j]
-        del self.amp[j]
-        self.pos += [p1, p2]
-        self.amp += [a_new, a_new]
+        dL, (p1, p2) = best
+        if self.evidence:
+            # polished with its neighbours, kept only if the image needs both
+            tree = tree if tree is not None else self._tree()
+            removed = [j] + self._neighbours([p1, p2], {j}, tree)
+            placed = ([(p1, a_new)] + [(self.pos[i], self.amp[i]) for i in removed[1:]]
+                      + [(p2, a_new)])
+            dL, new_pos = self._polished(removed, placed)
+            if not self._significant(dL, new_pos[0], new_pos[-1]):
+                return False
+            self._replace(removed, placed, new_pos, dL)
+        else:
+            self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], True)
+            self.sigma += dL
+            del self.pos[j]
+            del self.amp[j]
+            self.pos += [p1, p2]
+            self.amp += [a_new, a_new]
         self.accepted["split"] = self.accepted.get("split", 0) + 1
         self.changed_in_field += self._in_field(c)
         return True
@@ -198,14 +305,18 @@ def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
     # 1b. atoms brighter than one: try two atoms a bond apart in their place
     amps = np.asarray(st.amp)
     bright = np.nonzero(amps > SPLIT_ABOVE * np.median(amps))[0] if len(amps) else []
+    half_seps = [h / prob.P for h in (SPLIT_HALF_SEPS_A if st.evidence else (0.5 * BOND_A,))]
+    tree = st._tree()
     for j in sorted(bright, reverse=True):
-        st.try_split(int(j), a0, 0.5 * BOND_A / prob.P)
+        if st.try_split(int(j), a0, half_seps, tree=tree):
+            tree = st._tree()
     # 2. residual-guided trials: where the data exceed the model by an atom
     rows, cols, vals = _find_peaks(prob, prob.data - st.model, min_sep_A=0.7)
     tree = st._tree()
     bond_px = BOND_A / prob.P
     for rr, cc in zip(rows[vals > 0.3 * a0 * table.peak], cols[vals > 0.3 * a0 * table.peak]):
-        if st.trial_at((cc, rr), a0, tree, push_to=bond_px):
+        # an atom next to one already there: first as a pair the image may need
+        if st.try_pair((cc, rr), a0, tree) or st.trial_at((cc, rr), a0, tree, push_to=bond_px):
             tree = st._tree()
     yield st
     # 2b. three atoms closer than 1.9 Å to each other (a three-membered ring,
