@@ -152,6 +152,12 @@ def test_prepare_view_background_and_noise_decisions():
     p2 = prepare_view(View(scaled, P))
     assert not p2.record["background"]["counts"]
     assert p2.settings.high_pass_A == AUTO_HIGH_PASS_A and p2.settings.noise == "gaussian"
+    # integers clipped at 255: a picture scaled for display, not counts
+    picture = np.clip(np.round(sv.view.image * 12.0), 0, 255)
+    assert (picture == 255).mean() > 1e-3
+    p3 = prepare_view(View(picture, P))
+    assert not p3.record["background"]["counts"] and p3.settings.noise == "gaussian"
+    assert "display-scaled" in p3.record["background"]["reason"]
     # explicit choices win
     assert prepare_view(View(scaled, P), background="none").settings.high_pass_A is None
     assert prepare_view(View(counts, P), background=5.0).settings.high_pass_A == 5.0
