@@ -107,9 +107,13 @@ def registration_text(idn: Identification) -> str:
     """One line on how the views were registered and how sure that is."""
     if idn.method == "guess":
         return "views registered by the map given (guess)"
-    sure = ("unique" if not np.isfinite(idn.anchor_margin) else
-            f"the next best map pairs atoms differently and gets "
-            f"{idn.anchor_margin:+.0f} atoms more wrong")
+    m = idn.anchor_margin
+    sure = ("no other map comes close" if not np.isfinite(m) else
+            f"the best map pairing the atoms differently gets {m:.0f} more atoms wrong"
+            if m > 0 else
+            f"the best map pairing the atoms differently gets {-m:.0f} fewer atoms wrong, "
+            f"within the scatter of the count" if m < 0 else
+            "the best map pairing the atoms differently gets as many atoms wrong")
     return (f"views registered on {idn.n_anchors} marker atoms (defects, boundary, "
             f"vacancies, mask edges) lined up in both; {sure}"
             + ("; ambiguous, see the warning" if idn.ambiguous else ""))
@@ -249,9 +253,9 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
             r = ties[0]
             warnings.append(
                 f"identification ambiguous: another map (rotation {r.rotation_deg:.1f}°, "
-                f"shift {r.shift[0]:.1f}, {r.shift[1]:.1f} Å) gets within {r.score:+.0f} atoms "
-                f"as many right (a periodic boundary, or a symmetric defect). The smaller "
-                f"rotation and the larger overlap were taken; check the pairs.")
+                f"shift {r.shift[0]:.1f}, {r.shift[1]:.1f} Å) fits as well within the scatter "
+                f"({r.score:+.0f} atoms wrong; a periodic boundary, or a symmetric defect). "
+                f"The smaller rotation and the larger overlap were taken; check the pairs.")
     anchor_seeds = None
     pairs = _grow(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u, drift_A, anchor_seeds)
     if len(pairs) < 3:
