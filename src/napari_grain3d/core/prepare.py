@@ -215,9 +215,11 @@ def _raw_counts(image, valid) -> tuple[bool, str]:
     v = image[valid]
     if estimate_noise_model(image, valid) != "poisson":
         return False, ("negative values" if v.min() < 0 else "not integers")
-    top = float(v.max())
-    # an 8- or 16-bit picture scaled for display clips at its top value
-    if top in (255.0, 65535.0) and np.mean(v == top) > 1e-3:
+    # an 8- or 16-bit picture scaled for display clips at its top value (often
+    # under the contamination, so look at every finite pixel, masked or not)
+    allv = image[np.isfinite(image)]
+    top = float(allv.max())
+    if top in (255.0, 65535.0) and np.mean(allv == top) > 1e-3:
         return False, f"integers clipped at {top:g} (a display-scaled picture)"
     return True, ""
 
