@@ -445,6 +445,8 @@ def main(argv=None):
                          "clean images")
     ap.add_argument("--rescore", action="store_true",
                     help="reuse existing runs (run grain3d only where none exists)")
+    ap.add_argument("--no-run", action="store_true",
+                    help="with --rescore: skip the runs that do not exist yet")
     ap.add_argument("--fit2d-on-refusal", choices=["none", "first", "all"], default="first",
                     help="where grain3d reconstruct refuses, run grain3d fit2d on each view "
                          "for the 2D scores: never, for the first draw (default), always")
@@ -470,6 +472,8 @@ def main(argv=None):
             noisy, expected = noisy_images(rec, clean, name, draw, args.dose, args.source_sigma)
             if args.rescore and (rundir / "cli.json").exists():
                 status = json.loads((rundir / "cli.json").read_text())
+            elif args.no_run:
+                continue
             else:
                 for k, img in enumerate(noisy, 1):
                     np.save(rundir / f"view{k}.npy", img)
@@ -477,6 +481,7 @@ def main(argv=None):
                       f"reconstruct ...", flush=True)
                 status = run_cli(rundir, rec, seed=draw)
             if (status["returncode"] != 0 and rec["info"].get("kind") != "pristine"
+                    and not args.no_run
                     and "Traceback" not in status["stderr"]
                     and (args.fit2d_on_refusal == "all"
                          or (args.fit2d_on_refusal == "first" and draw == 0))):
