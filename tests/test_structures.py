@@ -158,3 +158,58 @@ def test_addimer_vacancy_flower_topology():
     fl = add_flower(g)
     assert len(fl) == n
     assert rings_in_cell(fl) == {5: 6, 6: n // 2 - 12, 7: 6}     # six 5–7 pairs around a hexagon
+
+
+# --- the relaxed structures kept for the tests (tests/data, see its README) ------------------
+
+DATA = __import__("pathlib").Path(__file__).resolve().parent / "data"
+
+
+def read_data(name):
+    path = DATA / f"{name}.extxyz"
+    if not path.exists():
+        pytest.skip(f"{path.name} not in tests/data (make it with "
+                    "validation/make_relaxed_structures.py testdata)")
+    from ase.io import read
+
+    return read(path)
+
+
+def inner_rings(a, margin=5.0):
+    xy = a.positions[:, :2]
+    lo, hi = xy.min(axis=0) + margin, xy.max(axis=0) - margin
+    net = bond_network(xy)
+    c = net.ring_centres
+    keep = np.all((c > lo) & (c < hi), axis=1)
+    return net, dict(zip(*[v.tolist() for v in np.unique(net.ring_sizes[keep],
+                                                           return_counts=True)]))
+
+
+@pytest.mark.parametrize("name", ["gb_21.8_annealed_crop", "gb_13.2_annealed_crop",
+                                  "addimer_crop", "vacancy_crop"])
+def test_relaxed_test_data_is_relaxed_graphene(name):
+    a = read_data(name)
+    assert (DATA / f"{name}.extxyz").stat().st_size < 60_000
+    assert a.info["relax_fmax_eV_A"] <= 1e-3
+    xy = a.positions[:, :2]
+    assert np.all(np.ptp(xy, axis=0) > 38.0)                  # ≈ 40×40 Å
+    d, _ = cKDTree(a.positions).query(a.positions, 2)
+    assert 1.30 < d[:, 1].min() and d[:, 1].max() < 1.75      # C–C bonds, no overlaps
+    _, rings = inner_rings(a)
+    assert set(rings) - {6}, f"{name}: no defect ring inside the crop ({rings})"
+
+
+def test_relaxed_addimer_buckles():
+    a = read_data("addimer_crop")
+    _, rings = inner_rings(a)
+    assert rings.get(5, 0) >= 2 and rings.get(7, 0) >= 2
+    assert np.ptp(a.positions[:, 2]) > 1.5          # the inserted dimer rises out of the plane
+
+
+def test_relaxed_boundary_crop_has_its_boundary_in_the_middle():
+    a = read_data("gb_21.8_annealed_crop")
+    net, _ = inner_rings(a)
+    bad = [r for r in net.rings if len(r) != 6]
+    x = np.array([a.positions[r, 0].mean() for r in bad])
+    assert len(bad) >= 4
+    assert np.all(np.abs(x - a.info["boundary_x"]) < 4.0)

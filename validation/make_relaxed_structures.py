@@ -4,8 +4,10 @@ Writes extended XYZ (ASE) files to ``validation/out/structures/NAME.extxyz``:
 
 * ``gb_<theta>_sharp``: symmetric tilt bicrystal (periodic, two boundaries)
   minimised from a sharp seam, with the in-plane cell relaxed (strain free);
-* ``gb_<theta>_annealed``: the same after MD at 2500 K in a 3 Å thin slab
-  (reflecting walls), cooled and minimised again;
+* ``gb_<theta>_annealed``: the same after 3 ps of MD at 2500 K in the plane
+  (heights held: the thinnest slab; a 3 Å slab left thermal ripples that the
+  minimiser took far longer to remove), cooled to 300 K over 1.5 ps and
+  minimised again, heights free, cell relaxed;
 * ``gb_<theta>_annealed_kink<alpha>``: the annealed cell folded into a
   triangular wave (the central boundary a roof, its partner a valley) and
   minimised with a 4 Å strip in the middle of each grain held on its inclined
@@ -52,7 +54,7 @@ from napari_grain3d.core.structures import (Structure, add_dimer, add_flower, ad
 OUT = Path(__file__).resolve().parent / "out" / "structures"
 # θ (deg, as in the names) → coincidence lattice vector (n, m)
 BOUNDARIES = {"3.1": (11, 10), "5.1": (7, 6), "13.2": (3, 2), "21.8": (2, 1), "27.8": (3, 1)}
-ANNEAL = dict(anneal_ps=3.0, temperature_K=2500.0, cool_ps=1.5, slab_half_A=1.5)
+ANNEAL = dict(anneal_ps=3.0, temperature_K=2500.0, cool_ps=1.5, slab_half_A=0.0)
 WIDTH_A = 64.0      # cell across the boundaries: the partner is 32 Å from the central one
 
 
@@ -215,6 +217,8 @@ def make_defect(name):
 
 def make_sharp(theta):
     s = tilt_bicrystal(BOUNDARIES[theta], width_A=WIDTH_A)
+    # heights of 0.01 Å rms: an exactly flat start could not leave the plane
+    s.positions[:, 2] += np.random.default_rng(8).normal(0, 0.01, len(s))
     r = relax_lcbop(s, cell=s.info["cell_A"], relax_cell="xy", progress=progress)
     name = f"gb_{theta}_sharp"
     report(name, r, near_central_boundary(r), write(r, name))
@@ -224,6 +228,7 @@ def make_sharp(theta):
 def make_annealed(theta, seed=1):
     s = read(f"gb_{theta}_sharp") or make_sharp(theta)
     s.info["seam"] = "annealed"
+    s.positions[:, 2] = np.random.default_rng(seed).normal(0, 0.01, len(s))   # planar anneal
     r = relax_lcbop(s, cell=s.info["cell_A"], relax_cell="xy", seed=seed, progress=progress,
                     **ANNEAL)
     name = f"gb_{theta}_annealed"
@@ -252,10 +257,11 @@ def make_sloped_rippled(theta="13.2", amplitude_A=0.8, slope_deg=5.0, slope_axis
     kx, ky = 2 * np.pi / (L[0] / 2), 2 * np.pi / L[1]
     # ripples commensurate with the cell; rms of A cos cos is A/2
     s.positions[:, 2] += amplitude_A * np.cos(kx * (xy[:, 0] - 10.0)) * np.cos(ky * xy[:, 1])
-    # pinned at the crests and troughs, as by a rough support
-    ph_x = np.mod(kx * (xy[:, 0] - 10.0), np.pi)
-    ph_y = np.mod(ky * xy[:, 1], np.pi)
-    held = (np.minimum(ph_x, np.pi - ph_x) < 0.12) & (np.minimum(ph_y, np.pi - ph_y) < 0.12)
+    # pinned within 2 Å of the crests and troughs, as by a rough support
+    step = np.array([np.pi / kx, np.pi / ky])
+    rel = np.mod(xy - [10.0, 0.0], step)
+    rel = np.minimum(rel, step - rel)
+    held = np.hypot(rel[:, 0], rel[:, 1]) < 2.0
     r = relax_lcbop(s, cell=L, fixed=held, progress=progress)
     rms = z_rms_planes(r)
     # tile 3×3, tilt rigidly about an in-plane axis, cut a 60 Å square at the boundary
@@ -298,29 +304,43 @@ def save_npz(st: Structure, path: Path):
     print(f"    wrote {path} ({path.stat().st_size / 1e3:.0f} kB)")
 
 
-def make_sample():
+def _load_npz(path: Path) -> Structure:
+    import json
+
+    d = np.load(path)
+    return Structure(d["positions"].astype(float), 6, json.loads(str(d["info"])))
+
+
+def make_sample(stage="all"):
     """The bundled sample's structure (core/samples.py): an annealed θ = 21.8°
     bicrystal 100 Å across (the partner boundary 50 Å from the central one),
-    flat (``sample_gb_flat.npz``), and, tiled to 104 Å along y, with a
-    Stone–Wales defect 9 Å left of the boundary and kinked by 10°
-    (``sample_gb_kink10.npz``)."""
+    flat (``sample_gb_flat.npz``), and the same cell with a Stone–Wales defect
+    9 Å left of the boundary, kinked by 10° and minimised with a 4 Å strip in
+    the middle of each grain held (``sample_gb_kink10.npz``).  The cell is
+    periodic along y (≈ 52 Å); the sample tiles it."""
     from napari_grain3d.core.structures import add_stone_wales
 
-    s = tilt_bicrystal((2, 1), width_A=100.0, min_length_A=50.0)
-    r = relax_lcbop(s, cell=s.info["cell_A"], relax_cell="xy", progress=progress)
-    report("sample sharp", r, near_central_boundary(r))
-    r.info["seam"] = "annealed"
-    a = relax_lcbop(r, cell=r.info["cell_A"], relax_cell="xy", progress=progress, **ANNEAL)
-    report("sample annealed", a, near_central_boundary(a))
-    save_npz(a, SAMPLE / "sample_gb_flat.npz")
+    flat = SAMPLE / "sample_gb_flat.npz"
+    if stage in ("all", "flat") or not flat.exists():
+        s = tilt_bicrystal((2, 1), width_A=100.0, min_length_A=50.0)
+        s.positions[:, 2] += np.random.default_rng(8).normal(0, 0.01, len(s))
+        r = relax_lcbop(s, cell=s.info["cell_A"], relax_cell="xy", progress=progress)
+        report("sample sharp", r, near_central_boundary(r))
+        r.info["seam"] = "annealed"
+        r.positions[:, 2] = np.random.default_rng(1).normal(0, 0.01, len(r))   # planar anneal
+        a = relax_lcbop(r, cell=r.info["cell_A"], relax_cell="xy", progress=progress, **ANNEAL)
+        report("sample annealed", a, near_central_boundary(a))
+        save_npz(a, flat)
+    if stage == "flat":
+        return
+    a = _load_npz(flat)
     L = np.asarray(a.info["cell_A"])
     p = a.positions.copy()
     p[:, :2] = np.mod(p[:, :2] - a.info.get("cell_origin_A", [0.0, 0.0]), L)
-    two = Structure(np.vstack([p, p + [0.0, L[1], 0.0]]), 6,
-                    dict(a.info, cell_A=[L[0], 2 * L[1]], cell_origin_A=[0.0, 0.0]))
-    xb = two.info["boundary_x"]
-    two = add_stone_wales(two, centre=(xb - 9.0, L[1] + 4.0))
-    f = fold_periodic(two, 10.0)
+    one = Structure(p, 6, dict(a.info, cell_origin_A=[0.0, 0.0]))
+    xb = one.info["boundary_x"]
+    one = add_stone_wales(one, centre=(xb - 9.0, L[1] / 2 + 4.0))
+    f = fold_periodic(one, 10.0)
     Lf, xb = f.info["cell_A"], f.info["boundary_x"]
     dx = (f.positions[:, 0] - xb + Lf[0] / 2) % Lf[0] - Lf[0] / 2
     held = np.abs(np.abs(dx) - Lf[0] / 4) < 2.0
@@ -332,7 +352,7 @@ def make_sample():
 
 TESTDATA = Path(__file__).resolve().parents[1] / "tests" / "data"
 # test file → (source structure, centre of the crop: "boundary" or "defect")
-TEST_CROPS = {"gb_21.8_annealed_crop": "gb_21.8_annealed", "gb_13.2_annealed_crop": "gb_13.2_annealed",
+TEST_CROPS = {"gb_21.8_sharp_crop": "gb_21.8_sharp", "gb_21.8_annealed_crop": "gb_21.8_annealed", "gb_13.2_annealed_crop": "gb_13.2_annealed",
               "gb_5.1_annealed_crop": "gb_5.1_annealed",
               "addimer_crop": "addimer", "vacancy_crop": "vacancy", "flower_crop": "flower"}
 
@@ -389,8 +409,8 @@ def make_testdata(half_A=20.0):
 def make(name):
     if name == "testdata":
         return make_testdata()
-    if name == "sample":
-        return make_sample()
+    if name.startswith("sample"):
+        return make_sample({"sample": "all", "sample_flat": "flat", "sample_kink": "kink"}[name])
     if name in ("addimer", "vacancy", "flower"):
         return make_defect(name)
     if name == "gb_sloped_rippled":

@@ -141,7 +141,8 @@ def relax_lcbop(structure: Structure, cell=None, *, fixed=None, fixed_z=None,
         ``cool_ps`` (default ``anneal_ps / 2``), then minimise.
     slab_half_A : during the MD the atoms are kept between reflecting walls at
         ``z0 ± slab_half_A`` (z0 = mean height), so the hot sheet cannot crumple;
-        ``None`` for no walls.  The minimisation is always unconstrained in z.
+        0 keeps every atom at its height (a planar anneal), ``None`` sets no
+        walls.  The minimisation is always unconstrained in z.
     timestep_fs : MD time step.
     fmax_eV_A : target of the largest force on a free atom (eV/Å).
     stress_tol_N_m : target of the in-plane 2D stress when relaxing the cell.
@@ -227,17 +228,29 @@ def relax_lcbop(structure: Structure, cell=None, *, fixed=None, fixed_z=None,
                 lmp.command("velocity held set 0.0 0.0 0.0")
             if hold_z.any():
                 lmp.command("velocity heldz set NULL NULL 0.0")
-            if slab_half_A is not None:
+            if slab_half_A == 0:
+                # a planar anneal: the bonds rearrange in the plane, and the
+                # minimiser does not have to iron out thermal ripples afterwards
+                lmp.command("velocity all set NULL NULL 0.0")
+                lmp.command("fix slab all setforce NULL NULL 0.0")
+            elif slab_half_A is not None:
                 lmp.command(f"fix slab all wall/reflect zlo {zc - slab_half_A} "
                             f"zhi {zc + slab_half_A}")
             tdamp = 100 * dt
             say(f"annealing {n} atoms at {temperature_K:g} K for {anneal_ps:g} ps")
+            planar = slab_half_A == 0
+            if planar:
+                lmp.command("compute txy free temp/partial 1 1 0")   # in-plane degrees only
             lmp.command(f"fix md free nvt temp {temperature_K} {temperature_K} {tdamp}")
+            if planar:
+                lmp.command("fix_modify md temp txy")
             lmp.command(f"run {n_hot}")
             lmp.command("unfix md")
             if n_cool > 0:
                 say(f"cooling to 300 K over {cool:g} ps")
                 lmp.command(f"fix md free nvt temp {temperature_K} 300.0 {tdamp}")
+                if planar:
+                    lmp.command("fix_modify md temp txy")
                 lmp.command(f"run {n_cool}")
                 lmp.command("unfix md")
             if slab_half_A is not None:

@@ -286,6 +286,14 @@ def fold_periodic(structure: Structure, kink_deg: float) -> Structure:
     s.positions[:, 2] += -np.abs(dx) * math.sin(half)
     s.positions[:, 2] -= s.positions[:, 2].mean()
     o = s.info.get("cell_origin_A", [0.0, 0.0])
+
+    def fold_x(x):
+        return float(xb + ((x - xb + W / 2) % W - W / 2) * math.cos(half))
+
+    if "stone_wales" in s.info:
+        s.info["stone_wales"] = [[fold_x(x), float(y)] for x, y in s.info["stone_wales"]]
+    if "defect_centre" in s.info:
+        s.info["defect_centre"] = [fold_x(s.info["defect_centre"][0]), s.info["defect_centre"][1]]
     s.info.update(kink_deg=float(kink_deg), kink_line_x=float(xb),
                   cell_A=[W * math.cos(half), Ly],
                   cell_origin_A=[xb - (xb - o[0]) * math.cos(half), o[1]],
