@@ -54,6 +54,8 @@ class LatticeCalibration:
         (cos β for a tilted flat sheet, 1 for β = 0) and the direction of the
         compression, degrees from +x toward +y.  A value far from cos β points
         to a wrong tilt or scan distortion.
+    principal_pixel_sizes_A : the pixel sizes implied along the uncompressed
+        and the compressed direction of that free fit (tilt not undone).
     spots : per spot ``(kx, ky)`` in cycles/pixel, its order (100 or 110),
         the pixel size it alone implies and its strength over the noise.
     message : one line for the terminal.
@@ -72,6 +74,7 @@ class LatticeCalibration:
     axis_deg: float = 0.0
     measured_compression: float = float("nan")
     measured_compression_axis_deg: float = float("nan")
+    principal_pixel_sizes_A: list = field(default_factory=list)
     spots: list = field(default_factory=list)
     message: str = ""
 
@@ -303,6 +306,9 @@ def measure_lattice(image, pixel_size: float, tilt_deg: float = 0.0, axis_deg: f
         G = np.array([[g[0], g[1]], [g[1], g[2]]])
         lam, vec = np.linalg.eigh(G)
         if lam[0] > 0:
+            # the pixel size each principal direction alone implies (no tilt undone)
+            cal.principal_pixel_sizes_A = [float(1 / math.sqrt(lam[1])),
+                                           float(1 / math.sqrt(lam[0]))]
             cal.measured_compression = float(math.sqrt(lam[0] / lam[1]))
             cal.measured_compression_axis_deg = float(
                 math.degrees(math.atan2(vec[1, 1], vec[0, 1])) % 180.0)
