@@ -7,7 +7,18 @@ by (2, −3) Å, both with the bundled probe, as :func:`sample_pair`):
 * ``gb``   the kinked grain boundary of :func:`sample_pair` (θ = 21.8°, kink
   10°, a Stone–Wales defect in one grain);
 * ``bump`` graphene with a Stone–Wales defect at the centre of the field and
-  a Gaussian bump ``z += h exp(−r²/2w²)`` (h = 2 Å, w = 6 Å) centred on it.
+  a Gaussian bump ``z += h exp(−r²/2w²)`` (h = 2 Å, w = 6 Å) centred on it;
+* ``gb_sloped`` the kinked boundary (θ = 21.8°, kink 10°, Stone–Wales) with
+  its grain planes rippled (four plane waves of 15–30 Å wavelength,
+  ``--ripple`` Å rms, 0.35) and the whole field sloped by ``--slope`` degrees
+  (5), a rotation (bond lengths kept) about an in-plane axis 30° from the tilt
+  axis, so mostly across it: the case the ``"level"`` gauge gets wrong;
+* ``file`` the structure in ``--structure-file`` (any ASE-readable file, e.g.
+  an LCBOP-relaxed ``validation/out/structures/*.extxyz``), centred on the
+  field (θ and α are then compared only if ``--theta``/``--kink`` are given).
+
+``--gauges prior level nominal`` adds a row per two-view gauge
+(``ReconstructSettings.tilt_gauge``) on the same 2D models.
 
 Noise levels: ``nominal`` = ``--peak`` counts (10) over ``--background`` (3),
 for which one view's in-plane Cramér–Rao limit is ≈ 0.06 Å per coordinate
@@ -66,7 +77,7 @@ from napari_grain3d.core import fit2d
 from napari_grain3d.core.compare import (detection_score, deviation_3d, noise_limit_3d,
                                          truth_for_model)
 from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
-from napari_grain3d.core.geometry import project
+from napari_grain3d.core.geometry import mean_slope, project
 from napari_grain3d.core.pipeline import reconstruct_pair
 from napari_grain3d.core.reconstruct import ReconstructSettings
 from napari_grain3d.core.samples import SAMPLE_PROBE, sample_pair
@@ -91,14 +102,65 @@ class Pair:
     name: str
 
 
-def make_pair(kind, size, peak, background):
+def sloped_rippled(st, slope_deg, ripple_rms, seed=4):
+    """Ripple the sheet (four plane waves, ``ripple_rms`` Å rms), then rotate it
+    by ``slope_deg`` about an in-plane axis 30° from the tilt axis."""
+    from napari_grain3d.core.geometry import rotation_about_axis
+
+    rng = np.random.default_rng(seed)
+    xy = st.positions[:, :2]
+    z = np.zeros(len(xy))
+    for _ in range(4):
+        k = rng.normal(size=2)
+        k *= 2 * np.pi / rng.uniform(15.0, 30.0) / np.linalg.norm(k)
+        z += np.cos(xy @ k + rng.uniform(0, 2 * np.pi))
+    st.positions[:, 2] += z * ripple_rms / z.std()
+    c = st.positions.mean(axis=0)
+    st.positions[:] = (st.positions - c) @ rotation_about_axis(slope_deg, AXIS + 30.0).T + c
+    st.positions[:, 2] -= st.positions[:, 2].mean()
+    return st
+
+
+def _views_of(st, size, peak, background, name):
+    common = dict(shape=(size, size), pixel_size=PIXEL_A, probe=SAMPLE_PROBE, axis_deg=AXIS,
+                  peak_counts=peak, background=background)
+    v1 = synthetic_view(st, tilt_deg=0.0, seed=SEED, name=f"{name} view 1 (0°)", **common)
+    v2 = synthetic_view(st, tilt_deg=TILT2, seed=SEED + 1, name=f"{name} view 2 (20°)",
+                        **V2_GEOM, **common)
+    return v1, v2
+
+
+def make_pair(kind, size, peak, background, opts=None):
     fov = size * PIXEL_A
+    margin = 10.0
+    if kind == "gb_sloped":
+        from napari_grain3d.core.structures import add_kink, grain_boundary
+
+        side = fov + 2 * margin
+        st = grain_boundary(THETA_TRUE, size=(side, side))
+        st = add_kink(add_stone_wales(st, centre=(margin + 0.3 * fov, margin + 0.6 * fov)),
+                      KINK_TRUE)
+        st.positions[:, :2] -= margin
+        st = sloped_rippled(st, opts.slope, opts.ripple)
+        return Pair(*_views_of(st, size, peak, background, "sloped GB"), st,
+                    f"GB sloped {opts.slope:g}°, rippled {opts.ripple:g} Å")
+    if kind == "file":
+        import ase.io
+
+        from napari_grain3d.core.structures import Structure
+
+        at = ase.io.read(opts.structure_file)
+        pos = at.get_positions()
+        pos[:, :2] += fov / 2 - pos[:, :2].mean(axis=0)
+        pos[:, 2] -= pos[:, 2].mean()
+        st = Structure(pos, at.get_atomic_numbers())
+        return Pair(*_views_of(st, size, peak, background, Path(opts.structure_file).stem), st,
+                    Path(opts.structure_file).name)
     if kind == "gb":
         sp = sample_pair(peak_counts=peak, background=background, theta_deg=THETA_TRUE,
                          kink_deg=KINK_TRUE, size_px=size, fov_A=fov, tilt2_deg=TILT2,
                          axis_deg=AXIS, seed=SEED)
         return Pair(sp.view1, sp.view2, sp.structure, "kinked GB")
-    margin = 10.0
     side = fov + 2 * margin
     st = graphene(size=(side, side))
     st = add_stone_wales(st, centre=(margin + fov / 2, margin + fov / 2))
@@ -168,10 +230,10 @@ TRUE_GEOMETRIES = (ViewGeometry(0.0, AXIS),
                                 V2_GEOM["shift_A"]))
 
 
-def reconstruct(pair, m1, m2, prior, tilt2, rng, fit_aberrations=True):
+def reconstruct(pair, m1, m2, prior, tilt2, rng, fit_aberrations=True, gauge="prior"):
     rs = ReconstructSettings(tilt1_deg=0.0, tilt2_deg=tilt2, axis_deg=AXIS, prior=prior, seed=0,
-                             fit_aberrations=fit_aberrations)
-    out = dict(prior=prior, tilt2_nominal_deg=tilt2)
+                             fit_aberrations=fit_aberrations, tilt_gauge=gauge)
+    out = dict(prior=prior, tilt2_nominal_deg=tilt2, gauge=gauge)
     t = time.perf_counter()
     try:
         rec = reconstruct_pair(pair.view1.view, pair.view2.view, model1=m1, model2=m2,
@@ -204,12 +266,15 @@ def reconstruct(pair, m1, m2, prior, tilt2, rng, fit_aberrations=True):
         tilt2_refined_deg=g2.tilt_deg, axis_refined_deg=g2.axis_deg,
         view2_rotation_deg=g2.rotation_deg, view2_scale=g2.scale,
         view2_shift_A=list(g2.shift_A), identification=idn, residuals=m3.residuals,
+        sample_slope=m3.params.get("sample_slope"),
+        true_slope=mean_slope(truth[ok], AXIS),
+        n_added_atoms=(m3.params.get("added_atoms") or {}).get("n_added"),
         warnings=list(m3.warnings), timings_s=rec.timings_s)
     return out
 
 
-def run_case(kind, level, size, peak, bg, fit_base, given, check_crlb, rng, log):
-    pair = make_pair(kind, size, peak, bg)
+def run_case(kind, level, size, peak, bg, fit_base, given, check_crlb, rng, log, opts=None):
+    pair = make_pair(kind, size, peak, bg, opts)
     case = dict(structure=kind, structure_name=pair.name, level=level, size_px=size,
                 peak_counts=peak, background=bg, fov_A=size * PIXEL_A,
                 n_structure_atoms=len(pair.structure))
@@ -234,12 +299,13 @@ def run_case(kind, level, size, peak, bg, fit_base, given, check_crlb, rng, log)
             log(f"  2D fit ({label}) view {k}: {info['n_atoms']} atoms, recall "
                 f"{info['recall']:.3f}, precision {info['precision']:.3f}, median σ "
                 f"{info['median_sigma_A']:.4f} Å, {info['time_s']:.1f} s")
-        variants = [(None, TILT2, ""), ("bending", TILT2, "")]
+        gauges = opts.gauges if opts is not None else ["prior"]
+        variants = [(None, TILT2, "", g) for g in gauges] + [("bending", TILT2, "", gauges[0])]
         if label == "fitted":
-            variants.append((None, -TILT2, "mirrored z"))
-        for prior, tilt2, extra in variants:
+            variants.append((None, -TILT2, "mirrored z", gauges[0]))
+        for prior, tilt2, extra, gauge in variants:
             row = reconstruct(pair, *models, prior, tilt2, rng,
-                              fit_aberrations=label != "det.+probe given")
+                              fit_aberrations=label != "det.+probe given", gauge=gauge)
             row.update(input=label, control=extra)
             case["rows"].append(row)
             if row["status"] == "ok":
@@ -281,7 +347,7 @@ def print_tables(cases, size):
           f"{'axis°':>7}{'ψ2°':>7}{'s':>5}")
     for c in cases:
         for r in c["rows"]:
-            var = ("prior bending" if r["prior"] else "default")
+            var = ("prior bending" if r["prior"] else f"gauge {r.get('gauge', 'prior')}")
             if r["control"]:
                 var = f"{r['control']} (β2 {r['tilt2_nominal_deg']:+g}°)"
             head = f"{c['structure']:<10}{c['level']:<9}{r['input']:<17}{var:<21}"
@@ -289,7 +355,7 @@ def print_tables(cases, size):
                 print(head + f"  RAISED {r['error'][:150]}")
                 continue
             d, lim = r["deviation"], r["limit"]
-            if c["structure"] == "gb":
+            if c["structure"] in ("gb", "gb_sloped"):
                 th = _f(None if r["theta_deg"] is None else abs(r["theta_deg"] - THETA_TRUE),
                         ".2f", "absent")
                 al = _f(None if r["kink_angle_deg"] is None else
@@ -345,7 +411,13 @@ def main():
     ap.add_argument("--background", type=float, default=3.0, help="nominal background (3)")
     ap.add_argument("--worse-background", choices=["dose", "fixed"], default="dose",
                     help="3× noise: divide the background by 9 too (dose, default) or keep it")
-    ap.add_argument("--structures", nargs="+", choices=["gb", "bump"], default=["gb", "bump"])
+    ap.add_argument("--structures", nargs="+", choices=["gb", "bump", "gb_sloped", "file"],
+                    default=["gb", "bump"])
+    ap.add_argument("--gauges", nargs="+", choices=["prior", "level", "nominal"],
+                    default=["prior"], help="two-view gauges to compare (first: the others' rows)")
+    ap.add_argument("--slope", type=float, default=5.0, help="gb_sloped: slope of the field, °")
+    ap.add_argument("--ripple", type=float, default=0.35, help="gb_sloped: ripple rms, Å")
+    ap.add_argument("--structure-file", default=None, help="for --structures file")
     ap.add_argument("--levels", nargs="+", choices=["nominal", "3x"], default=["nominal", "3x"])
     ap.add_argument("--given-all", action="store_true",
                     help="add the detection-given rows at every noise level, not only 3×")
@@ -377,7 +449,8 @@ def main():
                 bg = a.background / 9 if a.worse_background == "dose" else a.background
             log(f"{kind}, {level} noise: peak {peak:.3g}, background {bg:.3g}")
             cases.append(run_case(kind, level, a.size, peak, bg, fit_base,
-                                  a.given_all or level == "3x", not a.no_crlb_check, rng, log))
+                                  a.given_all or level == "3x", not a.no_crlb_check, rng, log,
+                                  a))
             meta["wall_s"] = time.perf_counter() - t0
             out.write_text(json.dumps(_jsonable(dict(meta=meta, cases=cases)), indent=2,
                                       allow_nan=False))

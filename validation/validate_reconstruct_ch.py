@@ -328,7 +328,10 @@ def main(argv=None):
     # ---- main run: fit both views, reconstruct ---------------------------------
     fs = FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=1e4)), noise="gaussian",
                      seed=0)
-    v1, v2 = View(img0, P0, name="CH view 0"), View(img1, P0, name="CH view 1")
+    # the tilts on the views: the preparation undoes view 2's foreshortening before it
+    # checks the pixel size on the lattice
+    v1 = View(img0, P0, tilt_deg=0.0, name="CH view 0")
+    v2 = View(img1, P0, tilt_deg=tilt2, name="CH view 1")
     print(f"\nmain run: both views at {P0:.5f} Å/px, tilt1 = 0, tilt2 = {tilt2:+.3f}°, "
           f"axis = {axis:.3f}° (fitting both views, then 3D)…", flush=True)
     extra = {} if a.pixel_size_from is None else dict(pixel_size_from=a.pixel_size_from)
@@ -441,7 +444,7 @@ def main(argv=None):
     nominal = None
     if not a.no_nominal_fov:
         print(f"\ndiagnostic: view 1 at the nominal {P1_nominal:.5f} Å/px (5.0 nm)…", flush=True)
-        v2n = View(img1, P1_nominal, name="CH view 1 (nominal FOV)")
+        v2n = View(img1, P1_nominal, tilt_deg=tilt2, name="CH view 1 (nominal FOV)")
         t = time.perf_counter()
         mod2 = fit_atoms_2d(v2n, replace(fs, seed=0))
         ref = np.array([(x, y) for _, x, y in views[1]["atom"]]) * P1_nominal
