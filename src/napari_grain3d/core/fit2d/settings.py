@@ -28,10 +28,11 @@ class FitSettings:
     close_pairs : ``"evidence"`` (default) or ``"merge"``.  The paper's merge
         rule is the default move either way; with ``"evidence"`` an atom pair
         closer than ``r_nbr_A`` (or than the push distance of the hole move)
-        also survives where the image needs both: a split or an added
-        neighbour is kept if it lowers the loss by more than
+        also survives where the image needs both: a split into a pair closer
+        than a bond, or a neighbour added next to an atom, polished with its
+        neighbours, is kept if it lowers the loss by more than
         ``pair_significance``.  ``"merge"`` is the rule alone (the earlier
-        behaviour).
+        behaviour, bit for bit).
     pair_significance : the loss drop a pair must gain over one atom, in units
         of the expected χ² change of 3 extra parameters (3 deviance units for
         counts, 3 σ² for least squares).  The default, 11 (Δχ² ≥ 33), is a

@@ -250,41 +250,45 @@ class _Structure:
     def try_split(self, j, a_new, half_seps, n_dir=6, tree=None):
         """Replace atom j by two atoms ``2·half_sep`` apart through its place,
         in the best of ``n_dir`` directions and the given ``half_seps``
-        (pixels), if that lowers the error (with ``close_pairs="evidence"``:
-        significantly, after polishing the pair and its neighbours).  The
-        paper's merge rule can never undo a pair that the start fused into
-        one atom; this move can."""
+        (pixels), if that lowers the error.  The paper's merge rule can never
+        undo a pair that the start fused into one atom; this move can.  A
+        pair a bond apart (the last of ``half_seps``) is kept on any gain, as
+        before; with ``close_pairs="evidence"`` a closer one is polished with
+        its neighbours and kept only if the image needs both (and it beats
+        the bond-length split)."""
         c = self.pos[j]
-        best = (0.0, None)
-        for half_sep in half_seps:
+        best = [(0.0, None), (0.0, None)]        # (bond-length split, closer pair)
+        for n, half_sep in enumerate(half_seps):
+            close = n < len(half_seps) - 1
             for k in range(n_dir):
                 ang = np.pi * k / n_dir
                 u = (half_sep * math.cos(ang), half_sep * math.sin(ang))
                 p1 = (c[0] + u[0], c[1] + u[1])
                 p2 = (c[0] - u[0], c[1] - u[1])
                 dL = self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], False)
-                if dL < best[0]:
-                    best = (dL, (p1, p2))
-        if best[1] is None:
-            return False
-        dL, (p1, p2) = best
-        if self.evidence:
-            # polished with its neighbours, kept only if the image needs both
+                if dL < best[close][0]:
+                    best[close] = (dL, (p1, p2))
+        if self.evidence and best[1][1] is not None:
+            p1, p2 = best[1][1]
             tree = tree if tree is not None else self._tree()
             removed = [j] + self._neighbours([p1, p2], {j}, tree)
             placed = ([(p1, a_new)] + [(self.pos[i], self.amp[i]) for i in removed[1:]]
                       + [(p2, a_new)])
             dL, new_pos = self._polished(removed, placed)
-            if not self._significant(dL, new_pos[0], new_pos[-1]):
-                return False
-            self._replace(removed, placed, new_pos, dL)
-        else:
-            self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], True)
-            self.sigma += dL
-            del self.pos[j]
-            del self.amp[j]
-            self.pos += [p1, p2]
-            self.amp += [a_new, a_new]
+            if self._significant(dL, new_pos[0], new_pos[-1]) and dL < best[0][0]:
+                self._replace(removed, placed, new_pos, dL)
+                self.accepted["split"] = self.accepted.get("split", 0) + 1
+                self.changed_in_field += self._in_field(c)
+                return True
+        if best[0][1] is None:
+            return False
+        dL, (p1, p2) = best[0]
+        self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], True)
+        self.sigma += dL
+        del self.pos[j]
+        del self.amp[j]
+        self.pos += [p1, p2]
+        self.amp += [a_new, a_new]
         self.accepted["split"] = self.accepted.get("split", 0) + 1
         self.changed_in_field += self._in_field(c)
         return True
