@@ -44,7 +44,8 @@ class NetworkWidget(Container):
                   for k in (1, 2)}
             s = self.session
             idn = identify_atoms(pos[1], pos[2], views[1].tilt_deg, views[2].tilt_deg,
-                                 s.axis_deg, nets[1], nets[2], el[1], el[2])
+                                 s.axis_deg, nets[1], nets[2], el[1], el[2],
+                                 fields=[(views[k].shape, views[k].pixel_size) for k in (1, 2)])
         except ValueError as exc:
             show_error(str(exc))
             return

@@ -162,7 +162,8 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
                    axis_deg: float, network1: Network | None = None,
                    network2: Network | None = None, eligible1=None, eligible2=None,
                    guess=None, tol_A: float = 0.45, seed: int = 0,
-                   scale_range=(0.9, 1.1), drift_A: float = 1.0) -> Identification:
+                   scale_range=(0.9, 1.1), drift_A: float = 1.0,
+                   fields=None) -> Identification:
     """Find the same atoms in two 2D models of one sample seen at two tilts.
 
     Parameters
@@ -180,6 +181,11 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         (the pixel sizes are known to a few per cent).
     drift_A : largest difference (Å) of an atom's along-axis coordinate in the
         two views (under the current map) that a match may have.
+    fields : optional ``((shape1, pixel_size1), (shape2, pixel_size2))``, the
+        images' fields: markers are then taken only 3 Å or more inside each
+        image (atoms fitted at and beyond a field's edge are irregular there,
+        and the two fields end at different places on the sample).  Without
+        it, 3 Å inside the convex hull of each view's atoms.
 
     Returns
     -------
@@ -206,7 +212,17 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     u = np.array([np.cos(np.radians(axis_deg)), np.sin(np.radians(axis_deg))])
     warnings = []
     m1, m2 = marker_atoms(net1, p1), marker_atoms(net2, p2)
-    in1, in2 = interior_atoms(p1), interior_atoms(p2)
+    # away from each field's edge (masks aside): markers 3 Å inside, and the
+    # registration's atoms 1.5 Å inside (atoms fitted at and beyond a field's
+    # edge are placed poorly, and the two fields end at different places)
+    def inside(b):
+        if fields is None:
+            return [interior_atoms(p, b) for p in (p1, p2)]
+        return [eligible_atoms(p, P, shape, None, edge_A=b)
+                for p, (shape, P) in zip((p1, p2), fields)]
+
+    (in1, in2), (reg1, reg2) = inside(3.0), inside(1.5)
+    m1, m2 = m1 & in1, m2 & in2
     rival = None
     if guess is not None:
         M0, t0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
@@ -222,20 +238,20 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
                 f"shift between the views is undetermined: pass guess=(matrix, shift), or "
                 f"check that both views show the same area.")
 
-        # registration looks at every atom: the ones next to a mask (excluded
-        # from the model) are what makes contamination an anchor
-        all1, all2 = np.ones(len(p1), bool), np.ones(len(p2), bool)
-
+        # registration looks at every atom inside the fields, masked or not:
+        # the ones next to a mask (excluded from the model) are what makes
+        # contamination an anchor
         def grow(M, t):
-            return _grow(p1, p2, net1, net2, all1, all2, M, t, tol_A, u, drift_A)
+            return _grow(p1, p2, net1, net2, reg1, reg2, M, t, tol_A, u, drift_A)
 
         def covered(M, t):
             inv = np.linalg.inv(M)
-            return covered_by(p2, p1 @ M.T + t), covered_by(p1, (p2 - t) @ inv.T)
+            return (covered_by(p2[reg2], p1 @ M.T + t) & reg1,
+                    covered_by(p1[reg1], (p2 - t) @ inv.T) & reg2)
 
         best, rival, ties = register_views(
             cands, grow,
-            lambda c, pr: judge(c, pr, p1, p2, all1, all2, m1, m2, covered, in1, in2))
+            lambda c, pr: judge(c, pr, p1, p2, reg1, reg2, m1, m2, covered, in1, in2))
         why = _periodic(best, ties)
         if why:
             raise IdentificationError(

@@ -60,7 +60,8 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
         identification = identify_atoms(
             model1.positions, model2.positions, s.tilt1_deg, s.tilt2_deg, s.axis_deg,
             net1, net2, el1, el2, tol_A=tol, seed=s.seed,
-            drift_A=max(1.0, 5 * np.sqrt(2) * sig))
+            drift_A=max(1.0, 5 * np.sqrt(2) * sig),
+            fields=[(v.shape, v.pixel_size) for v in (view1, view2)])
     idn = identification
     warnings += idn.warnings
     if idn.matched_fraction < s.min_matched_fraction:
