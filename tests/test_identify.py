@@ -146,3 +146,26 @@ def test_contamination_edge_registers_a_pristine_lattice():
     assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
     assert el1[idn.pairs[:, 0]].all() and el2[idn.pairs[:, 1]].all()
     assert idn.matched_fraction >= 0.99
+
+
+DATA = __import__("pathlib").Path(__file__).parent / "data"
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in DATA.glob("*.extxyz")))
+def test_relaxed_structures_register(name):
+    # LCBOP-relaxed crops (tests/data): real boundary cores, buckled defects;
+    # view 2 at 20° about 15°, re-found 1.5° rotated and shifted, each view
+    # missing a different strip of the other's field
+    import ase.io
+
+    r = ase.io.read(DATA / name).get_positions()
+    rng = np.random.default_rng(3)
+    p1 = project(r, 0.0, 15.0) + rng.normal(0, 0.05, (len(r), 2))
+    p2 = project(r, 20.0, 15.0, (2.5, -1.5), 1.5, 1.005) + rng.normal(0, 0.05, (len(r), 2))
+    w = r[:, 0].max()
+    i1 = np.nonzero(p1[:, 0] < w - 4.0)[0]
+    i2 = np.nonzero(p2[:, 1] > r[:, 1].min() + 4.0)[0]
+    idn = identify_atoms(p1[i1], p2[i2], 0.0, 20.0, 15.0)
+    assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
+    assert idn.n_pairs >= 0.99 * len(np.intersect1d(i1, i2))
+    assert abs(idn.rotation_deg - 1.5) < 0.5
