@@ -35,7 +35,10 @@ still exist; they are marked as such.
   from both fields' edges, as for the 2D recall (also shown ≥ 2 Å inside).  No interior atom
   missing: true atoms ≥ 3 Å inside both fields with no model atom within 0.7 Å
   (x, y of view 1).  ``matched_fraction`` (report.json) ≥ 99 %.  θ within 0.5°
-  and α within 1° of the structure's; no boundary (θ None) where it has none.
+  and α within 1° of the structure's, measured by the same
+  ``analyze_boundary`` on the true atoms of the overlap (a rippled grain's
+  plane is not the one it was built with; the structure file's own θ and α are
+  in the JSON as ``info_*``); no boundary (θ None) where it has none.
   For the ad-dimer every atom more than 1 Å above the mean plane must be in the
   model.  The pristine ``periodic`` pair must be refused (non-zero exit with a
   message); any other refusal fails every criterion of that run.
@@ -319,8 +322,16 @@ def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
     row["matched_fraction"] = report.get("matched_fraction")
     row["theta_deg"] = report.get("theta_deg")
     row["kink_deg"] = report.get("kink_angle_deg")
-    row["true_theta_deg"] = info.get("theta_deg")
-    row["true_kink_deg"] = info.get("kink_deg")
+    # the reference: the same analysis on the true atoms of the overlap (a rippled
+    # grain's plane is not the one it was built with); the structure's own numbers too
+    from napari_grain3d.core.analysis import analyze_boundary
+
+    ref = analyze_boundary(truth[overlap])
+    row["info_theta_deg"] = info.get("theta_deg")
+    row["info_kink_deg"] = info.get("kink_deg")
+    row["true_theta_deg"] = ref.theta_deg if ref.theta_deg is not None else info.get("theta_deg")
+    row["true_kink_deg"] = (ref.kink_angle_deg if ref.kink_angle_deg is not None
+                            else info.get("kink_deg"))
     row["tilt2_refined_deg"] = report.get("tilt2_deg")
     row["registration"] = json.dumps(report.get("identification", {}).get("registration"))[:200] \
         if isinstance(report.get("identification"), dict) else None
