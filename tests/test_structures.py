@@ -185,8 +185,9 @@ def inner_rings(a, margin=5.0):
                                                            return_counts=True)]))
 
 
-@pytest.mark.parametrize("name", ["gb_21.8_annealed_crop", "gb_13.2_annealed_crop",
-                                  "addimer_crop", "vacancy_crop"])
+@pytest.mark.parametrize("name", ["gb_21.8_sharp_crop", "gb_21.8_annealed_crop",
+                                  "gb_13.2_annealed_crop", "addimer_crop", "vacancy_crop",
+                                  "flower_crop"])
 def test_relaxed_test_data_is_relaxed_graphene(name):
     a = read_data(name)
     assert (DATA / f"{name}.extxyz").stat().st_size < 60_000
@@ -199,6 +200,15 @@ def test_relaxed_test_data_is_relaxed_graphene(name):
     assert set(rings) - {6}, f"{name}: no defect ring inside the crop ({rings})"
 
 
+def test_relaxed_flower_is_flat_and_vacancy_buckles():
+    fl = read_data("flower_crop")
+    _, rings = inner_rings(fl)
+    assert rings.get(5) == 6 and rings.get(7) == 6
+    assert np.ptp(fl.positions[:, 2]) < 0.1          # flat, as in the paper's minimisation
+    vac = read_data("vacancy_crop")
+    assert 0.3 < np.ptp(vac.positions[:, 2]) < 2.0
+
+
 def test_relaxed_addimer_buckles():
     a = read_data("addimer_crop")
     _, rings = inner_rings(a)
@@ -206,8 +216,9 @@ def test_relaxed_addimer_buckles():
     assert np.ptp(a.positions[:, 2]) > 1.5          # the inserted dimer rises out of the plane
 
 
-def test_relaxed_boundary_crop_has_its_boundary_in_the_middle():
-    a = read_data("gb_21.8_annealed_crop")
+@pytest.mark.parametrize("name", ["gb_21.8_sharp_crop", "gb_21.8_annealed_crop"])
+def test_relaxed_boundary_crop_has_its_boundary_in_the_middle(name):
+    a = read_data(name)
     net, _ = inner_rings(a)
     bad = [r for r in net.rings if len(r) != 6]
     x = np.array([a.positions[r, 0].mean() for r in bad])

@@ -322,14 +322,18 @@ def make_sample(stage="all"):
 
     flat = SAMPLE / "sample_gb_flat.npz"
     if stage in ("all", "flat") or not flat.exists():
+        # the flat sample is relaxed in the plane (heights held at 0): it is
+        # imaged in one view only, and a free-standing periodic cell buckles
         s = tilt_bicrystal((2, 1), width_A=100.0, min_length_A=50.0)
-        s.positions[:, 2] += np.random.default_rng(8).normal(0, 0.01, len(s))
-        r = relax_lcbop(s, cell=s.info["cell_A"], relax_cell="xy", progress=progress)
-        report("sample sharp", r, near_central_boundary(r))
+        every = np.ones(len(s), bool)
+        r = relax_lcbop(s, cell=s.info["cell_A"], relax_cell="xy", fixed_z=every,
+                        progress=progress)
+        report("sample sharp (planar)", r, near_central_boundary(r))
         r.info["seam"] = "annealed"
-        r.positions[:, 2] = np.random.default_rng(1).normal(0, 0.01, len(r))   # planar anneal
-        a = relax_lcbop(r, cell=r.info["cell_A"], relax_cell="xy", progress=progress, **ANNEAL)
-        report("sample annealed", a, near_central_boundary(a))
+        a = relax_lcbop(r, cell=r.info["cell_A"], relax_cell="xy", fixed_z=every,
+                        progress=progress, **dict(ANNEAL, anneal_ps=2.0, cool_ps=1.0))
+        a.info["heights"] = "held at 0 (relaxed in the plane)"
+        report("sample annealed (planar)", a, near_central_boundary(a))
         save_npz(a, flat)
     if stage == "flat":
         return
