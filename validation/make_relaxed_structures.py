@@ -10,8 +10,9 @@ Writes extended XYZ (ASE) files to ``validation/out/structures/NAME.extxyz``:
   minimised again, heights free, cell relaxed;
 * ``gb_<theta>_annealed_kink<alpha>``: the annealed cell folded into a
   triangular wave (the central boundary a roof, its partner a valley) and
-  minimised with a 4 Å strip in the middle of each grain held on its inclined
-  plane; the boundaries keep their kink, the rest relaxes;
+  minimised in a 24 Å band about the central boundary, the grains beyond it
+  held on their inclined planes (held only in far strips, the sheet spreads
+  the fold into an arc and the boundary keeps ≈ 2–3° of it);
 * ``gb_sloped_rippled``: the annealed 13° boundary rippled (pinned at the
   ripple's crests and troughs, minimised), then tilted rigidly by 5° and cut
   to a 60 Å square around the boundary (not periodic);
@@ -241,8 +242,9 @@ def make_kink(theta, alpha):
     f = fold_periodic(s, alpha)
     L, xb = f.info["cell_A"], f.info["boundary_x"]
     dx = (f.positions[:, 0] - xb + L[0] / 2) % L[0] - L[0] / 2
-    # hold a strip in the middle of each grain on its inclined plane
-    held = np.abs(np.abs(dx) - L[0] / 4) < 2.0
+    # the grains held on their inclined planes beyond 12 Å of the central
+    # boundary (held only in far strips, the sheet spreads the fold into an arc)
+    held = np.abs(dx) > 12.0
     r = relax_lcbop(f, cell=L, fixed=held, progress=progress)
     r.info["kink_measured_deg"] = kink_of(r)
     name = f"gb_{theta}_annealed_kink{alpha:g}"
@@ -315,8 +317,9 @@ def make_sample(stage="all"):
     """The bundled sample's structure (core/samples.py): an annealed θ = 21.8°
     bicrystal 100 Å across (the partner boundary 50 Å from the central one),
     flat (``sample_gb_flat.npz``), and the same cell with a Stone–Wales defect
-    9 Å left of the boundary, kinked by 10° and minimised with a 4 Å strip in
-    the middle of each grain held (``sample_gb_kink10.npz``).  The cell is
+    7 Å left of the boundary, kinked by 10° and minimised in a 24 Å band about
+    the boundary with the grains beyond it held on their inclined planes
+    (``sample_gb_kink10.npz``).  The cell is
     periodic along y (≈ 52 Å); the sample tiles it."""
     from napari_grain3d.core.structures import add_stone_wales
 
@@ -343,11 +346,15 @@ def make_sample(stage="all"):
     p[:, :2] = np.mod(p[:, :2] - a.info.get("cell_origin_A", [0.0, 0.0]), L)
     one = Structure(p, 6, dict(a.info, cell_origin_A=[0.0, 0.0]))
     xb = one.info["boundary_x"]
-    one = add_stone_wales(one, centre=(xb - 9.0, L[1] / 2 + 4.0))
+    one = add_stone_wales(one, centre=(xb - 7.0, L[1] / 2 + 4.0))
     f = fold_periodic(one, 10.0)
     Lf, xb = f.info["cell_A"], f.info["boundary_x"]
     dx = (f.positions[:, 0] - xb + Lf[0] / 2) % Lf[0] - Lf[0] / 2
-    held = np.abs(np.abs(dx) - Lf[0] / 4) < 2.0
+    # the grains held on their inclined planes beyond 12 Å of the central
+    # boundary: held only in strips far away, the sheet spreads the fold over
+    # the whole grain (a smooth arc has less bending energy than a kink) and
+    # the boundary's own kink comes out ≈ 3° (measured 5–15 Å from it)
+    held = np.abs(dx) > 12.0
     k = relax_lcbop(f, cell=Lf, fixed=held, progress=progress)
     k.info["kink_measured_deg"] = kink_of(k)
     report("sample kink10", k, near_central_boundary(k))
