@@ -18,7 +18,9 @@ Where ``grain3d reconstruct`` refuses a pair, ``grain3d fit2d`` is run on each
 view (first draw by default, ``--fit2d-on-refusal``) so that the 2D scores
 still exist; they are marked as such.
 
-* 2D, per view: recall and precision within 0.5 Å of the true projected
+* 2D, per view (positions in image pixels at the nominal pixel size, should
+  the pipeline have used a lattice-measured one; the one used is recorded):
+  recall and precision within 0.5 Å of the true projected
   positions ≥ 0.5 Å inside the field (``compare.detection_score``); the mean
   position deviation |Δ| of the matched atoms against the mean of the fit's
   own Cramér–Rao prediction ``E|Δ| = sqrt(π/2 · mean(σx², σy²))`` per atom (as
@@ -278,10 +280,17 @@ def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
     row["pass_refusal"] = not periodic
     (a1, s1), (a2, s2), model, report = read_outputs(outdir)
     t2d = [g.project(truth) for g in geoms]
+    used = [v.get("pixel_size_A", P) for v in report.get("views", [{}, {}])]
     for k, (found, sig) in enumerate(((a1, s1), (a2, s2)), 1):
-        sc = score_2d(t2d[k - 1], found, sig, P, shape)
+        # the pipeline may have replaced the given pixel size by a lattice-measured
+        # one: detection is scored in image pixels (at the nominal size), and the
+        # pixel size used is recorded
+        f = P / used[k - 1]
+        sc = score_2d(t2d[k - 1], found * f, sig * f, P, shape)
         row.update({f"v{k}_{key}": val for key, val in sc.items()})
+        row[f"v{k}_pixel_size_used_A"] = used[k - 1]
     # 3D
+    a1 = a1 * (P / used[0])          # view 1 defines the model's frame
     truth_m, ok = truth_for_model(model, a1, truth, geoms[0].tilt_deg, geoms[0].axis_deg,
                                   tolerance_A=TOL_2D)
     row["n_model"] = int(len(model.positions))
