@@ -16,7 +16,8 @@ from magicgui.widgets import (
 )
 from napari.utils.notifications import show_error, show_info
 
-from ..core.fit2d import FitSettings, iter_fit_atoms_2d, relay
+from ..core.fit2d import FitSettings, iter_fit_atoms_2d
+from ..core.progress import relay
 from ..core.simulate import simulate_image
 from ..core.types import Aberrations, ProbeParams
 from ._layers import (atoms_features, points_edited, points_from_model,

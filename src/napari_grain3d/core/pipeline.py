@@ -10,7 +10,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .analysis import BoundaryReport, analyze_boundary
-from .fit2d import FitSettings, Progress, _drive, iter_fit_atoms_2d, relay
+from .fit2d import FitSettings, iter_fit_atoms_2d
+from .progress import Progress, drive, relay
 from .identify import Identification
 from .prepare import prepare_view
 from .reconstruct import ReconstructSettings, iter_reconstruct_3d
@@ -133,7 +134,7 @@ def reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_deg=2
         ``.model`` (the :class:`Model3D`), ``.report`` (θ, α, σz, Δz), both
         2D models and views.
     """
-    return _drive(iter_reconstruct_pair(image1, image2, pixel_size, tilt1_deg, tilt2_deg,
+    return drive(iter_reconstruct_pair(image1, image2, pixel_size, tilt1_deg, tilt2_deg,
                                         axis_deg, **kwargs), progress)
 
 

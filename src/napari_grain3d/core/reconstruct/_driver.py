@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..fit2d import Progress, _drive, relay
+from ..progress import Progress, drive, relay
 from ..geometry import mean_slope
 from ..identify import Identification, eligible_atoms, identify_atoms
 from ..network import bond_network
@@ -361,5 +361,5 @@ def reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model2D,
     >>> m3 = reconstruct_3d(v1, fit_atoms_2d(v1), v2, fit_atoms_2d(v2),
     ...                     tilt1_deg=0, tilt2_deg=20, axis_deg=90)   # doctest: +SKIP
     """
-    return _drive(iter_reconstruct_3d(view1, model1, view2, model2, settings,
+    return drive(iter_reconstruct_3d(view1, model1, view2, model2, settings,
                                       identification, **kwargs), progress)
