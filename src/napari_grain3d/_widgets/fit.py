@@ -17,6 +17,7 @@ from magicgui.widgets import (
 from napari.utils.notifications import show_error, show_info
 
 from ..core.fit2d import FitSettings, iter_fit_atoms_2d
+from ..core.prepare import prepare_view
 from ..core.progress import relay
 from ..core.simulate import simulate_image
 from ..core.types import Aberrations, ProbeParams
@@ -35,11 +36,12 @@ from ._state import (
 
 
 def _fit_each(views, settings, inits):
-    """Fit the views one after the other; yields (k, Progress), returns {k: Model2D}."""
+    """Fit the views one after the other; yields (k, Progress), returns {k: Model2D}.
+    ``settings`` is one :class:`FitSettings` or one per view."""
     out = {}
     for k, v in views.items():
-        s = settings if inits.get(k) is None else replace(settings, init=inits[k],
-                                                            max_rounds=0)
+        sk = settings[k] if isinstance(settings, dict) else settings
+        s = sk if inits.get(k) is None else replace(sk, init=inits[k], max_rounds=0)
         out[k] = yield from relay(iter_fit_atoms_2d(v, s), lambda p, k=k: (k, p))
     return out
 
@@ -57,8 +59,13 @@ class FitWidget(Container):
         self.seed = SpinBox(label="seed", min=0, max=2**31 - 1, value=saved.get("seed", 0))
         self.noise = ComboBox(label="noise", choices=["auto", "poisson", "gaussian"],
                               value=saved.get("noise", "auto"))
-        self.high_pass = FloatSpinBox(label="high-pass σ (Å, 0 = raw)", min=0, max=50,
-                                      step=0.5, value=saved.get("high_pass", 0.0))
+        self.background = ComboBox(label="background", choices=["auto", "raw", "high-pass"],
+                                   value=saved.get("background", "auto"),
+                                   tooltip="auto: raw counts fitted raw (Poisson); other "
+                                           "intensities or a slow background high-pass "
+                                           "filtered (Gaussian noise), as the CLI decides")
+        self.high_pass = FloatSpinBox(label="high-pass σ (Å)", min=0.5, max=50, step=0.5,
+                                      value=max(saved.get("high_pass", 2.0) or 2.0, 0.5))
         self.C30 = FloatSpinBox(label="C30 (Å, held)", min=-1e7, max=1e7, step=1000,
                                 value=saved.get("C30", 1.0e4))
         self.fit_ab = CheckBox(text="fit aberrations", value=saved.get("fit_ab", True))
@@ -71,7 +78,8 @@ class FitWidget(Container):
         self.run_btn.changed.connect(lambda _=None: self.run(refine=False))
         self.refine_btn.changed.connect(lambda _=None: self.run(refine=True))
         self.cancel_btn.changed.connect(self.cancel)
-        self.extend([self.which, self.seed, self.noise, self.high_pass, self.C30, self.fit_ab,
+        self.extend([self.which, self.seed, self.noise, self.background, self.high_pass,
+                     self.C30, self.fit_ab,
                      self.run_btn, self.refine_btn, self.cancel_btn])
         self.native.layout().addWidget(self.status.native)
         self.native.layout().addWidget(self.aberr.native)
@@ -84,7 +92,8 @@ class FitWidget(Container):
     def settings(self) -> FitSettings:
         return FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=self.C30.value)),
                            seed=self.seed.value, noise=self.noise.value,
-                           high_pass_A=self.high_pass.value or None,
+                           high_pass_A=(self.high_pass.value
+                                        if self.background.value == "high-pass" else None),
                            fit_aberrations=self.fit_ab.value)
 
     def _views(self):
@@ -122,7 +131,13 @@ class FitWidget(Container):
                 return
         s = self.settings()
         save_settings("fit", {"seed": s.seed, "noise": s.noise, "high_pass": self.high_pass.value,
+                              "background": self.background.value,
                               "C30": self.C30.value, "fit_ab": self.fit_ab.value})
+        if self.background.value == "auto":
+            # the CLI's decision, per view; masks and pixel sizes stay the Views dock's
+            s = {k: prepare_view(v, s, axis_deg=self.session.axis_deg, pixel_size_from="given",
+                                 mask="none", background="auto").settings
+                 for k, v in views.items()}
         self._live = {k: ([], [], []) for k in views}
         self._views_running = views
         from ._worker import run_generator
