@@ -201,9 +201,16 @@ def score_2d(truth_A, found, sigma, P, shape):
     mean_err = float(np.mean(np.hypot(*err.T))) if len(err) else float("nan")
     mean_crb = float(np.mean(np.sqrt(np.pi / 2 * np.mean(crb**2, axis=1)))) if len(err) \
         else float("nan")
+    # The image fixes where the atoms are relative to each other, not where the
+    # whole set sits: a common shift trades off against the probe's odd
+    # aberrations (coma moves an atom's image), which the per-atom Cramér–Rao
+    # limit holds known.  So also the deviation with the common shift removed.
+    shift = err.mean(axis=0) if len(err) else np.zeros(2)
+    mean_rel = float(np.mean(np.hypot(*(err - shift).T))) if len(err) else float("nan")
     return dict(recall=ds.recall, precision=ds.precision, n_truth=ds.n_truth,
                 n_found=ds.n_found, mean_dev_A=mean_err, mean_crlb_A=mean_crb,
-                ratio=mean_err / mean_crb)
+                ratio=mean_err / mean_crb, common_shift_A=[float(v) for v in shift],
+                mean_dev_rel_A=mean_rel, ratio_rel=mean_rel / mean_crb)
 
 
 def true_views(rec, truth, Z, expected, geoms):
@@ -380,10 +387,14 @@ def judge(row):
                          for k in (1, 2))
     j["ratio_2d"] = all(f(row[f"v{k}_ratio"]) and row[f"v{k}_ratio"] <= T["ratio_2d"]
                         for k in (1, 2))
+    j["ratio_2d_rel"] = all(f(row.get(f"v{k}_ratio_rel")) and
+                            row[f"v{k}_ratio_rel"] <= T["ratio_2d"] for k in (1, 2))
     j["ratio_3d"] = (f(row["ratio_in_plane"]) and f(row["ratio_out_of_plane"])
                      and row["ratio_in_plane"] <= T["ratio_3d"]
                      and row["ratio_out_of_plane"] <= T["ratio_3d"])
     j["recall_3d"] = f(row["recall_3d"]) and row["recall_3d"] >= T["recall_3d"]
+    # the paper's "edge atoms are excluded": atoms 2 Å or more inside both fields
+    j["recall_3d_2A"] = f(row.get("recall_3d_inner")) and row["recall_3d_inner"] >= T["recall_3d"]
     j["matched"] = f(row["matched_fraction"]) and row["matched_fraction"] >= T["matched_fraction"]
     j["interior"] = row["interior_missing"] == 0
     has_gb = row["true_theta_deg"] is not None
