@@ -41,6 +41,9 @@ def test_wheel_contains_the_manifest(tmp_path):
     with zipfile.ZipFile(wheel) as z:
         names = z.namelist()
         assert "napari_grain3d/napari.yaml" in names
+        # the bundled sample's relaxed structures travel with the wheel
+        shipped = {p.name for p in (ROOT / "src/napari_grain3d/data").glob("*.npz")}
+        assert shipped and all(f"napari_grain3d/data/{n}" in names for n in shipped)
         assert z.read("napari_grain3d/napari.yaml").decode() == (ROOT / "napari.yaml").read_text()
         ep = next(n for n in names if n.endswith("entry_points.txt"))
         assert "napari_grain3d:napari.yaml" in z.read(ep).decode()
