@@ -219,3 +219,25 @@ def test_close_pair_settings_are_checked():
         FitSettings(close_pairs="keep")
     with pytest.raises(ValueError, match="pair_significance"):
         FitSettings(pair_significance=-1)
+
+
+def test_even_aberration_branch_needs_decisive_evidence(small_gb_fit):
+    from napari_grain3d.core.fit2d.settings import BRANCH_DECISIVE_DEVIANCE
+    from napari_grain3d.core.probe import PROBE_PARAM_KEYS
+
+    m = small_gb_fit
+    p = m.params
+    delta = p["even_aberration_sign_delta_deviance"]
+    # a binary choice: determined only at posterior odds exp(Δ/2) of ~150:1
+    assert BRANCH_DECISIVE_DEVIANCE >= 10.0
+    assert p["even_aberration_sign_determined"] == (delta > BRANCH_DECISIVE_DEVIANCE)
+    other = p["even_aberration_other_branch_probe"]
+    assert set(other) == set(PROBE_PARAM_KEYS)
+    if not p["even_aberration_sign_determined"]:
+        # every probe parameter's uncertainty spans both branches
+        within = p["even_aberration_sd_within_branch_A"]
+        fitted = np.r_[m.probe.aberrations.to_vector(), m.probe.source_sigma_A]
+        for i, k in enumerate(PROBE_PARAM_KEYS):
+            half = 0.5 * abs(fitted[i] - other[k])
+            assert m.aberration_uncertainty[k] == pytest.approx(np.hypot(within[k], half))
+            assert m.aberration_uncertainty[k] >= half

@@ -11,11 +11,12 @@ from scipy.spatial import cKDTree
 
 from ..prepare import check_resolvable
 from ..progress import Progress, drive
-from ..types import ABERRATION_KEYS, FitTrace, Model2D, View
+from ..probe import PROBE_PARAM_KEYS
+from ..types import FitTrace, Model2D, View
 from .aberration import _aberration_round, _mirror_branch
 from .problem import _background_guess, _peak_start, _Problem
 from .refine import _iter_refine, _refine
-from .settings import BOND_A, FitSettings
+from .settings import BOND_A, BRANCH_DECISIVE_DEVIANCE, FitSettings
 from .structure import _drop_outside, _structure_round
 from .uncertainty import _uncertainties
 
@@ -141,12 +142,16 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
         best, other = (alt, here) if alt[4] < here[4] else (here, alt)
         pos, amp, bg, pvec = best[:4]
         delta = abs(alt[4] - L_here)
-        # Δdeviance < 4 (2σ for one degree of freedom): the images cannot
-        # tell the branches apart; both are reported
+        # a binary choice between two modes: with equal prior odds the data
+        # favour the better one by exp(Δ/2); only Δ > BRANCH_DECISIVE_DEVIANCE
+        # (odds ~150:1) counts as determined, as fits differing only in the
+        # poorly seen atoms at the field edge already move Δ by ~5
         branch = {"even_aberration_sign_delta_deviance": float(delta),
-                  "even_aberration_sign_determined": bool(delta > 4.0),
+                  "even_aberration_sign_determined": bool(delta > BRANCH_DECISIVE_DEVIANCE),
                   "even_aberration_other_branch_A": dict(zip(("C10", "C12a", "C12b"),
-                                                             map(float, other[3][:3])))}
+                                                             map(float, other[3][:3]))),
+                  "even_aberration_other_branch_probe": dict(zip(PROBE_PARAM_KEYS,
+                                                                 map(float, other[3])))}
         trace.record(step, min(alt[4], L_here), "refine", len(pos), time.perf_counter() - t0)
         yield Progress("refine", step, min(alt[4], L_here), len(pos), 0.98,
                        f"mirrored even-aberration branch: Δdeviance {delta:.1f}")
@@ -154,13 +159,17 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
     model.params.update(branch)
     model.params["structure_moves"] = moves
     if branch and not branch["even_aberration_sign_determined"] and model.aberration_uncertainty:
-        # two modes the data cannot tell apart: the uncertainty of C10 and C12
-        # spans both (within-branch sd and half the distance, in quadrature)
+        # two modes the data cannot tell apart: the uncertainty of every probe
+        # parameter spans both (within-branch sd and half the distance, in
+        # quadrature) -- in the mirrored branch the fixed C30 is compensated
+        # only approximately, so the source size and the odd aberrations shift too
         unc = model.aberration_uncertainty
         model.params["even_aberration_sd_within_branch_A"] = {
-            k: unc[k] for k in ("C10", "C12a", "C12b")}
-        for k, other in branch["even_aberration_other_branch_A"].items():
-            i = ABERRATION_KEYS.index(k)
+            k: unc[k] for k in PROBE_PARAM_KEYS if k in unc}
+        for k, other in branch["even_aberration_other_branch_probe"].items():
+            if k not in unc:
+                continue
+            i = PROBE_PARAM_KEYS.index(k)
             half = 0.5 * abs(float(pvec[i]) - other)
             unc[k] = float(np.hypot(unc[k], half))
     yield Progress("done", step, model.sigma, model.n_atoms, 1.0)

@@ -11,6 +11,11 @@ from ..types import ProbeParams
 
 N_PROBE = len(PROBE_PARAM_KEYS)
 BOND_A = 1.42             # C–C bond: the spacing split and push moves assume
+# deviance difference above which the sign branch of the even aberrations
+# counts as determined: posterior odds exp(Δ/2) ≈ 150:1 for a binary choice
+# (Δ = 4, odds 7:1, was exceeded by wrong branches at Δ = 4.3 and 5.2 on the
+# 512² grain-boundary images, fits differing only in poorly seen edge atoms)
+BRANCH_DECISIVE_DEVIANCE = 10.0
 
 
 @dataclass
