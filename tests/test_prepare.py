@@ -164,3 +164,98 @@ def test_prepare_view_background_and_noise_decisions():
     with pytest.raises(ValueError, match="counting statistics"):
         from napari_grain3d.core.fit2d import FitSettings
         prepare_view(View(counts, P), FitSettings(noise="poisson"))
+
+
+def _stretched_graphene(n=128, stretch=1.06, seed=2):
+    """Graphene imaged with its rows 6 % too far apart (a scan distortion): the
+    physical positions, and the synthetic view of the stretched ones."""
+    from napari_grain3d.core.simulate import synthetic_view
+    from napari_grain3d.core.structures import Structure, graphene
+
+    P = 0.15625
+    fov, margin = n * P, 4.0
+    st = graphene((fov * 1.1 + 2 * margin,) * 2, angle_deg=7.0)
+    st.positions[:, :2] -= margin
+    pos = st.positions.copy()
+    pos[:, 1] = stretch * pos[:, 1] - (stretch - 1) * fov / 2
+    return synthetic_view(Structure(pos, 6), shape=(n, n), pixel_size=P, peak_counts=15.0,
+                          background=3.0, seed=seed)
+
+
+def test_resample_affine_round_trip_and_mapping():
+    from napari_grain3d.core.prepare import resample_affine
+
+    T = np.array([[1.03, 0.01], [0.01, 0.97]])
+    img = np.random.default_rng(1).poisson(4.0, (40, 50)).astype(float)
+    img[5, 7] = np.nan
+    out, mask, c, c2 = resample_affine(img, None, T)
+    assert out.shape == (40, 52) and np.nanmin(out) >= 0
+    assert mask.shape == out.shape and (mask == ~np.isfinite(out)).all()
+    # the given pixel (col 7, row 5) lands where T says, and is NaN there
+    p2 = T @ (np.array([7.0, 5.0]) - c) + c2
+    assert np.isnan(out[int(round(p2[1])), int(round(p2[0]))])
+    # a smooth image is resampled where T says
+    yy, xx = np.indices((40, 50), dtype=float)
+    smooth = np.sin(xx / 6.0) + np.cos(yy / 5.0)
+    out = resample_affine(smooth, None, T)[0]
+    Y2, X2 = np.indices(out.shape, dtype=float)
+    src = (np.c_[X2.ravel(), Y2.ravel()] - c2) @ np.linalg.inv(T).T + c
+    want = (np.sin(src[:, 0] / 6.0) + np.cos(src[:, 1] / 5.0)).reshape(out.shape)
+    ok = np.isfinite(out)
+    ok[:3], ok[-3:], ok[:, :3], ok[:, -3:] = False, False, False, False
+    assert np.abs(out - want)[ok].max() < 5e-3
+
+
+def test_prepare_view_corrects_a_stretched_lattice_and_maps_back():
+    """A 6 % stretch along y is detected and undone: the fit of the corrected
+    image has graphene's own geometry, and its atoms map back onto the image
+    as given."""
+    from napari_grain3d.core.compare import match_points
+    from napari_grain3d.core.prepare import prepare_view, to_original_pixels
+
+    sv = _stretched_graphene()
+    prep = prepare_view(sv.view, anisotropy="auto")
+    a = prep.record["anisotropy"]
+    assert a["corrected"] and abs(a["anisotropy"] - (1 - 1 / 1.06)) < 0.01, a
+    assert any("corrected, the image resampled" in m for m in prep.messages)
+    T = np.asarray(a["matrix_xy"])
+    assert T[1, 1] < 1 < T[0, 0] and abs(np.linalg.det(T) - 1) < 1e-9
+    assert prep.view.shape == tuple(a["corrected_shape"]) != sv.view.shape
+    # the corrected lattice is isotropic, and the pixel size re-measured on it
+    after = a["after"]
+    assert abs(after["measured_compression"] - 1) < 0.01
+    assert prep.view.pixel_size == pytest.approx(0.15625 / np.sqrt(1.06), rel=0.005)
+    # the raw counts stay counts for the noise model
+    assert prep.settings.noise == "poisson"
+    m = fit_atoms_2d(prep.view, prep.settings)
+    n = sv.view.shape[0]
+    tp = sv.truth_px
+    inner = tp[(tp > 4).all(1) & (tp < n - 5).all(1)]
+    # in the corrected frame: the truth, with one pixel size for both directions
+    c, c2 = np.asarray(a["centre_px"]), np.asarray(a["corrected_centre_px"])
+    truth_corr = ((inner - c) @ T.T + c2) * prep.view.pixel_size
+    mp = match_points(truth_corr, m.positions, 0.5)
+    assert len(mp.pairs) >= 0.98 * len(inner)
+    err = np.hypot(*mp.errors.T)
+    assert np.median(err) < 0.05 and np.abs(mp.errors.mean(0)).max() < 0.01, err
+    # mapped back onto the image as given
+    back = to_original_pixels(m.positions, prep.view.pixel_size, prep.record)
+    mb = match_points(inner * 0.15625, back * 0.15625, 0.5)
+    assert len(mb.pairs) >= 0.98 * len(inner)
+    assert np.median(np.hypot(*mb.errors.T)) < 0.05
+
+
+def test_prepare_view_keeps_an_isotropic_lattice_and_can_leave_a_stretch_alone():
+    from conftest import small_view
+    from napari_grain3d.core.prepare import prepare_view, to_original_pixels
+
+    sv = small_view(n_px=128, seed=2)
+    prep = prepare_view(sv.view, anisotropy="auto")
+    assert not prep.record["anisotropy"]["corrected"] and prep.view.shape == sv.view.shape
+    pts = np.array([[1.0, 2.0], [3.0, 4.0]])
+    assert (to_original_pixels(pts, 0.5, prep.record) == pts / 0.5).all()
+    off = prepare_view(_stretched_graphene().view)           # the default: warn only
+    assert not off.record["anisotropy"]["corrected"]
+    assert any(m.startswith("warning") and "not corrected" in m for m in off.messages)
+    with pytest.raises(ValueError, match="anisotropy"):
+        prepare_view(sv.view, anisotropy="maybe")

@@ -13,8 +13,10 @@ through exactly the default command line: ``grain3d fit2d IMAGE --pixel-size P``
   (256×256, 5.959 nm, NaN rows masked) against the authors' own 2D model of
   that view (the ``ATOM id x y w`` lines after ``VIEW 0`` in the .top file).
 
-Both sides are compared in the same pixel frame (converted to Å with the pixel
-size the fit used), over the valid pixels of the fit (its ``mask.npy`` and NaN
+Both sides are compared in the same pixel frame, that of the image as given
+(converted to Å with the pixel size the fit used; where ``grain3d fit2d``
+resampled the image to undo a lattice anisotropy, its atoms and mask are
+mapped back with the transform recorded in ``fit.json``), over the valid pixels of the fit (its ``mask.npy`` and NaN
 pixels), leaving out atoms within 0.5 Å of the field edge or of masked pixels.
 
     python validation/validate_fit2d_external.py [--data ../shared/data] [--out DIR]
@@ -34,6 +36,7 @@ from scipy import ndimage as ndi
 from napari_grain3d.cli import main as grain3d
 from napari_grain3d.core.compare import detection_score
 from napari_grain3d.core.io import read_atoms_csv
+from napari_grain3d.core.prepare import resample_affine, to_original_pixels
 
 
 def _shared_data(arg):
@@ -74,19 +77,32 @@ def compare(name, image_path, pixel_size, reference_px, out):
     prep = info["preparation"]
     P = info["pixel_size_A"]
     image = np.load(image_path) if str(image_path).endswith(".npy") else None
-    shape = tuple(info["image_shape"])
-    valid = ~np.load(od / "mask.npy").astype(bool)
+    mask = np.load(od / "mask.npy").astype(bool)
+    aniso = prep.get("anisotropy") or {}
+    if aniso.get("corrected"):
+        # the fit ran on the image resampled onto an isotropic grid: its atoms and
+        # mask go back to the pixels of the image as given (the reference's frame)
+        T = np.asarray(aniso["matrix_xy"], float)
+        shape = tuple(aniso["original_shape"])
+        back = resample_affine(np.where(mask, np.nan, 0.0), None, np.linalg.inv(T),
+                               order=1, shape=shape)[0]
+        valid = np.isfinite(back)
+    else:
+        shape = tuple(info["image_shape"])
+        valid = ~mask
     if image is not None:
         valid &= np.isfinite(image)
     # leave out atoms within 0.5 Å of masked pixels (and of the edge, below)
     r = max(1, int(round(0.5 / P)))
     valid = ndi.binary_erosion(valid, iterations=r, border_value=1)
-    found = read_atoms_csv(od / "atoms.csv")[:, :2]
+    found = to_original_pixels(read_atoms_csv(od / "atoms.csv")[:, :2], P, prep) * P
     ref_A = np.asarray(reference_px, float) * P
     ds = detection_score(ref_A, found, P, shape, tolerance_A=0.5, border_A=0.5, valid=valid)
     row = dict(name=name, command=f"grain3d fit2d {image_path} --pixel-size {pixel_size!r}",
                shape=list(shape), pixel_size_given_A=pixel_size, pixel_size_used_A=P,
                pixel_size_from=prep["pixel_size"]["from"],
+               anisotropy_corrected=bool(aniso.get("corrected")),
+               anisotropy=aniso.get("anisotropy"),
                lattice=prep["pixel_size"]["lattice"]["message"],
                masked_fraction=prep["mask"]["masked_fraction"],
                high_pass_A=prep["background"]["high_pass_A"],

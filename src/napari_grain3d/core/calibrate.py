@@ -56,6 +56,10 @@ class LatticeCalibration:
         to a wrong tilt or scan distortion.
     principal_pixel_sizes_A : the pixel sizes implied along the uncompressed
         and the compressed direction of that free fit (tilt not undone).
+    metric_px : that free fit's metric ``G`` (2×2, (x, y) order, Å⁻²·px²):
+        a spot at ``k`` cycles/pixel has spacing ``d`` with ``kᵀ G k = 1/d²``.
+    compression_uncertainty : standard error of ``measured_compression``
+        (from the scatter of the spots about the fitted metric).
     spots : per spot ``(kx, ky)`` in cycles/pixel, its order (100 or 110),
         the pixel size it alone implies and its strength over the noise.
     message : one line for the terminal.
@@ -75,6 +79,8 @@ class LatticeCalibration:
     measured_compression: float = float("nan")
     measured_compression_axis_deg: float = float("nan")
     principal_pixel_sizes_A: list = field(default_factory=list)
+    metric_px: list = field(default_factory=list)
+    compression_uncertainty: float = float("nan")
     spots: list = field(default_factory=list)
     message: str = ""
 
@@ -302,10 +308,31 @@ def measure_lattice(image, pixel_size: float, tilt_deg: float = 0.0, axis_deg: f
     rows = [[s["k"][0] ** 2, 2 * s["k"][0] * s["k"][1], s["k"][1] ** 2] for s in spots]
     rhs = [1 / (D100_A if s["order"] == 100 else D110_A) ** 2 for s in spots]
     if len(spots) >= 3 and np.linalg.matrix_rank(np.array(rows)) == 3:
-        g = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
+        X, y = np.array(rows), np.array(rhs)
+        g = np.linalg.lstsq(X, y, rcond=None)[0]
         G = np.array([[g[0], g[1]], [g[1], g[2]]])
         lam, vec = np.linalg.eigh(G)
         if lam[0] > 0:
+            cal.metric_px = G.tolist()
+            # standard error of the compression from the residual scatter
+            # (at least a tenth of a Fourier bin on the outermost spot)
+            dof = len(y) - 3
+            floor = 0.1 / (max(ny, nx) * max(np.hypot(*s["k"]) for s in spots))
+            if dof > 0:
+                s2 = float(np.sum((X @ g - y) ** 2) / dof)
+                cov = s2 * np.linalg.pinv(X.T @ X)
+
+                def comp(gg):
+                    ll = np.linalg.eigvalsh(np.array([[gg[0], gg[1]], [gg[1], gg[2]]]))
+                    return math.sqrt(max(ll[0], 0) / ll[1])
+
+                eps = 1e-6 * np.abs(g).max()
+                grad = np.array([(comp(g + eps * e) - comp(g - eps * e)) / (2 * eps)
+                                 for e in np.eye(3)])
+                cal.compression_uncertainty = float(max(math.sqrt(max(grad @ cov @ grad, 0)),
+                                                        floor))
+            else:
+                cal.compression_uncertainty = float(floor)
             # the pixel size each principal direction alone implies (no tilt undone)
             cal.principal_pixel_sizes_A = [float(1 / math.sqrt(lam[1])),
                                            float(1 / math.sqrt(lam[0]))]

@@ -6,6 +6,7 @@ valid); the filtered image is for display and for finding starting positions.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,7 +17,8 @@ from .types import View
 __all__ = [
     "validate_image", "validate_mask", "validate_pixel_size", "check_resolvable",
     "high_pass", "normalize", "estimate_noise_model", "contamination_mask",
-    "slow_background", "Preparation", "prepare_view",
+    "slow_background", "Preparation", "prepare_view", "anisotropy_transform",
+    "resample_affine", "to_original_pixels",
 ]
 
 # Carbon–carbon bond in graphene (Å); images must sample it.
@@ -202,6 +204,104 @@ def slow_background(image, pixel_size: float, mask=None, sigma_A: float = 5.0) -
 
 
 # --------------------------------------------------------------------------
+# lattice anisotropy (scan distortion, or a tilt other than the nominal one)
+
+#: relative anisotropy of the lattice, beyond the tilt's foreshortening, above
+#: which ``prepare_view`` resamples the image (and above 3 standard errors)
+ANISOTROPY_THRESHOLD = 0.02
+
+
+def _sqrtm_spd(A):
+    lam, vec = np.linalg.eigh(np.asarray(A, float))
+    return (vec * np.sqrt(np.clip(lam, 0, None))) @ vec.T
+
+
+def anisotropy_transform(metric_px, tilt_deg: float = 0.0, axis_deg: float = 0.0):
+    """The symmetric 2×2 ``T`` (det 1, (x, y) order) that takes pixel vectors of
+    an image whose lattice has metric ``metric_px`` (see
+    :class:`~napari_grain3d.core.calibrate.LatticeCalibration`) to a grid on
+    which the lattice shows only the tilt's foreshortening (isotropic at no
+    tilt): ``p' = T p``.  Solves ``T G Tᵀ ∝ M Mᵀ`` (``M`` the foreshortening)."""
+    from .calibrate import _foreshortening
+
+    G = np.asarray(metric_px, float)
+    M = _foreshortening(tilt_deg, axis_deg)
+    E = M @ M.T
+    Gh = _sqrtm_spd(G)
+    Ghi = np.linalg.inv(Gh)
+    T = Ghi @ _sqrtm_spd(Gh @ E @ Gh) @ Ghi
+    T = 0.5 * (T + T.T)
+    return T / math.sqrt(np.linalg.det(T))
+
+
+def _centre(shape):
+    return np.array([(shape[1] - 1) / 2.0, (shape[0] - 1) / 2.0])
+
+
+def _resampled_shape(shape, T):
+    """The smallest grid that holds the whole field after ``T`` (about the centre)."""
+    c = _centre(shape)
+    corners = np.array([[-0.5, -0.5], [shape[1] - 0.5, -0.5], [-0.5, shape[0] - 0.5],
+                        [shape[1] - 0.5, shape[0] - 0.5]]) - c
+    ext = np.abs(corners @ np.asarray(T, float).T).max(axis=0)        # half-widths (x, y)
+    return int(math.ceil(2 * ext[1] - 1e-6)), int(math.ceil(2 * ext[0] - 1e-6))
+
+
+def resample_affine(image, mask, T, order: int = 3, shape=None):
+    """Resample ``image`` (NaN = invalid) and ``mask`` (True = excluded, or None) onto the
+    grid ``p' = T (p − c) + c'`` (pixels, (col, row); ``c`` and ``c'`` the centres
+    of the given and of the new field, whose ``shape`` is by default just large
+    enough to hold the whole given field).  Pixels whose interpolation reaches
+    outside the field or into NaN pixels come back NaN; those reaching into
+    masked pixels come back masked, and the mask covers the NaN pixels too.
+    A non-negative image stays non-negative (the spline's undershoot is clipped).
+    Returns ``(image, mask, c, c')``."""
+    img = np.asarray(image, float)
+    shape = tuple(shape) if shape is not None else _resampled_shape(img.shape, T)
+    c, c2 = _centre(img.shape), _centre(shape)
+    Ti = np.linalg.inv(np.asarray(T, float))
+    S = np.array([[0.0, 1.0], [1.0, 0.0]])            # (x, y) ↔ (row, col)
+    A = S @ Ti @ S
+    off = c[::-1] - A @ c2[::-1]
+    finite = np.isfinite(img)
+    fill = np.where(finite, img, np.mean(img[finite]))
+    kw = dict(output_shape=shape, offset=off)
+    out = ndi.affine_transform(fill, A, order=order, mode="nearest", prefilter=True, **kw)
+    ok = ndi.affine_transform(finite.astype(float), A, order=1, mode="constant", cval=0.0,
+                              **kw)
+    if fill.min() >= 0:
+        # the spline overshoots next to sharp peaks: no negative counts from it
+        np.clip(out, 0.0, None, out=out)
+    out[ok < 0.999] = np.nan
+    new_mask = None
+    if mask is not None:
+        m = ndi.affine_transform(np.asarray(mask, float), A, order=1, mode="constant",
+                                 cval=0.0, **kw)
+        new_mask = m > 1e-3
+    else:
+        new_mask = np.zeros(shape, bool)
+    # the corners outside the given field are excluded too (not only NaN), so
+    # that the mask alone says which pixels of the new grid carry data
+    new_mask |= ~np.isfinite(out)
+    return out, new_mask, c, c2
+
+
+def to_original_pixels(positions_A, pixel_size: float, record: dict) -> np.ndarray:
+    """(N, 2) ``(x, y)`` Å of a fit of a prepared view (``atoms.csv``) → ``(col,
+    row)`` pixels of the image as given, undoing the anisotropy correction
+    recorded in ``record`` (``Preparation.record`` or ``fit.json["preparation"]``);
+    without a correction this is ``positions_A / pixel_size``."""
+    px = np.asarray(positions_A, float).reshape(-1, 2) / float(pixel_size)
+    a = (record or {}).get("anisotropy") or {}
+    if not a.get("corrected"):
+        return px
+    T = np.asarray(a["matrix_xy"], float)
+    c = np.asarray(a["centre_px"], float)
+    c2 = np.asarray(a["corrected_centre_px"], float)
+    return (px - c2) @ np.linalg.inv(T).T + c
+
+
+# --------------------------------------------------------------------------
 # the preparation of one view before its fit: every decision, recorded
 
 #: high-pass width (Å) used when a background must go (see ``prepare_view``)
@@ -249,7 +349,7 @@ class Preparation:
 
 def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
                  pixel_size_from: str = "lattice", mask="auto",
-                 background="auto") -> Preparation:
+                 background="auto", anisotropy: str = "off") -> Preparation:
     """Decide, from the image itself, how to fit it; say and record why.
 
     Parameters
@@ -266,6 +366,17 @@ def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
     mask : ``"auto"`` (default) adds the suggested contamination mask to the
         view's own mask; ``"none"`` uses only the view's own mask; a boolean
         array replaces it (true = excluded).
+    anisotropy : ``"auto"``: when the lattice, beyond the tilt's
+        foreshortening, is anisotropic by more than ``ANISOTROPY_THRESHOLD``
+        and by more than 3 standard errors (scan distortion, a wrong tilt),
+        the image (and mask) is resampled onto the grid where it is not, and
+        everything after (pixel size, fit, outputs) is in that corrected frame,
+        recorded in ``record["anisotropy"]`` (map back with
+        :func:`to_original_pixels`).  ``"off"`` (default): measure, record and
+        warn only.  Off by default: on the 6 nm AICrystallographer image (5.8 %
+        anisotropy) the correction left the atoms found within 0.5 Å of
+        AtomNet's unchanged (93.6 % → 93.7 % on the same pixels), and on the
+        4 nm image (5.0 %) gave 99.0 % against 99.2 % uncorrected.
     background : ``"auto"`` (default): counts with no slow background are
         fitted raw (Poisson); anything else (non-count intensities, offsets,
         or a slow background) is fitted high-pass filtered at
@@ -282,6 +393,8 @@ def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
     from .calibrate import choose_pixel_size, measure_lattice
     from .fit2d import FitSettings
 
+    if anisotropy not in ("auto", "off"):
+        raise ValueError(f"anisotropy must be 'auto' or 'off', got {anisotropy!r}")
     if not isinstance(view, View):
         raise TypeError("prepare_view needs a View (image, nominal pixel size, tilt)")
     s = settings or FitSettings()
@@ -333,21 +446,72 @@ def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
                          "lattice": cal.to_dict()}
     msgs.append(f"{name}: pixel size {P:.5f} Å used, {P0:.5f} Å given: {why}")
     msgs.append(f"{name}: {cal.message}")
+    image, used0 = view.image, used
+    rec["anisotropy"] = {"corrected": False, "requested": anisotropy}
     if cal.ok and np.isfinite(cal.measured_compression):
         expect = float(np.cos(np.radians(view.tilt_deg)))
         rec["pixel_size"]["expected_compression"] = expect
-        if abs(cal.measured_compression - expect) > 0.02:
-            w = (f"{name}: the lattice looks compressed to {cal.measured_compression:.3f} "
-                 f"across {(cal.measured_compression_axis_deg + 90) % 180:.0f}° where a "
-                 f"{view.tilt_deg:g}° tilt gives {expect:.3f}: scan distortion or a tilt "
-                 f"other than the nominal one (not corrected; one pixel size for both "
-                 f"directions)")
+        T = anisotropy_transform(cal.metric_px, view.tilt_deg, axis_deg)
+        tl = np.linalg.eigvalsh(T)
+        aniso = float(1 - tl[0] / tl[1])
+        sig = float(cal.compression_uncertainty)
+        big = aniso > ANISOTROPY_THRESHOLD and not aniso <= 3 * sig
+        txt = (f"the lattice looks compressed to {cal.measured_compression:.3f} "
+               f"across {(cal.measured_compression_axis_deg + 90) % 180:.0f}° where a "
+               f"{view.tilt_deg:g}° tilt gives {expect:.3f} (anisotropy {100 * aniso:.1f} ± "
+               f"{100 * sig:.1f} % beyond the tilt): scan distortion or a tilt other than "
+               f"the nominal one")
+        rec["anisotropy"].update(
+            measured_compression=cal.measured_compression,
+            compression_axis_deg=cal.measured_compression_axis_deg,
+            expected_compression=expect, anisotropy=aniso, uncertainty=sig,
+            threshold=ANISOTROPY_THRESHOLD)
+        if big and anisotropy == "auto":
+            image, used, c, c2 = resample_affine(view.image, used, T)
+            try:
+                cal2 = measure_lattice(image, P0, view.tilt_deg, axis_deg, mask=used)
+            except ValueError as exc:
+                from .calibrate import LatticeCalibration
+
+                cal2 = LatticeCalibration(given_pixel_size_A=P0,
+                                          message=f"no lattice measured: {exc}")
+            P, why = choose_pixel_size(cal2, pixel_size_from)
+            rec["anisotropy"].update(
+                corrected=True, matrix_xy=T.tolist(), centre_px=c.tolist(),
+                corrected_centre_px=c2.tolist(), original_shape=list(view.shape),
+                corrected_shape=list(image.shape),
+                frame=("the fit's image is the given one resampled (cubic spline) onto "
+                       "p' = T (p − c) + c', pixels (col, row), c = centre_px of the given "
+                       "field, c' = corrected_centre_px of the corrected_shape field; every "
+                       "output (atoms.csv x_A = col'·P, y_A = row'·P, the image shape, "
+                       "mask.npy) is in that corrected frame; a position maps to the image "
+                       "as given at p = T⁻¹ (p' − c') + c (to_original_pixels)"),
+                after=cal2.to_dict())
+            rec["pixel_size"].update(used_A=P, **{"from": why.split(" ")[0]}, reason=why)
+            rec["mask"]["n_masked_pixels"] = int(used.sum()) if used is not None else 0
+            msgs.append(f"{name}: {txt}: corrected, the image resampled onto an isotropic "
+                        f"grid of {image.shape[0]}×{image.shape[1]} px (T = [[{T[0, 0]:.4f}, "
+                        f"{T[0, 1]:.4f}], [{T[1, 0]:.4f}, {T[1, 1]:.4f}]] about the centre, "
+                        f"(x, y) pixels); positions, mask and image shape are reported in "
+                        f"that corrected frame (fit.json preparation.anisotropy maps back)")
+            msgs.append(f"{name}: after the correction: {cal2.message}; pixel size "
+                        f"{P:.5f} Å used: {why}")
+            cal = cal2
+        elif big:
+            w = f"{name}: {txt} (not corrected: anisotropy {anisotropy!r})"
             rec["pixel_size"]["warning"] = w
+            rec["anisotropy"]["reason"] = "not corrected on request"
             msgs.append("warning: " + w)
+        else:
+            rec["anisotropy"]["reason"] = (
+                f"below {100 * ANISOTROPY_THRESHOLD:g} % or 3 standard errors")
+    finite = np.isfinite(image)
     # 3. background and noise model
     valid = finite & (~used if used is not None else True)
-    counts, why_not = _raw_counts(view.image, valid)
-    slow = slow_background(view.image, P, mask=used)
+    # counts or not: a property of the image as given (interpolation makes non-integers)
+    vfin = np.isfinite(view.image)
+    counts, why_not = _raw_counts(view.image, vfin if used0 is None else vfin & ~used0)
+    slow = slow_background(image, P, mask=used)
     if s.high_pass_A:
         hp, why_bg = float(s.high_pass_A), "high-pass as requested"
     elif background == "none":
@@ -383,5 +547,5 @@ def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
     rec["noise_model"] = noise
     msgs.append(f"{name}: " + (f"high-pass {hp:g} Å" if hp else "no background filter")
                 + f" ({why_bg}); noise model {noise}")
-    out_view = View(view.image, P, mask=used, tilt_deg=view.tilt_deg, name=view.name)
+    out_view = View(image, P, mask=used, tilt_deg=view.tilt_deg, name=view.name)
     return Preparation(out_view, replace(s, high_pass_A=hp, noise=noise), rec, msgs)
