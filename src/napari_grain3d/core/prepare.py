@@ -374,9 +374,12 @@ def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
         recorded in ``record["anisotropy"]`` (map back with
         :func:`to_original_pixels`).  ``"off"`` (default): measure, record and
         warn only.  Off by default: on the 6 nm AICrystallographer image (5.8 %
-        anisotropy) the correction left the atoms found within 0.5 Å of
-        AtomNet's unchanged (93.6 % → 93.7 % on the same pixels), and on the
-        4 nm image (5.0 %) gave 99.0 % against 99.2 % uncorrected.
+        anisotropy) the correction does not raise the atoms found within 0.5 Å
+        of AtomNet's (93.4 % uncorrected; 93.7 % against 93.6 % when the
+        resampled field was cropped to the given shape, 88.9 % with this
+        whole-field grid), and on the 4 nm image (5.0 %) it gave 99.0 %
+        against 99.2 %.  A corrugated sheet also shows as anisotropy, which
+        resampling would wrongly flatten.
     background : ``"auto"`` (default): counts with no slow background are
         fitted raw (Poisson); anything else (non-count intensities, offsets,
         or a slow background) is fitted high-pass filtered at
