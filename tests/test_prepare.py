@@ -151,7 +151,11 @@ def test_prepare_view_background_and_noise_decisions():
     scaled = sv.view.image / sv.view.image.max() * 255.0 - 20.0
     p2 = prepare_view(View(scaled, P))
     assert not p2.record["background"]["counts"]
-    assert p2.settings.high_pass_A == AUTO_HIGH_PASS_A and p2.settings.noise == "gaussian"
+    # ... change the noise model, not the image: no slow background, no filter
+    assert p2.settings.high_pass_A is None and p2.settings.noise == "gaussian"
+    # non-count intensities over a slow background are filtered
+    p2b = prepare_view(View(scaled + 40.0 * bg, P))
+    assert p2b.settings.high_pass_A == AUTO_HIGH_PASS_A and p2b.settings.noise == "gaussian"
     # integers clipped at 255: a picture scaled for display, not counts
     picture = np.clip(np.round(sv.view.image * 12.0), 0, 255)
     assert (picture == 255).mean() > 1e-3

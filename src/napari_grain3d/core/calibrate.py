@@ -390,6 +390,13 @@ def choose_pixel_size(cal: LatticeCalibration, pixel_size_from: str = "lattice",
     if not cal.ok:
         return P0, f"given ({cal.message})"
     dP = cal.pixel_size_A - P0
+    # A corrugated sheet projects a lattice shrunk along its slopes, and the
+    # free metric shows it as anisotropy beyond the tilt's cos β: that much the
+    # mean spacing may be off by too, so the given size stands within it
+    # (relaxed boundaries: 2–5 %; a wrong field of view is usually 5 % or more)
+    excess = abs(cal.measured_compression - np.cos(np.radians(cal.tilt_deg or 0.0)))
+    if np.isfinite(excess):
+        tolerance = max(tolerance, float(excess))
     if abs(dP) > tolerance * P0 and abs(dP) > 3 * cal.uncertainty_A:
         off = (P0 - cal.pixel_size_A) / cal.pixel_size_A
         return cal.pixel_size_A, f"lattice (the given {P0:.5f} Å is {100 * off:+.1f} % off)"

@@ -520,14 +520,19 @@ def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
     elif background == "none":
         hp, why_bg = None, "raw image as requested"
     elif background == "auto":
-        if counts and slow["ratio"] < SLOW_BACKGROUND_RATIO:
-            hp, why_bg = None, (f"raw counts, no slow background (slow range "
-                                f"{100 * slow['ratio']:.0f} % of the atomic contrast)")
+        # only a slow background needs the filter: other intensities than counts
+        # change the noise model, not the image (filtering them cost the
+        # authors' simulated pair 0.01 in height correlation)
+        if slow["ratio"] < SLOW_BACKGROUND_RATIO:
+            hp, why_bg = None, ("raw counts" if counts else
+                                f"intensities are not raw counts ({why_not})") + (
+                f", no slow background (slow range {100 * slow['ratio']:.0f} % of the "
+                f"atomic contrast)")
         else:
             hp = AUTO_HIGH_PASS_A
-            why_bg = ("counts with a slow background (slow range "
-                      f"{100 * slow['ratio']:.0f} % of the atomic contrast)" if counts else
-                      f"intensities are not raw counts: {why_not}")
+            why_bg = (f"a slow background (slow range {100 * slow['ratio']:.0f} % of the "
+                      f"atomic contrast)" + ("" if counts else
+                                              f"; intensities are not raw counts: {why_not}"))
     else:
         try:
             hp = float(background)
