@@ -13,14 +13,14 @@ import pytest
 
 from napari_grain3d.core.compare import deviation_3d, noise_limit_3d, truth_for_model
 from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
-from napari_grain3d.core.geometry import mean_slope, rotation_about_axis
+from napari_grain3d.core.geometry import mean_slope
 from napari_grain3d.core.identify import IdentificationError
 from napari_grain3d.core.pipeline import reconstruct_pair
 from napari_grain3d.core.reconstruct import ReconstructionError, reconstruct_3d
 from napari_grain3d.core.samples import SAMPLE_PROBE
 from napari_grain3d.core.simulate import synthetic_view
-from napari_grain3d.core.structures import (add_bump, add_kink, add_stone_wales, grain_boundary,
-                                            graphene)
+from napari_grain3d.core.structures import (add_bump, add_kink, add_ripple_and_slope,
+                                            add_stone_wales, grain_boundary, graphene)
 from napari_grain3d.core.types import Aberrations, ProbeParams, ViewGeometry
 
 N_PX, P = 256, 0.15625
@@ -166,19 +166,8 @@ def sloped_rippled_kink(slope_deg=5.0, ripple_rms_A=0.35, seed=4):
     ``slope_deg``, a rotation (bond lengths kept) about an in-plane axis 30° from
     the tilt axis, so the slope is mostly across it, where two views cannot tell
     it from a tilt error."""
-    st = structure("kink")
-    rng = np.random.default_rng(seed)
-    xy = st.positions[:, :2]
-    z = np.zeros(len(xy))
-    for _ in range(4):
-        k = rng.normal(size=2)
-        k *= 2 * np.pi / rng.uniform(15.0, 30.0) / np.linalg.norm(k)
-        z += np.cos(xy @ k + rng.uniform(0, 2 * np.pi))
-    st.positions[:, 2] += z * ripple_rms_A / z.std()
-    c = st.positions.mean(axis=0)
-    st.positions[:] = (st.positions - c) @ rotation_about_axis(slope_deg, AXIS + 30.0).T + c
-    st.positions[:, 2] -= st.positions[:, 2].mean()
-    return st
+    return add_ripple_and_slope(structure("kink"), slope_deg, ripple_rms_A,
+                                AXIS + 30.0, seed)
 
 
 def test_sloped_rippled_boundary_within_1_15_of_the_limit_with_the_default_gauge():

@@ -105,20 +105,9 @@ class Pair:
 def sloped_rippled(st, slope_deg, ripple_rms, seed=4):
     """Ripple the sheet (four plane waves, ``ripple_rms`` Å rms), then rotate it
     by ``slope_deg`` about an in-plane axis 30° from the tilt axis."""
-    from napari_grain3d.core.geometry import rotation_about_axis
+    from napari_grain3d.core.structures import add_ripple_and_slope
 
-    rng = np.random.default_rng(seed)
-    xy = st.positions[:, :2]
-    z = np.zeros(len(xy))
-    for _ in range(4):
-        k = rng.normal(size=2)
-        k *= 2 * np.pi / rng.uniform(15.0, 30.0) / np.linalg.norm(k)
-        z += np.cos(xy @ k + rng.uniform(0, 2 * np.pi))
-    st.positions[:, 2] += z * ripple_rms / z.std()
-    c = st.positions.mean(axis=0)
-    st.positions[:] = (st.positions - c) @ rotation_about_axis(slope_deg, AXIS + 30.0).T + c
-    st.positions[:, 2] -= st.positions[:, 2].mean()
-    return st
+    return add_ripple_and_slope(st, slope_deg, ripple_rms, AXIS + 30.0, seed)
 
 
 def _views_of(st, size, peak, background, name):

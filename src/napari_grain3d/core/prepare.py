@@ -508,9 +508,7 @@ def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
         else:
             rec["anisotropy"]["reason"] = (
                 f"below {100 * ANISOTROPY_THRESHOLD:g} % or 3 standard errors")
-    finite = np.isfinite(image)
     # 3. background and noise model
-    valid = finite & (~used if used is not None else True)
     # counts or not: a property of the image as given (interpolation makes non-integers)
     vfin = np.isfinite(view.image)
     counts, why_not = _raw_counts(view.image, vfin if used0 is None else vfin & ~used0)

@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 __all__ = ["Structure", "graphene", "grain_boundary", "misorientation_of",
-           "add_kink", "add_bump", "add_stone_wales", "graphene_cell", "tilt_bicrystal",
+           "add_ripple_and_slope", "add_kink", "add_bump", "add_stone_wales", "graphene_cell", "tilt_bicrystal",
            "fold_periodic", "periodic_images", "add_dimer", "add_vacancy", "add_flower"]
 
 A_GRAPHENE = 2.46          # lattice constant, Å
@@ -387,4 +387,32 @@ def add_flower(structure: Structure, centre=None) -> Structure:
     R = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
     s.positions[core, :2] = c + d[core] @ R.T
     s.info.update(kind="flower", defect_centre=[float(c[0]), float(c[1])])
+    return s
+
+
+def add_ripple_and_slope(structure: Structure, slope_deg: float, ripple_rms_A: float,
+                         slope_axis_deg: float = 0.0, seed: int = 0) -> Structure:
+    """A rippled, sloped field of view, as real samples are.
+
+    Adds four plane-wave ripples (wavelengths 15–30 Å, random directions and
+    phases) scaled to ``ripple_rms_A`` rms in z, then rotates the whole sheet
+    by ``slope_deg`` about the in-plane axis at ``slope_axis_deg`` (degrees
+    from +x toward +y), so that bond lengths are kept; mean height 0.
+    """
+    from .geometry import rotation_about_axis
+
+    s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
+    rng = np.random.default_rng(seed)
+    xy = s.positions[:, :2]
+    z = np.zeros(len(xy))
+    for _ in range(4):
+        k = rng.normal(size=2)
+        k *= 2 * np.pi / rng.uniform(15.0, 30.0) / np.linalg.norm(k)
+        z += np.cos(xy @ k + rng.uniform(0, 2 * np.pi))
+    if ripple_rms_A > 0:
+        s.positions[:, 2] += z * ripple_rms_A / z.std()
+    c = s.positions.mean(axis=0)
+    s.positions[:] = (s.positions - c) @ rotation_about_axis(slope_deg, slope_axis_deg).T + c
+    s.positions[:, 2] -= s.positions[:, 2].mean()
+    s.info.update(slope_deg=float(slope_deg), ripple_rms_A=float(ripple_rms_A))
     return s
