@@ -272,8 +272,7 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
                 f"shift {r.shift[0]:.1f}, {r.shift[1]:.1f} Å) fits as well within the scatter "
                 f"({r.score:+.0f} atoms wrong; a periodic boundary, or a symmetric defect). "
                 f"The smaller rotation and the larger overlap were taken; check the pairs.")
-    anchor_seeds = None
-    pairs = _grow(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u, drift_A, anchor_seeds)
+    pairs = _grow(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u, drift_A)
     if len(pairs) < 3:
         raise IdentificationError(
             f"only {len(pairs)} atoms could be identified in both views: the views may "
@@ -281,7 +280,7 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
             f"({axis_deg}°) are far from the truth")
     M, t = _affine(p1[pairs[:, 0]], p2[pairs[:, 1]])
     # second pass with the fitted map picks up islands cut off by masks
-    pairs = _grow(p1, p2, net1, net2, el1, el2, M, t, tol_A, u, drift_A, None, pairs)
+    pairs = _grow(p1, p2, net1, net2, el1, el2, M, t, tol_A, u, drift_A, pairs)
     # atoms the bonds did not reach (a bond missing in one view's network):
     # placed from their matched neighbours, wherever they are
     pairs = _fill_holes(p1, p2, el1, el2, M, t, tol_A, u, drift_A, pairs)
@@ -356,8 +355,7 @@ def _along_axis(p1, p2, M, t, u):
     return (np.atleast_2d(p2 - t) @ np.linalg.inv(M).T - np.atleast_2d(p1)) @ u
 
 
-def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, u, drift_A, seed_points=None,
-          pairs=None):
+def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, u, drift_A, pairs=None):
     """Match atoms along bonds from seeds, breadth first."""
     adj1, adj2 = net1.neighbours(), net2.neighbours()
     Minv = np.linalg.inv(M)
@@ -374,9 +372,6 @@ def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, u, drift_A, seed_points=None,
     back, _ = cKDTree(mapped).query(p2[nn])
     # seeds: mutual nearest atoms that land well within tolerance
     ok = (d < tol) & el1 & el2[nn] & np.isclose(back, d) & (np.abs(q2[nn] - q1) < drift_A)
-    if seed_points is not None:
-        near, _ = cKDTree(seed_points).query(p1)
-        ok &= near < 4.0
     order = np.argsort(d)
     queue = deque()
     for i in order:
@@ -384,7 +379,7 @@ def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, u, drift_A, seed_points=None,
             continue
         j = nn[i]
         if part1[i] < 0 and part2[j] < 0 and _bonds_agree(i, j, p1, p2, adj1, adj2, M, tol):
-            if seed_points is not None or not _has_matched_neighbour(i, adj1, part1):
+            if not _has_matched_neighbour(i, adj1, part1):
                 part1[i], part2[j] = j, i
                 queue.append(i)
     queue.extend(np.nonzero(part1 >= 0)[0])
