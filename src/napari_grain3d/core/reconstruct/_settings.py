@@ -6,6 +6,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..identify import EDGE_A
+
 N_GEOM = 6      # β2, φ, ψ2, ln s2, t2x, t2y
 
 
@@ -25,7 +27,8 @@ class ReconstructSettings:
     image_phase : run phase 2 (fit against both images).
     fit_aberrations : refine each view's probe in phase 2.
     edge_A : atoms closer than this to an image edge or a masked pixel are
-        background, not model (their positions are poorly pinned).
+        background, not model (their positions are poorly pinned); 0.5 Å
+        (``identify.EDGE_A``).
     min_pairs : fewer identified atoms than this is an error.
     min_matched_fraction : identifying fewer of the atoms in the overlap than
         this is a failed identification (an error, not a flat model).
@@ -61,7 +64,7 @@ class ReconstructSettings:
     refine_geometry: bool = True
     image_phase: bool = True
     fit_aberrations: bool = True
-    edge_A: float = 1.5
+    edge_A: float = EDGE_A
     min_pairs: int = 20
     min_matched_fraction: float = 0.5
     outlier_chi2: float = 25.0
@@ -84,7 +87,9 @@ class ReconstructSettings:
             if not np.isfinite(v):
                 raise ValueError(f"{name} must be a finite angle in degrees, got {v!r}")
         if abs(self.tilt1_deg) >= 80 or abs(self.tilt2_deg) >= 80:
-            raise ValueError("tilts must be within ±80° (the projection degenerates)")
+            raise ValueError(f"tilts must be within ±80°, got {self.tilt1_deg:g}° and "
+                             f"{self.tilt2_deg:g}° (the projection degenerates): give the "
+                             f"goniometer's tilts in degrees")
         if abs(self.tilt2_deg - self.tilt1_deg) < 1.0:
             raise ValueError(
                 f"the tilts differ by {abs(self.tilt2_deg - self.tilt1_deg):.2g}°: two views "
