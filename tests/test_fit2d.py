@@ -44,6 +44,23 @@ def test_reports_uncertainties_trace_and_parameters(small_gb_fit):
     assert m.params["pixel_size_A"] == P_SMALL
 
 
+def test_common_offset_of_the_atoms_is_as_uncertain_as_reported(small_gb, small_gb_fit):
+    # the probe's odd aberrations move every atom's image alike: the fit reports
+    # how well the whole set's position is known, a part of each atom's σ
+    m = small_gb_fit
+    C = np.asarray(m.params["position_common_cov_A2"])
+    sd = np.asarray(m.params["position_common_sd_A"])
+    assert C.shape == (2, 2) and np.allclose(np.sqrt(np.diag(C)), sd)
+    assert np.all(sd > 0) and np.all(sd < np.median(m.uncertainties, axis=0))
+    ds = score(small_gb, m)
+    sel = in_field(small_gb.truth_A[ds.match.pairs[:, 0]], P_SMALL, m.image_shape, 0.5)
+    offset = ds.match.errors[sel].mean(axis=0)
+    # the set's mean error against the truth: one draw of N(0, C) plus the atoms'
+    # own noise averaged over N (small); χ²(2) beyond 13.8 has probability 0.1 %
+    own = np.mean(m.uncertainties[ds.match.pairs[sel, 1]] ** 2, axis=0) / sel.sum()
+    assert offset @ np.linalg.solve(C + np.diag(own), offset) < 13.8
+
+
 def test_same_seed_same_result():
     sv = small_view(n_px=96, seed=5)
     a = fit_atoms_2d(sv.view, FitSettings(probe=START, seed=7, max_rounds=1))

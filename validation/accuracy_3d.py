@@ -170,8 +170,8 @@ def crlb_at_truth(sv):
     probe and dose (probe refined too, as in the fit)."""
     s = FitSettings(probe=sv.probe, noise="poisson")
     prob = fit2d._Problem(sv.view, s)
-    sig, _ = fit2d._uncertainties(prob, sv.truth_px, sv.amplitudes, sv.background,
-                                  prob.probe_vector(sv.probe), True)
+    sig, _, _ = fit2d._uncertainties(prob, sv.truth_px, sv.amplitudes, sv.background,
+                                     prob.probe_vector(sv.probe), True)
     H, W = sv.view.shape
     m = 1.5 / sv.view.pixel_size
     px = sv.truth_px

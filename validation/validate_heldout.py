@@ -192,7 +192,22 @@ def read_outputs(outdir: Path):
 # --------------------------------------------------------------------------- #
 # Scoring
 # --------------------------------------------------------------------------- #
-def score_2d(truth_A, found, sigma, P, shape):
+def efficient_ratio(sigma, common_cov, n=2000, seed=0):
+    """What an efficient, unbiased fit would score: the ratio mean |Δ| / mean
+    E|Δ| of errors drawn from the fit's own covariance (one common offset
+    ~ N(0, common_cov) shared by all atoms, plus each atom's remaining
+    independent part).  Returns (median, 95th percentile, P(ratio ≤ 1.2))."""
+    rng = np.random.default_rng(seed)
+    C = np.asarray(common_cov, float)
+    own = np.sqrt(np.clip(sigma**2 - np.diag(C), 0, None))
+    e_mean = np.mean(np.sqrt(np.pi / 2 * np.mean(sigma**2, axis=1)))
+    c = rng.multivariate_normal(np.zeros(2), C, size=n)
+    r = np.array([np.mean(np.hypot(*(ci + rng.normal(size=own.shape) * own).T)) / e_mean
+                  for ci in c])
+    return float(np.median(r)), float(np.quantile(r, 0.95)), float(np.mean(r <= 1.2))
+
+
+def score_2d(truth_A, found, sigma, P, shape, common_cov=None):
     ds = detection_score(truth_A, found, P, shape, tolerance_A=TOL_2D)
     pairs = ds.match.pairs
     sel = in_field(truth_A[pairs[:, 0]], P, shape, 0.5)
@@ -207,10 +222,19 @@ def score_2d(truth_A, found, sigma, P, shape):
     # limit holds known.  So also the deviation with the common shift removed.
     shift = err.mean(axis=0) if len(err) else np.zeros(2)
     mean_rel = float(np.mean(np.hypot(*(err - shift).T))) if len(err) else float("nan")
-    return dict(recall=ds.recall, precision=ds.precision, n_truth=ds.n_truth,
-                n_found=ds.n_found, mean_dev_A=mean_err, mean_crlb_A=mean_crb,
-                ratio=mean_err / mean_crb, common_shift_A=[float(v) for v in shift],
-                mean_dev_rel_A=mean_rel, ratio_rel=mean_rel / mean_crb)
+    out = dict(recall=ds.recall, precision=ds.precision, n_truth=ds.n_truth,
+               n_found=ds.n_found, mean_dev_A=mean_err, mean_crlb_A=mean_crb,
+               ratio=mean_err / mean_crb, common_shift_A=[float(v) for v in shift],
+               mean_dev_rel_A=mean_rel, ratio_rel=mean_rel / mean_crb)
+    if common_cov is not None and len(err):
+        # is the common offset as uncertain as the fit says?  d² ~ χ²(2) if so
+        C = np.asarray(common_cov, float)
+        out["common_sd_pred_A"] = [float(v) for v in np.sqrt(np.diag(C))]
+        out["common_d2"] = float(shift @ np.linalg.solve(C, shift))
+        med, q95, p = efficient_ratio(crb, C)
+        out.update(efficient_ratio_median=med, efficient_ratio_q95=q95,
+                   efficient_p_pass=p)
+    return out
 
 
 def true_views(rec, truth, Z, expected, geoms):
@@ -293,7 +317,10 @@ def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
         # one: detection is scored in image pixels (at the nominal size), and the
         # pixel size used is recorded
         f = P / used[k - 1]
-        sc = score_2d(t2d[k - 1], found * f, sig * f, P, shape)
+        fp = report.get("params", {}).get(f"fit2d_view{k}", {})
+        cc = fp.get("position_common_cov_A2")
+        sc = score_2d(t2d[k - 1], found * f, sig * f, P, shape,
+                      None if cc is None else np.asarray(cc) * f**2)
         row.update({f"v{k}_{key}": val for key, val in sc.items()})
         row[f"v{k}_pixel_size_used_A"] = used[k - 1]
     # 3D
@@ -348,6 +375,10 @@ def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
     row["true_theta_deg"] = ref.theta_deg if ref.theta_deg is not None else info.get("theta_deg")
     row["true_kink_deg"] = (ref.kink_angle_deg if ref.kink_angle_deg is not None
                             else info.get("kink_deg"))
+    # and on the true positions of exactly the model's atoms: what the 3D errors
+    # alone do to α (the overlap's reference also differs in which atoms it has)
+    same = analyze_boundary(truth_m[ok]) if ok.sum() > 60 else None
+    row["true_kink_same_atoms_deg"] = None if same is None else same.kink_angle_deg
     row["tilt2_refined_deg"] = report.get("tilt2_deg")
     row["registration"] = json.dumps(report.get("identification", {}).get("registration"))[:200] \
         if isinstance(report.get("identification"), dict) else None

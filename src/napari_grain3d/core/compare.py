@@ -175,7 +175,7 @@ def noise_limit_3d(synthetic_views, truth_3d, geometries, n_draws=400, seed=0) -
     H = 0.0
     for sv, g in zip(synthetic_views, geometries):
         prob = _Problem(sv.view, FitSettings(probe=sv.probe, noise="poisson"))
-        sig, _ = _uncertainties(prob, np.ascontiguousarray(sv.truth_px, float),
+        sig, _, _ = _uncertainties(prob, np.ascontiguousarray(sv.truth_px, float),
                                 np.ascontiguousarray(sv.amplitudes, float), sv.background,
                                 prob.probe_vector(sv.probe), with_probe=False)
         _, nn = cKDTree(sv.truth_A).query(g.project(truth_3d))

@@ -180,14 +180,19 @@ def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
     table = prob.table(pvec)
     sigma = prob.loss(prob.model(pos, amp, bg, table))
     if len(pos):
-        sig, probe_sig = _uncertainties(prob, pos, amp, bg, pvec, with_probe)
+        sig, probe_sig, common = _uncertainties(prob, pos, amp, bg, pvec, with_probe)
     else:
-        sig, probe_sig = np.zeros((0, 2)), {}
+        sig, probe_sig, common = np.zeros((0, 2)), {}, None
     Zs = np.full(len(pos), 6)
     scale = float(np.median(amp / 6.0 ** s.gamma)) if len(amp) else float("nan")
     params = s.to_dict()
     params.update(mode=mode, noise_model=prob.noise, pixel_size_A=prob.P,
                   image_shape=list(prob.data.shape), n_valid_pixels=prob.n_valid)
+    if common is not None:
+        # where the whole atom set sits is known less well than where its atoms
+        # sit relative to each other (coma shifts every atom's image alike)
+        params["position_common_cov_A2"] = common.tolist()
+        params["position_common_sd_A"] = np.sqrt(np.diag(common)).tolist()
     # graphene's 1.42 Å bond checks the pixel size the user gave; the longest of
     # an atom's three bonds, as a tilt shortens only those across its axis
     if len(pos) > 10:

@@ -14,7 +14,9 @@ UNCERTAINTY_RTOL = 3e-3   # CG tolerance of the Schur solves (their error enters
 
 
 def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
-    """Cramér–Rao standard deviations: per atom (col, row) and of the probe params."""
+    """Cramér–Rao standard deviations: per atom (col, row), of the probe params,
+    and (with the probe free) the 2×2 covariance (Å²) of the atoms' common offset,
+    which is part of each atom's uncertainty (None with the probe known)."""
     table = prob.table(pvec, derivatives=True)
     pos = np.ascontiguousarray(pos, float)
     amp = np.ascontiguousarray(amp, float)
@@ -50,7 +52,7 @@ def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
             sig[i] = np.sqrt(np.abs(np.diag(C)[3 * a:3 * a + 2]))
         except np.linalg.LinAlgError:
             pass
-    probe_sig = {}
+    probe_sig, common = {}, None
     if with_probe:
         # Exact Schur complement of the atoms (coupled to each other through
         # overlapping footprints): the probe's uncertainty includes every
@@ -70,6 +72,11 @@ def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
             Xa = X.T.reshape(N, 3, len(G))[:, :2, :]
             extra = np.einsum("nag,gh,nah->na", Xa, cov, Xa)
             sig = np.sqrt(sig**2 + extra)
+            # the part every atom shares: the whole set's position (coma moves
+            # all atom images alike), the covariance of the atoms' mean offset
+            # (the atoms' own noise averages out over N)
+            Xm = Xa.mean(axis=0)
+            common = Xm @ cov @ Xm.T * prob.P**2
         except np.linalg.LinAlgError:
             probe_sig = {}
-    return sig * prob.P, probe_sig
+    return sig * prob.P, probe_sig, common
