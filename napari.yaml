@@ -25,6 +25,9 @@ contributions:
     - id: napari-grain3d.analyze
       python_name: napari_grain3d._widgets:AnalyzeWidget
       title: "5. Analyze"
+    - id: napari-grain3d.all_stages
+      python_name: napari_grain3d._widgets:AllStagesWidget
+      title: "All stages"
     - id: napari-grain3d.get_reader
       python_name: napari_grain3d._reader:get_reader
       title: Open a napari-grain3d analysis folder or .extxyz model
@@ -56,6 +59,8 @@ contributions:
       display_name: "4. Reconstruct 3D"
     - command: napari-grain3d.analyze
       display_name: "5. Analyze"
+    - command: napari-grain3d.all_stages
+      display_name: "All stages"
   sample_data:
     - command: napari-grain3d.sample_grain_boundary
       key: grain_boundary

@@ -1,7 +1,7 @@
 """``grain3d``: the command line over the public API.
 
-    grain3d fit2d IMAGE --pixel-size P [--mask auto|none|MASK] [--seed S] -o OUTDIR
-    grain3d reconstruct VIEW1 VIEW2 --pixel-size P [--pixel-size2 P2] --tilt1 B1
+    grain3d fit2d IMAGE [--pixel-size P] [--mask auto|none|MASK] [--seed S] -o OUTDIR
+    grain3d reconstruct VIEW1 VIEW2 [--pixel-size P] [--pixel-size2 P2] --tilt1 B1
             --tilt2 B2 --tilt-axis PHI [--mask1 auto|none|M1] [--mask2 ...] [--seed S] -o OUTDIR
 
 Before fitting, each image is prepared from what it shows (and every decision
@@ -19,13 +19,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 from .core.fit2d import FitSettings, fit_atoms_2d
-from .core.io import read_image, read_mask, write_model2d
+from .core.io import read_image_calibrated, read_mask, resolve_pixel_size, write_model2d
 from .core.types import Aberrations, ProbeParams, View
 
 
@@ -114,43 +113,93 @@ def _say(lines):
         print(line, file=sys.stderr)
 
 
-def _progress(quiet):
-    t0 = time.perf_counter()
+def _progress(args):
+    """A progress bar per stage on a terminal; a log line per step with
+    ``--verbose`` or when stderr is not a terminal; nothing with ``-q``
+    (see :mod:`napari_grain3d._terminal`)."""
+    from ._terminal import progress_reporter
 
-    def report(p):
-        if p.phase == "prepare":               # decisions, printed even with -q
-            print(p.message, file=sys.stderr)
-        elif not quiet:
-            print(f"  [{time.perf_counter() - t0:6.1f} s] {p.phase:<10} σ = {p.sigma:12.1f}  "
-                  f"atoms = {p.n_atoms:5d}  {p.message}", file=sys.stderr)
-    return report
+    return progress_reporter(quiet=args.quiet, verbose=getattr(args, "verbose", False))
+
+
+def _add_verbosity_args(p):
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_true", help="no progress (decisions are "
+                   "still printed)")
+    g.add_argument("-v", "--verbose", action="store_true",
+                   help="a log line per step instead of a progress bar per stage (the "
+                        "default when stderr is not a terminal)")
+
+
+def _check_output(path):
+    """Refuse, before any work and without creating anything, an output folder
+    that cannot be made or written (a fit is not lost to it at the end)."""
+    import os
+
+    p = Path(path).absolute()
+    for q in (p, *p.parents):
+        if not q.exists():
+            continue
+        fix = "choose an output folder you can write to (-o)"
+        if not q.is_dir():
+            raise ValueError(f"cannot write {path}: {q} is a file, not a folder; {fix}")
+        if not os.access(q, os.W_OK | os.X_OK):
+            raise ValueError(f"cannot write {path}: {q} is not writable (permission "
+                             f"denied); {fix}")
+        return
 
 
 def cmd_fit2d(args) -> int:
     from .core.prepare import prepare_view
 
-    image = read_image(args.image)
+    _check_output(args.output)
+    image, calibration = read_image_calibrated(args.image)
+    P, p_rec, p_msgs = resolve_pixel_size(args.pixel_size, calibration,
+                                          name=Path(args.image).name)
+    _say(p_msgs)
     mask = _mask_arg(args.mask, np.shape(image))
-    view = View(image, args.pixel_size, mask=None if isinstance(mask, str) else mask,
+    view = View(image, P, mask=None if isinstance(mask, str) else mask,
                 tilt_deg=args.tilt, name=Path(args.image).name)
     prep = prepare_view(view, _settings_from(args), axis_deg=args.tilt_axis,
                         pixel_size_from=args.pixel_size_from, mask=mask,
                         background=args.high_pass)
     _say(prep.messages)
-    model = fit_atoms_2d(prep.view, prep.settings, progress=_progress(args.quiet))
+    progress = _progress(args)
+    try:
+        model = fit_atoms_2d(prep.view, prep.settings, progress=progress)
+    finally:
+        progress.close()
     out = Path(args.output)
+    p_used = _pixel_size_record(p_rec, prep.record)
     paths = write_model2d(model, out, extra={
         "command": "grain3d fit2d", "image": str(args.image),
         "mask": args.mask if args.mask in ("auto", "none") else str(args.mask),
-        "mask_file": "mask.npy", "preparation": prep.record})
+        "mask_file": "mask.npy", "preparation": prep.record,
+        "pixel_size_calibration": p_used})
     paths["mask"] = _write_mask(prep.view.mask if prep.view.mask is not None
                                 else np.zeros(view.shape, bool), out / "mask.npy")
     rec = prep.record
     print(f"{model.n_atoms} atoms, residual {model.sigma:.1f} "
           f"({model.params['noise_model']}), pixel size {prep.view.pixel_size:.5f} Å "
-          f"({rec['pixel_size']['from']}), {100 * rec['mask']['masked_fraction']:.1f} % "
+          f"({p_used['from']}), {100 * rec['mask']['masked_fraction']:.1f} % "
           f"masked, {model.runtime_s:.1f} s -> {paths['atoms']}")
     return 0
+
+
+def _pixel_size_record(chosen, prep_record):
+    """Where the pixel size came from, for fit.json / report.json: the given
+    one, the file's (unit and value), the lattice's, and the one used."""
+    ps = (prep_record or {}).get("pixel_size", {})
+    lat = ps.get("lattice") or {}
+    used_from = ps.get("from", chosen["from"])
+    return {"used_A": ps.get("used_A", chosen["used_A"]),
+            "from": "lattice" if used_from == "lattice" else chosen["from"],
+            "given_A": chosen["given_A"], "file": chosen["file"],
+            "nominal_A": chosen["used_A"], "nominal_from": chosen["from"],
+            "given_vs_file": chosen.get("given_vs_file"),
+            "lattice_A": lat.get("pixel_size_A") if lat.get("ok") else None,
+            "lattice_uncertainty_A": lat.get("uncertainty_A") if lat.get("ok") else None,
+            "lattice_requested": ps.get("requested")}
 
 
 def cmd_reconstruct(args) -> int:
@@ -158,11 +207,19 @@ def cmd_reconstruct(args) -> int:
     from .core.pipeline import reconstruct_pair
     from .core.reconstruct import ReconstructSettings
 
-    views, auto = [], []
-    for k, (img, msk, P) in enumerate(((args.view1, args.mask1, args.pixel_size),
-                                       (args.view2, args.mask2,
-                                        args.pixel_size2 or args.pixel_size)), 1):
-        image = read_image(img)
+    _check_output(args.output)
+    views, auto, p_recs = [], [], []
+    for k, (img, msk, given, opt) in enumerate((
+            (args.view1, args.mask1, args.pixel_size, "--pixel-size"),
+            (args.view2, args.mask2,
+             args.pixel_size2 if args.pixel_size2 is not None else args.pixel_size,
+             "--pixel-size2" if args.pixel_size2 is not None else "--pixel-size2 (or "
+             "--pixel-size)")), 1):
+        image, calibration = read_image_calibrated(img)
+        P, p_rec, p_msgs = resolve_pixel_size(given, calibration,
+                                              name=f"view {k} ({Path(img).name})", option=opt)
+        _say(p_msgs)
+        p_recs.append(p_rec)
         mask = _mask_arg(msk, np.shape(image))
         auto.append(mask == "auto" if isinstance(mask, str) else False)
         tilt = args.tilt1 if k == 1 else args.tilt2
@@ -174,11 +231,17 @@ def cmd_reconstruct(args) -> int:
                                    tilt_gauge=args.tilt_gauge,
                                    tilt_accuracy_deg=args.tilt_accuracy,
                                    add_atoms=not args.no_add_atoms)
-    rec = reconstruct_pair(*views, settings=settings, seed=args.seed,
-                           fit_settings=_settings_from(args), progress=_progress(args.quiet),
-                           pixel_size_from=args.pixel_size_from, auto_mask=tuple(auto),
-                           background=args.high_pass)
-    paths = write_reconstruction(rec, args.output)
+    progress = _progress(args)
+    try:
+        rec = reconstruct_pair(*views, settings=settings, seed=args.seed,
+                               fit_settings=_settings_from(args), progress=progress,
+                               pixel_size_from=args.pixel_size_from, auto_mask=tuple(auto),
+                               background=args.high_pass)
+    finally:
+        progress.close()
+    preps = {p.get("view"): p for p in rec.preparation}
+    paths = write_reconstruction(rec, args.output, extra={"pixel_size_calibration": {
+        f"view{k}": _pixel_size_record(r, preps.get(k)) for k, r in enumerate(p_recs, 1)}})
     for k, v in ((1, rec.view1), (2, rec.view2)):
         paths[f"mask{k}"] = _write_mask(v.mask if v.mask is not None
                                         else np.zeros(v.shape, bool),
@@ -219,6 +282,7 @@ def cmd_demo(args) -> int:
     from .core.pipeline import reconstruct_pair
     from .core.samples import sample_pair
 
+    _check_output(args.output)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     pair = sample_pair()
@@ -231,9 +295,13 @@ def cmd_demo(args) -> int:
           f"about {pair.axis_deg:g}°; θ = {st.info['theta_deg']:.1f}°, kink "
           f"{st.info['kink_deg']:g}°", file=sys.stderr)
     fit = FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=v1.probe.aberrations.C30)))
-    rec = reconstruct_pair(v1.view, v2.view, tilt1_deg=pair.tilt1_deg,
-                           tilt2_deg=pair.tilt2_deg, axis_deg=pair.axis_deg, seed=args.seed,
-                           fit_settings=fit, progress=_progress(args.quiet))
+    progress = _progress(args)
+    try:
+        rec = reconstruct_pair(v1.view, v2.view, tilt1_deg=pair.tilt1_deg,
+                               tilt2_deg=pair.tilt2_deg, axis_deg=pair.axis_deg,
+                               seed=args.seed, fit_settings=fit, progress=progress)
+    finally:
+        progress.close()
     truth, ok = truth_for_model(rec.model, rec.model1.positions, st.positions,
                                 pair.tilt1_deg, pair.axis_deg)
     dev = deviation_3d(rec.model.positions[ok], truth[ok])
@@ -277,8 +345,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     f = sub.add_parser("fit2d", help="fit atoms (and the probe) to one image")
     f.add_argument("image", help="2D image: .npy or TIFF (other formats via rosettasciio)")
-    f.add_argument("--pixel-size", type=float, required=True,
-                   help="nominal Å per pixel (field of view / pixels); checked on the lattice")
+    f.add_argument("--pixel-size", type=float, default=None,
+                   help="nominal Å per pixel (field of view / pixels); checked on the lattice. "
+                        "Optional when the file carries a calibration (DM3/DM4, EMD, hspy, "
+                        "TIFF resolution): given, it wins and a >1 %% disagreement is reported")
     f.add_argument("--tilt", type=float, default=0.0,
                    help="sample tilt of the image, ° (its foreshortening is undone when the "
                         "lattice is measured)")
@@ -290,8 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start from image peaks (default) or from no atoms (paper)")
     f.add_argument("--noise", choices=["auto", "poisson", "gaussian"], default="auto",
                    help="noise model: Poisson for raw counts, Gaussian otherwise (auto)")
-    f.add_argument("-q", "--quiet", action="store_true", help="no progress (decisions are "
-                   "still printed)")
+    _add_verbosity_args(f)
     _add_preparation_args(f, ["--mask"])
     _add_probe_args(f)
     f.set_defaults(func=cmd_fit2d)
@@ -299,9 +368,12 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("reconstruct", help="3D structure from two images at different tilts")
     r.add_argument("view1", help="image 1 (.npy, TIFF, or via rosettasciio); NaN = masked")
     r.add_argument("view2", help="image 2, the same area at another tilt")
-    r.add_argument("--pixel-size", type=float, required=True, help="Å per pixel of image 1")
+    r.add_argument("--pixel-size", type=float, default=None,
+                   help="Å per pixel of image 1 (and of image 2 without --pixel-size2); "
+                        "optional when the file carries a calibration")
     r.add_argument("--pixel-size2", type=float, default=None,
-                   help="Å per pixel of image 2 (default: the same)")
+                   help="Å per pixel of image 2 (default: --pixel-size, else image 2's "
+                        "file calibration)")
     r.add_argument("--tilt1", type=float, required=True, help="sample tilt of image 1, °")
     r.add_argument("--tilt2", type=float, required=True, help="sample tilt of image 2, °")
     r.add_argument("--tilt-axis", type=float, required=True,
@@ -323,7 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-add-atoms", action="store_true",
                    help="do not add atoms that one view's 2D fit missed where both images "
                         "need them")
-    r.add_argument("-q", "--quiet", action="store_true")
+    _add_verbosity_args(r)
     _add_preparation_args(r, ["--mask1", "--mask2"])
     _add_probe_args(r)
     r.set_defaults(func=cmd_reconstruct)
@@ -331,7 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="run the pipeline on the bundled synthetic sample")
     d.add_argument("-o", "--output", default="grain3d-demo", help="output folder")
     d.add_argument("--seed", type=int, default=0)
-    d.add_argument("-q", "--quiet", action="store_true")
+    _add_verbosity_args(d)
     d.set_defaults(func=cmd_demo)
     return ap
 
@@ -343,6 +415,24 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError, TypeError) as exc:
         print(f"grain3d {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:          # the output folder (reading errors are ValueErrors)
+        name = str(exc.filename or "")
+        out = Path(getattr(args, "output", None) or ".").resolve()
+        where = Path(name).resolve() if name else None
+        if where is not None and (where == out or out in where.parents
+                                  or where in out.parents):
+            msg = (f"cannot write {name}: {exc.strerror or exc}; choose an output folder "
+                   f"you can write to (-o)")
+        else:
+            msg = f"{name + ': ' if name else ''}{exc.strerror or exc}"
+        print(f"grain3d {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        # results are written only at the end, each file atomically: an
+        # interrupted run leaves the output folder as it was
+        print(f"\ngrain3d {args.command}: interrupted; no results were written (those of "
+              f"an earlier run are untouched)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -86,3 +86,25 @@ def wrapped_label():
     lab.native.setWordWrap(True)
     lab.native.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Preferred)
     return lab
+
+
+def fit_table(table):
+    """Size a magicgui Table to what it holds: each column as wide as its widest
+    text (the last one takes the rest), no row numbers, and as tall as its rows,
+    so neither scroll bar is ever needed.  Call again after the values change."""
+    from qtpy.QtWidgets import QHeaderView
+
+    t = getattr(table, "native", table)
+    t.verticalHeader().setVisible(False)
+    t.setWordWrap(False)
+    h = t.horizontalHeader()
+    for c in range(t.columnCount()):
+        h.setSectionResizeMode(c, QHeaderView.ResizeMode.ResizeToContents)
+    h.setStretchLastSection(True)
+    t.resizeColumnsToContents()
+    t.resizeRowsToContents()
+    frame = 2 * t.frameWidth()
+    widths = [max(t.sizeHintForColumn(c), h.sectionSizeHint(c)) for c in range(t.columnCount())]
+    t.setMinimumWidth(sum(widths) + frame + 4)
+    rows = sum(t.rowHeight(r) for r in range(t.rowCount()))
+    t.setFixedHeight(h.sizeHint().height() + rows + frame + 2)

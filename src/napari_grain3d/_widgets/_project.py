@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from ..core.io import _jsonable, atomic_write_bytes, atomic_write_text, extxyz_text
-from ._layers import positions_from_points
+from ._layers import features3d, positions_from_points
 from ._state import ATOMS_3D, atoms_name, mask_name, session
 
 MARKER = "analysis.json"
@@ -115,9 +115,7 @@ def read_extxyz(path) -> list:
     from ..core.io import read_model3d
 
     r, sig, _ = read_model3d(path)
-    feats = pd.DataFrame({"z": r[:, 2], "x": r[:, 0], "y": r[:, 1]})
-    if sig is not None:
-        feats["sigma_z_A"] = sig[:, 2]
+    feats = features3d(r, sig)          # the bonds are found again on the atoms
     lo, hi = (np.percentile(r[:, 2], [1, 99]) if len(r) else (0.0, 1.0))
     return [(r[:, ::-1].copy(), {"name": ATOMS_3D, "features": feats, "face_color": "z",
                                  "face_colormap": "viridis",

@@ -13,7 +13,8 @@ from napari.utils.notifications import show_error, show_info
 
 from ..core.analysis import analyze_boundary
 from ..core.io import atomic_write_text
-from ._plots import PlotCanvas, wrapped_label
+from ._docking import mark_stage
+from ._plots import PlotCanvas, fit_table, wrapped_label
 from ._state import session
 
 ROWS = (("misorientation θ (°)", "theta_deg"), ("kink angle α (°)", "kink_angle_deg"),
@@ -34,6 +35,7 @@ class AnalyzeWidget(Container):
         self.session = session(napari_viewer)
         self.run_btn = PushButton(text="Analyze boundary")
         self.table = Table(value={"quantity": [r[0] for r in ROWS], "value": [""] * len(ROWS)})
+        fit_table(self.table)
         self.export_path = FileEdit(mode="w", label="export", filter="*.csv",
                                     value="grain3d_report.csv")
         self.export_btn = PushButton(text="Export table (CSV)")
@@ -52,20 +54,24 @@ class AnalyzeWidget(Container):
         self.native.layout().addWidget(self.status.native)
         self.native.layout().addWidget(self.profiles)
         self.native.layout().addWidget(self.trends)
+        mark_stage(self, 5)   # tabs with the other stages once docked
 
     def run(self, _=None):
         m = self.session.model3d
         if m is None:
+            self.status.value = "⚠ reconstruct the 3D model first (Reconstruct 3D)"
             show_error("reconstruct the 3D model first (Reconstruct 3D)")
             return
         try:
             rep = analyze_boundary(m.positions)
         except ValueError as exc:
+            self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return
         self.session.report = rep
         self.table.value = {"quantity": [r[0] for r in ROWS],
                             "value": [_fmt(getattr(rep, key)) for _, key in ROWS]}
+        fit_table(self.table)
         self._plot_profiles(rep, m.positions)
         self.status.value = ("no boundary found: θ and α are absent" if rep.theta_deg is None
                              else f"θ = {rep.theta_deg:.2f}°, α = {rep.kink_angle_deg:.2f}°")
@@ -95,6 +101,7 @@ class AnalyzeWidget(Container):
         try:
             rows = self.rows()
         except ValueError as exc:
+            self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return None
         buf = _io.StringIO()
@@ -108,9 +115,11 @@ class AnalyzeWidget(Container):
     def collect(self, _=None):
         rep = self.session.report
         if rep is None:
+            self.status.value = "⚠ analyze first"
             show_error("analyze first")
             return
         if rep.theta_deg is None:
+            self.status.value = "⚠ this structure has no boundary: nothing to put against θ"
             show_error("this structure has no boundary: nothing to put against θ")
             return
         self.session.collected.append(rep)
@@ -132,6 +141,7 @@ class AnalyzeWidget(Container):
         try:
             out = save_analysis(self.viewer, folder)
         except (ValueError, OSError) as exc:
+            self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return None
         show_info(f"analysis saved to {out}")

@@ -21,6 +21,7 @@ from ..core.prepare import prepare_view
 from ..core.progress import relay
 from ..core.simulate import simulate_image
 from ..core.types import Aberrations, ProbeParams
+from ._docking import mark_stage
 from ._layers import (atoms_features, points_edited, points_from_model,
                       positions_from_points, upsert)
 from ._plots import PlotCanvas, plot_traces, wrapped_label
@@ -87,6 +88,7 @@ class FitWidget(Container):
         self.worker = None
         self._live = {}
         self.confirm = _ask          # replaced in tests
+        mark_stage(self, 2)   # tabs with the other stages once docked
 
     # ---------------------------------------------------------------- inputs
     def settings(self) -> FitSettings:
@@ -110,17 +112,20 @@ class FitWidget(Container):
     # ---------------------------------------------------------------- running
     def run(self, refine=False):
         if self.worker is not None:
+            self.status.value = "⚠ a fit is already running: cancel it first"
             show_error("a fit is already running: cancel it first")
             return
         try:
             views = self._views()
         except ValueError as exc:
+            self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return
         inits = {}
         for k, v in views.items():
             if refine:
                 if atoms_name(k) not in self.viewer.layers:
+                    self.status.value = f"⚠ no atoms layer for view {k}: fit atoms first"
                     show_error(f"no atoms layer for view {k}: fit atoms first")
                     return
                 inits[k] = positions_from_points(self.viewer.layers[atoms_name(k)],
@@ -146,7 +151,7 @@ class FitWidget(Container):
         self.run_btn.enabled = self.refine_btn.enabled = False
         self.worker = run_generator(_fit_each, views, s, inits, desc="2D fit",
                                     on_yield=self._progress, on_return=self._done,
-                                    on_done=self._finished)
+                                    on_done=self._finished, status=self.status)
 
     def cancel(self, _=None):
         if self.worker is not None:

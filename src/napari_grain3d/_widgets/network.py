@@ -10,7 +10,8 @@ from napari.utils.notifications import show_error, show_info
 
 from ..core.identify import eligible_atoms, identify_atoms, registration_text
 from ..core.network import bond_network
-from ._layers import bond_vectors2d, positions_from_points, upsert
+from ._docking import mark_stage
+from ._layers import bond_vectors2d, network_features, positions_from_points, upsert
 from ._plots import wrapped_label
 from ._state import atoms_name, bonds_name, current_views, session
 
@@ -29,6 +30,7 @@ class NetworkWidget(Container):
         self.run_btn.changed.connect(self.run)
         self.extend([self.run_btn])
         self.native.layout().addWidget(self.status.native)
+        mark_stage(self, 3)   # tabs with the other stages once docked
 
     def run(self, _=None):
         try:
@@ -47,6 +49,7 @@ class NetworkWidget(Container):
                                  s.axis_deg, nets[1], nets[2], el[1], el[2],
                                  fields=[(views[k].shape, views[k].pixel_size) for k in (1, 2)])
         except ValueError as exc:
+            self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return
         s.networks = nets
@@ -60,9 +63,9 @@ class NetworkWidget(Container):
             odd = net.non_hexagonal()
             f = layer.features.copy() if len(layer.features) == len(pos[k]) else None
             f = f if f is not None else pd.DataFrame(index=range(len(pos[k])))
-            f["coordination"] = net.coordination
-            f["ring_sizes"] = [",".join(map(str, r)) for r in net.atom_ring_sizes()]
-            f["non_hexagonal"] = odd
+            nf = network_features(net)
+            for col in nf.columns:
+                f[col] = nf[col].to_numpy()
             f["partner"] = partner[k]
             layer.features = f
             colour = np.where(odd[:, None], ODD, HEX)

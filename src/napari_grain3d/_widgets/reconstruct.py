@@ -8,6 +8,7 @@ from magicgui.widgets import CheckBox, ComboBox, Container, FloatSpinBox, PushBu
 from napari.utils.notifications import show_error, show_info
 
 from ..core.reconstruct import iter_reconstruct_3d
+from ._docking import mark_stage
 from ._layers import bond_vectors3d, points3d, points_edited, upsert
 from ._plots import PlotCanvas, plot_colorbar, plot_traces, wrapped_label
 from ._state import (
@@ -57,6 +58,7 @@ class ReconstructWidget(Container):
         self.native.layout().addWidget(self.colorbar)
         self.native.layout().addWidget(self.plot)
         self.worker = None
+        mark_stage(self, 4)   # tabs with the other stages once docked
 
     def run(self, _=None):
         s = self.session
@@ -74,6 +76,7 @@ class ReconstructWidget(Container):
                     raise ValueError(f"the atoms of view {k} were edited: press 'Refine from "
                                      f"current points' in Fit atoms first")
         except (ValueError, KeyError) as exc:
+            self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return
         kw = dict(tilt1_deg=views[1].tilt_deg, tilt2_deg=views[2].tilt_deg,
@@ -93,7 +96,7 @@ class ReconstructWidget(Container):
         self.worker = run_generator(iter_reconstruct_3d, views[1], s.models[1], views[2],
                                     s.models[2], None, s.identification, desc="3D reconstruction",
                                     on_yield=self._progress, on_return=self.show_model,
-                                    on_done=self._finished, **kw)
+                                    on_done=self._finished, status=self.status, **kw)
 
     def cancel(self, _=None):
         if self.worker is not None:

@@ -12,7 +12,8 @@ import numpy as np
 
 from ..core.calibrate import choose_pixel_size, measure_lattice
 from ..core.prepare import contamination_mask, high_pass
-from ._layers import pixel_size_of, upsert, view_from_layers
+from ._docking import mark_stage
+from ._layers import calibration_of, read_by_rosettasciio, upsert, view_from_layers
 from ._plots import wrapped_label
 from ._state import load_settings, mask_layer, mask_name, save_settings, session
 
@@ -28,13 +29,19 @@ class ViewsWidget(Container):
         self.image = {}
         self.pixel = {}
         self.tilt = {}
+        self.pixel_source = {}      # where each pixel size came from (shown under it)
+        self._filled = {1: None, 2: None}   # the value last filled in from a layer
         for k in (1, 2):
             self.image[k] = ComboBox(label=f"view {k} image", choices=self._image_names)
             self.pixel[k] = FloatSpinBox(label=f"pixel size {k} (Å)", min=0.0, max=10.0,
                                          step=1e-6, value=0.0)
+            self.pixel_source[k] = wrapped_label()
+            self.pixel_source[k].label = ""
+            self.pixel_source[k].value = "pixel size: not known from the layer; type it in"
             self.tilt[k] = FloatSpinBox(label=f"tilt {k} (°)", min=-80.0, max=80.0, step=0.1,
                                         value=saved.get(f"tilt{k}", 0.0 if k == 1 else 20.0))
             self.image[k].changed.connect(lambda _=None, k=k: self._fill_from_layer(k))
+            self.pixel[k].changed.connect(lambda _=None, k=k: self._pixel_typed(k))
         self.axis = FloatSpinBox(label="tilt axis (°)", min=-360.0, max=360.0, step=0.1,
                                  value=saved.get("axis", 0.0))
         self.sigma = FloatSpinBox(label="high-pass σ (Å)", min=0.0, max=50.0, step=0.5,
@@ -48,19 +55,26 @@ class ViewsWidget(Container):
         self.preview_btn.changed.connect(self.preview)
         self.suggest_btn.changed.connect(self.suggest_masks)
         self.lattice_btn.changed.connect(self.check_lattice)
-        self.extend([self.image[1], self.pixel[1], self.tilt[1], self.image[2], self.pixel[2],
+        self.extend([self.image[1], self.pixel[1], self.pixel_source[1], self.tilt[1],
+                     self.image[2], self.pixel[2], self.pixel_source[2],
                      self.tilt[2], self.axis, self.apply_btn, self.lattice_btn,
                      self.suggest_btn, self.sigma, self.preview_btn])
         self.native.layout().addWidget(self.status.native)
         napari_viewer.layers.events.inserted.connect(self._refresh)
         napari_viewer.layers.events.removed.connect(self._refresh)
         self._refresh()
+        mark_stage(self, 1)   # tabs with the other stages once docked
 
     def _image_names(self, _=None):
-        from napari.layers import Image
+        from napari.layers import Image, Labels
 
-        return [ly.name for ly in self.viewer.layers if isinstance(ly, Image)
-                and ly.ndim == 2 and not ly.name.startswith(("simulated", "residual",
+        # napari-rosettasciio opens integer images of < 1000 levels (raw low-dose
+        # counts) as Labels: those are images too
+        return [ly.name for ly in self.viewer.layers
+                if (isinstance(ly, Image)
+                    or (isinstance(ly, Labels) and read_by_rosettasciio(ly)))
+                and ly.ndim == 2 and not getattr(ly, "rgb", False)   # a picture, not data
+                and not ly.name.startswith(("simulated", "residual",
                                                                "high-pass"))]
 
     def _refresh(self, _=None):
@@ -77,14 +91,38 @@ class ViewsWidget(Container):
         if not name or name not in self.viewer.layers:
             return
         layer = self.viewer.layers[name]
-        P = pixel_size_of(layer)
-        if P and not self.pixel[k].value:
-            self.pixel[k].value = P
+        cal = calibration_of(layer)
+        current = self.pixel[k].value
+        # fill in when empty or still what the previous layer filled in (not typed)
+        if cal is not None and (not current or current == self._filled[k]):
+            self.pixel[k].value = cal.pixel_size_A
+            self._filled[k] = self.pixel[k].value
+            how = (f"{cal.value_in_file:.6g} {cal.unit_in_file} per pixel"
+                   if cal.unit_in_file not in ("Å", "A") else "in Å")
+            text = f"pixel size {k} from {cal.source} ({how}) = {cal.pixel_size_A:.6g} Å"
+        elif cal is not None:
+            text = (f"pixel size {k} typed in; {cal.source} says "
+                    f"{cal.pixel_size_A:.6g} Å")
+        else:
+            if current and current == self._filled[k]:   # the previous layer's: not this one's
+                self.pixel[k].value = 0.0
+                self._filled[k] = None
+            text = f"pixel size {k}: not known from layer '{name}'; type it in (Å per pixel)"
+        self.pixel_source[k].value = text
+        self.pixel[k].tooltip = text
         meta = layer.metadata or {}
         if "tilt_deg" in meta:
             self.tilt[k].value = float(meta["tilt_deg"])
         if "axis_deg" in meta:
             self.axis.value = float(meta["axis_deg"])
+
+    def _pixel_typed(self, k):
+        """Say so when the pixel size is no longer the one filled in from the layer."""
+        v = self.pixel[k].value
+        if v and v != self._filled[k]:
+            text = f"pixel size {k}: {v:.6g} Å, typed in"
+            self.pixel_source[k].value = text
+            self.pixel[k].tooltip = text
 
     def views(self):
         """The two :class:`View` s as typed in (masks from the Shapes layers)."""
@@ -107,6 +145,7 @@ class ViewsWidget(Container):
         try:
             views = self.views()
         except ValueError as exc:
+            self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return
         s = self.session
@@ -114,6 +153,9 @@ class ViewsWidget(Container):
         for k, v in views.items():
             layer = self.viewer.layers[self.image[k].value]
             layer.scale = (v.pixel_size, v.pixel_size)
+            if [str(u) for u in getattr(layer, "units", ())] not in ([], ["pixel"] * 2,
+                                                                     ["angstrom"] * 2):
+                layer.units = ("angstrom", "angstrom")   # the scale is now in Å
             s.views[k] = dict(layer=layer.name, pixel_size=v.pixel_size, tilt_deg=v.tilt_deg)
             if mask_layer(self.viewer, k) is None:
                 # a new mask layer starts with the suggestion (the CLI's --mask auto)
@@ -133,6 +175,7 @@ class ViewsWidget(Container):
         try:
             views = self.views()
         except ValueError as exc:
+            self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return
         for k, v in views.items():
@@ -154,6 +197,7 @@ class ViewsWidget(Container):
         try:
             views = self.views()
         except ValueError as exc:
+            self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return
         said = [self._suggest(k, v) for k, v in views.items()]
@@ -178,6 +222,7 @@ class ViewsWidget(Container):
         try:
             views = self.views()
         except ValueError as exc:
+            self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return
         said = []
@@ -187,6 +232,9 @@ class ViewsWidget(Container):
             P, why = choose_pixel_size(cal)
             if P != v.pixel_size:
                 self.pixel[k].value = P
+                self.pixel_source[k].value = (f"pixel size {k}: {P:.6g} Å from graphene's "
+                                              f"lattice ({v.pixel_size:.6g} Å before)")
+                self.pixel[k].tooltip = self.pixel_source[k].value
             said.append(f"view {k}: {P:.5f} Å ({why})")
         self.status.value = "pixel size " + "; ".join(said)
         show_info(self.status.value)

@@ -1,46 +1,224 @@
-"""Reading images and masks; writing results atomically (complete or not at all)."""
+"""Reading images (with their pixel-size calibration) and masks; writing results
+atomically (complete or not at all)."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io as _io
 import json
+import logging
+import math
 import os
 import tempfile
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .types import Model2D
 
-__all__ = ["read_image", "read_mask", "write_model2d", "atomic_write_text", "read_atoms_csv",
+__all__ = ["read_image", "read_image_calibrated", "read_calibration", "Calibration",
+           "to_angstrom", "calibration_from_axes", "resolve_pixel_size",
+           "read_mask", "write_model2d", "atomic_write_text", "read_atoms_csv",
            "write_reconstruction", "extxyz_text", "read_model3d"]
 
 
-def read_image(path) -> np.ndarray:
-    """Read a 2D image from ``.npy``, TIFF, or (with rosettasciio) microscope formats."""
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"no such image file: {p}")
-    suffix = p.suffix.lower()
-    if suffix == ".npy":
-        arr = np.load(p, allow_pickle=False)
-    elif suffix in (".tif", ".tiff"):
-        import tifffile
+# --------------------------------------------------------------------------
+# units
 
-        arr = tifffile.imread(p)
-    else:
+#: Ångström per unit, for the spellings files and napari use.
+_A_PER_UNIT = {
+    "å": 1.0, "\u212b": 1.0, "angstrom": 1.0, "angstroms": 1.0, "ångström": 1.0,
+    "ångströms": 1.0, "angstroem": 1.0,
+    "pm": 1e-2, "picometer": 1e-2, "picometers": 1e-2, "picometre": 1e-2, "picometres": 1e-2,
+    "nm": 10.0, "nanometer": 10.0, "nanometers": 10.0, "nanometre": 10.0, "nanometres": 10.0,
+    "um": 1e4, "µm": 1e4, "μm": 1e4, "micron": 1e4, "microns": 1e4, "micrometer": 1e4,
+    "micrometers": 1e4, "micrometre": 1e4, "micrometres": 1e4,
+    "mm": 1e7, "millimeter": 1e7, "millimeters": 1e7, "millimetre": 1e7,
+    "cm": 1e8, "centimeter": 1e8, "centimeters": 1e8, "centimetre": 1e8,
+    "m": 1e10, "meter": 1e10, "meters": 1e10, "metre": 1e10, "metres": 1e10,
+}
+# what files and napari write for "not calibrated"
+_NO_UNITS = {"", "px", "pixel", "pixels", "pix", "<undefined>", "undefined", "none",
+             "unknown", "<auto>", "n/a"}
+
+
+def _unit_key(unit) -> str:
+    u = str(unit).strip().replace("\\u00B5", "µ").replace("\\u00b5", "µ")
+    return "å" if u == "A" else u.lower()
+
+
+def _is_no_unit(unit) -> bool:
+    return unit is None or _unit_key(unit) in _NO_UNITS
+
+
+def to_angstrom(value, unit) -> float:
+    """Convert a length ``value`` in ``unit`` to Ångström.
+
+    Parameters
+    ----------
+    value : float
+        The length (e.g. a pixel size) in ``unit``.
+    unit : str or pint.Unit
+        ``'Å'`` (also ``'A'``, ``'angstrom'``), ``'pm'``, ``'nm'``, ``'µm'``
+        (also ``'um'``, ``'μm'``, ``'micron'``), ``'mm'``, ``'cm'``, ``'m'``,
+        or their spelled-out names (``'nanometer'`` …, as pint writes them).
+
+    Returns
+    -------
+    float
+        ``value`` in Å.
+
+    Raises
+    ------
+    ValueError
+        If ``unit`` is not a length (``'px'``, ``'mrad'``, ``'1/nm'`` …).
+    """
+    key = _unit_key(unit)
+    if key not in _A_PER_UNIT:
+        if key in _NO_UNITS:
+            why = "it means uncalibrated pixels, not a length"
+        elif "/" in key or key.startswith("1") or "^-1" in key:
+            why = ("it is a reciprocal length: a diffraction pattern or FFT, not a "
+                   "real-space image")
+        else:
+            why = "it is not a length unit this reader knows"
+        raise ValueError(
+            f"cannot convert {value!r} {str(unit)!r} to Å: {why}; known units are Å "
+            f"(A, angstrom), pm, nm, µm (um, micron), mm, cm, m. Pass the pixel size "
+            f"in Å per pixel instead.")
+    return float(value) * _A_PER_UNIT[key]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The pixel size an image file (or a napari layer) carries.
+
+    Attributes
+    ----------
+    pixel_size_A : float
+        Å per pixel.
+    unit_in_file : str
+        The unit as the file writes it (``'nm'``, ``'µm'``, ``'Å'`` …).
+    value_in_file : float
+        The pixel size in that unit.
+    source : str
+        Where it was found, e.g. ``'rosettasciio axes (hspy)'``,
+        ``'TIFF ImageJ unit + XResolution'``.
+    """
+
+    pixel_size_A: float
+    unit_in_file: str
+    value_in_file: float
+    source: str
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict (the attribute names as keys)."""
+        return asdict(self)
+
+    def describe(self) -> str:
+        """One line: ``'0.117 Å (0.0117 nm per pixel, rosettasciio axes (hspy))'``."""
+        return (f"{self.pixel_size_A:.6g} Å ({self.value_in_file:.6g} {self.unit_in_file} "
+                f"per pixel, {self.source})")
+
+
+def calibration_from_axes(axes, source: str = "rosettasciio axes") -> Calibration | None:
+    """The pixel size of a 2D image from rosettasciio/HyperSpy axes dicts.
+
+    Parameters
+    ----------
+    axes : list of dict
+        As rosettasciio's ``file_reader`` returns them (and napari-rosettasciio
+        stores them in ``layer.metadata['axes']``): each with ``'scale'``,
+        ``'units'`` and optionally ``'navigate'``, in the order of the data's
+        dimensions.
+    source : str
+        Recorded in :attr:`Calibration.source`.
+
+    Returns
+    -------
+    Calibration or None
+        None when the axes carry no length unit (``'<undefined>'``, ``'px'``)
+        or no usable scale.
+
+    Raises
+    ------
+    ValueError
+        If the image axes are in a unit that is not a length (``'1/nm'``,
+        ``'mrad'``), or the two pixel sides differ by more than 1 %.
+    """
+    axes = [a for a in (axes or []) if isinstance(a, dict)]
+    sig = [a for a in axes if not a.get("navigate", False)]
+    use = (sig if len(sig) == 2 else axes)[-2:]
+    if len(use) != 2:
+        return None
+    units = [a.get("units") for a in use]
+    try:
+        scales = [float(a.get("scale", 1.0)) for a in use]
+    except (TypeError, ValueError):
+        return None
+    if any(_is_no_unit(u) for u in units):
+        return None
+    if not all(math.isfinite(s) and s != 0 for s in scales):
+        return None
+    sizes = [abs(to_angstrom(s, u)) for s, u in zip(scales, units)]
+    if abs(sizes[0] - sizes[1]) > 0.01 * max(sizes):
+        raise ValueError(
+            f"the pixels are not square ({scales[0]:g} {units[0]} by {scales[1]:g} "
+            f"{units[1]}, {source}): the fit needs square pixels; resample the image "
+            f"to square pixels first.")
+    unit = str(units[1])
+    return Calibration(pixel_size_A=float(np.mean(sizes)), unit_in_file=unit,
+                       value_in_file=abs(scales[1]), source=source)
+
+
+def _tiff_calibration(p: Path) -> Calibration | None:
+    """Pixel size from a TIFF's tags: HyperSpy's own tags (rosettasciio), ImageJ's
+    ``unit`` with X/YResolution, or a centimetre ResolutionUnit (an inch one is a
+    printing DPI, not a calibration)."""
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(p) as tf:
+            page = tf.pages[0]
+            tags = {t.code: t.value for t in page.tags.values()}
+            ij = tf.imagej_metadata or {}
+    except Exception:  # noqa: BLE001 - odd tags in a readable TIFF: no calibration
+        return None
+    # rosettasciio/HyperSpy: 65003/65004 units, 65009/65010 scales of x/y
+    if 65003 in tags and 65009 in tags:
+        axes = [{"units": tags.get(65004, tags[65003]), "scale": tags.get(65010, tags[65009])},
+                {"units": tags[65003], "scale": tags[65009]}]
+        cal = calibration_from_axes(axes, source="TIFF HyperSpy tags")
+        if cal is not None:
+            return cal
+
+    def per_unit(code):
+        v = tags.get(code)
         try:
-            import rsciio  # noqa: F401
-        except ImportError:
-            raise ValueError(
-                f"cannot read {p.name}: use .npy or TIFF, or install rosettasciio "
-                "(pip install 'napari-grain3d[io]') for microscope formats") from None
-        arr = _read_with_rsciio(p)
-    return np.asarray(arr)
+            num, den = (v if isinstance(v, tuple) else (v, 1))
+            r = float(num) / float(den)                      # pixels per unit
+        except (TypeError, ValueError, ZeroDivisionError):
+            return None
+        return r if math.isfinite(r) and r > 0 else None
+
+    rx, ry = per_unit(282), per_unit(283)
+    if rx is None:
+        return None
+    ry = ry or rx
+    unit, source = None, None
+    if ij.get("unit") is not None:
+        unit, source = str(ij["unit"]), "TIFF ImageJ unit + XResolution"
+    elif int(tags.get(296, 2)) == 3:
+        unit, source = "cm", "TIFF XResolution (centimetre)"
+    if unit is None or _is_no_unit(unit):
+        return None
+    return calibration_from_axes([{"units": unit, "scale": 1.0 / ry},
+                                  {"units": unit, "scale": 1.0 / rx}], source=source)
 
 
-def _read_with_rsciio(p: Path):
+def _rsciio_plugin(p: Path):
     import importlib
 
     from rsciio import IO_PLUGINS
@@ -48,9 +226,168 @@ def _read_with_rsciio(p: Path):
     ext = p.suffix.lower().lstrip(".")
     for plugin in IO_PLUGINS:
         if ext in [e.lower() for e in plugin.get("file_extensions", [])]:
-            mod = importlib.import_module(plugin["api"])
-            return mod.file_reader(str(p))[0]["data"]
-    raise ValueError(f"no rosettasciio reader for .{ext} files")
+            return importlib.import_module(plugin["api"]), plugin["name"]
+    raise ValueError(f"cannot read {p.name}: rosettasciio has no reader for .{ext} files; "
+                     "use .npy, TIFF or a microscope format rosettasciio reads")
+
+
+def _read_with_rsciio(p: Path):
+    mod, fmt = _rsciio_plugin(p)
+    signals = mod.file_reader(str(p))
+    if not signals:
+        raise ValueError(f"cannot read {p.name}: the file holds no image")
+    sig = signals[0]
+    axes = sig.get("axes") or []
+    return np.asarray(sig["data"]), calibration_from_axes(axes, f"rosettasciio axes ({fmt})")
+
+
+def read_image_calibrated(path) -> tuple[np.ndarray, Calibration | None]:
+    """Read an image and the pixel size its file carries.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.npy``, TIFF (calibration from HyperSpy, ImageJ or resolution
+        tags), or any format rosettasciio reads (DM3/DM4, EMD, hspy, zspy …; calibration from its
+        axes).
+
+    Returns
+    -------
+    (image, calibration)
+        ``calibration`` is a :class:`Calibration` or None when the file has
+        none (a ``.npy``, a TIFF without length units, axes in pixels).
+
+    Raises
+    ------
+    FileNotFoundError
+        If there is no such file.
+    ValueError
+        If the file cannot be read (naming the file and why), or its axes are
+        not in a length unit.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"no such image file: {p}")
+    if p.is_dir():
+        raise ValueError(f"cannot read {p}: it is a folder, not an image file")
+    suffix = p.suffix.lower()
+    if suffix not in (".npy", ".tif", ".tiff"):
+        try:
+            import rsciio  # noqa: F401
+        except ImportError:
+            raise ValueError(
+                f"cannot read {p.name}: use .npy or TIFF, or install rosettasciio "
+                "(pip install rosettasciio, or '.[io]' from a clone) for microscope "
+                "formats") from None
+    cal = None
+    try:
+        if suffix == ".npy":
+            arr = np.load(p, allow_pickle=False)
+        elif suffix in (".tif", ".tiff"):
+            import tifffile
+
+            # tifffile logs what it finds wrong before it raises: the error
+            # below says it once, naming the file
+            with _quiet_logger("tifffile"):
+                arr = tifffile.imread(p)
+                cal = _tiff_calibration(p)
+        else:
+            arr, cal = _read_with_rsciio(p)
+    except Exception as exc:  # noqa: BLE001 - third-party readers raise anything on bad files
+        if isinstance(exc, ValueError) and str(exc).startswith(f"cannot read {p.name}"):
+            raise
+        if isinstance(exc, ValueError) and "pixels are not square" in str(exc):
+            raise ValueError(f"{p.name}: {exc}") from None
+        if isinstance(exc, ValueError) and "cannot convert" in str(exc):
+            raise ValueError(f"{p.name}: its image axes are not in a length unit: {exc}") \
+                from None
+        raise ValueError(
+            f"cannot read {p.name}: the file is corrupt, truncated or not a "
+            f"{suffix or 'known'} image ({type(exc).__name__}: {exc}); re-export it "
+            f"from the microscope software") from None
+    arr = np.asarray(arr)
+    if arr.size == 0:
+        raise ValueError(f"cannot read {p.name}: it holds no pixel data (shape {arr.shape}); "
+                         "the file is corrupt or truncated: re-export it")
+    return arr, cal
+
+
+@contextlib.contextmanager
+def _quiet_logger(name):
+    log = logging.getLogger(name)
+    level = log.level
+    log.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
+
+
+def read_image(path) -> np.ndarray:
+    """Read a 2D image from ``.npy``, TIFF, or (with rosettasciio) microscope
+    formats; see :func:`read_image_calibrated` for its pixel size too."""
+    return read_image_calibrated(path)[0]
+
+
+def read_calibration(path) -> Calibration | None:
+    """The pixel size an image file carries (see :func:`read_image_calibrated`)."""
+    return read_image_calibrated(path)[1]
+
+
+def resolve_pixel_size(given_A, calibration: Calibration | None, name: str = "image",
+                       option: str = "--pixel-size", tolerance: float = 0.01):
+    """Choose between a pixel size given by the user and the file's.
+
+    Parameters
+    ----------
+    given_A : float or None
+        The pixel size given (Å), or None.
+    calibration : Calibration or None
+        The file's (from :func:`read_image_calibrated`).
+    name : str
+        The image's name, for messages.
+    option : str
+        How the user gives it, for messages (``'--pixel-size'``).
+    tolerance : float
+        Relative disagreement above which a warning is given (1 %).
+
+    Returns
+    -------
+    (pixel_size_A, record, messages)
+        The given one when given (else the file's); ``record`` says which
+        (``from``: ``'given'`` or ``'file'``) with both values and their
+        disagreement; ``messages`` are lines for the user (a disagreement).
+
+    Raises
+    ------
+    ValueError
+        If neither is there: the message says the file has no calibration and
+        to pass ``option``.
+    """
+    record = {"given_A": None if given_A is None else float(given_A),
+              "file": None if calibration is None else calibration.to_dict()}
+    msgs = []
+    if given_A is None:
+        if calibration is None:
+            raise ValueError(
+                f"{name} has no pixel-size calibration (no length units on its axes or "
+                f"resolution tags): pass {option} in Å per pixel (field of view in Å / "
+                f"number of pixels).")
+        record.update(used_A=calibration.pixel_size_A, **{"from": "file"})
+        msgs.append(f"{name}: pixel size {calibration.describe()} from the file")
+        return calibration.pixel_size_A, record, msgs
+    P = float(given_A)
+    record.update(used_A=P, **{"from": "given"})
+    if calibration is not None and math.isfinite(P) and P > 0:
+        off = (P - calibration.pixel_size_A) / calibration.pixel_size_A
+        record["given_vs_file"] = off
+        if abs(off) > tolerance:
+            msgs.append(
+                f"warning: {name}: {option} {P:.6g} Å disagrees with the file's "
+                f"{calibration.describe()} by {100 * off:+.1f} %; using the given "
+                f"{P:.6g} Å as the nominal pixel size (leave out {option} to use the "
+                f"file's)")
+    return P, record, msgs
 
 
 def read_mask(path, shape) -> np.ndarray:
@@ -185,16 +522,19 @@ def extxyz_text(model3d, info: dict | None = None) -> str:
     return buf.getvalue()
 
 
-def write_reconstruction(rec, outdir) -> dict:
+def write_reconstruction(rec, outdir, extra: dict | None = None) -> dict:
     """Write ``model.extxyz``, ``atoms_view1.csv``, ``atoms_view2.csv`` and
     ``report.json`` into ``outdir``; everything is formatted first, then each
-    file replaced atomically.  Returns the paths."""
+    file replaced atomically.  ``extra`` (a dict) is added to ``report.json``.
+    Returns the paths."""
     from .pipeline import report_dict
 
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     m = rec.model
     report = _jsonable(report_dict(rec))
+    if extra:
+        report.update(_jsonable(extra))
     idx = []
     for mm, ii in ((rec.model1, m.index1), (rec.model2, m.index2)):
         k = np.full(mm.n_atoms, -1)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["Network", "bond_network"]
+__all__ = ["Network", "bond_network", "network_from_bonds"]
 
 
 @dataclass
@@ -191,6 +191,32 @@ def bond_network(positions, max_bond_A: float = 2.0, max_neighbours: int = 3,
     rings = _faces(xy, adj, max_ring)
     return Network(pos, bonds, rings, params)
 
+
+
+def network_from_bonds(positions, bonds, max_ring: int = 12) -> Network:
+    """The :class:`Network` of bonds found already, with its rings.
+
+    Parameters
+    ----------
+    positions : (N, 2) or (N, 3) array of atom positions in Å.
+    bonds : (M, 2) int atom index pairs (e.g. a 3D model's, from view 1's network).
+    max_ring : faces with more atoms than this are holes or the outside, not rings.
+
+    Returns
+    -------
+    Network
+        The rings are the faces of the bonds in projection on (x, y), as in
+        :func:`bond_network`.
+    """
+    pos = np.asarray(positions, dtype=float)
+    b = np.asarray(bonds, int).reshape(-1, 2)
+    b = np.sort(b, axis=1)
+    adj = [set() for _ in range(len(pos))]
+    for i, j in b:
+        adj[i].add(int(j))
+        adj[j].add(int(i))
+    rings = _faces(pos[:, :2], adj, max_ring) if len(b) else []
+    return Network(pos, b, rings, {"max_ring": int(max_ring), "bonds": "given"})
 
 def _faces(xy, adj, max_ring):
     """Faces of the planar embedding with at most ``max_ring`` atoms, each a

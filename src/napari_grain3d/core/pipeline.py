@@ -87,13 +87,15 @@ def iter_reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_
             fit = iter_fit_atoms_2d(v, view_fs[k - 1])
             m = yield from relay(fit, lambda p, k=k: replace(
                 p, phase=f"fit2d view {k}", message=f"view {k}: {p.message}",
+                inner_phase=p.phase, inner_fraction=p.fraction,
                 fraction=(k - 1 + np.nan_to_num(p.fraction)) * 0.4))
             timings[f"fit2d_view{k}"] = time.perf_counter() - t
         models.append(m)
     rs = settings or ReconstructSettings(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg,
                                          axis_deg=axis_deg, seed=seed)
     m3 = yield from relay(iter_reconstruct_3d(view1, models[0], view2, models[1], rs),
-                          lambda p: replace(p, fraction=0.8 + 0.15 * np.nan_to_num(p.fraction)))
+                          lambda p: replace(p, fraction=0.8 + 0.15 * np.nan_to_num(p.fraction),
+                                            inner_phase=p.phase, inner_fraction=p.fraction))
     timings.update(m3.timings_s)
     t = time.perf_counter()
     report = analyze_boundary(m3.positions)

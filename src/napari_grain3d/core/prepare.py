@@ -56,11 +56,21 @@ def validate_image(image) -> np.ndarray:
     arr = arr.astype(np.float64, copy=True)
     finite = np.isfinite(arr)
     if not finite.any():
-        raise ValueError("image has no finite pixels (all NaN/inf): nothing to fit.")
+        raise ValueError("image has no finite pixels (all NaN/inf): nothing to fit; check "
+                         "the export (NaN marks masked pixels) and pass the recorded image.")
     vals = arr[finite]
     if np.ptp(vals) == 0:
+        n_bad = int(arr.size - vals.size)
+        if n_bad:
+            kinds = "/".join(k for k, m in (("+inf", np.isposinf(arr)), ("-inf", np.isneginf(arr)),
+                                            ("NaN", np.isnan(arr))) if m.any())
+            raise ValueError(
+                f"image has {n_bad} non-finite pixels ({kinds}) and all its finite pixels "
+                f"are {float(vals[0]):g}: no atomic contrast is left; check the export "
+                f"(saturated or overflowed pixels?) and pass the raw detector image.")
         raise ValueError(
-            f"image is constant ({vals[0]!r} everywhere): it carries no atomic contrast.")
+            f"image is constant ({float(vals[0]):g} everywhere): it carries no atomic "
+            f"contrast; pass the recorded image (not a blank or dark frame).")
     arr[~finite] = np.nan
     return arr
 

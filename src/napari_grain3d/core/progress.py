@@ -14,7 +14,20 @@ __all__ = ["Progress", "relay", "drive"]
 
 @dataclass
 class Progress:
-    """What a running fit reports at each yield."""
+    """What a running fit reports at each yield.
+
+    Attributes
+    ----------
+    phase : what is running (``"structure"``, ``"positions"``, ``"fit2d view 1"``, ...).
+    step : the step count of that phase.
+    sigma : its current residual (NaN where there is none).
+    n_atoms : atoms in the current model.
+    fraction : rough fraction of the whole work done, 0 … 1.
+    message : a human-readable line (may be empty).
+    inner_phase, inner_fraction : when a pipeline relays a stage under its own
+        name (``phase="fit2d view 1"``), the stage's own phase (``"structure"``)
+        and its fraction of that stage alone; empty / NaN otherwise.
+    """
 
     phase: str
     step: int
@@ -22,6 +35,8 @@ class Progress:
     n_atoms: int
     fraction: float = float("nan")   # rough fraction of the work done
     message: str = ""
+    inner_phase: str = ""
+    inner_fraction: float = float("nan")
 
 
 def relay(gen, report):
