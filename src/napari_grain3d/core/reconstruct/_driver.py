@@ -9,7 +9,7 @@ import numpy as np
 
 from ..progress import Progress, drive, relay
 from ..geometry import mean_slope
-from ..identify import Identification, eligible_atoms, identify_atoms
+from ..identify import EDGE_A, Identification, eligible_atoms, identify_atoms
 from ..network import bond_network
 from ..types import FitTrace, Model2D, Model3D, View
 from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_residual,
@@ -47,16 +47,23 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
     warnings = []
 
     # identification
-    el1 = eligible_atoms(model1.positions, view1.pixel_size, view1.shape, view1.valid, s.edge_A)
-    el2 = eligible_atoms(model2.positions, view2.pixel_size, view2.shape, view2.valid, s.edge_A)
+    # a mapped bond's end moves by the noise of four coordinates
+    sig = float(np.nanmedian(np.r_[model1.uncertainties.ravel(),
+                                   model2.uncertainties.ravel()]))
+    sig = sig if np.isfinite(sig) else 0.05
+    tol = s.identify_tol_A or float(np.clip(6 * sig, 0.45, 1.0))
+    # atoms cut by a field's edge are the first a noisy fit invents or misplaces:
+    # the margin grows with the noise as the identification's tolerance does,
+    # from 0.5 Å where the tolerance is at its floor (the paper's dose: 2D recall
+    # 0.5 Å inside ≥ 99.8 %) to 1.5 Å from 0.9 Å up (a ninth of that dose, tolerance
+    # 0.91 Å: atoms 0.5-1.34 Å inside made phase 1 inconsistent, reduced χ² 4.7-5.1)
+    edge = s.edge_A if s.edge_A is not None else float(
+        np.interp(tol, [0.45, 0.9], [EDGE_A, 1.5]))
+    el1 = eligible_atoms(model1.positions, view1.pixel_size, view1.shape, view1.valid, edge)
+    el2 = eligible_atoms(model2.positions, view2.pixel_size, view2.shape, view2.valid, edge)
     net1 = bond_network(model1.positions)
     if identification is None:
         net2 = bond_network(model2.positions)
-        # a mapped bond's end moves by the noise of four coordinates
-        sig = float(np.nanmedian(np.r_[model1.uncertainties.ravel(),
-                                       model2.uncertainties.ravel()]))
-        sig = sig if np.isfinite(sig) else 0.05
-        tol = s.identify_tol_A or float(np.clip(6 * sig, 0.45, 1.0))
         identification = identify_atoms(
             model1.positions, model2.positions, s.tilt1_deg, s.tilt2_deg, s.axis_deg,
             net1, net2, el1, el2, tol_A=tol, seed=s.seed,
@@ -176,7 +183,7 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
         t3 = time.perf_counter()
         nets = (net1, bond_network(model2.positions))
         props = propose_atoms(views, geom, th, r, (model1, model2), (i1, i2), nets,
-                              (view1, view2), s.edge_A, s.add_atoms_min_gain)
+                              (view1, view2), edge, s.add_atoms_min_gain)
         acc = [p for p in props if p["accepted"]]
         if acc:
             r = np.vstack([r, [p["position_A"] for p in acc]])
@@ -271,7 +278,7 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
                       f"(±{s.tilt_accuracy_deg:g}°, ±{s.axis_accuracy_deg:g}°)"
                       + "; mean slope measured"}[s.tilt_gauge]
     params = s.to_dict()
-    params.update(identification=idn.summary(), n_model_atoms=int(len(r)),
+    params.update(identification=idn.summary(), n_model_atoms=int(len(r)), edge_used_A=edge,
                   n_background_view1=int(model1.n_atoms - np.sum(i1 >= 0)),
                   n_background_view2=int(model2.n_atoms - np.sum(i2 >= 0)),
                   gauge=gauge, sample_slope=slope,

@@ -6,8 +6,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..identify import EDGE_A
-
 N_GEOM = 6      # β2, φ, ψ2, ln s2, t2x, t2y
 
 
@@ -27,8 +25,9 @@ class ReconstructSettings:
     image_phase : run phase 2 (fit against both images).
     fit_aberrations : refine each view's probe in phase 2.
     edge_A : atoms closer than this to an image edge or a masked pixel are
-        background, not model (their positions are poorly pinned); 0.5 Å
-        (``identify.EDGE_A``).
+        background, not model (their positions are poorly pinned); by default
+        (None) 0.5 Å (``identify.EDGE_A``) at low noise, growing with the
+        identification's tolerance to 1.5 Å where the 2D fits are noisy.
     min_pairs : fewer identified atoms than this is an error.
     min_matched_fraction : identifying fewer of the atoms in the overlap than
         this is a failed identification (an error, not a flat model).
@@ -64,7 +63,7 @@ class ReconstructSettings:
     refine_geometry: bool = True
     image_phase: bool = True
     fit_aberrations: bool = True
-    edge_A: float = EDGE_A
+    edge_A: float | None = None
     min_pairs: int = 20
     min_matched_fraction: float = 0.5
     outlier_chi2: float = 25.0
