@@ -63,10 +63,9 @@ def calibration_of(layer):
     from ..core.io import Calibration, calibration_from_axes, read_calibration, to_angstrom
 
     meta = getattr(layer, "metadata", {}) or {}
-    for key in ("pixel_size_A",):
-        if meta.get(key):
-            return Calibration(float(meta[key]), "Å", float(meta[key]),
-                               f"layer metadata '{key}'")
+    if meta.get("pixel_size_A"):
+        v = float(meta["pixel_size_A"])
+        return Calibration(v, "Å", v, "layer metadata 'pixel_size_A'")
     scale = np.asarray(layer.scale, float)[-2:]
     axes = meta.get("axes")
     if isinstance(axes, (list, tuple)) and axes:

@@ -192,7 +192,6 @@ def bond_network(positions, max_bond_A: float = 2.0, max_neighbours: int = 3,
     return Network(pos, bonds, rings, params)
 
 
-
 def network_from_bonds(positions, bonds, max_ring: int = 12) -> Network:
     """The :class:`Network` of bonds found already, with its rings.
 
@@ -217,6 +216,7 @@ def network_from_bonds(positions, bonds, max_ring: int = 12) -> Network:
         adj[j].add(int(i))
     rings = _faces(pos[:, :2], adj, max_ring) if len(b) else []
     return Network(pos, b, rings, {"max_ring": int(max_ring), "bonds": "given"})
+
 
 def _faces(xy, adj, max_ring):
     """Faces of the planar embedding with at most ``max_ring`` atoms, each a
