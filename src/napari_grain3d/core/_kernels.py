@@ -293,3 +293,174 @@ def vjp(r, pos, amp, T, Tx, Ty, S, R):
                     out[v, j, 1] -= amp[j] * rv * ty
                     out[v, j, 2] += rv * t
     return out
+
+
+# --------------------------------------------------------------------------
+# Gauss–Newton products over footprints sampled once per linear system.
+# Within one Gauss–Newton step the atoms stand still, so each atom's footprint
+# (and its two derivatives) is interpolated once into a small contiguous patch
+# and every product of the conjugate-gradient solve reads those patches
+# instead of re-interpolating the oversampled tables.
+
+
+@nb.njit(parallel=True, **_JIT)
+def footprint_patches(pos, amp, T, Tx, Ty, S, R, Rh):
+    """Per-atom patches ``(−amp ∂T/∂col, −amp ∂T/∂row, T)`` over the
+    ``(2Rh+2)²`` pixels nearest each atom (``Rh ≤ R``), float32, shape
+    (N, 2Rh+2, 2Rh+2, 3), and each patch's top-left pixel (row, col)."""
+    N = pos.shape[0]
+    nf = 2 * Rh + 2
+    F = np.empty((N, nf, nf, 3), np.float32)
+    org = np.empty((N, 2), np.int64)
+    for j in nb.prange(N):
+        cx0, gix, fx = _phase(pos[j, 0], S)
+        cy0, giy, fy = _phase(pos[j, 1], S)
+        org[j, 0] = cy0 - Rh
+        org[j, 1] = cx0 - Rh
+        for a in range(nf):
+            qy = (a - Rh + R + 1) * S - giy - 1
+            for b in range(nf):
+                qx = (b - Rh + R + 1) * S - gix - 1
+                F[j, a, b, 0] = -amp[j] * _sample(Tx, qy, qx, fy, fx)
+                F[j, a, b, 1] = -amp[j] * _sample(Ty, qy, qx, fy, fx)
+                F[j, a, b, 2] = _sample(T, qy, qx, fy, fx)
+    return F, org
+
+
+@nb.njit(**_JIT)
+def _jvp_patch_chunk(img, F, org, dpos, damp, v, j0, j1):
+    H, W = img.shape
+    nf = F.shape[1]
+    for j in range(j0, j1):
+        cx, cy, ca = dpos[v, j, 0], dpos[v, j, 1], damp[v, j]
+        r0, c0 = org[j, 0], org[j, 1]
+        b0 = max(0, -c0)
+        b1 = min(nf, W - c0)
+        for a in range(max(0, -r0), min(nf, H - r0)):
+            row = r0 + a
+            for b in range(b0, b1):
+                img[row, c0 + b] += cx * F[j, a, b, 0] + cy * F[j, a, b, 1] + ca * F[j, a, b, 2]
+
+
+@nb.njit(**_JIT)
+def _jvp_patch_chunk_m(img, F, org, dpos, damp, j0, j1):
+    H, W, m = img.shape
+    nf = F.shape[1]
+    c = np.empty((m, 3))
+    for j in range(j0, j1):
+        for v in range(m):
+            c[v, 0] = dpos[v, j, 0]
+            c[v, 1] = dpos[v, j, 1]
+            c[v, 2] = damp[v, j]
+        r0, c0 = org[j, 0], org[j, 1]
+        for a in range(max(0, -r0), min(nf, H - r0)):
+            row = r0 + a
+            for b in range(max(0, -c0), min(nf, W - c0)):
+                f0, f1, f2 = F[j, a, b, 0], F[j, a, b, 1], F[j, a, b, 2]
+                for v in range(m):
+                    img[row, c0 + b, v] += c[v, 0] * f0 + c[v, 1] * f1 + c[v, 2] * f2
+
+
+@nb.njit(parallel=True, **_JIT)
+def jvp_patches(F, org, dpos, damp, shape, n_chunks):
+    """:func:`jvp` over :func:`footprint_patches`: the image change (H, W, m)
+    for ``m`` perturbations ``(dpos, damp)`` of every atom."""
+    m = dpos.shape[0]
+    N = F.shape[0]
+    if m == 1:
+        buf = np.zeros((n_chunks, shape[0], shape[1]))
+        for c in nb.prange(n_chunks):
+            _jvp_patch_chunk(buf[c], F, org, dpos, damp, 0,
+                             c * N // n_chunks, (c + 1) * N // n_chunks)
+        out = np.zeros((shape[0], shape[1], 1))
+        for c in range(n_chunks):
+            out[:, :, 0] += buf[c]
+        return out
+    bufm = np.zeros((n_chunks, shape[0], shape[1], m))
+    for c in nb.prange(n_chunks):
+        _jvp_patch_chunk_m(bufm[c], F, org, dpos, damp, c * N // n_chunks, (c + 1) * N // n_chunks)
+    outm = bufm[0]
+    for c in range(1, n_chunks):
+        outm += bufm[c]
+    return outm
+
+
+@nb.njit(parallel=True, **_JIT)
+def vjp_patches(r, F, org):
+    """:func:`vjp` over :func:`footprint_patches`: ``Jᵀ r`` (m, N, 3) for
+    images ``r`` (H, W, m)."""
+    H, W, m = r.shape
+    N = F.shape[0]
+    nf = F.shape[1]
+    out = np.zeros((m, N, 3))
+    if m == 1:
+        rv = np.ascontiguousarray(r[:, :, 0])
+        for j in nb.prange(N):
+            r0, c0 = org[j, 0], org[j, 1]
+            b0 = max(0, -c0)
+            b1 = min(nf, W - c0)
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            for a in range(max(0, -r0), min(nf, H - r0)):
+                row = r0 + a
+                for b in range(b0, b1):
+                    x = rv[row, c0 + b]
+                    s0 += x * F[j, a, b, 0]
+                    s1 += x * F[j, a, b, 1]
+                    s2 += x * F[j, a, b, 2]
+            out[0, j, 0] = s0
+            out[0, j, 1] = s1
+            out[0, j, 2] = s2
+        return out
+    for j in nb.prange(N):
+        acc = np.zeros((m, 3))
+        r0, c0 = org[j, 0], org[j, 1]
+        for a in range(max(0, -r0), min(nf, H - r0)):
+            row = r0 + a
+            for b in range(max(0, -c0), min(nf, W - c0)):
+                f0, f1, f2 = F[j, a, b, 0], F[j, a, b, 1], F[j, a, b, 2]
+                for v in range(m):
+                    x = r[row, c0 + b, v]
+                    acc[v, 0] += x * f0
+                    acc[v, 1] += x * f1
+                    acc[v, 2] += x * f2
+        for v in range(m):
+            out[v, j, 0] = acc[v, 0]
+            out[v, j, 1] = acc[v, 1]
+            out[v, j, 2] = acc[v, 2]
+    return out
+
+
+@nb.njit(parallel=True, **_JIT)
+def split_deltas(model, data, valid, pos, amp, a_new, half_seps, n_dir, T, S, R, poisson):
+    """For every atom j, the loss change of replacing it by two atoms of
+    intensity ``a_new`` ``2·half_seps[k]`` apart through its place, the best of
+    ``n_dir`` directions: (N, len(half_seps)), priced against ``model`` as it is
+    (each atom alone, nothing applied)."""
+    N = pos.shape[0]
+    K = half_seps.shape[0]
+    out = np.zeros((N, K))
+    for j in nb.prange(N):
+        trial = np.empty((3, 2))
+        amps = np.empty(3)
+        trial[0, 0] = pos[j, 0]
+        trial[0, 1] = pos[j, 1]
+        amps[0] = -amp[j]
+        amps[1] = a_new
+        amps[2] = a_new
+        for k in range(K):
+            best = 0.0
+            for d in range(n_dir):
+                ang = math.pi * d / n_dir
+                ux = half_seps[k] * math.cos(ang)
+                uy = half_seps[k] * math.sin(ang)
+                trial[1, 0] = pos[j, 0] + ux
+                trial[1, 1] = pos[j, 1] + uy
+                trial[2, 0] = pos[j, 0] - ux
+                trial[2, 1] = pos[j, 1] - uy
+                dL = local_delta(model, data, valid, trial, amps, T, S, R, poisson, False)
+                if dL < best:
+                    best = dL
+            out[j, k] = best
+    return out

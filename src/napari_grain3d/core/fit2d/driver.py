@@ -10,13 +10,15 @@ from scipy import ndimage as ndi
 from scipy.spatial import cKDTree
 
 from ..prepare import check_resolvable
+from .._threads import blas_one_thread
 from ..progress import Progress, drive
 from ..probe import PROBE_PARAM_KEYS
 from ..types import FitTrace, Model2D, View
 from .aberration import _aberration_round, _mirror_branch
 from .problem import _background_guess, _peak_start, _Problem
 from .refine import _iter_refine, _refine
-from .settings import BOND_A, BRANCH_DECISIVE_DEVIANCE, FitSettings
+from .settings import (BOND_A, BRANCH_CLEAR_DEVIANCE, BRANCH_DECISIVE_DEVIANCE,
+                       BRANCH_REFINE_STEPS, FitSettings)
 from .structure import _drop_outside, _structure_round
 from .uncertainty import _uncertainties
 
@@ -28,6 +30,11 @@ def _settings(settings, kwargs):
 
 def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs):
     """Generator form of :func:`fit_atoms_2d`: yields :class:`Progress`, returns the model."""
+    with blas_one_thread():
+        return (yield from _iter_fit(view, settings, **kwargs))
+
+
+def _iter_fit(view, settings, **kwargs):
     s = _settings(settings, kwargs)
     if not isinstance(view, View):
         raise TypeError("view must be a napari_grain3d View (image, pixel size, mask)")
@@ -132,11 +139,18 @@ def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs)
     # images almost alike; refine it too and say how well the data decide
     branch = {}
     if with_probe and s.fit_aberrations and len(pos):
-        # both branches get the same refinement, so only the branch differs
+        # both branches get the same refinement (the same number of steps: the
+        # edge atoms' sweeps gain tens of units over steps that are converged
+        # for the rest), so only the branch differs -- unless the mirrored one,
+        # refined, is still far worse than this one as it stands
         kw = dict(with_probe=True, per_atom=s.per_atom_intensity, Zg=zg(len(pos)),
-                  maxiter=6, free_probe=free)
-        here = _refine(prob, pos, amp, bg, pvec, **kw)
+                  maxiter=BRANCH_REFINE_STEPS, free_probe=free, stop_early=False)
         alt = _refine(prob, pos, amp, bg, _mirror_branch(pvec, s.probe), **kw)
+        L_now = prob.loss(prob.model(pos, amp, bg, prob.table(pvec)))
+        if alt[4] - L_now > BRANCH_CLEAR_DEVIANCE:
+            here = (pos, amp, bg, pvec, L_now, 0)
+        else:
+            here = _refine(prob, pos, amp, bg, pvec, **kw)
         step += here[5] + alt[5]
         L_here = here[4]
         best, other = (alt, here) if alt[4] < here[4] else (here, alt)

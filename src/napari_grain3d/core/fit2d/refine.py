@@ -11,6 +11,15 @@ from .problem import _Problem
 from .settings import N_PROBE
 
 _N_CHUNKS = 2      # scatter buffers for the parallel image kernels (one per core)
+# The conjugate-gradient products use each footprint out to this radius only:
+# beyond it lie 0.1 % of the position derivatives' energy, so the solve's
+# curvature is as good while each product touches a third of the pixels.
+# The gradient, the loss and every accepted step use the whole footprint.
+HESSIAN_RADIUS_A = 1.75
+LAM0 = 1e-2
+CONVERGED_PER_PARAMETER = 1e-3
+WEAK_SWEEPS = 2
+PCG_RTOL = 1e-2
 
 
 def _global_images(prob, pos, amp, table, free_probe, per_atom, Zg):
@@ -35,9 +44,13 @@ def _gn_weights(prob, model):
 class _GNSystem:
     """The Gauss–Newton normal equations ``(JᵀWJ + λD) δ = −∇L`` at one point,
     applied matrix-free (render the perturbation, weight it, gather it back),
-    so atoms are coupled to each other and to the globals exactly."""
+    so atoms are coupled to each other and to the globals; the products use
+    the footprints out to ``hessian_radius_A`` (``None``: all of them, as the
+    Fisher information of the uncertainties needs)."""
 
-    def __init__(self, prob, pos, amp, table, G, w, g, per_atom, floor_scale=1.0):
+    def __init__(self, prob, pos, amp, table, G, w, g, per_atom, floor_scale=1.0,
+                 hessian_radius_A=HESSIAN_RADIUS_A):
+        self.hessian_radius_A = hessian_radius_A     # None: the whole footprint
         self.prob, self.pos, self.amp, self.table, self.G, self.w = prob, pos, amp, table, G, w
         self.k = 3 if per_atom else 2
         N, ng = len(pos), len(G)
@@ -72,6 +85,18 @@ class _GNSystem:
         fl_g = 1e-9 * np.maximum(np.diag(self.H_gg), 1e-300)
         self.floor = np.concatenate([fl.ravel(), fl_g])
         self.diag = np.maximum(self.diag, self.floor)
+        self._patches = None
+
+    def patches(self):
+        """Each atom's footprint and derivatives sampled once for this system."""
+        if self._patches is None:
+            t = self.table
+            Rh = t.radius
+            if self.hessian_radius_A is not None:
+                Rh = min(Rh, max(2, int(np.ceil(self.hessian_radius_A / self.prob.P))))
+            self._patches = _kernels.footprint_patches(self.pos, self.amp, t.T, t.Tx, t.Ty,
+                                                       t.oversample, t.radius, Rh)
+        return self._patches
 
     def matvec(self, v, lam):
         """``(JᵀWJ + λD + floor) v`` for one vector (n,) or several (m, n)."""
@@ -84,11 +109,11 @@ class _GNSystem:
         shape = self.prob.data.shape
         img = (V[:, N * k:] @ self.Gf).T.reshape(shape + (m,))
         if N:
-            img += _kernels.jvp(self.pos, self.amp, t.T, t.Tx, t.Ty, t.oversample, t.radius,
-                                dpos, damp, shape, _N_CHUNKS)
+            F, org = self.patches()
+            img += _kernels.jvp_patches(F, org, dpos, damp, shape, _N_CHUNKS)
         r = np.ascontiguousarray(img * self.w[:, :, None])
-        oa = (_kernels.vjp(r, self.pos, self.amp, t.T, t.Tx, t.Ty, t.oversample, t.radius)
-              [:, :, :k] if N else np.zeros((m, 0, k)))
+        oa = (_kernels.vjp_patches(r, *self.patches())[:, :, :k] if N
+              else np.zeros((m, 0, k)))
         r = r.reshape(-1, m).T
         out = (np.concatenate([oa.reshape(m, -1), r.reshape(m, -1) @ self.Gf.T], axis=1)
                + (lam * self.diag + self.floor) * V)
@@ -103,7 +128,8 @@ class _GNSystem:
         Hgg = self.H_gg + np.diag(lam * self.diag[N * k:] + self.floor[N * k:])
         return schur_preconditioner(Haa, self.H_ga, Hgg)
 
-    def solve(self, lam, maxiter=30, rtol=1e-2):
+    def solve(self, lam, maxiter=30, rtol=None):
+        rtol = PCG_RTOL if rtol is None else rtol
         """The damped GN step by preconditioned conjugate gradients."""
         return _pcg(lambda v: self.matvec(v, lam), self.preconditioner(lam), -self.grad,
                     maxiter, rtol)
@@ -216,11 +242,13 @@ def _refine(*args, **kwargs):
 
 
 def _iter_refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg, maxiter,
-                 free_probe=None):
+                 free_probe=None, stop_early=True):
     """Joint Gauss–Newton / Levenberg–Marquardt refinement of every atom's
     position and intensity, the background, the probe and (without per-atom
     intensities) the scale, with analytic Jacobians; each step is solved by
     preconditioned conjugate gradients over all parameters together.
+    With ``stop_early=False`` it runs all ``maxiter`` iterations (unless a step
+    gains nothing), so that two fits compared by their loss got the same work.
     Yields the loss after each iteration; returns (pos, amp, bg, pvec, loss, n_iter)."""
     pos = np.ascontiguousarray(pos, float)
     amp = np.ascontiguousarray(amp, float)
@@ -233,15 +261,21 @@ def _iter_refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg
     if not per_atom and len(amp):
         amp = np.ascontiguousarray(scale * Zg)
     k = 3 if per_atom else 2
-    lam = 1e-2
+    lam = LAM0
     table = prob.table(pvec, derivatives=derivs)
     model = prob.model(pos, amp, bg, table)
     L, g = prob.loss(model, grad=True)
-    # converged when the joint step gains less than one unit of deviance
-    # (statistically nothing) or moves no well-seen atom by more than 0.005 px
-    tol = 1.0 if prob.poisson else L / max(prob.n_valid, 1)
-    n_iter = 0
+    # converged when the joint step gains less than CONVERGED_PER_PARAMETER
+    # units of deviance per free parameter (at least one unit), or moves no
+    # well-seen atom by more than 0.005 px.  Near the optimum the gain of a
+    # Gauss–Newton step is about the remaining Σ(δ/σ)² over the parameters,
+    # so what is left is ~3 % of the Cramér–Rao limit, rms (0.05 % added to
+    # the error in quadrature)
     N = len(pos)
+    n_free = N * k + 1 + (int(free_probe.sum()) if derivs else 0) + (0 if per_atom else 1)
+    unit = 1.0 if prob.poisson else L / max(prob.n_valid, 1)
+    tol = unit * max(1.0, CONVERGED_PER_PARAMETER * n_free)
+    n_iter = 0
     for it in range(maxiter):
         n_iter += 1
         G = _global_images(prob, pos, amp, table, free_probe, per_atom, Zg)
@@ -291,7 +325,7 @@ def _iter_refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg
                     fl = system.floor[:N * k].reshape(N, k)[system.weak] * 1e-6
                     if k < 3:      # one shared scale: intensities stay put
                         fl = np.c_[fl, np.full(len(fl), 1e30)]
-                    _weak_sweep(prob, pos, amp, table, model, system.weak, fl)
+                    _weak_sweep(prob, pos, amp, table, model, system.weak, fl, sweeps=WEAK_SWEEPS)
                 L, g = prob.loss(model, grad=True)
                 lam = max(lam / 4, 1e-5)
                 break
@@ -299,6 +333,6 @@ def _iter_refine(prob: _Problem, pos, amp, bg, pvec, *, with_probe, per_atom, Zg
         if not improved:
             break
         yield L
-        if dL < tol or max_step < 0.005:
+        if stop_early and (dL < tol or max_step < 0.005):
             break
     return pos, amp, bg, np.array(pvec, float), float(L), n_iter

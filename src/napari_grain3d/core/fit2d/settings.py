@@ -16,6 +16,11 @@ BOND_A = 1.42             # C–C bond: the spacing split and push moves assume
 # (Δ = 4, odds 7:1, was exceeded by wrong branches at Δ = 4.3 and 5.2 on the
 # 512² grain-boundary images, fits differing only in poorly seen edge atoms)
 BRANCH_DECISIVE_DEVIANCE = 10.0
+# a mirrored branch that, refined, is still this much worse than the current
+# fit before its own last refinement is not refined for a fair comparison:
+# that last refinement gains a few units, edge atoms some tens at most
+BRANCH_CLEAR_DEVIANCE = 100.0
+BRANCH_REFINE_STEPS = 4   # Gauss–Newton steps given to each branch
 
 
 @dataclass

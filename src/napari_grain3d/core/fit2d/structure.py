@@ -28,6 +28,7 @@ PAIR_REACH_A = 0.85 * BOND_A   # a neighbour this close is tried as a pair (the 
 POLISH_A, N_POLISH = 1.6, 3   # neighbours polished with a pair move
 MIN_PAIR_A = 0.5         # closer than this two atoms are one atom of twice the intensity
 SPLIT_HALF_SEPS_A = (0.35, 0.5, 0.5 * BOND_A)   # split pairs 0.7, 1.0 and 1.42 Å apart
+SPLIT_DIRECTIONS = 6     # directions tried per split (every 30°)
 
 
 class _Structure:
@@ -178,17 +179,23 @@ class _Structure:
         in ``placed`` [(pos, amp)], the placed positions polished (Nelder–Mead,
         priced over the pixels they touch; none moved by more than 1 Å).
         Returns (ΔL, positions of ``placed``)."""
-        rp = [self.pos[i] for i in removed]
-        ra = [-self.amp[i] for i in removed]
-        pa = [a for _, a in placed]
+        n_r = len(removed)
         x0 = np.array([c for q, _ in placed for c in q], float)
+        q0 = x0.reshape(-1, 2)
+        trial = np.empty((n_r + len(placed), 2))      # removed, then placed
+        trial[:n_r] = [self.pos[i] for i in removed]
+        amps = np.array([-self.amp[i] for i in removed] + [a for _, a in placed], float)
         reach2 = (1.0 / self.prob.P) ** 2
+        t, p = self.table, self.prob
 
         def f(x):
             q = x.reshape(-1, 2)
-            if np.any(np.sum((q - x0.reshape(-1, 2)) ** 2, axis=1) > reach2):
+            d = q - q0
+            if (d * d).sum(axis=1).max() > reach2:
                 return 1e300
-            return self._delta(rp + [tuple(r) for r in q], ra + pa, False)
+            trial[n_r:] = q
+            return _kernels.local_delta(self.model, p.data, p.valid, trial, amps, t.T,
+                                        t.oversample, t.radius, p.poisson, False)
 
         step = 0.1 / self.prob.P
         simplex = x0 + np.vstack([np.zeros(len(x0)), step * np.eye(len(x0))])
@@ -247,7 +254,7 @@ class _Structure:
         self.changed_in_field += self._in_field(new_pos[-1])
         return True
 
-    def try_split(self, j, a_new, half_seps, n_dir=6, tree=None):
+    def try_split(self, j, a_new, half_seps, n_dir=SPLIT_DIRECTIONS, tree=None):
         """Replace atom j by two atoms ``2·half_sep`` apart through its place,
         in the best of ``n_dir`` directions and the given ``half_seps``
         (pixels), if that lowers the error.  The paper's merge rule can never
@@ -306,10 +313,19 @@ def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
     for j in range(len(st.pos) - 1, -1, -1):
         st.try_remove(j)
     yield st
-    # 1b. atoms brighter than one: try two atoms a bond apart in their place
+    # 1b. atoms brighter than one: try two atoms a bond apart in their place,
+    # where a split of that atom alone would lower the loss at all (priced for
+    # all atoms at once; a split that gains nothing is never kept)
     amps = np.asarray(st.amp)
-    bright = np.nonzero(amps > SPLIT_ABOVE * np.median(amps))[0] if len(amps) else []
     half_seps = [h / prob.P for h in (SPLIT_HALF_SEPS_A if st.evidence else (0.5 * BOND_A,))]
+    bright = []
+    if len(amps):
+        pos_now, _ = st.arrays()
+        gains = _kernels.split_deltas(st.model, prob.data, prob.valid, pos_now, amps, a0,
+                                      np.asarray(half_seps), SPLIT_DIRECTIONS, table.T,
+                                      table.oversample, table.radius, prob.poisson)
+        bright = np.nonzero((amps > SPLIT_ABOVE * np.median(amps))
+                            & (gains.min(axis=1) < 0))[0]
     tree = st._tree()
     for j in sorted(bright, reverse=True):
         if st.try_split(int(j), a0, half_seps, tree=tree):

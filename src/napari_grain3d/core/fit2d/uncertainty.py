@@ -59,7 +59,7 @@ def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
         # collective atom motion that mimics it (coma looks like a shift).
         G = _global_images(prob, pos, amp, table, np.ones(N_PROBE, bool), True, None)
         fisher = _GNSystem(prob, pos, amp, table, G, iv, np.zeros_like(model), True,
-                           floor_scale=1e-6)
+                           floor_scale=1e-6, hessian_radius_A=None)
         M = fisher.atom_preconditioner()
         rhs = fisher.H_ga.reshape(N, len(G), 3).transpose(1, 0, 2).reshape(len(G), -1)
         X = _pcg(fisher.atom_matvec, M, rhs, 60, UNCERTAINTY_RTOL)          # (ng, 3N)

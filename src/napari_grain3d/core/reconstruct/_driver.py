@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from .._threads import blas_one_thread
 from ..progress import Progress, drive, relay
 from ..geometry import mean_slope
 from ..identify import EDGE_A, Identification, eligible_atoms, identify_atoms
@@ -38,6 +39,12 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
                         identification: Identification | None = None, **kwargs):
     """Generator form of :func:`reconstruct_3d`: yields :class:`Progress`,
     returns the :class:`Model3D`."""
+    with blas_one_thread():
+        return (yield from _iter_reconstruct(view1, model1, view2, model2, settings,
+                                             identification, **kwargs))
+
+
+def _iter_reconstruct(view1, model1, view2, model2, settings, identification, **kwargs):
     s = settings or ReconstructSettings()
     if kwargs:
         s = replace(s, **kwargs)
