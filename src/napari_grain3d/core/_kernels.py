@@ -464,3 +464,142 @@ def split_deltas(model, data, valid, pos, amp, a_new, half_seps, n_dir, T, S, R,
                     best = dL
             out[j, k] = best
     return out
+
+
+@nb.njit(**_JIT)
+def _pixel_grad_weight(m, d, poisson):
+    """∂loss/∂model and its Gauss–Newton (Fisher) curvature at one pixel."""
+    if poisson:
+        mm = m if m > 1e-9 else 1e-9
+        return 2.0 * (1.0 - d / mm), 2.0 / (mm if mm > 1e-6 else 1e-6)
+    return 2.0 * (m - d), 2.0
+
+
+@nb.njit(**_JIT)
+def polish_positions(model, data, valid, rpos, ramp, ppos, pamp, T, Tx, Ty, S, R, poisson,
+                     reach, n_iter):
+    """Take out the atoms ``rpos`` (their intensities ``ramp`` > 0) and put in
+    ``ppos`` (intensities ``pamp``), the placed positions refined by damped
+    Gauss–Newton on the pixels they touch, none moved by more than ``reach``
+    pixels from where it started.  Returns (loss change, refined positions);
+    the change is never worse than with the positions unrefined."""
+    H, W = model.shape
+    n = ppos.shape[0]
+    lo_r, hi_r, lo_c, hi_c = H, -1, W, -1
+    for i in range(rpos.shape[0]):
+        cy, cx = int(math.floor(rpos[i, 1])), int(math.floor(rpos[i, 0]))
+        lo_r, hi_r = min(lo_r, cy - R), max(hi_r, cy + R + 1)
+        lo_c, hi_c = min(lo_c, cx - R), max(hi_c, cx + R + 1)
+    ext = int(math.ceil(reach)) + 1
+    for i in range(n):
+        cy, cx = int(math.floor(ppos[i, 1])), int(math.floor(ppos[i, 0]))
+        lo_r, hi_r = min(lo_r, cy - R - ext), max(hi_r, cy + R + 1 + ext)
+        lo_c, hi_c = min(lo_c, cx - R - ext), max(hi_c, cx + R + 1 + ext)
+    r0, r1 = max(lo_r, 0), min(hi_r, H - 1)
+    c0, c1 = max(lo_c, 0), min(hi_c, W - 1)
+    q0 = ppos.copy()
+    if r1 < r0 or c1 < c0:
+        return 0.0, q0
+    h, w = r1 - r0 + 1, c1 - c0 + 1
+    base = np.empty((h, w))
+    L_orig = 0.0
+    for a in range(h):
+        for b in range(w):
+            base[a, b] = model[r0 + a, c0 + b]
+            if valid[r0 + a, c0 + b]:
+                L_orig += pixel_loss(base[a, b], data[r0 + a, c0 + b], poisson)
+    for i in range(rpos.shape[0]):             # the removed atoms, once
+        cx0, gix, fx = _phase(rpos[i, 0], S)
+        cy0, giy, fy = _phase(rpos[i, 1], S)
+        for dy in range(-R, R + 2):
+            a = cy0 + dy - r0
+            if a < 0 or a >= h:
+                continue
+            qy = (dy + R + 1) * S - giy - 1
+            for dx in range(-R, R + 2):
+                b = cx0 + dx - c0
+                if b < 0 or b >= w:
+                    continue
+                qx = (dx + R + 1) * S - gix - 1
+                base[a, b] -= ramp[i] * _sample(T, qy, qx, fy, fx)
+    J = np.zeros((2 * n, h, w))
+    local = np.empty((h, w))
+
+    def evaluate(q, with_jac):
+        local[:, :] = base
+        if with_jac:
+            J[:, :, :] = 0.0
+        for i in range(n):
+            cx0, gix, fx = _phase(q[i, 0], S)
+            cy0, giy, fy = _phase(q[i, 1], S)
+            for dy in range(-R, R + 2):
+                a = cy0 + dy - r0
+                if a < 0 or a >= h:
+                    continue
+                qy = (dy + R + 1) * S - giy - 1
+                for dx in range(-R, R + 2):
+                    b = cx0 + dx - c0
+                    if b < 0 or b >= w:
+                        continue
+                    qx = (dx + R + 1) * S - gix - 1
+                    local[a, b] += pamp[i] * _sample(T, qy, qx, fy, fx)
+                    if with_jac:
+                        J[2 * i, a, b] = -pamp[i] * _sample(Tx, qy, qx, fy, fx)
+                        J[2 * i + 1, a, b] = -pamp[i] * _sample(Ty, qy, qx, fy, fx)
+        L = 0.0
+        for a in range(h):
+            for b in range(w):
+                if valid[r0 + a, c0 + b]:
+                    L += pixel_loss(local[a, b], data[r0 + a, c0 + b], poisson)
+        return L
+
+    q = ppos.copy()
+    L = evaluate(q, True)
+    lam = 1e-3
+    for _ in range(n_iter):
+        g = np.zeros(2 * n)
+        Hm = np.zeros((2 * n, 2 * n))
+        for a in range(h):
+            for b in range(w):
+                if not valid[r0 + a, c0 + b]:
+                    continue
+                gv, wv = _pixel_grad_weight(local[a, b], data[r0 + a, c0 + b], poisson)
+                for u in range(2 * n):
+                    ju = J[u, a, b]
+                    if ju == 0.0:
+                        continue
+                    g[u] += gv * ju
+                    for v in range(u, 2 * n):
+                        Hm[u, v] += wv * ju * J[v, a, b]
+        for u in range(2 * n):
+            for v in range(u):
+                Hm[u, v] = Hm[v, u]
+        improved = False
+        for _try in range(6):
+            A = Hm.copy()
+            for u in range(2 * n):
+                A[u, u] += lam * Hm[u, u] + 1e-12
+            step = -np.linalg.solve(A, g)
+            qn = q.copy()
+            biggest = 0.0
+            for i in range(n):
+                sx = min(max(step[2 * i], -1.0), 1.0)
+                sy = min(max(step[2 * i + 1], -1.0), 1.0)
+                nx, ny = q[i, 0] + sx, q[i, 1] + sy
+                ox, oy = nx - q0[i, 0], ny - q0[i, 1]
+                d = math.sqrt(ox * ox + oy * oy)
+                if d > reach:                       # back onto the reach disc
+                    nx, ny = q0[i, 0] + ox * reach / d, q0[i, 1] + oy * reach / d
+                biggest = max(biggest, abs(nx - q[i, 0]), abs(ny - q[i, 1]))
+                qn[i, 0], qn[i, 1] = nx, ny
+            L_new = evaluate(qn, False)
+            if L_new < L:
+                q = qn
+                L = evaluate(q, True)
+                lam = max(lam * 0.3, 1e-6)
+                improved = True
+                break
+            lam *= 10.0
+        if not improved or biggest < 0.005:
+            break
+    return L - L_orig, q

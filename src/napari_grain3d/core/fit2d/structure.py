@@ -16,7 +16,6 @@ import math
 
 import numpy as np
 from scipy import ndimage as ndi
-from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
 from .. import _kernels
@@ -26,6 +25,7 @@ from .settings import BOND_A
 SPLIT_ABOVE = 0.9        # atoms brighter than this × median are tried as two
 PAIR_REACH_A = 0.85 * BOND_A   # a neighbour this close is tried as a pair (the push radius)
 POLISH_A, N_POLISH = 1.6, 3   # neighbours polished with a pair move
+POLISH_STEPS = 12        # Gauss–Newton steps of that polish at most
 MIN_PAIR_A = 0.5         # closer than this two atoms are one atom of twice the intensity
 SPLIT_HALF_SEPS_A = (0.35, 0.5, 0.5 * BOND_A)   # split pairs 0.7, 1.0 and 1.42 Å apart
 SPLIT_DIRECTIONS = 6     # directions tried per split (every 30°)
@@ -176,35 +176,18 @@ class _Structure:
 
     def _polished(self, removed, placed):
         """Loss change of taking out the atoms ``removed`` (indices) and putting
-        in ``placed`` [(pos, amp)], the placed positions polished (Nelder–Mead,
-        priced over the pixels they touch; none moved by more than 1 Å).
+        in ``placed`` [(pos, amp)], the placed positions polished (damped
+        Gauss–Newton over the pixels they touch; none moved by more than 1 Å).
         Returns (ΔL, positions of ``placed``)."""
-        n_r = len(removed)
-        x0 = np.array([c for q, _ in placed for c in q], float)
-        q0 = x0.reshape(-1, 2)
-        trial = np.empty((n_r + len(placed), 2))      # removed, then placed
-        trial[:n_r] = [self.pos[i] for i in removed]
-        amps = np.array([-self.amp[i] for i in removed] + [a for _, a in placed], float)
-        reach2 = (1.0 / self.prob.P) ** 2
         t, p = self.table, self.prob
-
-        def f(x):
-            q = x.reshape(-1, 2)
-            d = q - q0
-            if (d * d).sum(axis=1).max() > reach2:
-                return 1e300
-            trial[n_r:] = q
-            return _kernels.local_delta(self.model, p.data, p.valid, trial, amps, t.T,
-                                        t.oversample, t.radius, p.poisson, False)
-
-        step = 0.1 / self.prob.P
-        simplex = x0 + np.vstack([np.zeros(len(x0)), step * np.eye(len(x0))])
-        res = minimize(f, x0, method="Nelder-Mead",
-                       options=dict(initial_simplex=simplex, xatol=0.01, fatol=0.1 * self.unit,
-                                    maxfev=150 * len(x0), adaptive=True))
-        f0 = f(x0)
-        x, dL = (res.x, float(res.fun)) if res.fun < f0 else (x0, float(f0))
-        return dL, [(float(a), float(b)) for a, b in x.reshape(-1, 2)]
+        rpos = np.array([self.pos[i] for i in removed], float).reshape(-1, 2)
+        ramp = np.array([self.amp[i] for i in removed], float)
+        ppos = np.array([q for q, _ in placed], float).reshape(-1, 2)
+        pamp = np.array([a for _, a in placed], float)
+        dL, q = _kernels.polish_positions(self.model, p.data, p.valid, rpos, ramp, ppos, pamp,
+                                          t.T, t.Tx, t.Ty, t.oversample, t.radius, p.poisson,
+                                          1.0 / p.P, POLISH_STEPS)
+        return float(dL), [(float(a), float(b)) for a, b in q]
 
     def _neighbours(self, points, exclude, tree):
         """Up to :data:`N_POLISH` atoms within :data:`POLISH_A` of ``points``
