@@ -603,3 +603,117 @@ def polish_positions(model, data, valid, rpos, ramp, ppos, pamp, T, Tx, Ty, S, R
         if not improved or biggest < 0.005:
             break
     return L - L_orig, q
+
+
+@nb.njit(parallel=True, **_JIT)
+def patch_gram(w, F, org):
+    """Per-atom ``Σ_px w · f fᵀ`` (N, 3, 3) over :func:`footprint_patches`:
+    each atom's own Gauss–Newton block (``w`` the per-pixel weight)."""
+    H, W = w.shape
+    N = F.shape[0]
+    nf = F.shape[1]
+    out = np.zeros((N, 3, 3))
+    for j in nb.prange(N):
+        acc = np.zeros((3, 3))
+        r0, c0 = org[j, 0], org[j, 1]
+        for a in range(max(0, -r0), min(nf, H - r0)):
+            row = r0 + a
+            for b in range(max(0, -c0), min(nf, W - c0)):
+                wv = w[row, c0 + b]
+                if wv == 0.0:
+                    continue
+                f0, f1, f2 = F[j, a, b, 0], F[j, a, b, 1], F[j, a, b, 2]
+                acc[0, 0] += wv * f0 * f0
+                acc[0, 1] += wv * f0 * f1
+                acc[0, 2] += wv * f0 * f2
+                acc[1, 1] += wv * f1 * f1
+                acc[1, 2] += wv * f1 * f2
+                acc[2, 2] += wv * f2 * f2
+        acc[1, 0] = acc[0, 1]
+        acc[2, 0] = acc[0, 2]
+        acc[2, 1] = acc[1, 2]
+        out[j] = acc
+    return out
+
+
+@nb.njit(parallel=True, **_JIT)
+def local_position_sd(ptr, idx, blocks):
+    """Cramér–Rao sd of each atom's (col, row) from the Fisher information of
+    it and its listed neighbours alone (:func:`fisher_blocks`' ``ptr``,
+    ``idx`` sorted per atom, ``blocks``): (N, 2), NaN where that is singular.
+    A block between two neighbours of atom i is there only if they are listed
+    as each other's neighbours."""
+    N = ptr.shape[0] - 1
+    out = np.full((N, 2), np.nan)
+    for i in nb.prange(N):
+        loc = idx[ptr[i]:ptr[i + 1]]
+        m = loc.shape[0]
+        F = np.zeros((3 * m, 3 * m))
+        me = -1
+        for a in range(m):
+            ia = loc[a]
+            if ia == i:
+                me = a
+            for p in range(ptr[ia], ptr[ia + 1]):
+                b = np.searchsorted(loc, idx[p])
+                if b < m and loc[b] == idx[p]:
+                    F[3 * a:3 * a + 3, 3 * b:3 * b + 3] = blocks[p]
+        tr = 0.0
+        for u in range(3 * m):
+            tr += F[u, u]
+        reg = 1e-12 * (tr / (3 * m) + 1e-300)
+        for u in range(3 * m):
+            F[u, u] += reg
+        # the two wanted columns of F⁻¹, by Cholesky (F is positive definite)
+        ok = True
+        Lc = np.zeros((3 * m, 3 * m))
+        for u in range(3 * m):
+            s = F[u, u]
+            for k in range(u):
+                s -= Lc[u, k] * Lc[u, k]
+            if not s > 0.0:
+                ok = False
+                break
+            Lc[u, u] = math.sqrt(s)
+            for v in range(u + 1, 3 * m):
+                t = F[v, u]
+                for k in range(u):
+                    t -= Lc[v, k] * Lc[u, k]
+                Lc[v, u] = t / Lc[u, u]
+        if not ok or me < 0:
+            continue
+        for c in range(2):
+            col = 3 * me + c
+            # diag(F⁻¹)[col] = ‖L⁻¹ e_col‖²
+            y = np.zeros(3 * m)
+            for u in range(col, 3 * m):
+                t = 1.0 if u == col else 0.0
+                for k in range(col, u):
+                    t -= Lc[u, k] * y[k]
+                y[u] = t / Lc[u, u]
+            s2 = 0.0
+            for u in range(3 * m):
+                s2 += y[u] * y[u]
+            out[i, c] = math.sqrt(s2)
+    return out
+
+
+@nb.njit(parallel=True, **_JIT)
+def render_stack_into(imgs, pos, amp, Ts, S, R):
+    """``imgs[k] += Σ_j amp_j Ts[k](· − pos_j)`` for a stack of tables
+    (one image per table, the tables split over the threads)."""
+    for k in nb.prange(Ts.shape[0]):
+        render_into(imgs[k], pos, amp, Ts[k], S, R)
+
+
+@nb.njit(parallel=True, **_JIT)
+def render_chunks_into(img, pos, amp, T, S, R, n_chunks):
+    """:func:`render_into` with the atoms split over the threads (each into
+    its own buffer, then summed)."""
+    N = pos.shape[0]
+    buf = np.zeros((n_chunks, img.shape[0], img.shape[1]))
+    for c in nb.prange(n_chunks):
+        render_into(buf[c], pos[c * N // n_chunks:(c + 1) * N // n_chunks],
+                    amp[c * N // n_chunks:(c + 1) * N // n_chunks], T, S, R)
+    for c in range(n_chunks):
+        img += buf[c]

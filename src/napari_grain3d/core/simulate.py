@@ -23,19 +23,28 @@ from .types import ProbeParams, View
 __all__ = ["render", "simulate_image", "SyntheticView", "synthetic_view"]
 
 GAMMA_DEFAULT = 1.6
+RENDER_SPLIT_ABOVE = 200   # atoms above which a render is split over the threads
+RENDER_CHUNKS = 2
 
 
 def render(shape, positions_px, amplitudes, table: FootprintTable, background=0.0, T=None):
     """Model image of atoms at ``positions_px`` ((N, 2) ``(col, row)``) with
     integrated intensities ``amplitudes`` on a constant ``background``.
     ``T`` renders another function tabulated on the table's grid instead of
-    the footprint (a derivative table, say)."""
-    img = np.full(shape, float(background))
+    the footprint (a derivative table, say); a stack of K such tables gives
+    K images (K, *shape)."""
+    T = table.T if T is None else np.asarray(T, float)
+    img = np.full(T.shape[:-2] + tuple(shape), float(background))
     pos = np.ascontiguousarray(positions_px, dtype=np.float64).reshape(-1, 2)
     amp = np.ascontiguousarray(np.broadcast_to(amplitudes, (len(pos),)), dtype=np.float64)
-    if len(pos):
-        _kernels.render_into(img, pos, amp, table.T if T is None else T, table.oversample,
-                             table.radius)
+    if len(pos) and T.ndim == 3:
+        _kernels.render_stack_into(img, pos, amp, np.ascontiguousarray(T), table.oversample,
+                                   table.radius)
+    elif len(pos) > RENDER_SPLIT_ABOVE:
+        _kernels.render_chunks_into(img, pos, amp, T, table.oversample, table.radius,
+                                    RENDER_CHUNKS)
+    elif len(pos):
+        _kernels.render_into(img, pos, amp, T, table.oversample, table.radius)
     return img
 
 

@@ -28,7 +28,7 @@ def _global_images(prob, pos, amp, table, free_probe, per_atom, Zg):
     G = [prob.valid.astype(float)]
     if free_probe is not None and free_probe.any():
         dT = table.probe_derivative_tables()
-        G += [render(prob.data.shape, pos, amp, table, T=dT[k]) for k in np.nonzero(free_probe)[0]]
+        G += list(render(prob.data.shape, pos, amp, table, T=dT[np.nonzero(free_probe)[0]]))
     if not per_atom:
         G.append(render(prob.data.shape, pos, Zg, table))
     return np.ascontiguousarray(np.array(G))
@@ -58,9 +58,16 @@ class _GNSystem:
         grad_a = np.zeros((N, 3))
         H_aa = np.zeros((N, 3, 3))
         H_ga = np.zeros((N, ng, 3))
+        self._full = None
         if N:
-            _kernels.gauss_newton_terms(g, w, pos, amp, table.T, table.Tx, table.Ty,
-                                        table.oversample, table.radius, G, grad_a, H_aa, H_ga)
+            # every atom's footprint and derivatives, sampled once for this system
+            self._full = _kernels.footprint_patches(pos, amp, table.T, table.Tx, table.Ty,
+                                                    table.oversample, table.radius, table.radius)
+            grad_a = _kernels.vjp_patches(np.ascontiguousarray(g[:, :, None]), *self._full)[0]
+            H_aa = _kernels.patch_gram(w, *self._full)
+            if ng:
+                GW = np.ascontiguousarray(np.moveaxis(G * w, 0, -1))
+                H_ga = _kernels.vjp_patches(GW, *self._full).transpose(1, 0, 2)
         self.Gf = G.reshape(ng, -1)
         self.grad = np.concatenate([grad_a[:, :self.k].ravel(), self.Gf @ g.ravel()])
         self.H_aa = H_aa[:, :self.k, :self.k]
@@ -90,12 +97,13 @@ class _GNSystem:
     def patches(self):
         """Each atom's footprint and derivatives sampled once for this system."""
         if self._patches is None:
-            t = self.table
-            Rh = t.radius
+            R = Rh = self.table.radius
             if self.hessian_radius_A is not None:
-                Rh = min(Rh, max(2, int(np.ceil(self.hessian_radius_A / self.prob.P))))
-            self._patches = _kernels.footprint_patches(self.pos, self.amp, t.T, t.Tx, t.Ty,
-                                                       t.oversample, t.radius, Rh)
+                Rh = min(R, max(2, int(np.ceil(self.hessian_radius_A / self.prob.P))))
+            F, org = self._full
+            off = R - Rh                     # the central (2Rh+2)² of each patch
+            self._patches = (np.ascontiguousarray(F[:, off:off + 2 * Rh + 2,
+                                                    off:off + 2 * Rh + 2]), org + off)
         return self._patches
 
     def matvec(self, v, lam):

@@ -31,27 +31,11 @@ def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
     idx = np.fromiter((k for n in nbrs for k in sorted(n)), np.int64, count=ptr[-1])
     blocks = np.zeros((ptr[-1], 3, 3))
     _kernels.fisher_blocks(pos, amp, table.T, table.Tx, table.Ty, S, R, iv, ptr, idx, blocks)
-    lookup = {}
-    for i in range(N):
-        for p in range(ptr[i], ptr[i + 1]):
-            lookup[(i, int(idx[p]))] = p
-    sig = np.full((N, 2), np.nan)
-    for i in range(N):
-        local = idx[ptr[i]:ptr[i + 1]]
-        m = len(local)
-        F = np.zeros((3 * m, 3 * m))
-        for a, ia in enumerate(local):
-            for b, ib in enumerate(local):
-                p = lookup.get((int(ia), int(ib)))
-                if p is not None:
-                    F[3 * a:3 * a + 3, 3 * b:3 * b + 3] = blocks[p]
-        a = int(np.nonzero(local == i)[0][0])
-        F[np.diag_indices_from(F)] += 1e-12 * (np.trace(F) / len(F) + 1e-300)
-        try:
-            C = np.linalg.inv(F)
-            sig[i] = np.sqrt(np.abs(np.diag(C)[3 * a:3 * a + 2]))
-        except np.linalg.LinAlgError:
-            pass
+    sig = _kernels.local_position_sd(ptr, idx, blocks)
+    for i in np.nonzero(np.isnan(sig[:, 0]))[0]:
+        # numerically not positive definite (an atom the data barely see):
+        # the general inverse, as far as it goes
+        sig[i] = _local_sd_by_inverse(i, ptr, idx, blocks)
     probe_sig, common = {}, None
     if with_probe:
         # Exact Schur complement of the atoms (coupled to each other through
@@ -80,3 +64,21 @@ def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
         except np.linalg.LinAlgError:
             probe_sig = {}
     return sig * prob.P, probe_sig, common
+
+
+def _local_sd_by_inverse(i, ptr, idx, blocks):
+    """:func:`_kernels.local_position_sd` for one atom, by a general inverse."""
+    local = idx[ptr[i]:ptr[i + 1]]
+    m = len(local)
+    F = np.zeros((3 * m, 3 * m))
+    for a, ia in enumerate(local):
+        for p in range(ptr[ia], ptr[ia + 1]):
+            b = np.searchsorted(local, idx[p])
+            if b < m and local[b] == idx[p]:
+                F[3 * a:3 * a + 3, 3 * b:3 * b + 3] = blocks[p]
+    a = int(np.nonzero(local == i)[0][0])
+    F[np.diag_indices_from(F)] += 1e-12 * (np.trace(F) / len(F) + 1e-300)
+    try:
+        return np.sqrt(np.abs(np.diag(np.linalg.inv(F))[3 * a:3 * a + 2]))
+    except np.linalg.LinAlgError:
+        return np.full(2, np.nan)
