@@ -15,12 +15,17 @@ cpu s is the process CPU time (both numba threads) per phase: with other
 jobs on the machine (load average printed) wall times go up, CPU times much
 less.  tracemalloc slows pure-Python code a lot (the identification several times),
 so by default the pipeline runs twice, each in its own subprocess: once
-untraced, for the wall times and the ratio to the issue's limit (a 512×512
-pair reconstructed in ≤ 120 s on 2 cores), and once traced, for the memory
+untraced, for the wall times of each phase, and once traced, for the memory
 (its wall times are printed too, to show the overhead).  The process max RSS
 is that of each child at its end.
 
-    python benchmarks/bench_reconstruct.py [--peak 15] [--only time|memory]
+``grain3d reconstruct`` itself, everything included (the interpreter, the
+imports, reading the two files, writing every output), runs once more in its
+own process on the same pair saved as .npy files; its wall time and peak
+resident memory are the numbers issue 10 limits (≤ 30 s and ≤ 7,500 units of
+the machine's 512² rfft pair, ≤ 1.5 GB).
+
+    python benchmarks/bench_reconstruct.py [--peak 15] [--only time|memory|cli]
 """
 
 from __future__ import annotations
@@ -33,7 +38,12 @@ import subprocess
 import sys
 import time
 
-LIMIT_S = 120.0
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _units import load_average, rfft_pair_s  # noqa: E402
+
+LIMIT_S = 30.0           # issue 10: grain3d reconstruct of a 512² pair, everything included
+LIMIT_UNITS = 7500
+LIMIT_MB = 1500
 
 # Progress phase → table row (in pipeline order)
 ROWS = [("fit2d view 1", "fit2d view 1"),
@@ -107,6 +117,35 @@ def run(peak: float, traced: bool) -> dict:
                 median_sigma_z_A=float(np.median(rec.model.uncertainties[:, 2])))
 
 
+def run_cli(peak: float) -> dict:
+    """``grain3d reconstruct`` on the sample pair saved as files, timed from outside."""
+    import tempfile
+
+    import numpy as np
+
+    from napari_grain3d.core.samples import sample_pair
+
+    pair = sample_pair(peak_counts=peak)
+    with tempfile.TemporaryDirectory() as tmp:
+        f1, f2 = os.path.join(tmp, "view1.npy"), os.path.join(tmp, "view2.npy")
+        np.save(f1, pair.view1.view.image)
+        np.save(f2, pair.view2.view.image)
+        exe = os.path.join(os.path.dirname(sys.executable), "grain3d")
+        cmd = [exe, "reconstruct", f1, f2, "--pixel-size", str(pair.view1.view.pixel_size),
+               "--tilt1", str(pair.tilt1_deg), "--tilt2", str(pair.tilt2_deg),
+               "--tilt-axis", str(pair.axis_deg), "--C30", str(pair.view1.probe.aberrations.C30),
+               "-o", os.path.join(tmp, "out"), "-q"]
+        t0 = time.perf_counter()
+        out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ)
+        wall = time.perf_counter() - t0
+        if out.returncode != 0:
+            sys.stderr.write(out.stderr)
+            raise SystemExit(f"grain3d reconstruct failed (exit {out.returncode})")
+        written = sorted(os.listdir(os.path.join(tmp, "out")))
+    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return dict(wall_s=wall, max_rss_mb=rss, outputs=written)
+
+
 def _child(mode, peak):
     out = subprocess.run([sys.executable, __file__, "--_child", mode, "--peak", str(peak)],
                          capture_output=True, text=True, env=os.environ, check=False)
@@ -121,16 +160,29 @@ def main():
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--peak", type=float, default=15.0,
                     help="dose: counts of a carbon atom's peak above the background (15)")
-    ap.add_argument("--only", choices=["time", "memory"], default=None,
-                    help="run only the untraced (time) or the traced (memory) pass")
+    ap.add_argument("--only", choices=["time", "memory", "cli"], default=None,
+                    help="run only the untraced (time), the traced (memory) or the CLI pass")
     ap.add_argument("--json", default=None, help="also write the raw numbers here")
-    ap.add_argument("--_child", choices=["time", "memory"], help=argparse.SUPPRESS)
+    ap.add_argument("--_child", choices=["time", "memory", "cli"], help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a._child:
-        print(json.dumps(run(a.peak, a._child == "memory")))
+        print(json.dumps(run_cli(a.peak) if a._child == "cli"
+                         else run(a.peak, a._child == "memory")))
         return
-    modes = [a.only] if a.only else ["time", "memory"]
+    unit = rfft_pair_s()
+    print(f"unit: one 512² rfft pair = {unit * 1e3:.2f} ms; load average {load_average()}")
+    modes = [a.only] if a.only else ["time", "memory", "cli"]
     res = {m: _child(m, a.peak) for m in modes}
+    cli = res.pop("cli", None)
+    if cli:
+        print(f"grain3d reconstruct (a fresh process, files in and out): {cli['wall_s']:.2f} s "
+              f"= {cli['wall_s'] / unit:.0f} units ({cli['wall_s'] / LIMIT_S:.2f}× the "
+              f"{LIMIT_S:.0f} s limit, {cli['wall_s'] / unit / LIMIT_UNITS:.2f}× the "
+              f"{LIMIT_UNITS} units); peak memory {cli['max_rss_mb']:.0f} MB "
+              f"({cli['max_rss_mb'] / LIMIT_MB:.2f}× the {LIMIT_MB} MB limit); wrote "
+              f"{len(cli['outputs'])} files")
+    if not res:
+        return
     any_r = next(iter(res.values()))
     H, W = any_r["shape"]
     print(f"3D reconstruction, bundled {H}×{W} kinked-GB pair (0°/20°), {a.peak:g} counts/atom "
@@ -140,7 +192,7 @@ def main():
     tr, mr = res.get("time"), res.get("memory")
     hdr = f"{'phase':<28}"
     if tr:
-        hdr += f"{'wall s':>9}{'cpu s':>8}{'share':>7}"
+        hdr += f"{'wall s':>9}{'units':>8}{'cpu s':>8}{'share':>7}"
     if mr:
         hdr += f"{'wall s (traced)':>17}{'peak traced MB':>16}{'Δ over start MB':>17}"
     print(hdr)
@@ -150,7 +202,8 @@ def main():
         line = f"{label:<28}"
         if tr:
             w = tr["wall_s"].get(key, 0.0)
-            line += f"{w:>9.2f}{tr['cpu_s'].get(key, 0.0):>8.1f}{w / tr['total_s']:>7.1%}"
+            line += (f"{w:>9.2f}{w / unit:>8.0f}{tr['cpu_s'].get(key, 0.0):>8.1f}"
+                     f"{w / tr['total_s']:>7.1%}")
         if mr:
             w = mr["wall_s"].get(key, 0.0)
             pk = mr["peak_traced_mb"].get(key, float("nan"))
@@ -159,7 +212,8 @@ def main():
         print(line)
     line = f"{'total':<28}"
     if tr:
-        line += f"{tr['total_s']:>9.2f}{sum(tr['cpu_s'].values()):>8.1f}{1:>7.0%}"
+        line += (f"{tr['total_s']:>9.2f}{tr['total_s'] / unit:>8.0f}"
+                 f"{sum(tr['cpu_s'].values()):>8.1f}{1:>7.0%}")
     if mr:
         line += (f"{mr['total_s']:>17.2f}"
                  f"{max(mr['peak_traced_mb'].values()):>16.1f}{'':>17}")
@@ -175,8 +229,8 @@ def main():
     t3d_fin = t3d + w.get("done", 0.0)
     tall = r["total_s"]
     which = "untraced" if tr else "TRACED (times inflated by tracemalloc)"
-    print(f"against the issue's limit ({LIMIT_S:.0f} s for a 512×512 pair on 2 cores), "
-          f"{which} run:")
+    print(f"against issue 10's limit ({LIMIT_S:.0f} s for a 512×512 pair on 2 cores), "
+          f"{which} run of the pipeline (no process start, no files):")
     print(f"  3D reconstruction only (identify + phase 1 + phase 2): {t3d:7.2f} s = "
           f"{t3d / LIMIT_S:.3f} × limit  (with the final uncertainties: {t3d_fin:.2f} s = "
           f"{t3d_fin / LIMIT_S:.3f} ×)")

@@ -432,37 +432,71 @@ def vjp_patches(r, F, org):
     return out
 
 
+@nb.njit(**_JIT)
+def _add_footprint(patch, r0, c0, x, y, a, T, S, R):
+    """``patch += a T(· − (x, y))`` on a patch whose pixel (0, 0) is (r0, c0)."""
+    h, w = patch.shape
+    cx0, gix, fx = _phase(x, S)
+    cy0, giy, fy = _phase(y, S)
+    for dy in range(-R, R + 2):
+        i = cy0 + dy - r0
+        if i < 0 or i >= h:
+            continue
+        qy = (dy + R + 1) * S - giy - 1
+        for dx in range(-R, R + 2):
+            k = cx0 + dx - c0
+            if k < 0 or k >= w:
+                continue
+            qx = (dx + R + 1) * S - gix - 1
+            patch[i, k] += a * _sample(T, qy, qx, fy, fx)
+
+
 @nb.njit(parallel=True, **_JIT)
 def split_deltas(model, data, valid, pos, amp, a_new, half_seps, n_dir, T, S, R, poisson):
     """For every atom j, the loss change of replacing it by two atoms of
     intensity ``a_new`` ``2·half_seps[k]`` apart through its place, the best of
     ``n_dir`` directions: (N, len(half_seps)), priced against ``model`` as it is
     (each atom alone, nothing applied)."""
+    H, W = model.shape
     N = pos.shape[0]
     K = half_seps.shape[0]
     out = np.zeros((N, K))
+    reach = 0
+    for k in range(K):
+        reach = max(reach, int(math.ceil(half_seps[k])) + 1)
     for j in nb.prange(N):
-        trial = np.empty((3, 2))
-        amps = np.empty(3)
-        trial[0, 0] = pos[j, 0]
-        trial[0, 1] = pos[j, 1]
-        amps[0] = -amp[j]
-        amps[1] = a_new
-        amps[2] = a_new
-        for k in range(K):
+        cx, cy = int(math.floor(pos[j, 0])), int(math.floor(pos[j, 1]))
+        r0, r1 = max(cy - R - reach, 0), min(cy + R + 1 + reach, H - 1)
+        c0, c1 = max(cx - R - reach, 0), min(cx + R + 1 + reach, W - 1)
+        if r1 < r0 or c1 < c0:
+            continue
+        h, w = r1 - r0 + 1, c1 - c0 + 1
+        l0 = np.empty((h, w))              # each pixel's loss as the model stands
+        for i in range(h):
+            for k in range(w):
+                if valid[r0 + i, c0 + k]:
+                    l0[i, k] = pixel_loss(model[r0 + i, c0 + k], data[r0 + i, c0 + k], poisson)
+        patch = np.empty((h, w))
+        for kk in range(K):
             best = 0.0
             for d in range(n_dir):
                 ang = math.pi * d / n_dir
-                ux = half_seps[k] * math.cos(ang)
-                uy = half_seps[k] * math.sin(ang)
-                trial[1, 0] = pos[j, 0] + ux
-                trial[1, 1] = pos[j, 1] + uy
-                trial[2, 0] = pos[j, 0] - ux
-                trial[2, 1] = pos[j, 1] - uy
-                dL = local_delta(model, data, valid, trial, amps, T, S, R, poisson, False)
+                ux = half_seps[kk] * math.cos(ang)
+                uy = half_seps[kk] * math.sin(ang)
+                patch[:, :] = 0.0
+                _add_footprint(patch, r0, c0, pos[j, 0], pos[j, 1], -amp[j], T, S, R)
+                _add_footprint(patch, r0, c0, pos[j, 0] + ux, pos[j, 1] + uy, a_new, T, S, R)
+                _add_footprint(patch, r0, c0, pos[j, 0] - ux, pos[j, 1] - uy, a_new, T, S, R)
+                dL = 0.0
+                for i in range(h):
+                    for k in range(w):
+                        pv = patch[i, k]
+                        if pv != 0.0 and valid[r0 + i, c0 + k]:
+                            dL += pixel_loss(model[r0 + i, c0 + k] + pv, data[r0 + i, c0 + k],
+                                             poisson) - l0[i, k]
                 if dL < best:
                     best = dL
-            out[j, k] = best
+            out[j, kk] = best
     return out
 
 

@@ -1,4 +1,5 @@
-"""Threads: the compiled kernels use every core; BLAS gets one.
+"""Threads: the compiled kernels use every core; BLAS gets one; two fits
+can share the cores.
 
 The image kernels run in numba's parallel threads, one per core.  NumPy's
 BLAS (OpenBLAS) keeps a pool of its own, whose threads spin after each call;
@@ -6,17 +7,136 @@ on a machine with as many cores as kernel threads the two pools take turns
 on the cores, and a 3 ms kernel call then takes up to 40 ms.  The fits'
 BLAS calls are small products (a few global images against the whole
 image), as fast on one thread, so BLAS is held to one thread while they run.
+
+:func:`side_by_side` runs independent generators (the two views' fits) at
+once, each in its own thread with its share of numba's threads: the
+kernels release the GIL, so one fit's Python runs while the other's kernels
+do.
 """
 
 from __future__ import annotations
 
+import queue
+import threading
 from contextlib import contextmanager
+
+_blas_lock = threading.Lock()
+_blas_users = 0
+_blas_limiter = None
 
 
 @contextmanager
 def blas_one_thread():
-    """Hold BLAS to one thread inside the block (everything else unchanged)."""
+    """Hold BLAS to one thread inside the block (everything else unchanged).
+    Nested and concurrent blocks share one limit, lifted when the last ends."""
+    global _blas_users, _blas_limiter
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(limits=1, user_api="blas"):
+    with _blas_lock:
+        if _blas_users == 0:
+            _blas_limiter = threadpool_limits(limits=1, user_api="blas")
+        _blas_users += 1
+    try:
         yield
+    finally:
+        with _blas_lock:
+            _blas_users -= 1
+            if _blas_users == 0:
+                _blas_limiter.restore_original_limits()
+                _blas_limiter = None
+
+
+def threadsafe_kernels() -> bool:
+    """Can two threads run numba's parallel kernels at once?  The OpenMP and
+    TBB layers can; the fallback ``workqueue`` layer cannot."""
+    import numba
+
+    try:
+        layer = numba.threading_layer()
+    except ValueError:                     # no parallel kernel has run yet
+        from . import _kernels
+        import numpy as np
+
+        _kernels.render_stack_into(np.zeros((1, 1, 1)), np.zeros((0, 2)), np.zeros(0),
+                                   np.zeros((1, 1, 1)), 1, 0)
+        layer = numba.threading_layer()
+    return layer in ("omp", "tbb")
+
+
+def side_by_side(gens):
+    """Run the generators ``gens`` at once, each in its own thread; yield
+    ``(i, value)`` for their values and return the list of their return values.
+
+    The values come out in the order a sequential run would give them: all of
+    generator 0's first (live), then generator 1's (those made meanwhile at
+    once, then live), and so on, so a progress display sees one stage after
+    the other.  Closing this generator (a Cancel) stops every thread at its
+    next yield; an exception in one is raised here once all have stopped.
+    Where the kernels are not thread-safe the generators simply run one
+    after the other.
+    """
+    import numba
+
+    gens = list(gens)
+    if len(gens) < 2 or not threadsafe_kernels():
+        results = []
+        for i, g in enumerate(gens):
+            while True:
+                try:
+                    v = next(g)
+                except StopIteration as stop:
+                    results.append(stop.value)
+                    break
+                yield i, v
+        return results
+
+    n = len(gens)
+    share = max(1, numba.get_num_threads() // n)
+    stop = threading.Event()
+    boxes = [queue.Queue() for _ in gens]
+    results, errors = [None] * n, [None] * n
+    _END = object()
+
+    def work(i, g):
+        numba.set_num_threads(share)          # thread-local: this fit's share
+        try:
+            with blas_one_thread():
+                while True:
+                    if stop.is_set():
+                        g.close()
+                        return
+                    try:
+                        v = next(g)
+                    except StopIteration as st:
+                        results[i] = st.value
+                        return
+                    boxes[i].put(v)
+        except BaseException as e:            # noqa: BLE001 -- raised in the caller
+            errors[i] = e
+            stop.set()
+        finally:
+            boxes[i].put(_END)
+
+    threads = [threading.Thread(target=work, args=(i, g), daemon=True,
+                                name=f"napari-grain3d side_by_side {i}")
+               for i, g in enumerate(gens)]
+    for t in threads:
+        t.start()
+    try:
+        for i in range(n):
+            while True:
+                v = boxes[i].get()
+                if v is _END:
+                    break
+                if errors[i] is None:
+                    yield i, v
+            if errors[i] is not None:
+                break
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
+    for e in errors:
+        if e is not None:
+            raise e
+    return results

@@ -12,6 +12,7 @@ import numpy as np
 from .analysis import BoundaryReport, analyze_boundary
 from .fit2d import FitSettings, iter_fit_atoms_2d
 from .progress import Progress, drive, relay
+from ._threads import side_by_side
 from .identify import Identification
 from .prepare import prepare_view
 from .reconstruct import ReconstructSettings, iter_reconstruct_3d
@@ -43,6 +44,13 @@ def _as_view(image, pixel_size, mask, tilt, name):
         raise ValueError(f"{name}: the pixel size is missing; give it in Å per pixel "
                          f"(e.g. field of view / number of pixels)")
     return View(np.asarray(image), pixel_size, mask=mask, tilt_deg=tilt, name=name)
+
+
+def _fit_progress(k, p):
+    """A view's fit progress as a stage of the pipeline."""
+    return replace(p, phase=f"fit2d view {k}", message=f"view {k}: {p.message}",
+                   inner_phase=p.phase, inner_fraction=p.fraction,
+                   fraction=(k - 1 + np.nan_to_num(p.fraction)) * 0.4)
 
 
 def iter_reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_deg=20.0,
@@ -80,17 +88,18 @@ def iter_reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_
     else:
         timings = {}
     view1, view2 = views
-    models = []
-    for k, (v, m) in enumerate(((view1, model1), (view2, model2)), 1):
-        if m is None:
-            t = time.perf_counter()
-            fit = iter_fit_atoms_2d(v, view_fs[k - 1])
-            m = yield from relay(fit, lambda p, k=k: replace(
-                p, phase=f"fit2d view {k}", message=f"view {k}: {p.message}",
-                inner_phase=p.phase, inner_fraction=p.fraction,
-                fraction=(k - 1 + np.nan_to_num(p.fraction)) * 0.4))
-            timings[f"fit2d_view{k}"] = time.perf_counter() - t
-        models.append(m)
+    # the views still to fit are fitted at once, sharing the cores (their
+    # progress comes out one view after the other, as if in turn)
+    models = [model1, model2]
+    todo = [k for k in (1, 2) if models[k - 1] is None]
+    t = time.perf_counter()
+    runs = side_by_side(iter_fit_atoms_2d(views[k - 1], view_fs[k - 1]) for k in todo)
+    fitted = yield from relay(runs, lambda ip: _fit_progress(todo[ip[0]], ip[1]))
+    for k, m in zip(todo, fitted or []):
+        models[k - 1] = m
+        timings[f"fit2d_view{k}"] = m.runtime_s
+    if todo:
+        timings["fit2d_both_wall"] = time.perf_counter() - t
     rs = settings or ReconstructSettings(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg,
                                          axis_deg=axis_deg, seed=seed)
     m3 = yield from relay(iter_reconstruct_3d(view1, models[0], view2, models[1], rs),

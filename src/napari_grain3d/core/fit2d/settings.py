@@ -20,7 +20,7 @@ BRANCH_DECISIVE_DEVIANCE = 10.0
 # fit before its own last refinement is not refined for a fair comparison:
 # that last refinement gains a few units, edge atoms some tens at most
 BRANCH_CLEAR_DEVIANCE = 100.0
-BRANCH_REFINE_STEPS = 4   # Gauss–Newton steps given to each branch
+BRANCH_REFINE_STEPS = 3   # Gauss–Newton steps given to each branch
 
 
 @dataclass
