@@ -53,13 +53,20 @@ def threadsafe_kernels() -> bool:
 
     try:
         layer = numba.threading_layer()
-    except ValueError:                     # no parallel kernel has run yet
-        from . import _kernels
-        import numpy as np
+    except ValueError:
+        # no parallel kernel has run yet: the layer numba will load is the
+        # configured one, or by default the first of tbb, omp that imports
+        layer = str(numba.config.THREADING_LAYER).lower()
+        if layer in ("default", "safe", "threadsafe"):
+            import importlib
 
-        _kernels.render_stack_into(np.zeros((1, 1, 1)), np.zeros((0, 2)), np.zeros(0),
-                                   np.zeros((1, 1, 1)), 1, 0)
-        layer = numba.threading_layer()
+            for name in ("tbb", "omp"):
+                try:
+                    importlib.import_module(f"numba.np.ufunc.{name}pool")
+                    return True
+                except ImportError:
+                    continue
+            return False
     return layer in ("omp", "tbb")
 
 
