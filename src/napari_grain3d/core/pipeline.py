@@ -72,34 +72,38 @@ def iter_reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_
     axis = settings.axis_deg if settings is not None else axis_deg
     views, view_fs, preps = [view1, view2], [fs, fs], []
     auto = tuple(auto_mask) if isinstance(auto_mask, (tuple, list)) else (auto_mask,) * 2
-    if prepare:
-        t = time.perf_counter()
-        for k, m in ((1, model1), (2, model2)):
-            if m is not None:       # a ready model is in its own view's Å: keep that view
-                continue
-            prep = prepare_view(views[k - 1], fs, axis_deg=axis,
-                                pixel_size_from=pixel_size_from,
+    models = [model1, model2]
+    todo = [k for k in (1, 2) if models[k - 1] is None]   # a ready model keeps its view
+    prep_s = {}
+
+    def prepare_and_fit(k):
+        v, f, record = views[k - 1], fs, None
+        if prepare:
+            t = time.perf_counter()
+            prep = prepare_view(v, fs, axis_deg=axis, pixel_size_from=pixel_size_from,
                                 mask="auto" if auto[k - 1] else "none", background=background)
-            views[k - 1], view_fs[k - 1] = prep.view, prep.settings
-            preps.append(dict(view=k, **prep.record))
+            prep_s[k] = time.perf_counter() - t
+            v, f, record = prep.view, prep.settings, dict(view=k, **prep.record)
             for msg in prep.messages:
                 yield Progress("prepare", 0, float("nan"), 0, 0.0, msg)
-        timings = {"prepare": time.perf_counter() - t}
-    else:
-        timings = {}
-    view1, view2 = views
-    # the views still to fit are fitted at once, sharing the cores (their
-    # progress comes out one view after the other, as if in turn)
-    models = [model1, model2]
-    todo = [k for k in (1, 2) if models[k - 1] is None]
+        m = yield from iter_fit_atoms_2d(v, f)
+        return v, f, record, m
+
+    # the views still to fit are prepared and fitted at once, sharing the
+    # cores (their progress comes out one view after the other, as if in turn)
     t = time.perf_counter()
-    runs = side_by_side(iter_fit_atoms_2d(views[k - 1], view_fs[k - 1]) for k in todo)
-    fitted = yield from relay(runs, lambda ip: _fit_progress(todo[ip[0]], ip[1]))
-    for k, m in zip(todo, fitted or []):
-        models[k - 1] = m
+    runs = side_by_side(prepare_and_fit(k) for k in todo)
+    done = yield from relay(runs, lambda ip: (ip[1] if ip[1].phase == "prepare"
+                                              else _fit_progress(todo[ip[0]], ip[1])))
+    timings = {"prepare": sum(prep_s.values())} if prepare else {}
+    for k, (v, f, record, m) in zip(todo, done or []):
+        views[k - 1], view_fs[k - 1], models[k - 1] = v, f, m
+        if record is not None:
+            preps.append(record)
         timings[f"fit2d_view{k}"] = m.runtime_s
     if todo:
-        timings["fit2d_both_wall"] = time.perf_counter() - t
+        timings["prepare_and_fit2d_wall"] = time.perf_counter() - t
+    view1, view2 = views
     rs = settings or ReconstructSettings(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg,
                                          axis_deg=axis_deg, seed=seed)
     m3 = yield from relay(iter_reconstruct_3d(view1, models[0], view2, models[1], rs),
