@@ -7,8 +7,8 @@ For the 512×512 sample (~2700 atoms, footprint 34×34 pixels) this times:
 * one stochastic trial: the change of the error from adding one atom, priced
   over its footprint (numba ``local_delta`` vs numpy slicing of the same
   patch);
-* the Gauss–Newton operator ``JᵀWJ v`` (numba ``jvp``/``vjp``, 2 threads)
-  vs numpy gathers.
+* the Gauss–Newton operator ``JᵀWJ v`` (numba ``footprint_patches`` then
+  ``jvp_patches``/``vjp_patches``, 2 threads) vs numpy gathers.
 
     python benchmarks/bench_kernels.py
 """
@@ -104,10 +104,12 @@ def main():
     damp = rng.normal(size=(1, N))
 
     def numba_op():
-        img = _kernels.jvp(pos, amp, table.T, table.Tx, table.Ty, table.oversample,
-                           table.radius, dpos, damp, shape, 2)
-        return _kernels.vjp(img * w[:, :, None], pos, amp, table.T, table.Tx, table.Ty,
-                            table.oversample, table.radius)
+        # as the fit does it: footprints sampled into patches once per step
+        # (counted here in every call), then the two products over them
+        F, org = _kernels.footprint_patches(pos, amp, table.T, table.Tx, table.Ty,
+                                            table.oversample, table.radius, table.radius)
+        img = _kernels.jvp_patches(F, org, dpos, damp, shape, 2)
+        return _kernels.vjp_patches(np.ascontiguousarray(img * w[:, :, None]), F, org)
 
     def numpy_op():
         vt, idx = numpy_patches(pos, table, shape)
@@ -123,7 +125,7 @@ def main():
         return np.stack([-amp * np.sum(r * vx, axis=(1, 2)), -amp * np.sum(r * vy, axis=(1, 2)),
                          np.sum(r * vt, axis=(1, 2))], axis=1)
 
-    assert np.allclose(numba_op()[0], numpy_op())
+    assert np.allclose(numba_op()[0], numpy_op(), rtol=1e-5, atol=1e-6 * np.abs(numpy_op()).max())
     rows.append(("GN operator JᵀWJ·v", best_of(numba_op), best_of(numpy_op)))
 
     print(f"kernels on the 512×512 sample, {N} atoms, footprint "

@@ -218,83 +218,6 @@ def gauss_newton_terms(g, w, pos, amp, T, Tx, Ty, S, R, G, grad_a, H_aa, H_ga):
         H_ga[j] = Hg
 
 
-@nb.njit(**_JIT)
-def _jvp_chunk(img, pos, amp, T, Tx, Ty, S, R, dpos, damp, j0, j1):
-    H, W = img.shape[0], img.shape[1]
-    m = dpos.shape[0]
-    ax = np.empty(m)
-    ay = np.empty(m)
-    aa = np.empty(m)
-    for j in range(j0, j1):
-        cx0, gix, fx = _phase(pos[j, 0], S)
-        cy0, giy, fy = _phase(pos[j, 1], S)
-        for v in range(m):
-            ax[v] = -amp[j] * dpos[v, j, 0]
-            ay[v] = -amp[j] * dpos[v, j, 1]
-            aa[v] = damp[v, j]
-        for dy in range(-R, R + 2):
-            row = cy0 + dy
-            if row < 0 or row >= H:
-                continue
-            qy = (dy + R + 1) * S - giy - 1
-            for dx in range(-R, R + 2):
-                col = cx0 + dx
-                if col < 0 or col >= W:
-                    continue
-                qx = (dx + R + 1) * S - gix - 1
-                tx = _sample(Tx, qy, qx, fy, fx)
-                ty = _sample(Ty, qy, qx, fy, fx)
-                t = _sample(T, qy, qx, fy, fx)
-                for v in range(m):
-                    img[row, col, v] += ax[v] * tx + ay[v] * ty + aa[v] * t
-
-
-@nb.njit(parallel=True, **_JIT)
-def jvp(pos, amp, T, Tx, Ty, S, R, dpos, damp, shape, n_chunks):
-    """``J · (dpos, damp)`` for ``m`` perturbations at once: the first-order
-    image change (H, W, m) when atom j moves by ``dpos[v, j]`` (pixels) and
-    its intensity changes by ``damp[v, j]``.  Atoms are split into chunks,
-    each scattered into its own buffer (no write races), then summed."""
-    m = dpos.shape[0]
-    N = pos.shape[0]
-    buf = np.zeros((n_chunks, shape[0], shape[1], m))
-    for c in nb.prange(n_chunks):
-        _jvp_chunk(buf[c], pos, amp, T, Tx, Ty, S, R, dpos, damp,
-                   c * N // n_chunks, (c + 1) * N // n_chunks)
-    return buf.sum(axis=0)
-
-
-@nb.njit(parallel=True, **_JIT)
-def vjp(r, pos, amp, T, Tx, Ty, S, R):
-    """``Jᵀ · r`` for ``m`` images ``r`` (H, W, m) at once: (m, N, 3) with
-    per-atom ``(∂/∂col, ∂/∂row, ∂/∂amp)``."""
-    H, W, m = r.shape
-    N = pos.shape[0]
-    out = np.zeros((m, N, 3))
-    for j in nb.prange(N):
-        cx0, gix, fx = _phase(pos[j, 0], S)
-        cy0, giy, fy = _phase(pos[j, 1], S)
-        for dy in range(-R, R + 2):
-            row = cy0 + dy
-            if row < 0 or row >= H:
-                continue
-            qy = (dy + R + 1) * S - giy - 1
-            for dx in range(-R, R + 2):
-                col = cx0 + dx
-                if col < 0 or col >= W:
-                    continue
-                qx = (dx + R + 1) * S - gix - 1
-                tx = _sample(Tx, qy, qx, fy, fx)
-                ty = _sample(Ty, qy, qx, fy, fx)
-                t = _sample(T, qy, qx, fy, fx)
-                for v in range(m):
-                    rv = r[row, col, v]
-                    out[v, j, 0] -= amp[j] * rv * tx
-                    out[v, j, 1] -= amp[j] * rv * ty
-                    out[v, j, 2] += rv * t
-    return out
-
-
 # --------------------------------------------------------------------------
 # Gauss–Newton products over footprints sampled once per linear system.
 # Within one Gauss–Newton step the atoms stand still, so each atom's footprint
@@ -363,8 +286,11 @@ def _jvp_patch_chunk_m(img, F, org, dpos, damp, j0, j1):
 
 @nb.njit(parallel=True, **_JIT)
 def jvp_patches(F, org, dpos, damp, shape, n_chunks):
-    """:func:`jvp` over :func:`footprint_patches`: the image change (H, W, m)
-    for ``m`` perturbations ``(dpos, damp)`` of every atom."""
+    """``J · (dpos, damp)`` for ``m`` perturbations at once: the first-order
+    image change (H, W, m) when atom j moves by ``dpos[v, j]`` (pixels) and
+    its intensity changes by ``damp[v, j]``, over :func:`footprint_patches`.
+    Atoms are split into chunks, each scattered into its own buffer (no
+    write races), then summed."""
     m = dpos.shape[0]
     N = F.shape[0]
     if m == 1:
@@ -387,8 +313,8 @@ def jvp_patches(F, org, dpos, damp, shape, n_chunks):
 
 @nb.njit(parallel=True, **_JIT)
 def vjp_patches(r, F, org):
-    """:func:`vjp` over :func:`footprint_patches`: ``Jᵀ r`` (m, N, 3) for
-    images ``r`` (H, W, m)."""
+    """``Jᵀ · r`` for ``m`` images ``r`` (H, W, m) at once: (m, N, 3) with
+    per-atom ``(∂/∂col, ∂/∂row, ∂/∂amp)``, over :func:`footprint_patches`."""
     H, W, m = r.shape
     N = F.shape[0]
     nf = F.shape[1]
