@@ -114,7 +114,7 @@ from napari_grain3d.core.compare import (
     rigid_align,
 )
 from napari_grain3d.core.geometry import project, rotation_about_axis, view_matrix
-from napari_grain3d.core.identify import eligible_atoms, identify_atoms
+from napari_grain3d.core.identify import IdentificationError, eligible_atoms, identify_atoms
 from napari_grain3d.core.reconstruct import ReconstructionError
 from napari_grain3d.core.types import Aberrations, ProbeParams
 
@@ -463,7 +463,7 @@ def main(argv=None):
                            view2_scale=rec_n.model.geometry2.scale,
                            matched_fraction=rec_n.model.params["identification"][
                                "matched_fraction"])
-        except ReconstructionError as e:
+        except (ReconstructionError, IdentificationError) as e:
             nominal.update(ok=False, error=str(e),
                            pipeline_identify=[m for ph, m in msgs if ph == "identify"])
             # what the identification makes of it (public call, default tolerance)
