@@ -28,7 +28,10 @@ _blas_limiter = None
 @contextmanager
 def blas_one_thread():
     """Hold BLAS to one thread inside the block (everything else unchanged).
-    Nested and concurrent blocks share one limit, lifted when the last ends."""
+    Nested and concurrent blocks share one limit, lifted when the last ends;
+    the thread that enters first must be the one that ends last (OpenBLAS
+    restores its pool only when asked from the thread that shrank it), as in
+    :func:`side_by_side`."""
     global _blas_users, _blas_limiter
     from threadpoolctl import threadpool_limits
 
@@ -107,17 +110,16 @@ def side_by_side(gens):
     def work(i, g):
         numba.set_num_threads(share)          # thread-local: this fit's share
         try:
-            with blas_one_thread():
-                while True:
-                    if stop.is_set():
-                        g.close()
-                        return
-                    try:
-                        v = next(g)
-                    except StopIteration as st:
-                        results[i] = st.value
-                        return
-                    boxes[i].put(v)
+            while True:
+                if stop.is_set():
+                    g.close()
+                    return
+                try:
+                    v = next(g)
+                except StopIteration as st:
+                    results[i] = st.value
+                    return
+                boxes[i].put(v)
         except BaseException as e:            # noqa: BLE001 -- raised in the caller
             errors[i] = e
             stop.set()
@@ -127,22 +129,25 @@ def side_by_side(gens):
     threads = [threading.Thread(target=work, args=(i, g), daemon=True,
                                 name=f"napari-grain3d side_by_side {i}")
                for i, g in enumerate(gens)]
-    for t in threads:
-        t.start()
-    try:
-        for i in range(n):
-            while True:
-                v = boxes[i].get()
-                if v is _END:
-                    break
-                if errors[i] is None:
-                    yield i, v
-            if errors[i] is not None:
-                break
-    finally:
-        stop.set()
+    # the BLAS limit is set and lifted here, in the calling thread: OpenBLAS
+    # does not grow its pool again when asked from another thread
+    with blas_one_thread():
         for t in threads:
-            t.join()
+            t.start()
+        try:
+            for i in range(n):
+                while True:
+                    v = boxes[i].get()
+                    if v is _END:
+                        break
+                    if errors[i] is None:
+                        yield i, v
+                if errors[i] is not None:
+                    break
+        finally:
+            stop.set()
+            for t in threads:
+                t.join()
     for e in errors:
         if e is not None:
             raise e

@@ -41,13 +41,17 @@ class Progress:
 
 def relay(gen, report):
     """Run the generator ``gen`` inside another: yield ``report(v)`` for each of
-    its values and return its return value (``x = yield from relay(g, f)``)."""
-    while True:
-        try:
-            v = next(gen)
-        except StopIteration as stop:
-            return stop.value
-        yield report(v)
+    its values and return its return value (``x = yield from relay(g, f)``).
+    Closing the outer generator (a Cancel) closes ``gen`` at once."""
+    try:
+        while True:
+            try:
+                v = next(gen)
+            except StopIteration as stop:
+                return stop.value
+            yield report(v)
+    finally:
+        gen.close()
 
 
 def drive(gen, progress=None):
