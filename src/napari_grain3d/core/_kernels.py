@@ -469,19 +469,7 @@ def polish_positions(model, data, valid, rpos, ramp, ppos, pamp, T, Tx, Ty, S, R
             if valid[r0 + a, c0 + b]:
                 L_orig += pixel_loss(base[a, b], data[r0 + a, c0 + b], poisson)
     for i in range(rpos.shape[0]):             # the removed atoms, once
-        cx0, gix, fx = _phase(rpos[i, 0], S)
-        cy0, giy, fy = _phase(rpos[i, 1], S)
-        for dy in range(-R, R + 2):
-            a = cy0 + dy - r0
-            if a < 0 or a >= h:
-                continue
-            qy = (dy + R + 1) * S - giy - 1
-            for dx in range(-R, R + 2):
-                b = cx0 + dx - c0
-                if b < 0 or b >= w:
-                    continue
-                qx = (dx + R + 1) * S - gix - 1
-                base[a, b] -= ramp[i] * _sample(T, qy, qx, fy, fx)
+        _add_footprint(base, r0, c0, rpos[i, 0], rpos[i, 1], -ramp[i], T, S, R)
     J = np.zeros((2 * n, h, w))
     local = np.empty((h, w))
 
