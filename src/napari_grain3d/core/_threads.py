@@ -25,26 +25,38 @@ _blas_users = 0
 _blas_limiter = None
 
 
+def _blas_threads():
+    from threadpoolctl import threadpool_info
+
+    return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+
 @contextmanager
 def blas_one_thread():
     """Hold BLAS to one thread inside the block (everything else unchanged).
+
     Nested and concurrent blocks share one limit, lifted when the last ends;
-    the thread that enters first must be the one that ends last (OpenBLAS
-    restores its pool only when asked from the thread that shrank it), as in
-    :func:`side_by_side`."""
+    the thread that enters first should be the one that ends last (OpenBLAS
+    grows its pool back only when asked from the thread that shrank it), as
+    in :func:`side_by_side`.  A block that finds the limit lifted by someone
+    else (another library's own ``threadpool_limits`` ending) sets it again.
+    """
     global _blas_users, _blas_limiter
     from threadpoolctl import threadpool_limits
 
     with _blas_lock:
-        if _blas_users == 0:
-            _blas_limiter = threadpool_limits(limits=1, user_api="blas")
+        if any(n != 1 for n in _blas_threads()):
+            if _blas_limiter is None:
+                _blas_limiter = threadpool_limits(limits=1, user_api="blas")
+            else:
+                threadpool_limits(limits=1, user_api="blas")
         _blas_users += 1
     try:
         yield
     finally:
         with _blas_lock:
             _blas_users -= 1
-            if _blas_users == 0:
+            if _blas_users == 0 and _blas_limiter is not None:
                 _blas_limiter.restore_original_limits()
                 _blas_limiter = None
 

@@ -379,13 +379,14 @@ def _grow(p1, p2, net1, net2, el1, el2, M, t, tol, u, drift_A, pairs=None):
     back, _ = cKDTree(mapped).query(p2[nn])
     # seeds: mutual nearest atoms that land well within tolerance
     ok = (d < tol) & el1 & el2[nn] & np.isclose(back, d) & (np.abs(q2[nn] - q1) < drift_A)
+    ok &= _bonds_agree_all(nn, p1, p2, adj1, adj2, M, tol)
     order = np.argsort(d)
     queue = deque()
     for i in order:
         if not ok[i]:
             continue
         j = nn[i]
-        if part1[i] < 0 and part2[j] < 0 and _bonds_agree(i, j, p1, p2, adj1, adj2, M, tol):
+        if part1[i] < 0 and part2[j] < 0:
             if not _has_matched_neighbour(i, adj1, part1):
                 part1[i], part2[j] = j, i
                 queue.append(i)
@@ -441,17 +442,28 @@ def _fill_holes(p1, p2, el1, el2, M, t, tol, u, drift_A, pairs, r_A=3.0, passes=
     return np.c_[i, part1[i]].astype(int)
 
 
-def _bonds_agree(i, j, p1, p2, adj1, adj2, M, tol, need=2):
-    """A seed must look like its partner up close: at least ``need`` of its
-    mapped bonds end on a neighbour of the partner.  Where the map is off by
-    a bond (far from where it was fitted) the nearest atom is on the other
-    sublattice, whose bonds point the other way."""
-    ok = 0
-    for a2 in adj1[i]:
-        want = p2[j] + M @ (p1[a2] - p1[i])
-        if any(np.linalg.norm(p2[b2] - want) < tol for b2 in adj2[j]):
-            ok += 1
-    return ok >= min(need, len(adj1[i]))
+def _padded(adj):
+    """Neighbour lists as an (n, max degree) array, −1 where there is none."""
+    width = max((len(a) for a in adj), default=0)
+    out = -np.ones((len(adj), max(width, 1)), int)
+    for k, a in enumerate(adj):
+        out[k, :len(a)] = list(a)
+    return out
+
+
+def _bonds_agree_all(nn, p1, p2, adj1, adj2, M, tol, need=2):
+    """For each atom i of view 1 and its candidate partner ``nn[i]``: does the
+    seed look like its partner up close, at least ``need`` of its mapped bonds
+    ending on a neighbour of the partner?  Where the map is off by a bond (far
+    from where it was fitted) the nearest atom is on the other sublattice,
+    whose bonds point the other way."""
+    A1, A2 = _padded(adj1), _padded(adj2)[nn]                # (n, k1), (n, k2)
+    has1, has2 = A1 >= 0, A2 >= 0
+    bond = (p1[A1] - p1[:, None, :]) @ M.T                   # mapped bonds, (n, k1, 2)
+    want = p2[nn][:, None, :] + bond
+    d = np.linalg.norm(p2[A2][:, None, :, :] - want[:, :, None, :], axis=-1)
+    hit = ((d < tol) & has2[:, None, :]).any(axis=2) & has1  # (n, k1)
+    return hit.sum(axis=1) >= np.minimum(need, has1.sum(axis=1))
 
 
 def _has_matched_neighbour(i, adj, part):
