@@ -16,10 +16,10 @@ _N_CHUNKS = 2      # scatter buffers for the parallel image kernels (one per cor
 # curvature is as good while each product touches a third of the pixels.
 # The gradient, the loss and every accepted step use the whole footprint.
 HESSIAN_RADIUS_A = 1.75
-LAM0 = 1e-2
-CONVERGED_PER_PARAMETER = 1e-3
-WEAK_SWEEPS = 2
-PCG_RTOL = 1e-2
+LAM0 = 1e-2                     # Levenberg–Marquardt damping at the first step
+CONVERGED_PER_PARAMETER = 1e-3  # deviance gain per free parameter that is converged
+WEAK_SWEEPS = 2                 # sweeps over the barely seen atoms per step
+PCG_RTOL = 1e-2                 # relative residual of each step's CG solve
 
 
 def _global_images(prob, pos, amp, table, free_probe, per_atom, Zg):
@@ -137,8 +137,8 @@ class _GNSystem:
         return schur_preconditioner(Haa, self.H_ga, Hgg)
 
     def solve(self, lam, maxiter=30, rtol=None):
-        rtol = PCG_RTOL if rtol is None else rtol
         """The damped GN step by preconditioned conjugate gradients."""
+        rtol = PCG_RTOL if rtol is None else rtol
         return _pcg(lambda v: self.matvec(v, lam), self.preconditioner(lam), -self.grad,
                     maxiter, rtol)
 
