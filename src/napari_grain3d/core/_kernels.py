@@ -13,6 +13,7 @@ import numba as nb
 import numpy as np
 
 _JIT = dict(cache=True, nogil=True, fastmath=False)
+N_CHUNKS = 2       # scatter buffers of the parallel image kernels (one per core)
 
 
 @nb.njit(**_JIT)
@@ -478,22 +479,10 @@ def polish_positions(model, data, valid, rpos, ramp, ppos, pamp, T, Tx, Ty, S, R
         if with_jac:
             J[:, :, :] = 0.0
         for i in range(n):
-            cx0, gix, fx = _phase(q[i, 0], S)
-            cy0, giy, fy = _phase(q[i, 1], S)
-            for dy in range(-R, R + 2):
-                a = cy0 + dy - r0
-                if a < 0 or a >= h:
-                    continue
-                qy = (dy + R + 1) * S - giy - 1
-                for dx in range(-R, R + 2):
-                    b = cx0 + dx - c0
-                    if b < 0 or b >= w:
-                        continue
-                    qx = (dx + R + 1) * S - gix - 1
-                    local[a, b] += pamp[i] * _sample(T, qy, qx, fy, fx)
-                    if with_jac:
-                        J[2 * i, a, b] = -pamp[i] * _sample(Tx, qy, qx, fy, fx)
-                        J[2 * i + 1, a, b] = -pamp[i] * _sample(Ty, qy, qx, fy, fx)
+            _add_footprint(local, r0, c0, q[i, 0], q[i, 1], pamp[i], T, S, R)
+            if with_jac:
+                _add_footprint(J[2 * i], r0, c0, q[i, 0], q[i, 1], -pamp[i], Tx, S, R)
+                _add_footprint(J[2 * i + 1], r0, c0, q[i, 0], q[i, 1], -pamp[i], Ty, S, R)
         L = 0.0
         for a in range(h):
             for b in range(w):
@@ -584,34 +573,44 @@ def patch_gram(w, F, org):
     return out
 
 
+@nb.njit(**_JIT)
+def local_fisher(i, ptr, idx, blocks):
+    """The Fisher information (3m, 3m) of atom i and its m listed neighbours
+    (:func:`fisher_blocks`' ``ptr``, ``idx`` sorted per atom, ``blocks``),
+    regularised by 1e-12 of its mean diagonal, and atom i's place among them.
+    A block between two neighbours of atom i is there only if they are listed
+    as each other's neighbours."""
+    loc = idx[ptr[i]:ptr[i + 1]]
+    m = loc.shape[0]
+    F = np.zeros((3 * m, 3 * m))
+    me = -1
+    for a in range(m):
+        ia = loc[a]
+        if ia == i:
+            me = a
+        for p in range(ptr[ia], ptr[ia + 1]):
+            b = np.searchsorted(loc, idx[p])
+            if b < m and loc[b] == idx[p]:
+                F[3 * a:3 * a + 3, 3 * b:3 * b + 3] = blocks[p]
+    tr = 0.0
+    for u in range(3 * m):
+        tr += F[u, u]
+    reg = 1e-12 * (tr / (3 * m) + 1e-300)
+    for u in range(3 * m):
+        F[u, u] += reg
+    return F, me
+
+
 @nb.njit(parallel=True, **_JIT)
 def local_position_sd(ptr, idx, blocks):
     """Cramér–Rao sd of each atom's (col, row) from the Fisher information of
-    it and its listed neighbours alone (:func:`fisher_blocks`' ``ptr``,
-    ``idx`` sorted per atom, ``blocks``): (N, 2), NaN where that is singular.
-    A block between two neighbours of atom i is there only if they are listed
-    as each other's neighbours."""
+    it and its listed neighbours alone (:func:`local_fisher`): (N, 2), NaN
+    where that is not numerically positive definite."""
     N = ptr.shape[0] - 1
     out = np.full((N, 2), np.nan)
     for i in nb.prange(N):
-        loc = idx[ptr[i]:ptr[i + 1]]
-        m = loc.shape[0]
-        F = np.zeros((3 * m, 3 * m))
-        me = -1
-        for a in range(m):
-            ia = loc[a]
-            if ia == i:
-                me = a
-            for p in range(ptr[ia], ptr[ia + 1]):
-                b = np.searchsorted(loc, idx[p])
-                if b < m and loc[b] == idx[p]:
-                    F[3 * a:3 * a + 3, 3 * b:3 * b + 3] = blocks[p]
-        tr = 0.0
-        for u in range(3 * m):
-            tr += F[u, u]
-        reg = 1e-12 * (tr / (3 * m) + 1e-300)
-        for u in range(3 * m):
-            F[u, u] += reg
+        F, me = local_fisher(i, ptr, idx, blocks)
+        m = F.shape[0] // 3
         # the two wanted columns of F⁻¹, by Cholesky (F is positive definite)
         ok = True
         Lc = np.zeros((3 * m, 3 * m))

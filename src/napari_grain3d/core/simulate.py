@@ -24,7 +24,6 @@ __all__ = ["render", "simulate_image", "SyntheticView", "synthetic_view"]
 
 GAMMA_DEFAULT = 1.6
 RENDER_SPLIT_ABOVE = 200   # atoms above which a render is split over the threads
-RENDER_CHUNKS = 2
 
 
 def render(shape, positions_px, amplitudes, table: FootprintTable, background=0.0, T=None):
@@ -42,7 +41,7 @@ def render(shape, positions_px, amplitudes, table: FootprintTable, background=0.
                                    table.radius)
     elif len(pos) > RENDER_SPLIT_ABOVE:
         _kernels.render_chunks_into(img, pos, amp, T, table.oversample, table.radius,
-                                    RENDER_CHUNKS)
+                                    _kernels.N_CHUNKS)
     elif len(pos):
         _kernels.render_into(img, pos, amp, T, table.oversample, table.radius)
     return img

@@ -10,7 +10,6 @@ from ..simulate import render
 from .problem import _Problem
 from .settings import N_PROBE
 
-_N_CHUNKS = 2      # scatter buffers for the parallel image kernels (one per core)
 # The conjugate-gradient products use each footprint out to this radius only:
 # beyond it lie 0.1 % of the position derivatives' energy, so the solve's
 # curvature is as good while each product touches a third of the pixels.
@@ -110,7 +109,7 @@ class _GNSystem:
         """``(JᵀWJ + λD + floor) v`` for one vector (n,) or several (m, n)."""
         V = np.atleast_2d(v)
         m = len(V)
-        N, k, t = self.N, self.k, self.table
+        N, k = self.N, self.k
         va = V[:, :N * k].reshape(m, N, k)
         dpos = np.ascontiguousarray(va[:, :, :2])
         damp = np.ascontiguousarray(va[:, :, 2]) if k == 3 else np.zeros((m, N))
@@ -118,7 +117,7 @@ class _GNSystem:
         img = (V[:, N * k:] @ self.Gf).T.reshape(shape + (m,))
         if N:
             F, org = self.patches()
-            img += _kernels.jvp_patches(F, org, dpos, damp, shape, _N_CHUNKS)
+            img += _kernels.jvp_patches(F, org, dpos, damp, shape, _kernels.N_CHUNKS)
         r = np.ascontiguousarray(img * self.w[:, :, None])
         oa = (_kernels.vjp_patches(r, *self.patches())[:, :, :k] if N
               else np.zeros((m, 0, k)))

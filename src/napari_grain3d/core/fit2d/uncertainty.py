@@ -68,17 +68,8 @@ def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
 
 def _local_sd_by_inverse(i, ptr, idx, blocks):
     """:func:`_kernels.local_position_sd` for one atom, by a general inverse."""
-    local = idx[ptr[i]:ptr[i + 1]]
-    m = len(local)
-    F = np.zeros((3 * m, 3 * m))
-    for a, ia in enumerate(local):
-        for p in range(ptr[ia], ptr[ia + 1]):
-            b = np.searchsorted(local, idx[p])
-            if b < m and local[b] == idx[p]:
-                F[3 * a:3 * a + 3, 3 * b:3 * b + 3] = blocks[p]
-    a = int(np.nonzero(local == i)[0][0])
-    F[np.diag_indices_from(F)] += 1e-12 * (np.trace(F) / len(F) + 1e-300)
+    F, me = _kernels.local_fisher(i, ptr, idx, blocks)
     try:
-        return np.sqrt(np.abs(np.diag(np.linalg.inv(F))[3 * a:3 * a + 2]))
+        return np.sqrt(np.abs(np.diag(np.linalg.inv(F))[3 * me:3 * me + 2]))
     except np.linalg.LinAlgError:
         return np.full(2, np.nan)
