@@ -294,7 +294,7 @@ def jvp_patches(F, org, dpos, damp, shape, n_chunks):
     write races), then summed."""
     m = dpos.shape[0]
     N = F.shape[0]
-    if m == 1:      # every CG product: 2-D buffers, no loop over m (3x faster)
+    if m == 1:      # every CG product: 2-D buffers, no loop over m
         buf = np.zeros((n_chunks, shape[0], shape[1]))
         for c in nb.prange(n_chunks):
             _jvp_patch_chunk(buf[c], F, org, dpos, damp, 0,
