@@ -1,5 +1,6 @@
 """The dock widgets, headless under Xvfb: the whole pipeline through the GUI."""
 
+import csv
 import json
 
 import numpy as np
@@ -117,6 +118,13 @@ def test_pipeline_through_the_widgets(make_napari_viewer, qtbot, small_pair, tmp
     assert float(vals["misorientation θ (°)"]) == pytest.approx(21.79, abs=1.0)
     csv_path = aw.export(tmp_path / "table.csv")
     assert "kink angle" in csv_path.read_text()
+    # the collection exported as grain3d batch writes it
+    aw.collect()
+    coll = aw.export_collection(tmp_path / "collection")
+    rows = list(csv.DictReader(open(coll / "summary.csv")))
+    assert len(rows) == 1 and rows[0]["status"] == "ok"
+    assert float(rows[0]["theta_deg"]) == pytest.approx(s.report.theta_deg, abs=1e-4)
+    assert (coll / "fig7.png").stat().st_size > 5000 and (coll / "fig7.svg").exists()
     out = aw.save(tmp_path / "analysis")
     info = json.loads((out / "analysis.json").read_text())
     assert set(info["views"]) == {"1", "2"} and (out / "model.extxyz").exists()
@@ -229,3 +237,52 @@ def test_writers_give_angstrom_csv_and_extxyz(tmp_path):
     assert np.allclose(atoms.get_positions(), zyx[:, ::-1])
     with pytest.raises(ValueError, match="3D"):
         write_points_extxyz(str(tmp_path / "x.extxyz"), rc, {"scale": (P, P)})
+
+
+def test_relax_button_adds_the_relaxed_layer_on_the_model_colour_scale(
+        make_napari_viewer, qtbot, monkeypatch):
+    """The dock's plumbing (the LCBOP run itself is tested in test_relax_model):
+    the relaxed atoms land in their own 3D layer, on the model's colour scale,
+    with the deviations as features; the model's layer is untouched."""
+    from types import SimpleNamespace
+
+    from napari_grain3d.core import relax as relax_mod
+    from napari_grain3d.core import relax_model
+    from napari_grain3d.core.analysis import analyze_boundary
+    from napari_grain3d.core.progress import Progress
+    from napari_grain3d.core.structures import graphene
+    from napari_grain3d._widgets._state import RELAXED_3D
+
+    viewer = make_napari_viewer()
+    _, aw = viewer.window.add_plugin_dock_widget("napari-grain3d", "5. Analyze")
+    pos = graphene((20.0, 20.0)).positions
+    pos[:, 2] = 0.3 * np.sin(pos[:, 0] / 4)
+    s = session(viewer)
+    s.model3d = SimpleNamespace(positions=pos, uncertainties=np.full(pos.shape, 0.05))
+    viewer.add_points(pos[:, ::-1], name=ATOMS_3D, features={"z": pos[:, 2]}, face_color="z",
+                      face_colormap="viridis", face_contrast_limits=(-0.25, 0.25))
+    shift = np.array([0.0, 0.0, 0.02])
+
+    def fake_relax(positions, uncertainties, **kw):
+        yield Progress("relax", 1, float("nan"), len(positions), 0.5, "step 100: max force 1e-2")
+        rel = positions - shift
+        rep = analyze_boundary(positions)
+        return relax_model.RelaxedModel(positions, rel, positions - rel, uncertainties, rep,
+                                        analyze_boundary(rel),
+                                        summary={"mean_abs_dz_A": 0.02, "mean_in_plane_A": 0.0,
+                                                 "max_abs_dz_A": 0.02})
+
+    monkeypatch.setattr(relax_model, "iter_relax_model", fake_relax)
+    monkeypatch.setattr(relax_mod, "lammps_available", lambda: True)
+    aw.supercell.value = "10x10"
+    aw.relax()
+    qtbot.waitUntil(lambda: aw.relax_worker is None, timeout=60_000)
+    layer = viewer.layers[RELAXED_3D]
+    assert np.allclose(layer.data[:, 0], pos[:, 2] - 0.02)
+    assert np.allclose(layer.features["dz_A"], 0.02)
+    assert tuple(layer.face_contrast_limits) == (-0.25, 0.25)
+    assert "mean |Δz| 0.020" in aw.status.value
+    assert len(viewer.layers[ATOMS_3D].data) == len(pos)
+    aw.supercell.value = "72"
+    aw.relax()
+    assert "WIDTHxHEIGHT" in aw.status.value

@@ -33,7 +33,9 @@ def _stage(p):
         return "phase1", "3D phase 1 (positions)", ph, None
     if ph == "images":
         return "phase2", "3D phase 2 (images)", ph, None
-    if ph in ("prepare", "analyze"):
+    if ph == "relax":                               # grain3d relax: LAMMPS's rounds
+        return "relax", "LCBOP minimisation", "", p.fraction
+    if ph in ("prepare", "analyze", "embed", "compare"):
         return None
     if ph == "done" and p.inner_phase == "done" and not math.isnan(p.inner_fraction):
         return None                                 # the 3D reconstruction's end
@@ -88,7 +90,7 @@ class TerminalProgress:
             print(line, file=self.stream, flush=True)
 
     def __call__(self, p):
-        if p.phase == "prepare":
+        if p.phase in ("prepare", "embed", "compare"):
             self.write(p.message)
             return
         st = _stage(p)
@@ -103,6 +105,11 @@ class TerminalProgress:
         if key == "identify":
             bar.set_postfix_str(p.message, refresh=False)
             self.close(complete=True)
+            return
+        if key == "relax":
+            f = p.fraction if math.isfinite(p.fraction) else 0.0
+            bar.set_postfix_str(p.message, refresh=False)
+            bar.update(max(int(round(100 * f)), bar.n) - bar.n)
             return
         name = "χ²" if inner == "positions" else "σ"      # phase 1 fits positions: a χ²
         post = f"{inner}, {name} {p.sigma:.6g}" if math.isfinite(p.sigma) else inner
@@ -140,7 +147,7 @@ def progress_reporter(quiet=False, verbose=False, stream=None):
     t0 = time.perf_counter()
 
     def report(p):
-        if p.phase == "prepare":               # decisions, printed even with -q
+        if p.phase in ("prepare", "embed", "compare"):   # decisions, printed even with -q
             print(p.message, file=stream)
         elif not quiet:
             print(f"  [{time.perf_counter() - t0:6.1f} s] {p.phase:<10} σ = {p.sigma:12.1f}  "

@@ -9,6 +9,8 @@ printed and recorded): the pixel size is checked on graphene's lattice
 (``--pixel-size-from``), bright contamination is masked (``--mask auto``), and
 the background handling and noise model follow from the intensities
 (``--high-pass auto``).
+    grain3d batch TABLE -o OUT [--scheduler ADDRESS] [--seeds K] [--workers N]
+    grain3d relax MODEL.extxyz -o OUT [--supercell-nm 72x62] [--np N]
     grain3d demo [-o OUTDIR]
 
 Lengths in Å, angles in degrees; the tilt axis is measured from +x (columns)
@@ -24,7 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from .core.fit2d import FitSettings, fit_atoms_2d
-from .core.io import read_image_calibrated, read_mask, resolve_pixel_size, write_model2d
+from .core.io import (atomic_write_bytes, load_view_file, mask_argument, mask_npy_bytes,
+                      pixel_size_calibration, pixel_size_record, read_image_calibrated, resolve_pixel_size,
+                      write_model2d)
 from .core.types import Aberrations, ProbeParams, View
 
 
@@ -88,22 +92,9 @@ def _add_preparation_args(p, masks):
                         "filter width in Å")
 
 
-def _mask_arg(value, shape):
-    """``auto`` / ``none`` / a file → what :func:`prepare_view` takes."""
-    if value in (None, "none", "auto"):
-        return value or "none"
-    return read_mask(value, shape)
-
-
-def _write_mask(mask, path):
+def _write_mask(mask, path, shape):
     """The mask used, as ``.npy`` (true = excluded), written atomically."""
-    import io
-
-    from .core.io import atomic_write_bytes
-
-    buf = io.BytesIO()
-    np.save(buf, np.zeros((0, 0), bool) if mask is None else np.asarray(mask, bool))
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, mask_npy_bytes(mask, shape))
     return path
 
 
@@ -157,7 +148,7 @@ def cmd_fit2d(args) -> int:
     P, p_rec, p_msgs = resolve_pixel_size(args.pixel_size, calibration,
                                           name=Path(args.image).name)
     _say(p_msgs)
-    mask = _mask_arg(args.mask, np.shape(image))
+    mask = mask_argument(args.mask, np.shape(image))
     view = View(image, P, mask=None if isinstance(mask, str) else mask,
                 tilt_deg=args.tilt, name=Path(args.image).name)
     prep = prepare_view(view, _settings_from(args), axis_deg=args.tilt_axis,
@@ -170,14 +161,13 @@ def cmd_fit2d(args) -> int:
     finally:
         progress.close()
     out = Path(args.output)
-    p_used = _pixel_size_record(p_rec, prep.record)
+    p_used = pixel_size_record(p_rec, prep.record)
     paths = write_model2d(model, out, extra={
         "command": "grain3d fit2d", "image": str(args.image),
         "mask": args.mask if args.mask in ("auto", "none") else str(args.mask),
         "mask_file": "mask.npy", "preparation": prep.record,
         "pixel_size_calibration": p_used})
-    paths["mask"] = _write_mask(prep.view.mask if prep.view.mask is not None
-                                else np.zeros(view.shape, bool), out / "mask.npy")
+    paths["mask"] = _write_mask(prep.view.mask, out / "mask.npy", view.shape)
     rec = prep.record
     print(f"{model.n_atoms} atoms, residual {model.sigma:.1f} "
           f"({model.params['noise_model']}), pixel size {prep.view.pixel_size:.5f} Å "
@@ -186,69 +176,155 @@ def cmd_fit2d(args) -> int:
     return 0
 
 
-def _pixel_size_record(chosen, prep_record):
-    """Where the pixel size came from, for fit.json / report.json: the given
-    one, the file's (unit and value), the lattice's, and the one used."""
-    ps = (prep_record or {}).get("pixel_size", {})
-    lat = ps.get("lattice") or {}
-    used_from = ps.get("from", chosen["from"])
-    return {"used_A": ps.get("used_A", chosen["used_A"]),
-            "from": "lattice" if used_from == "lattice" else chosen["from"],
-            "given_A": chosen["given_A"], "file": chosen["file"],
-            "nominal_A": chosen["used_A"], "nominal_from": chosen["from"],
-            "given_vs_file": chosen.get("given_vs_file"),
-            "lattice_A": lat.get("pixel_size_A") if lat.get("ok") else None,
-            "lattice_uncertainty_A": lat.get("uncertainty_A") if lat.get("ok") else None,
-            "lattice_requested": ps.get("requested")}
+def _reconstruct_settings(args, **geometry):
+    from .core.reconstruct import ReconstructSettings
+
+    return ReconstructSettings(image_phase=not args.no_image_phase, prior=args.prior,
+                               tilt_gauge=args.tilt_gauge, tilt_accuracy_deg=args.tilt_accuracy,
+                               add_atoms=not args.no_add_atoms, **geometry)
 
 
 def cmd_reconstruct(args) -> int:
     from .core.io import write_reconstruction
     from .core.pipeline import reconstruct_pair
-    from .core.reconstruct import ReconstructSettings
 
     _check_output(args.output)
-    views, auto, p_recs = [], [], []
+    files = []
     for k, (img, msk, given, opt) in enumerate((
             (args.view1, args.mask1, args.pixel_size, "--pixel-size"),
             (args.view2, args.mask2,
              args.pixel_size2 if args.pixel_size2 is not None else args.pixel_size,
              "--pixel-size2" if args.pixel_size2 is not None else "--pixel-size2 (or "
              "--pixel-size)")), 1):
-        image, calibration = read_image_calibrated(img)
-        P, p_rec, p_msgs = resolve_pixel_size(given, calibration,
-                                              name=f"view {k} ({Path(img).name})", option=opt)
-        _say(p_msgs)
-        p_recs.append(p_rec)
-        mask = _mask_arg(msk, np.shape(image))
-        auto.append(mask == "auto" if isinstance(mask, str) else False)
-        tilt = args.tilt1 if k == 1 else args.tilt2
-        views.append(View(image, P, mask=None if isinstance(mask, str) else mask,
-                          tilt_deg=tilt, name=f"view {k}"))
-    settings = ReconstructSettings(tilt1_deg=args.tilt1, tilt2_deg=args.tilt2,
-                                   axis_deg=args.tilt_axis, seed=args.seed,
-                                   image_phase=not args.no_image_phase, prior=args.prior,
-                                   tilt_gauge=args.tilt_gauge,
-                                   tilt_accuracy_deg=args.tilt_accuracy,
-                                   add_atoms=not args.no_add_atoms)
+        vf = load_view_file(img, given, tilt_deg=args.tilt1 if k == 1 else args.tilt2,
+                            mask=msk, name=f"view {k}", option=opt)
+        _say(vf.messages)
+        files.append(vf)
+    settings = _reconstruct_settings(args, tilt1_deg=args.tilt1, tilt2_deg=args.tilt2,
+                                     axis_deg=args.tilt_axis, seed=args.seed)
     progress = _progress(args)
     try:
-        rec = reconstruct_pair(*views, settings=settings, seed=args.seed,
+        rec = reconstruct_pair(*(vf.view for vf in files), settings=settings, seed=args.seed,
                                fit_settings=_settings_from(args), progress=progress,
-                               pixel_size_from=args.pixel_size_from, auto_mask=tuple(auto),
+                               pixel_size_from=args.pixel_size_from,
+                               auto_mask=tuple(vf.auto_mask for vf in files),
                                background=args.high_pass)
     finally:
         progress.close()
-    preps = {p.get("view"): p for p in rec.preparation}
-    paths = write_reconstruction(rec, args.output, extra={"pixel_size_calibration": {
-        f"view{k}": _pixel_size_record(r, preps.get(k)) for k, r in enumerate(p_recs, 1)}})
-    for k, v in ((1, rec.view1), (2, rec.view2)):
-        paths[f"mask{k}"] = _write_mask(v.mask if v.mask is not None
-                                        else np.zeros(v.shape, bool),
-                                        Path(args.output) / f"mask_view{k}.npy")
+    paths = write_reconstruction(rec, args.output, extra={
+        "pixel_size_calibration": pixel_size_calibration(rec, files)})
     _print_summary(rec)
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
+
+
+def cmd_batch(args) -> int:
+    from .core.batch import read_pair_table, run_batch
+
+    _check_output(args.output)
+    specs = read_pair_table(args.table)
+    settings = _reconstruct_settings(args)     # each row gives its tilts and axis
+    # a folder made with other options is not reused
+    options = {k: v for k, v in sorted(vars(args).items())
+               if k not in ("func", "command", "table", "output", "scheduler", "workers",
+                            "quiet", "verbose")}
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=None, unit="task", desc="grain3d batch", file=sys.stderr,
+                   dynamic_ncols=True)
+
+    def report(event, data):
+        if event == "submitted" and bar is not None:
+            bar.reset(total=data)
+        elif event == "task" and bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"{data.name} seed {data.seed}: "
+                                f"{'ok' if data.ok else 'failed'}")
+        elif event in ("pair", "reused") and not args.quiet:
+            line = _batch_line(event, data)
+            (bar.write(line, file=sys.stderr) if bar is not None else print(line, file=sys.stderr))
+
+    where = args.scheduler or f"a LocalCluster of {args.workers} workers"
+    print(f"{len(specs)} pairs × {args.seeds} seed(s) on {where}", file=sys.stderr)
+    try:
+        rows = run_batch(specs, args.output, scheduler=args.scheduler, n_workers=args.workers,
+                         seeds=args.seeds, seed=args.seed, progress=report,
+                         fit_settings=_settings_from(args), settings=settings,
+                         pixel_size_from=args.pixel_size_from, background=args.high_pass,
+                         options=options)
+    finally:
+        if bar is not None:
+            bar.close()
+    out = Path(args.output)
+    n_ok = sum(r["status"] == "ok" for r in rows)
+    print(f"{n_ok} of {len(rows)} pairs reconstructed "
+          f"({sum(bool(r.get('reused')) for r in rows)} reused); wrote {out / 'summary.csv'}, "
+          f"{out / 'fig7.png'}, {out / 'fig7.svg'}")
+    return 0 if n_ok == len(rows) else 1
+
+
+def cmd_relax(args) -> int:
+    from .core.figures import relax_figure
+    from .core.io import read_model3d, write_files
+    from .core.relax import lammps_available
+    from .core.relax_model import iter_relax_model, parse_supercell_nm, relax_files
+
+    _check_output(args.output)
+    supercell = parse_supercell_nm(args.supercell_nm)
+    if not Path(args.model).is_file():
+        raise ValueError(f"model file {args.model} not found; give a model.extxyz written by "
+                         "grain3d reconstruct")
+    try:
+        pos, sigma, info = read_model3d(args.model)
+    except Exception as exc:          # noqa: BLE001 - any parse error of the file
+        raise ValueError(f"cannot read {args.model} as extended XYZ ({exc})") from None
+    if not lammps_available():
+        raise ValueError("grain3d relax needs LAMMPS with LCBOP: pip install "
+                         "'napari-grain3d[relax]'")
+    progress = _progress(args)
+    try:
+        from .core.progress import drive
+
+        result = drive(iter_relax_model(pos, sigma, supercell_nm=supercell, n_ranks=args.np,
+                                        fmax_eV_A=args.fmax,
+                                        keep_supercell=args.write_supercell), progress)
+    finally:
+        progress.close()
+    out = Path(args.output)
+    files = relax_files(result, extra={"command": "grain3d relax", "model": str(args.model),
+                                       "n_ranks": args.np})
+    paths = write_files(out, files)
+    paths["figure"] = relax_figure(result, out / "relax.png")
+    s, r = result.summary, result.relax_info
+    for w in filter(None, [result.embedding_info.get("warning"),
+                           *result.embedding_info.get("notes", []), s.get("warning")]):
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"relaxed {result.embedding_info['n_atoms']} atoms on {args.np} rank(s) in "
+          f"{r.get('wall_s', float('nan')):.0f} s ({r.get('steps')} steps, max force "
+          f"{r.get('fmax_eV_A', float('nan')):.1e} eV/Å"
+          f"{'' if r.get('converged') else ', NOT converged'}); reconstructed − relaxed: "
+          f"mean |Δz| {s['mean_abs_dz_A']:.3f} Å, in-plane {s['mean_in_plane_A']:.3f} Å, "
+          f"max |Δz| {s['max_abs_dz_A']:.2f} Å")
+    if s.get("expected_mean_abs_dz_from_sigma_A"):
+        print(f"the reconstruction's own σz alone would give mean |Δz| "
+              f"{s['expected_mean_abs_dz_from_sigma_A']:.3f} Å "
+              f"(ratio {s['mean_abs_dz_over_expected']:.2f})")
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def _batch_line(event, row):
+    if row["status"] != "ok":
+        return f"{row['name']}: FAILED: {row['error']}"
+
+    def f(key, unit):
+        v = row.get(key)
+        return "absent" if v is None else f"{v:.2f}{unit}"
+    return (f"{row['name']}: {'complete, reused' if event == 'reused' else 'ok'}: θ = "
+            f"{f('theta_deg', '°')}, α = {f('kink_angle_deg', '°')}, Δz = "
+            f"{f('delta_z_A', ' Å')}, σz = {f('sigma_z_A', ' Å')}, {row['n_atoms']} atoms")
 
 
 def _print_summary(rec):
@@ -338,6 +414,26 @@ def _field_score(truth_A, found_A, pixel_size, shape):
     return detection_score(truth_A, found_A, pixel_size, shape).as_dict()
 
 
+def _add_reconstruct_options(p):
+    """The options of a reconstruction, shared by reconstruct and batch."""
+    p.add_argument("--init", choices=["peaks", "empty"], default="peaks",
+                   help="start each 2D fit from image peaks (default) or from no atoms")
+    p.add_argument("--noise", choices=["auto", "poisson", "gaussian"], default="auto")
+    p.add_argument("--prior", choices=["bending"], default=None,
+                   help="optional physical prior on the heights (off by default)")
+    p.add_argument("--no-image-phase", action="store_true",
+                   help="stop after phase 1 (fit to the 2D positions only)")
+    p.add_argument("--tilt-gauge", choices=["prior", "level", "nominal"], default="prior",
+                   help="what fixes the two-view gauge (tilt vs. height scale and slope): "
+                        "the goniometer within --tilt-accuracy (prior, default), a level "
+                        "field of view (level), or the nominal tilt and axis held (nominal)")
+    p.add_argument("--tilt-accuracy", type=float, default=0.5, metavar="DEG",
+                   help="the goniometer's accuracy of the tilt difference, ° (1 sd; 0.5)")
+    p.add_argument("--no-add-atoms", action="store_true",
+                   help="do not add atoms that one view's 2D fit missed where both images "
+                        "need them")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="grain3d", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -380,25 +476,48 @@ def build_parser() -> argparse.ArgumentParser:
                    help="tilt axis in image 1, ° from +x (columns) toward +y (rows)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("-o", "--output", required=True, help="output folder")
-    r.add_argument("--init", choices=["peaks", "empty"], default="peaks")
-    r.add_argument("--noise", choices=["auto", "poisson", "gaussian"], default="auto")
-    r.add_argument("--prior", choices=["bending"], default=None,
-                   help="optional physical prior on the heights (off by default)")
-    r.add_argument("--no-image-phase", action="store_true",
-                   help="stop after phase 1 (fit to the 2D positions only)")
-    r.add_argument("--tilt-gauge", choices=["prior", "level", "nominal"], default="prior",
-                   help="what fixes the two-view gauge (tilt vs. height scale and slope): "
-                        "the goniometer within --tilt-accuracy (prior, default), a level "
-                        "field of view (level), or the nominal tilt and axis held (nominal)")
-    r.add_argument("--tilt-accuracy", type=float, default=0.5, metavar="DEG",
-                   help="the goniometer's accuracy of the tilt difference, ° (1 sd; 0.5)")
-    r.add_argument("--no-add-atoms", action="store_true",
-                   help="do not add atoms that one view's 2D fit missed where both images "
-                        "need them")
+    _add_reconstruct_options(r)
     _add_verbosity_args(r)
     _add_preparation_args(r, ["--mask1", "--mask2"])
     _add_probe_args(r)
     r.set_defaults(func=cmd_reconstruct)
+
+    b = sub.add_parser("batch", help="many pairs at once on dask (a CSV with a row per pair)")
+    b.add_argument("table", help="CSV with the columns name, view1, view2, pixel_size, tilt1, "
+                                 "tilt2, tilt_axis (optionally pixel_size2, mask1, mask2); "
+                                 "paths relative to the table's folder")
+    b.add_argument("-o", "--output", required=True,
+                   help="output folder: OUT/NAME/ per pair, OUT/summary.csv, OUT/fig7.png/.svg")
+    b.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="an existing dask scheduler (e.g. tcp://host:8786); default: a "
+                        "LocalCluster on this machine")
+    b.add_argument("--workers", type=int, default=2,
+                   help="worker processes of the LocalCluster (2)")
+    b.add_argument("--seeds", type=int, default=1, metavar="K",
+                   help="random restarts per pair: the best fit to both images is kept, the "
+                        "spread reported (1)")
+    b.add_argument("--seed", type=int, default=0, help="first seed (seeds SEED … SEED+K−1)")
+    _add_reconstruct_options(b)
+    _add_verbosity_args(b)
+    _add_preparation_args(b, [])
+    _add_probe_args(b)
+    b.set_defaults(func=cmd_batch)
+
+    x = sub.add_parser("relax", help="LCBOP-relax a 3D model in a pristine supercell and "
+                                     "compare (needs the relax extra: LAMMPS)")
+    x.add_argument("model", help="model.extxyz written by grain3d reconstruct")
+    x.add_argument("-o", "--output", required=True,
+                   help="output folder: relaxed.extxyz, deviations.csv, relax.json, relax.png")
+    x.add_argument("--supercell-nm", default="72x62", metavar="WxH",
+                   help="the pristine supercell, nm (the paper's 72x62, about 173,000 atoms)")
+    x.add_argument("--np", type=int, default=1, metavar="N",
+                   help="MPI ranks for LAMMPS (the cores to use; 1)")
+    x.add_argument("--fmax", type=float, default=1e-3, metavar="EV_PER_A",
+                   help="force target of the minimisation, eV/Å (the paper's 1e-3)")
+    x.add_argument("--write-supercell", action="store_true",
+                   help="also write the whole relaxed supercell (supercell_relaxed.extxyz)")
+    _add_verbosity_args(x)
+    x.set_defaults(func=cmd_relax)
 
     d = sub.add_parser("demo", help="run the pipeline on the bundled synthetic sample")
     d.add_argument("-o", "--output", default="grain3d-demo", help="output folder")

@@ -27,6 +27,7 @@ class Session:
     model3d: object = None
     report: object = None
     collected: list = field(default_factory=list)   # reports of several boundaries
+    relaxed: object = None                          # the LCBOP-relaxed model
 
     def view_layer_name(self, k):
         v = self.views.get(k)
@@ -68,6 +69,7 @@ def bonds_name(k):
 
 
 ATOMS_3D = "3D atoms"
+RELAXED_3D = "3D atoms relaxed (LCBOP)"
 BONDS_3D = "3D bonds"
 
 

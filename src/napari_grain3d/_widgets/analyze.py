@@ -1,21 +1,24 @@
 """Dock 5, Analyze: θ, Δz, σz, α in a table, line profiles and a side view,
-export of the table, and several boundaries collected into the paper's Fig. 7."""
+export of the table, several boundaries collected into the paper's Fig. 7
+(and exported as ``grain3d batch`` writes it), and the model relaxed with
+LCBOP in a pristine supercell beside the reconstruction."""
 
 from __future__ import annotations
 
 import csv
 import io as _io
+import os
 from pathlib import Path
 
 import numpy as np
-from magicgui.widgets import Container, FileEdit, PushButton, Table
+from magicgui.widgets import Container, FileEdit, LineEdit, PushButton, SpinBox, Table
 from napari.utils.notifications import show_error, show_info
 
 from ..core.analysis import analyze_boundary
 from ..core.io import atomic_write_text
 from ._docking import mark_stage
 from ._plots import PlotCanvas, fit_table, wrapped_label
-from ._state import session
+from ._state import ATOMS_3D, RELAXED_3D, session
 
 ROWS = (("misorientation θ (°)", "theta_deg"), ("kink angle α (°)", "kink_angle_deg"),
         ("max. corrugation Δz (Å)", "delta_z_A"), ("height variation σz (Å)", "sigma_z_A"),
@@ -42,6 +45,12 @@ class AnalyzeWidget(Container):
         self.collect_btn = PushButton(text="Add to collection (Fig. 7)")
         self.folder = FileEdit(mode="d", label="analysis folder", value="grain3d-analysis")
         self.save_btn = PushButton(text="Save whole analysis to folder")
+        self.export_collection_btn = PushButton(text="Export collection (summary.csv, Fig. 7)")
+        self.supercell = LineEdit(label="supercell (nm)", value="72x62")
+        self.ranks = SpinBox(label="MPI ranks", value=1, min=1, max=max(1, os.cpu_count() or 1))
+        self.relax_btn = PushButton(text="Relax (LCBOP)")
+        self.relax_cancel_btn = PushButton(text="Cancel relaxation", enabled=False)
+        self.relax_worker = None
         self.status = wrapped_label()
         self.profiles = PlotCanvas(height=2.4)
         self.trends = PlotCanvas(height=2.4)
@@ -49,8 +58,13 @@ class AnalyzeWidget(Container):
         self.export_btn.changed.connect(lambda _=None: self.export(self.export_path.value))
         self.collect_btn.changed.connect(self.collect)
         self.save_btn.changed.connect(lambda _=None: self.save(self.folder.value))
+        self.export_collection_btn.changed.connect(
+            lambda _=None: self.export_collection(self.folder.value))
+        self.relax_btn.changed.connect(self.relax)
+        self.relax_cancel_btn.changed.connect(self.cancel_relax)
         self.extend([self.run_btn, self.table, self.export_path, self.export_btn,
-                     self.collect_btn, self.folder, self.save_btn])
+                     self.collect_btn, self.folder, self.save_btn, self.export_collection_btn,
+                     self.supercell, self.ranks, self.relax_btn, self.relax_cancel_btn])
         self.native.layout().addWidget(self.status.native)
         self.native.layout().addWidget(self.profiles)
         self.native.layout().addWidget(self.trends)
@@ -146,3 +160,96 @@ class AnalyzeWidget(Container):
             return None
         show_info(f"analysis saved to {out}")
         return out
+
+    def collection_rows(self):
+        """The collected boundaries as ``summary.csv`` rows (as ``grain3d batch``)."""
+        return [{"name": f"boundary {k}", "status": "ok", "theta_deg": r.theta_deg,
+                 "kink_angle_deg": r.kink_angle_deg, "delta_z_A": r.delta_z_A,
+                 "sigma_z_A": r.sigma_z_A, "n_atoms": r.n_atoms, "error": ""}
+                for k, r in enumerate(self.session.collected, 1)]
+
+    def export_collection(self, folder):
+        """``summary.csv`` and ``fig7.png`` / ``fig7.svg`` of the collection into
+        ``folder`` (the same files ``grain3d batch`` writes)."""
+        from ..core.batch import summary_csv_text
+        from ..core.figures import collection_figure
+
+        rows = self.collection_rows()
+        if not rows:
+            self.status.value = "⚠ add boundaries to the collection first"
+            show_error("add boundaries to the collection first")
+            return None
+        try:
+            out = Path(folder)
+            out.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(out / "summary.csv", summary_csv_text(rows))
+            figs = collection_figure(rows, out / "fig7")
+        except OSError as exc:
+            self.status.value = f"⚠ cannot write {folder}: {exc}"
+            show_error(f"cannot write {folder}: {exc}")
+            return None
+        self.status.value = f"{len(rows)} boundaries exported to {out}"
+        show_info(f"collection written to {out / 'summary.csv'}, {figs[0].name}, {figs[1].name}")
+        return out
+
+    def relax(self, _=None):
+        """Relax the 3D model with LCBOP in a pristine supercell (a worker;
+        the result lands in its own 3D Points layer)."""
+        from ..core.relax import lammps_available
+        from ..core.relax_model import iter_relax_model, parse_supercell_nm
+        from ._worker import run_generator
+
+        m = self.session.model3d
+        if m is None:
+            self.status.value = "⚠ reconstruct the 3D model first (Reconstruct 3D)"
+            show_error("reconstruct the 3D model first (Reconstruct 3D)")
+            return
+        try:
+            nm = parse_supercell_nm(self.supercell.value)
+        except ValueError as exc:
+            self.status.value = "⚠ " + str(exc)
+            show_error(str(exc))
+            return
+        if not lammps_available():
+            msg = "relaxing needs LAMMPS with LCBOP: pip install 'napari-grain3d[relax]'"
+            self.status.value = "⚠ " + msg
+            show_error(msg)
+            return
+        self.relax_btn.enabled, self.relax_cancel_btn.enabled = False, True
+        self.relax_worker = run_generator(
+            iter_relax_model, m.positions, m.uncertainties, desc="LCBOP relaxation",
+            on_yield=lambda p: setattr(self.status, "value", p.message),
+            on_return=self.show_relaxed, on_done=self._relax_finished, status=self.status,
+            supercell_nm=nm, n_ranks=int(self.ranks.value))
+
+    def cancel_relax(self, _=None):
+        if self.relax_worker is not None:
+            self.relax_worker.quit()
+            self.status.value = "relaxation cancelled (LAMMPS stopped at its next report)"
+
+    def _relax_finished(self):
+        self.relax_worker = None
+        self.relax_btn.enabled, self.relax_cancel_btn.enabled = True, False
+
+    def show_relaxed(self, result):
+        """The relaxed atoms as a second 3D Points layer, coloured by z on the
+        model's colour scale, with the deviations as features."""
+        import pandas as pd
+
+        from ._layers import upsert
+
+        self.session.relaxed = result
+        r, d = result.relaxed, result.deviations
+        feats = pd.DataFrame({"z": r[:, 2], "dx_A": d[:, 0], "dy_A": d[:, 1], "dz_A": d[:, 2],
+                              "deviation_A": np.linalg.norm(d, axis=1)})
+        if ATOMS_3D in self.viewer.layers:
+            lims = tuple(self.viewer.layers[ATOMS_3D].face_contrast_limits)
+        else:
+            lims = tuple(np.percentile(result.reconstructed[:, 2], [1, 99]))
+        upsert(self.viewer, RELAXED_3D, "points", r[:, ::-1].copy(), features=feats,
+               face_color="z", face_colormap="viridis", face_contrast_limits=lims, size=0.7,
+               border_width=0, scale=(1, 1, 1))
+        s = result.summary
+        self.status.value = (f"relaxed with LCBOP: mean |Δz| {s['mean_abs_dz_A']:.3f} Å, "
+                             f"in-plane {s['mean_in_plane_A']:.3f} Å, max |Δz| "
+                             f"{s['max_abs_dz_A']:.2f} Å (reconstructed − relaxed)")

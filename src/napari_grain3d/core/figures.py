@@ -8,7 +8,7 @@ import numpy as np
 
 from .io import atomic_write_bytes
 
-__all__ = ["fit2d_figure", "reconstruction_figure"]
+__all__ = ["fit2d_figure", "reconstruction_figure", "collection_figure", "relax_figure"]
 
 _PHASE_COLOURS = {"init": "0.5", "structure": "k", "aberration": "tab:red", "refine": "tab:blue"}
 
@@ -24,12 +24,14 @@ def _figure(figsize):
 
 
 def _save(fig, path) -> Path:
-    """Lay out and write ``fig`` as PNG to ``path``, atomically."""
+    """Lay out and write ``fig`` to ``path`` (PNG, or SVG/PDF by the suffix),
+    atomically."""
     import io
 
     fig.tight_layout()
     buf = io.BytesIO()
-    fig.savefig(buf, format="png")
+    fmt = Path(path).suffix.lower().lstrip(".")
+    fig.savefig(buf, format=fmt if fmt in ("svg", "pdf") else "png")
     atomic_write_bytes(Path(path), buf.getvalue())
     return Path(path)
 
@@ -125,4 +127,92 @@ def reconstruction_figure(rec, path):
     ax[3].set_yscale("log")
     ax[3].legend(fontsize=8)
     ax[3].set_title("3D convergence")
+    return _save(fig, path)
+
+
+#: Fig. 7's panels: (row key, its spread's key, axis label)
+_FIG7 = (("kink_angle_deg", "kink_angle_deg_sd", "kink angle α (°)"),
+         ("sigma_z_A", "sigma_z_A_sd", "height variation σz (Å)"),
+         ("delta_z_A", "delta_z_A_sd", "max. corrugation Δz (Å)"))
+
+
+def collection_figure(rows, stem) -> list[Path]:
+    """The paper's Fig. 7 for a set of boundaries: α, σz and Δz against θ,
+    each with its least-squares line (and the seeds' spread as error bars
+    where there is one), as ``STEM.png`` and ``STEM.svg``.
+
+    ``rows`` are dicts with ``theta_deg``, ``kink_angle_deg``, ``sigma_z_A``,
+    ``delta_z_A`` (the ``summary.csv`` rows of ``grain3d batch``); rows without
+    θ (failed, or no boundary) are left out and counted in the title."""
+    stem = Path(stem)
+    ok = [r for r in rows if r.get("theta_deg") is not None]
+    fig = _figure((9.0, 3.0))
+    ax = fig.subplots(1, 3)
+    th = np.array([r["theta_deg"] for r in ok], float)
+    for a, (key, sd_key, label) in zip(ax, _FIG7):
+        v = np.array([np.nan if r.get(key) is None else r[key] for r in ok], float)
+        e = np.array([np.nan if r.get(sd_key) is None else r[sd_key] for r in ok], float)
+        good = np.isfinite(v)
+        if good.any():
+            a.errorbar(th[good], v[good], yerr=np.where(np.isfinite(e[good]), e[good], 0.0),
+                       fmt="o", color="tab:orange", ms=4, capsize=2)
+        if good.sum() >= 2 and np.ptp(th[good]) > 0:
+            slope, icpt = np.polyfit(th[good], v[good], 1)
+            x = np.linspace(th[good].min(), th[good].max(), 2)
+            a.plot(x, icpt + slope * x, "-", color="0.3", lw=1,
+                   label=f"{slope:+.3g}·θ {icpt:+.3g}")
+            a.legend(fontsize=7, frameon=False)
+        a.set_xlabel("misorientation θ (°)", fontsize=8)
+        a.set_ylabel(label, fontsize=8)
+        a.tick_params(labelsize=7)
+    left = len(rows) - len(ok)
+    fig.suptitle(f"{len(ok)} boundaries" + (f" ({left} without θ left out)" if left else ""),
+                 fontsize=9)
+    return [_save(fig, stem.with_suffix(".png")), _save(fig, stem.with_suffix(".svg"))]
+
+
+def relax_figure(result, path) -> Path:
+    """The paper's comparison of a reconstruction with its LCBOP-relaxed twin:
+    top views of both coloured by z (one colour scale), the deviation
+    (reconstructed − relaxed) per atom, side views along x and y, and a line
+    profile through the atom furthest from the plane."""
+    a, b = result.reconstructed, result.relaxed
+    z0 = np.median(np.r_[a[:, 2], b[:, 2]])
+    lo, hi = np.percentile(np.r_[a[:, 2], b[:, 2]] - z0, [0.5, 99.5])
+    fig = _figure((11.0, 6.6))
+    ax = fig.subplots(2, 3)
+    for k, (p, title) in enumerate(((a, "reconstructed"), (b, "relaxed (LCBOP)"))):
+        sc = ax[0, k].scatter(p[:, 0], p[:, 1], c=p[:, 2] - z0, s=6, cmap="viridis",
+                              vmin=lo, vmax=hi)
+        ax[0, k].set_title(f"{title}: top view", fontsize=8)
+        ax[0, k].set_aspect("equal")
+        ax[0, k].set_xlabel("x (Å)", fontsize=7)
+        ax[0, k].set_ylabel("y (Å)", fontsize=7)
+    fig.colorbar(sc, ax=ax[0, 1], label="z (Å)", shrink=0.8)
+    dz = result.deviations[:, 2]
+    m = max(float(np.percentile(np.abs(dz), 99)), 1e-3)
+    sc = ax[0, 2].scatter(a[:, 0], a[:, 1], c=dz, s=6, cmap="RdBu_r", vmin=-m, vmax=m)
+    ax[0, 2].set_aspect("equal")
+    ax[0, 2].set_title(f"Δz, reconstructed − relaxed (mean |Δz| "
+                       f"{np.mean(np.abs(dz)):.3f} Å)", fontsize=8)
+    fig.colorbar(sc, ax=ax[0, 2], label="Δz (Å)", shrink=0.8)
+    for k, (c, lab) in enumerate(((0, "x"), (1, "y"))):
+        ax[1, k].plot(a[:, c], a[:, 2] - z0, ".", ms=2, color="tab:orange",
+                      label="reconstructed")
+        ax[1, k].plot(b[:, c], b[:, 2] - z0, ".", ms=2, color="tab:blue", label="relaxed")
+        ax[1, k].set_xlabel(f"{lab} (Å)", fontsize=7)
+        ax[1, k].set_ylabel("z (Å)", fontsize=7)
+        ax[1, k].set_title(f"side view along {'y' if c == 0 else 'x'}", fontsize=8)
+    ax[1, 0].legend(fontsize=7, frameon=False, markerscale=4)
+    top = int(np.argmax(np.abs(b[:, 2] - z0)))
+    band = np.abs(a[:, 1] - a[top, 1]) < 1.5
+    for p, col, lab in ((a, "tab:orange", "reconstructed"), (b, "tab:blue", "relaxed")):
+        o = np.argsort(p[band, 0])
+        ax[1, 2].plot(p[band, 0][o], p[band, 2][o] - z0, "o-", ms=2.5, lw=0.8, color=col,
+                      label=lab)
+    ax[1, 2].set_title(f"line profile at y = {a[top, 1]:.1f} ± 1.5 Å", fontsize=8)
+    ax[1, 2].set_xlabel("x (Å)", fontsize=7)
+    ax[1, 2].set_ylabel("z (Å)", fontsize=7)
+    for x in ax.ravel():
+        x.tick_params(labelsize=7)
     return _save(fig, path)

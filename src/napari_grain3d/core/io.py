@@ -21,7 +21,9 @@ from .types import Model2D
 __all__ = ["read_image", "read_image_calibrated", "read_calibration", "Calibration",
            "to_angstrom", "calibration_from_axes", "resolve_pixel_size",
            "read_mask", "write_model2d", "atomic_write_text", "read_atoms_csv",
-           "write_reconstruction", "extxyz_text", "read_model3d"]
+           "write_reconstruction", "reconstruction_files", "write_files", "extxyz_text",
+           "read_model3d", "mask_argument", "load_view_file", "ViewFile", "pixel_size_record",
+           "atomic_write_bytes", "mask_npy_bytes", "pixel_size_calibration"]
 
 
 # --------------------------------------------------------------------------
@@ -399,6 +401,77 @@ def read_mask(path, shape) -> np.ndarray:
     return m.astype(bool)
 
 
+def mask_argument(value, shape):
+    """A mask as the CLI and batch tables give it: ``"auto"`` (suggest one from
+    the image), ``"none"``/empty/None (mask nothing), or a mask file of the
+    image's shape (read, true = excluded)."""
+    if value is None or (isinstance(value, str) and value.strip().lower() in ("", "none")):
+        return "none"
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        return "auto"
+    return read_mask(value, shape)
+
+
+@dataclass
+class ViewFile:
+    """One view read from its file: the :class:`View`, whether its
+    contamination mask is to be suggested (``auto_mask``), where its pixel
+    size came from (:func:`resolve_pixel_size`'s record) and the messages for
+    the user."""
+
+    view: object
+    auto_mask: bool
+    pixel_size: dict
+    messages: list
+
+
+def load_view_file(path, pixel_size=None, *, tilt_deg: float = 0.0, mask="auto",
+                   name: str | None = None, option: str = "--pixel-size") -> ViewFile:
+    """Read an image file into a :class:`View` ready for the pipeline.
+
+    Parameters
+    ----------
+    path : image file (.npy, TIFF, or any format rosettasciio reads).
+    pixel_size : Å per pixel, or None to take the file's calibration.
+    tilt_deg : the view's nominal sample tilt (degrees).
+    mask : ``"auto"``, ``"none"`` or a mask file (see :func:`mask_argument`).
+    name : the view's name (messages, the View).
+    option : how the user gives the pixel size, for messages.
+
+    Raises
+    ------
+    ValueError
+        Unreadable file, no pixel size anywhere, or a mask of another shape.
+    """
+    from .types import View
+
+    name = name or Path(path).name
+    image, calibration = read_image_calibrated(path)
+    P, record, msgs = resolve_pixel_size(pixel_size, calibration,
+                                         name=f"{name} ({Path(path).name})", option=option)
+    m = mask_argument(mask, np.shape(image))
+    view = View(image, P, mask=None if isinstance(m, str) else m, tilt_deg=tilt_deg, name=name)
+    return ViewFile(view, isinstance(m, str) and m == "auto", record, list(msgs))
+
+
+def pixel_size_record(chosen: dict, prep_record: dict | None) -> dict:
+    """Where a view's pixel size came from, for ``fit.json`` / ``report.json``:
+    the given one, the file's (unit and value), the lattice's, and the one
+    used.  ``chosen`` is :func:`resolve_pixel_size`'s record, ``prep_record``
+    :func:`~napari_grain3d.core.prepare.prepare_view`'s."""
+    ps = (prep_record or {}).get("pixel_size", {})
+    lat = ps.get("lattice") or {}
+    used_from = ps.get("from", chosen["from"])
+    return {"used_A": ps.get("used_A", chosen["used_A"]),
+            "from": "lattice" if used_from == "lattice" else chosen["from"],
+            "given_A": chosen["given_A"], "file": chosen["file"],
+            "nominal_A": chosen["used_A"], "nominal_from": chosen["from"],
+            "given_vs_file": chosen.get("given_vs_file"),
+            "lattice_A": lat.get("pixel_size_A") if lat.get("ok") else None,
+            "lattice_uncertainty_A": lat.get("uncertainty_A") if lat.get("ok") else None,
+            "lattice_requested": ps.get("requested")}
+
+
 def atomic_write_text(path, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` via a temporary file and an atomic rename."""
     atomic_write_bytes(path, text.encode("utf-8"))
@@ -522,15 +595,33 @@ def extxyz_text(model3d, info: dict | None = None) -> str:
     return buf.getvalue()
 
 
-def write_reconstruction(rec, outdir, extra: dict | None = None) -> dict:
-    """Write ``model.extxyz``, ``atoms_view1.csv``, ``atoms_view2.csv`` and
-    ``report.json`` into ``outdir``; everything is formatted first, then each
-    file replaced atomically.  ``extra`` (a dict) is added to ``report.json``.
-    Returns the paths."""
+def pixel_size_calibration(rec, view_files) -> dict:
+    """Per view, where the pixel size of a reconstruction came from
+    (:func:`pixel_size_record`), for ``report.json``'s
+    ``pixel_size_calibration``; ``view_files`` are the :class:`ViewFile` s the
+    views were read from."""
+    preps = {p.get("view"): p for p in rec.preparation}
+    return {f"view{k}": pixel_size_record(vf.pixel_size, preps.get(k))
+            for k, vf in enumerate(view_files, 1)}
+
+
+def mask_npy_bytes(mask, shape=None) -> bytes:
+    """A mask (true = excluded) as the bytes of a ``.npy`` file; ``None`` is
+    an all-false mask of ``shape``."""
+    buf = _io.BytesIO()
+    m = np.zeros(shape if shape is not None else (0, 0), bool) if mask is None else mask
+    np.save(buf, np.asarray(m, bool))
+    return buf.getvalue()
+
+
+def reconstruction_files(rec, extra: dict | None = None) -> dict:
+    """The files of a reconstruction's output folder, formatted and not yet
+    written: ``{key: (file name, bytes)}`` for ``model.extxyz``,
+    ``atoms_view1.csv``, ``atoms_view2.csv``, ``report.json`` and the masks
+    used (``mask_view1.npy``, ``mask_view2.npy``).  ``extra`` (a dict) is added
+    to ``report.json``."""
     from .pipeline import report_dict
 
-    out = Path(outdir)
-    out.mkdir(parents=True, exist_ok=True)
     m = rec.model
     report = _jsonable(report_dict(rec))
     if extra:
@@ -548,11 +639,30 @@ def write_reconstruction(rec, outdir, extra: dict | None = None) -> dict:
         "atoms_view2": ("atoms_view2.csv", atoms_csv_text(rec.model2, idx[1])),
         "report": ("report.json", json.dumps(report, indent=2, allow_nan=False)),
     }
+    files = {k: (name, text.encode("utf-8")) for k, (name, text) in texts.items()}
+    for k, v in ((1, rec.view1), (2, rec.view2)):
+        files[f"mask{k}"] = (f"mask_view{k}.npy", mask_npy_bytes(v.mask, v.shape))
+    return files
+
+
+def write_files(outdir, files: dict) -> dict:
+    """Write ``{key: (file name, bytes)}`` into ``outdir`` (created), each file
+    replaced atomically; returns ``{key: path}``."""
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
     paths = {}
-    for key, (name, text) in texts.items():
-        atomic_write_text(out / name, text)
+    for key, (name, data) in files.items():
+        atomic_write_bytes(out / name, data)
         paths[key] = out / name
     return paths
+
+
+def write_reconstruction(rec, outdir, extra: dict | None = None) -> dict:
+    """Write ``model.extxyz``, ``atoms_view1.csv``, ``atoms_view2.csv``,
+    ``report.json`` and the masks used into ``outdir``; everything is
+    formatted first, then each file replaced atomically.  ``extra`` (a dict) is
+    added to ``report.json``.  Returns the paths."""
+    return write_files(outdir, reconstruction_files(rec, extra))
 
 
 def read_model3d(path):

@@ -14,9 +14,13 @@ Units are LAMMPS ``metal``: Å, eV, ps, K, bar.
 from __future__ import annotations
 
 import ctypes
+import json
 import math
 import os
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -24,11 +28,16 @@ import numpy as np
 
 from .structures import Structure
 
-__all__ = ["lammps_available", "lcbop_potential_file", "relax_lcbop"]
+__all__ = ["lammps_available", "lcbop_potential_file", "relax_lcbop", "iter_relax_lcbop_mpi",
+           "mpiexec_path", "LCBOP_LATTICE_A"]
 
 _INSTALL_HINT = ("LCBOP relaxation needs LAMMPS's Python module: "
                  "pip install 'napari-grain3d[relax]' (or pip install 'lammps[mpi]').")
 _MASS_C = 12.011
+#: LCBOP's graphene lattice constant (Å) as this LAMMPS gives it: a pristine
+#: periodic cell relaxed to a 2D stress below 1e-4 N/m (tests/test_relax.py
+#: checks it).  A sheet built at it has no strain to relax.
+LCBOP_LATTICE_A = 2.45932
 _BAR_A_TO_N_PER_M = 1e-5       # 1 bar × 1 Å of box height, as a 2D stress in N/m
 
 
@@ -81,10 +90,11 @@ def lammps_available() -> bool:
         lmp.close()
 
 
-def _new_lammps():
+def _new_lammps(screen: bool = False):
     lammps = _lammps_module()
     try:
-        return lammps.lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite"])
+        return lammps.lammps(cmdargs=["-log", "none", "-nocite"]
+                             + ([] if screen else ["-screen", "none"]))
     except OSError as e:
         raise ImportError(f"LAMMPS's library could not be loaded ({e}). Reinstall it with its "
                           "MPI: pip install 'napari-grain3d[relax]'.") from e
@@ -122,7 +132,8 @@ def relax_lcbop(structure: Structure, cell=None, *, fixed=None, fixed_z=None,
                 temperature_K: float = 2500.0, cool_ps: float | None = None,
                 slab_half_A: float | None = 1.5, timestep_fs: float = 0.5,
                 fmax_eV_A: float = 1e-3, stress_tol_N_m: float = 0.01,
-                max_steps: int = 50000, seed: int = 1, progress=None) -> Structure:
+                max_steps: int = 50000, max_rounds: int = 6, seed: int = 1,
+                thermo_every: int = 0, progress=None) -> Structure:
     """Minimise a carbon structure with LCBOP (optionally after annealing it).
 
     Parameters
@@ -146,8 +157,12 @@ def relax_lcbop(structure: Structure, cell=None, *, fixed=None, fixed_z=None,
     timestep_fs : MD time step.
     fmax_eV_A : target of the largest force on a free atom (eV/Å).
     stress_tol_N_m : target of the in-plane 2D stress when relaxing the cell.
-    max_steps : cap on minimiser iterations (per round; up to 6 rounds).
+    max_steps : cap on minimiser iterations per round (a round is reported
+        through ``progress``).
+    max_rounds : cap on rounds (the cell is relaxed anew each round).
     seed : velocity seed of the MD.
+    thermo_every : if > 0, LAMMPS prints ``step energy fmax press`` to stdout every
+        this many steps (a child process reports these as progress).
     progress : optional callable ``progress(message: str)``.
 
     Returns
@@ -179,7 +194,7 @@ def relax_lcbop(structure: Structure, cell=None, *, fixed=None, fixed_z=None,
     hold = _mask(n, fixed, "fixed")
     hold_z = _mask(n, fixed_z, "fixed_z") & ~hold
     potfile = lcbop_potential_file()
-    lmp = _new_lammps()
+    lmp = _new_lammps(screen=thermo_every > 0)
     try:
         zc = float(pos0[:, 2].mean())
         zlo, zhi = pos0[:, 2].min() - 30.0, pos0[:, 2].max() + 30.0
@@ -208,8 +223,8 @@ def relax_lcbop(structure: Structure, cell=None, *, fixed=None, fixed_z=None,
         lmp.commands_list([
             "pair_style lcbop", f"pair_coeff * * {potfile} C",
             "neighbor 1.0 bin", "neigh_modify delay 0 every 1 check yes",
-            "thermo 0",
-        ])
+        ] + ([f"thermo {int(thermo_every)}", "thermo_style custom step pe fmax press",
+              "thermo_modify flush yes norm no"] if thermo_every > 0 else ["thermo 0"]))
         _group(lmp, "held", hold)
         _group(lmp, "heldz", hold_z)
         free_mask = ~hold
@@ -260,17 +275,22 @@ def relax_lcbop(structure: Structure, cell=None, *, fixed=None, fixed_z=None,
         lmp.command("timestep 0.001")        # FIRE's initial step; it grows to 10×
         Lz = zhi - zlo
         fmax = stress = math.inf
-        for rnd in range(6):
+        for rnd in range(max_rounds):
             # CG converges the soft out-of-plane modes of a sheet in far fewer
             # steps than FIRE; FIRE finishes where CG's line search stalls
-            if relax_cell != "none":
+            # the cell moves only while the stress is off: with box/relax on, CG's
+            # line searches stall short of tight force targets
+            box = relax_cell != "none" and stress > stress_tol_N_m
+            if box:
                 dims = {"xy": "x 0.0 y 0.0 couple none", "x": "x 0.0", "y": "y 0.0"}[relax_cell]
                 lmp.command(f"fix br all box/relax {dims} vmax 0.001 nreset 50")
             lmp.command("min_style cg")
+            step0 = int(lmp.get_thermo("step"))
             lmp.command(f"minimize 0.0 {fmax_eV_A} {max_steps} {10 * max_steps}")
-            if relax_cell != "none":
+            capped = int(lmp.get_thermo("step")) - step0 >= max_steps
+            if box:
                 lmp.command("unfix br")
-            if _fmax(lmp, n, hold, hold_z) > fmax_eV_A:
+            if not capped and _fmax(lmp, n, hold, hold_z) > fmax_eV_A:
                 lmp.command("min_style fire")
                 lmp.command(f"minimize 0.0 {fmax_eV_A} {max_steps} {10 * max_steps}")
             fmax = _fmax(lmp, n, hold, hold_z)
@@ -282,7 +302,8 @@ def relax_lcbop(structure: Structure, cell=None, *, fixed=None, fixed_z=None,
                 pxy = (pxx * Lz * _BAR_A_TO_N_PER_M, pyy * Lz * _BAR_A_TO_N_PER_M)
             else:
                 stress, pxy = 0.0, None
-            say(f"round {rnd + 1}: max force {fmax:.2e} eV/Å, stress {stress:.3g} N/m, "
+            shown = max((abs(v) for v in pxy), default=0.0) if pxy else stress
+            say(f"round {rnd + 1}: max force {fmax:.2e} eV/Å, stress {shown:.3g} N/m, "
                 f"step {int(lmp.get_thermo('step'))}, {time.perf_counter() - t0:.0f} s")
             if fmax <= fmax_eV_A and stress <= stress_tol_N_m:
                 break
@@ -338,3 +359,106 @@ def _fmax(lmp, n, hold, hold_z):
 def _gather(lmp, name, n):
     data = lmp.gather_atoms(name, 1, 3)
     return np.ctypeslib.as_array(data, shape=(n * 3,)).reshape(n, 3).astype(float).copy()
+
+
+def mpiexec_path() -> str | None:
+    """The ``mpiexec`` of the MPICH that the ``lammps`` wheel links against
+    (next to this Python, as the ``mpich`` wheel installs it), else on PATH."""
+    here = Path(sys.executable).with_name("mpiexec")
+    return str(here) if here.is_file() else shutil.which("mpiexec")
+
+
+def _rank() -> int:
+    for var in ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK"):
+        if var in os.environ:
+            return int(os.environ[var])
+    return 0
+
+
+def iter_relax_lcbop_mpi(structure: Structure, cell=None, *, n_ranks: int = 1, **kwargs):
+    """:func:`relax_lcbop` in a child process, on ``n_ranks`` MPI ranks.
+
+    A generator: yields the minimiser's progress lines (str) and returns the
+    relaxed :class:`Structure`.  With ``n_ranks > 1`` the child runs under the
+    wheel's ``mpiexec`` (LAMMPS splits the cell over the ranks); with 1 it is a
+    plain child process.  Closing the generator (a cancelled run) kills the
+    child.  ``kwargs`` are :func:`relax_lcbop`'s.
+
+    Raises
+    ------
+    ImportError
+        LAMMPS is not installed (names the extra to install).
+    RuntimeError
+        The child failed (its last error lines are in the message).
+    """
+    _lammps_module()                       # the clear error where it is missing
+    n_ranks = int(n_ranks)
+    if n_ranks < 1:
+        raise ValueError(f"n_ranks must be >= 1, got {n_ranks}")
+    cmd = [sys.executable, "-m", "napari_grain3d.core.relax"]
+    if n_ranks > 1:
+        mpiexec = mpiexec_path()
+        if mpiexec is None:
+            raise RuntimeError("mpiexec not found: reinstall the relax extra "
+                               "(pip install 'napari-grain3d[relax]'), or run with 1 rank")
+        cmd = [mpiexec, "-n", str(n_ranks)] + cmd
+    run = Path(tempfile.mkdtemp(prefix="grain3d-lcbop-"))
+    proc = None
+    try:
+        np.savez(run / "in.npz", positions=structure.positions, Z=structure.Z,
+                 cell=np.asarray(cell if cell is not None else [], float))
+        (run / "kwargs.json").write_text(json.dumps(kwargs))
+        (run / "info.json").write_text(json.dumps(_plain(structure.info)))
+        with open(run / "stderr.txt", "w") as err:
+            proc = subprocess.Popen(cmd + [str(run)], stdout=subprocess.PIPE, stderr=err,
+                                    text=True, bufsize=1)
+            for line in proc.stdout:
+                if line.strip():
+                    yield line.rstrip()
+            rc = proc.wait()
+        if rc != 0 or not (run / "out.npz").is_file():
+            tail = (run / "stderr.txt").read_text(errors="replace").strip().splitlines()[-8:]
+            raise RuntimeError(f"the LCBOP relaxation failed (exit {rc}): " + " | ".join(tail))
+        out = np.load(run / "out.npz")
+        info = json.loads((run / "out_info.json").read_text())
+        return Structure(out["positions"], structure.Z.copy(), info)
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        shutil.rmtree(run, ignore_errors=True)
+
+
+def _plain(o):
+    if isinstance(o, dict):
+        return {str(k): _plain(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_plain(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    return o
+
+
+def _main(run_dir: str) -> int:
+    """One rank of :func:`iter_relax_lcbop_mpi`'s child: every rank runs the
+    same LAMMPS commands on MPI_COMM_WORLD; rank 0 reports and writes."""
+    run = Path(run_dir)
+    data = np.load(run / "in.npz")
+    kwargs = json.loads((run / "kwargs.json").read_text())
+    info = json.loads((run / "info.json").read_text())
+    cell = data["cell"].tolist() or None
+    rank = _rank()
+    say = (lambda msg: print(msg, flush=True)) if rank == 0 else None
+    out = relax_lcbop(Structure(data["positions"], data["Z"], info), cell, progress=say,
+                      **kwargs)
+    if rank == 0:
+        out.info.setdefault("relax", {})["n_ranks"] = int(os.environ.get("PMI_SIZE", "1"))
+        np.savez(run / "out.npz", positions=out.positions)
+        (run / "out_info.json").write_text(json.dumps(_plain(out.info)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1]))

@@ -209,12 +209,14 @@ def _wrapped_unique(pts, L, origin, d_min):
     return rel[~drop] + origin, int(drop.sum())
 
 
-def graphene_cell(min_size=(48.0, 48.0), angle_deg: float = 0.0) -> Structure:
+def graphene_cell(min_size=(48.0, 48.0), angle_deg: float = 0.0,
+                  lattice_A: float = A_GRAPHENE) -> Structure:
     """Flat graphene in a rectangular cell periodic in x and y (zigzag along x),
-    at least ``min_size`` Å; ``info["cell_A"]`` is the cell."""
+    at least ``min_size`` Å, lattice constant ``lattice_A``; ``info["cell_A"]``
+    is the cell."""
     if angle_deg != 0.0:
         raise NotImplementedError("only angle_deg=0 gives a rectangular periodic cell")
-    a, h = A_GRAPHENE, A_GRAPHENE * math.sqrt(3)
+    a, h = lattice_A, lattice_A * math.sqrt(3)
     nx, ny = math.ceil(min_size[0] / a), math.ceil(min_size[1] / h)
     basis = np.array([[0, 0], [a / 2, h / 6], [a / 2, h / 2], [0, 2 * h / 3]]) + [a / 4, h / 12]
     i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")

@@ -11,12 +11,14 @@ from .refine import _global_images, _GNSystem, _pcg
 from .settings import N_PROBE
 
 UNCERTAINTY_RTOL = 3e-3   # CG tolerance of the Schur solves (their error enters squared)
+COMMON_BORDER_A = 0.5     # the common offset is that of the atoms this far inside the field
 
 
 def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
     """Cramér–Rao standard deviations: per atom (col, row), of the probe params,
-    and (with the probe free) the 2×2 covariance (Å²) of the atoms' common offset,
-    which is part of each atom's uncertainty (None with the probe known)."""
+    and (with the probe free) the 2×2 covariance (Å²) of the common offset of
+    the atoms inside the field (``COMMON_BORDER_A`` in from its edge), which is
+    part of each atom's uncertainty (None with the probe known)."""
     table = prob.table(pvec, derivatives=True)
     pos = np.ascontiguousarray(pos, float)
     amp = np.ascontiguousarray(amp, float)
@@ -58,8 +60,17 @@ def _uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
             sig = np.sqrt(sig**2 + extra)
             # the part every atom shares: the whole set's position (coma moves
             # all atom images alike), the covariance of the atoms' mean offset
-            # (the atoms' own noise averages out over N)
-            Xm = Xa.mean(axis=0)
+            # (the atoms' own noise averages out over N).  The mean is over the
+            # atoms in the field, COMMON_BORDER_A or more inside (as scored):
+            # atoms fitted beyond the edge, seen by part of their footprint,
+            # follow the odd aberrations several times less, and averaging them
+            # in (a third of a 200² field's atoms) shrank the reported offset
+            # sd by a quarter
+            Hh, Ww = prob.data.shape
+            b = COMMON_BORDER_A / prob.P
+            inside = ((pos[:, 0] >= -0.5 + b) & (pos[:, 0] <= Ww - 0.5 - b)
+                      & (pos[:, 1] >= -0.5 + b) & (pos[:, 1] <= Hh - 0.5 - b))
+            Xm = Xa[inside].mean(axis=0) if inside.any() else Xa.mean(axis=0)
             common = Xm @ cov @ Xm.T * prob.P**2
         except np.linalg.LinAlgError:
             probe_sig = {}
