@@ -137,7 +137,8 @@ def test_batch_on_a_separate_scheduler_writes_folders_summary_and_figure(
         f"lost,missing.npy,v2.npy,{P},0,{pair.tilt2_deg},{pair.axis_deg}",
         f"bad,v1.npy,v2.npy,{P},0,x,{pair.axis_deg}"])
     out = tmp_path / "out"
-    rc = main(["batch", str(t), "-o", str(out), "--scheduler", loopback_scheduler, "-q"])
+    rc = main(["batch", str(t), "-o", str(out), "--scheduler", loopback_scheduler, "-q",
+               "--seeds", "2"])
     assert rc == 1                                     # not every pair reconstructed
     rows = {r["name"]: r for r in csv.DictReader(open(out / "summary.csv"))}
     assert list(rows) == ["gb", "lost", "bad"]         # the table's order
@@ -150,6 +151,13 @@ def test_batch_on_a_separate_scheduler_writes_folders_summary_and_figure(
     for f in ("model.extxyz", "atoms_view1.csv", "atoms_view2.csv", "mask_view1.npy",
               "batch.json"):
         assert (out / "gb" / f).is_file()
+    # two seeds: the better fit to both images is kept, the spread reported
+    seeds = list(csv.DictReader(open(out / "gb" / "seeds.csv")))
+    assert [int(r["seed"]) for r in seeds] == [0, 1]
+    best = min(seeds, key=lambda r: float(r["score"]))
+    assert int(gb["best_seed"]) == int(best["seed"]) and best["best"] == "True"
+    assert float(gb["theta_deg"]) == pytest.approx(float(best["theta_deg"]), abs=1e-4)
+    assert gb["n_seeds"] == "2" and gb["theta_deg_sd"] != ""
     assert rows["lost"]["status"] == "failed" and "missing.npy" in rows["lost"]["error"]
     assert rows["bad"]["status"] == "failed" and "tilt2" in rows["bad"]["error"]
     assert not (out / "lost").exists() and not (out / "bad").exists()
@@ -158,7 +166,8 @@ def test_batch_on_a_separate_scheduler_writes_folders_summary_and_figure(
     # a rerun reuses the complete folder and retries only the failed pairs
     mtime = (out / "gb" / "report.json").stat().st_mtime_ns
     t0 = time.perf_counter()
-    assert main(["batch", str(t), "-o", str(out), "--scheduler", loopback_scheduler, "-q"]) == 1
+    assert main(["batch", str(t), "-o", str(out), "--scheduler", loopback_scheduler, "-q",
+                 "--seeds", "2"]) == 1
     assert time.perf_counter() - t0 < 30
     rows2 = {r["name"]: r for r in csv.DictReader(open(out / "summary.csv"))}
     assert rows2["gb"]["reused"] == "True" and rows2["gb"]["theta_deg"] == gb["theta_deg"]

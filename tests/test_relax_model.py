@@ -89,8 +89,11 @@ def test_lcbop_lattice_constant_is_the_one_the_sheet_is_built_at():
 @needs_lammps
 def test_relax_recovers_the_relaxed_ad_dimer_from_a_noisy_model(tmp_path):
     """A noisy copy of an LCBOP-relaxed ad-dimer (σ known), relaxed in a
-    pristine supercell: the deviations are the noise (mean |Δz| as σz √(2/π)
-    says), and the two ad-atoms are the atoms furthest from the plane."""
+    pristine supercell: around the defect the deviations are the noise (mean
+    |Δz| as σz √(2/π) says), and the two ad-atoms are the atoms furthest from
+    the plane.  Farther out the sheet relaxes to other gentle ripples than in
+    the cell it was made in, whatever the noise: the relaxed noisy copy is the
+    relaxed truth."""
     from ase import Atoms
 
     truth = addimer(rot_deg=0.0, shift=(0.0, 0.0, 0.0))
@@ -111,7 +114,9 @@ def test_relax_recovers_the_relaxed_ad_dimer_from_a_noisy_model(tmp_path):
     # the relaxed model is the truth again, to within what a different far field moves
     rel = read(out / "relaxed.extxyz").get_positions()
     assert len(rel) == len(model)
-    assert 0.7 < s["mean_abs_dz_over_expected"] < 1.3
+    near = s["defect_region"]
+    assert near["n_atoms"] > 30
+    assert 0.7 < near["mean_abs_dz_over_expected"] < 1.3
     top_truth = set(np.argsort(-np.abs(truth[:, 2] - np.median(truth[:, 2])))[:2].tolist())
     assert top_truth == set(s["furthest_from_plane_relaxed"][:2])
     dev = np.genfromtxt(out / "deviations.csv", delimiter=",", names=True)

@@ -10,14 +10,19 @@ reconstructed by ``validation/validate_heldout.py`` into
 and scores it against the truth (the ad-dimer LAMMPS relaxed in its own
 periodic cell, which abTEM imaged):
 
-* the criterion: mean |Δz| (reconstructed − relaxed) within the tolerance
-  ``1.25 × √(2/π) × mean σz`` of the reconstruction's own uncertainties.  Were
-  the relaxed structure the truth, the mean |Δz| would be the reconstruction's
-  own mean |error|, E|N(0, σz²)| = σz √(2/π): the factor 1.25 allows the
-  σz's own calibration (the held-out 3D out-of-plane ratio to the limit was
-  0.85–0.98 for this pair), the sampling of a mean over ~340 atoms (±3 %) and
-  what a different far field (the 72 × 62 nm sheet, not the truth's own cell)
-  moves;
+* the criterion, on the defect's region (the atoms within 8 Å of the atom
+  furthest from the relaxed plane: the ad-dimer and its bump): mean |Δz|
+  (reconstructed − relaxed) within the tolerance ``1.25 × √(2/π) × mean σz``
+  of the reconstruction's own uncertainties there.  Were the relaxed structure
+  the truth, the mean |Δz| would be the reconstruction's own mean |error|,
+  E|N(0, σz²)| = σz √(2/π); the factor 1.25 allows the σz's own calibration
+  (the held-out 3D out-of-plane ratio to the limit was 0.85–0.98 for this
+  pair), the sampling of a mean over ~60 atoms (±8 %) and how well the
+  relaxation reproduces the truth there (0.04 Å, relaxing the exact truth
+  again, in quadrature with σz ≈ 0.17 Å: +3 %).  Over the whole field the same
+  numbers are printed, not judged: farther from the defect a relaxed sheet's
+  gentle ripples depend on its boundary (the truth's own periodic cell, not
+  the 72 × 62 nm sheet), and even the exact truth relaxed again moves there;
 * that the relaxation reproduces the ad-dimer's out-of-plane distortion:
   mean |Δz| between the relaxed model and the truth (same atoms, after a rigid
   alignment), and whether the two atoms furthest from the plane in the relaxed
@@ -63,7 +68,10 @@ def score(pair_dir: Path, draw: int, relax_dir: Path):
     dev = np.genfromtxt(relax_dir / "deviations.csv", delimiter=",", names=True)
     relaxed = np.c_[dev["x_relaxed_A"], dev["y_relaxed_A"], dev["z_relaxed_A"]]
     sz = dev["sigma_z_A"]
-    tol = FACTOR * np.sqrt(2 / np.pi) * float(np.mean(sz))
+    near = s["defect_region"]
+    r_near = np.linalg.norm(relaxed[:, :2] - np.asarray(near["centre_A"]), axis=1) \
+        <= near["radius_A"]
+    tol = FACTOR * np.sqrt(2 / np.pi) * float(np.mean(sz[r_near]))
     # relaxed vs truth, on the model's atoms that have a true counterpart
     R, t = _kabsch(relaxed[ok], truth_m[ok])
     rel_t = relaxed[ok] @ R.T + t
@@ -72,13 +80,19 @@ def score(pair_dir: Path, draw: int, relax_dir: Path):
     rec_t = model.positions[ok] @ R2.T + t2
     zt = truth_m[ok, 2] - np.median(truth_m[ok, 2])
     top_truth = set(np.flatnonzero(ok)[np.argsort(-np.abs(zt))[:2]].tolist())
+    near_ok = r_near[ok]
+    dz_rec_truth = np.abs(rec_t[:, 2] - truth_m[ok, 2])
     return dict(draw=draw, n_atoms=int(len(relaxed)), n_matched_truth=int(ok.sum()),
-                mean_abs_dz_A=s["mean_abs_dz_A"], tolerance_A=tol,
-                pass_tolerance=bool(s["mean_abs_dz_A"] <= tol),
+                n_defect_region=int(r_near.sum()),
+                defect_mean_abs_dz_A=near["mean_abs_dz_A"], tolerance_A=tol,
+                pass_tolerance=bool(near["mean_abs_dz_A"] <= tol),
+                defect_expected_from_sigma_A=np.sqrt(2 / np.pi) * float(np.mean(sz[r_near])),
+                defect_relaxed_vs_truth_mean_abs_dz_A=float(dz_truth[near_ok].mean()),
+                defect_reconstructed_vs_truth_mean_abs_dz_A=float(dz_rec_truth[near_ok].mean()),
+                mean_abs_dz_A=s["mean_abs_dz_A"],
                 expected_from_sigma_A=np.sqrt(2 / np.pi) * float(np.mean(sz)),
                 relaxed_vs_truth_mean_abs_dz_A=float(dz_truth.mean()),
-                reconstructed_vs_truth_mean_abs_dz_A=float(np.abs(rec_t[:, 2]
-                                                                  - truth_m[ok, 2]).mean()),
+                reconstructed_vs_truth_mean_abs_dz_A=float(dz_rec_truth.mean()),
                 adatoms_furthest_in_relaxed=top_truth == set(s["furthest_from_plane_relaxed"][:2]),
                 adatom_height_truth_A=float(np.abs(zt).max()),
                 supercell_nm=rj["embedding"]["supercell_nm"], n_supercell=rj["embedding"]["n_atoms"],
@@ -116,14 +130,18 @@ def main(argv=None):
         rows.append(score(pair, d, out))
     print(f"\nad-dimer relaxed in a {args.supercell_nm} nm supercell; tolerance = {FACTOR} × "
           "√(2/π) × mean σz of the reconstruction")
-    print(f"{'draw':>4} {'mean|Δz| Å':>11} {'tol Å':>7} {'pass':>5} {'relaxed−truth':>14} "
-          f"{'recon−truth':>12} {'ad-atoms top':>13} {'atoms':>7} {'stage-2 s':>10}")
+    print("mean |Δz| in Å: recon−relaxed, the tolerance, relaxed−truth, recon−truth; "
+          "first within 8 Å of the ad-dimer (judged), then over the whole model")
+    print(f"{'draw':>4} | {'r−x':>6} {'tol':>6} {'pass':>5} {'x−t':>6} {'r−t':>6} | "
+          f"{'r−x':>6} {'x−t':>6} {'r−t':>6} | {'ad-atoms top':>12} {'atoms':>7} {'stage-2 s':>9}")
     for r in rows:
-        print(f"{r['draw']:>4} {r['mean_abs_dz_A']:11.3f} {r['tolerance_A']:7.3f} "
-              f"{str(r['pass_tolerance']):>5} {r['relaxed_vs_truth_mean_abs_dz_A']:14.3f} "
-              f"{r['reconstructed_vs_truth_mean_abs_dz_A']:12.3f} "
-              f"{str(r['adatoms_furthest_in_relaxed']):>13} {r['n_supercell']:>7} "
-              f"{r['stages'][-1]['wall_s']:10.0f}")
+        print(f"{r['draw']:>4} | {r['defect_mean_abs_dz_A']:6.3f} {r['tolerance_A']:6.3f} "
+              f"{str(r['pass_tolerance']):>5} {r['defect_relaxed_vs_truth_mean_abs_dz_A']:6.3f} "
+              f"{r['defect_reconstructed_vs_truth_mean_abs_dz_A']:6.3f} | "
+              f"{r['mean_abs_dz_A']:6.3f} {r['relaxed_vs_truth_mean_abs_dz_A']:6.3f} "
+              f"{r['reconstructed_vs_truth_mean_abs_dz_A']:6.3f} | "
+              f"{str(r['adatoms_furthest_in_relaxed']):>12} {r['n_supercell']:>7} "
+              f"{r['stages'][-1]['wall_s']:9.0f}")
     out = pair / f"relax_scores_{args.supercell_nm}.json"
     out.write_text(json.dumps(rows, indent=2, default=float))
     print(f"wrote {out}")

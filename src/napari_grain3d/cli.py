@@ -227,7 +227,7 @@ def cmd_batch(args) -> int:
     # a folder made with other options is not reused
     options = {k: v for k, v in sorted(vars(args).items())
                if k not in ("func", "command", "table", "output", "scheduler", "workers",
-                            "quiet", "verbose")}
+                            "threads_per_pair", "quiet", "verbose")}
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -253,7 +253,7 @@ def cmd_batch(args) -> int:
                          seeds=args.seeds, seed=args.seed, progress=report,
                          fit_settings=_settings_from(args), settings=settings,
                          pixel_size_from=args.pixel_size_from, background=args.high_pass,
-                         options=options)
+                         threads_per_task=args.threads_per_pair, options=options)
     finally:
         if bar is not None:
             bar.close()
@@ -307,6 +307,12 @@ def cmd_relax(args) -> int:
           f"{'' if r.get('converged') else ', NOT converged'}); reconstructed − relaxed: "
           f"mean |Δz| {s['mean_abs_dz_A']:.3f} Å, in-plane {s['mean_in_plane_A']:.3f} Å, "
           f"max |Δz| {s['max_abs_dz_A']:.2f} Å")
+    dr = s.get("defect_region") or {}
+    if dr.get("n_atoms"):
+        print(f"around the defect ({dr['n_atoms']} atoms within {dr['radius_A']:g} Å of the atom "
+              f"furthest from the plane): mean |Δz| {dr['mean_abs_dz_A']:.3f} Å"
+              + (f", its σz alone would give {dr['expected_mean_abs_dz_from_sigma_A']:.3f} Å"
+                 if dr.get("expected_mean_abs_dz_from_sigma_A") else ""))
     if s.get("expected_mean_abs_dz_from_sigma_A"):
         print(f"the reconstruction's own σz alone would give mean |Δz| "
               f"{s['expected_mean_abs_dz_from_sigma_A']:.3f} Å "
@@ -493,6 +499,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "LocalCluster on this machine")
     b.add_argument("--workers", type=int, default=2,
                    help="worker processes of the LocalCluster (2)")
+    b.add_argument("--threads-per-pair", type=int, default=1, metavar="T",
+                   help="compiled-kernel threads of each reconstruction (1: a core per "
+                        "worker, the views fitted in turn; raise it for workers with more "
+                        "cores than tasks)")
     b.add_argument("--seeds", type=int, default=1, metavar="K",
                    help="random restarts per pair: the best fit to both images is kept, the "
                         "spread reported (1)")

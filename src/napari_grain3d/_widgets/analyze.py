@@ -70,11 +70,17 @@ class AnalyzeWidget(Container):
         self.native.layout().addWidget(self.trends)
         mark_stage(self, 5)   # tabs with the other stages once docked
 
-    def run(self, _=None):
+    def _model3d(self):
+        """The session's 3D model, or None after saying what to do first."""
         m = self.session.model3d
         if m is None:
             self.status.value = "⚠ reconstruct the 3D model first (Reconstruct 3D)"
             show_error("reconstruct the 3D model first (Reconstruct 3D)")
+        return m
+
+    def run(self, _=None):
+        m = self._model3d()
+        if m is None:
             return
         try:
             rep = analyze_boundary(m.positions)
@@ -199,10 +205,8 @@ class AnalyzeWidget(Container):
         from ..core.relax_model import iter_relax_model, parse_supercell_nm
         from ._worker import run_generator
 
-        m = self.session.model3d
+        m = self._model3d()
         if m is None:
-            self.status.value = "⚠ reconstruct the 3D model first (Reconstruct 3D)"
-            show_error("reconstruct the 3D model first (Reconstruct 3D)")
             return
         try:
             nm = parse_supercell_nm(self.supercell.value)

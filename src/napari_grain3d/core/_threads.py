@@ -94,13 +94,16 @@ def side_by_side(gens):
     once, then live), and so on, so a progress display sees one stage after
     the other.  Closing this generator (a Cancel) stops every thread at its
     next yield; an exception in one is raised here once all have stopped.
-    Where the kernels are not thread-safe the generators simply run one
-    after the other.
+    Where the kernels are not thread-safe, or the calling thread has one
+    kernel thread (``numba.set_num_threads(1)``), the generators simply run
+    one after the other.
     """
     import numba
 
     gens = list(gens)
-    if len(gens) < 2 or not threadsafe_kernels():
+    # with one kernel thread there is no share to give: in turn (a batch
+    # worker holds each task to its one core this way)
+    if len(gens) < 2 or not threadsafe_kernels() or numba.get_num_threads() < 2:
         results = []
         for i, g in enumerate(gens):
             while True:

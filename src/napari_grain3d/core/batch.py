@@ -185,7 +185,8 @@ def read_pair_table(path) -> list[PairSpec]:
 
 
 def run_pair(spec: PairSpec, seed: int = 0, fit_settings=None, settings=None,
-             pixel_size_from: str = "lattice", background="auto") -> PairResult:
+             pixel_size_from: str = "lattice", background="auto",
+             n_threads: int | None = None) -> PairResult:
     """Reconstruct one pair of a batch (the task each worker runs).
 
     Reads both images (:func:`~napari_grain3d.core.io.load_view_file`), runs
@@ -195,7 +196,9 @@ def run_pair(spec: PairSpec, seed: int = 0, fit_settings=None, settings=None,
 
     ``fit_settings`` (:class:`FitSettings`) and ``settings``
     (:class:`ReconstructSettings`, whose tilts and axis the row replaces)
-    default to ``grain3d reconstruct``'s defaults.
+    default to ``grain3d reconstruct``'s defaults.  ``n_threads`` holds the
+    compiled kernels (and the two views' fits, then run in turn if 1) to that
+    many threads, so that workers sharing a machine do not oversubscribe it.
     """
     from dataclasses import replace
 
@@ -206,6 +209,10 @@ def run_pair(spec: PairSpec, seed: int = 0, fit_settings=None, settings=None,
     t0 = time.perf_counter()
     if spec.problem:
         return PairResult(spec.name, seed, False, error=spec.problem)
+    if n_threads is not None:
+        import numba
+
+        numba.set_num_threads(max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS)))
     try:
         files = []
         for k, (img, mask, ps, opt) in enumerate((
@@ -366,13 +373,15 @@ def batch_client(scheduler: str | None = None, n_workers: int = 2, threads_per_w
 
 def iter_batch(specs, out, client, *, seeds: int = 1, seed: int = 0, fit_settings=None,
                settings=None, pixel_size_from: str = "lattice", background="auto",
-               options: dict | None = None):
+               threads_per_task: int | None = 1, options: dict | None = None):
     """Run a batch on ``client``; yields ``(event, data)`` as it goes and
     returns the summary rows (in the table's order).
 
     Events: ``("reused", row)`` for a pair whose folder is complete,
     ``("submitted", n_tasks)``, ``("task", PairResult)`` as each task ends,
-    ``("pair", row)`` as each pair is written.  ``summary.csv`` is rewritten
+    ``("pair", row)`` as each pair is written.  Each task's kernels use
+    ``threads_per_task`` threads (1: one core per worker thread, as the
+    LocalCluster has; None: all of the worker's).  ``summary.csv`` is rewritten
     (atomically) after every pair, so an interrupted batch leaves a summary of
     the pairs that finished, and no half folder."""
     from distributed import as_completed
@@ -405,7 +414,8 @@ def iter_batch(specs, out, client, *, seeds: int = 1, seed: int = 0, fit_setting
         pending[spec.name] = []
         for s in seed_list:
             f = client.submit(run_pair, spec, s, fit_settings, settings, pixel_size_from,
-                              background, key=f"grain3d-{spec.name}-seed{s}-{uuid.uuid4().hex[:6]}",
+                              background, threads_per_task,
+                              key=f"grain3d-{spec.name}-seed{s}-{uuid.uuid4().hex[:6]}",
                               pure=False)
             futures[f] = spec
     yield "submitted", len(futures)

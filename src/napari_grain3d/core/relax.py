@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .io import _jsonable
 from .structures import Structure
 
 __all__ = ["lammps_available", "lcbop_potential_file", "relax_lcbop", "iter_relax_lcbop_mpi",
@@ -365,7 +366,17 @@ def mpiexec_path() -> str | None:
     """The ``mpiexec`` of the MPICH that the ``lammps`` wheel links against
     (next to this Python, as the ``mpich`` wheel installs it), else on PATH."""
     here = Path(sys.executable).with_name("mpiexec")
-    return str(here) if here.is_file() else shutil.which("mpiexec")
+    if here.is_file():
+        return str(here)
+    try:                               # a --user or other-prefix install of the wheel
+        import importlib.metadata as md
+
+        for f in md.files("mpich") or []:
+            if Path(str(f)).name == "mpiexec":
+                return str(Path(f.locate()).resolve())
+    except Exception:                  # noqa: BLE001 - mpich not installed as a wheel
+        pass
+    return shutil.which("mpiexec")
 
 
 def _rank() -> int:
@@ -408,7 +419,7 @@ def iter_relax_lcbop_mpi(structure: Structure, cell=None, *, n_ranks: int = 1, *
         np.savez(run / "in.npz", positions=structure.positions, Z=structure.Z,
                  cell=np.asarray(cell if cell is not None else [], float))
         (run / "kwargs.json").write_text(json.dumps(kwargs))
-        (run / "info.json").write_text(json.dumps(_plain(structure.info)))
+        (run / "info.json").write_text(json.dumps(_jsonable(structure.info)))
         with open(run / "stderr.txt", "w") as err:
             proc = subprocess.Popen(cmd + [str(run)], stdout=subprocess.PIPE, stderr=err,
                                     text=True, bufsize=1)
@@ -429,18 +440,6 @@ def iter_relax_lcbop_mpi(structure: Structure, cell=None, *, n_ranks: int = 1, *
         shutil.rmtree(run, ignore_errors=True)
 
 
-def _plain(o):
-    if isinstance(o, dict):
-        return {str(k): _plain(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_plain(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    return o
-
-
 def _main(run_dir: str) -> int:
     """One rank of :func:`iter_relax_lcbop_mpi`'s child: every rank runs the
     same LAMMPS commands on MPI_COMM_WORLD; rank 0 reports and writes."""
@@ -456,7 +455,7 @@ def _main(run_dir: str) -> int:
     if rank == 0:
         out.info.setdefault("relax", {})["n_ranks"] = int(os.environ.get("PMI_SIZE", "1"))
         np.savez(run / "out.npz", positions=out.positions)
-        (run / "out_info.json").write_text(json.dumps(_plain(out.info)))
+        (run / "out_info.json").write_text(json.dumps(_jsonable(out.info)))
     return 0
 
 

@@ -27,13 +27,14 @@ from .progress import Progress, drive
 from .relax import iter_relax_lcbop_mpi
 
 __all__ = ["RelaxedModel", "iter_relax_model", "relax_model", "relax_files",
-           "parse_supercell_nm"]
+           "parse_supercell_nm", "DEFECT_RADIUS_A"]
 
 _FORCE = re.compile(r"max force ([0-9.eE+-]+)")
 # LAMMPS's thermo line: step, energy (eV), largest force (eV/Å), pressure (bar)
 _NUM = r"(-?[0-9.]+(?:[eE][+-]?\d+)?)"
 _THERMO = re.compile(rf"^\s*(\d+)\s+{_NUM}\s+{_NUM}\s+{_NUM}\s*$")
 _THERMO_EVERY = 100       # LAMMPS reports every this many minimiser steps
+DEFECT_RADIUS_A = 8.0     # the defect's region, around the atom furthest from the plane
 _SHELL_A = 15.0           # pristine-like sheet kept around the model between the stages
 _SMALL_MARGIN_A = 25.0    # the first stage's sheet beyond the model on every side
 
@@ -245,6 +246,17 @@ def iter_relax_model(positions, uncertainties=None, *, supercell_nm=PAPER_SUPERC
     rep_a, rep_b = analyze_boundary(pos), analyze_boundary(rel)
     summary = _stats(d, sig)
     summary["n_atoms"] = int(len(pos))
+    # the defect's own region: around the atom furthest from the relaxed
+    # plane.  Farther out, a relaxed sheet's gentle ripples depend on its
+    # boundary (cell size, what surrounded it when it was made), not on the
+    # defect: even the exact structure, relaxed again in another cell, moves
+    # there (tests/test_relax_model.py measures it)
+    zr = rel[:, 2] - np.median(rel[:, 2])
+    centre = rel[int(np.argmax(np.abs(zr))), :2]
+    near = np.linalg.norm(rel[:, :2] - centre, axis=1) <= DEFECT_RADIUS_A
+    summary["defect_region"] = dict(
+        _stats(d[near], None if sig is None else sig[near]), radius_A=DEFECT_RADIUS_A,
+        centre_A=centre.tolist(), n_atoms=int(near.sum()))
     for key in ("theta_deg", "kink_angle_deg", "delta_z_A", "sigma_z_A"):
         summary[f"{key}_reconstructed"] = getattr(rep_a, key)
         summary[f"{key}_relaxed"] = getattr(rep_b, key)
