@@ -69,6 +69,12 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--fov", type=float, default=40.0)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--threads-per-pair", type=int, default=None,
+                    help="passed to grain3d batch (its default: the cores shared out "
+                         "among the workers)")
+    ap.add_argument("--reuse-serial", action="store_true",
+                    help="take the serial runs from --keep DIR's serial/ folder (their "
+                         "recorded wall times) instead of running them again")
     ap.add_argument("--keep", default=None, help="keep the pairs and outputs in this folder")
     args = ap.parse_args(argv)
     folder = Path(args.keep or tempfile.mkdtemp(prefix="grain3d-bench-batch-"))
@@ -82,16 +88,29 @@ def main(argv=None):
     t_serial = 0.0
     for r in rows:
         out = folder / "serial" / r["name"]
+        if args.reuse_serial and (out / "wall_s.txt").exists():
+            wall = float((out / "wall_s.txt").read_text())
+            rep = json.loads((out / "report.json").read_text())
+            serial[r["name"]] = (wall, rep.get("theta_deg"), rep.get("kink_angle_deg"))
+            t_serial += wall
+            continue
         wall = grain3d("reconstruct", str(folder / r["view1"]), str(folder / r["view2"]),
                        "--pixel-size", r["pixel_size"], "--tilt1", r["tilt1"], "--tilt2",
                        r["tilt2"], "--tilt-axis", r["tilt_axis"], "-o", str(out))
         t_serial += wall
+        if out.exists():
+            (out / "wall_s.txt").write_text(f"{wall:.3f}")
         rep = json.loads((out / "report.json").read_text()) if (out / "report.json").exists() \
             else {}
         serial[r["name"]] = (wall, rep.get("theta_deg"), rep.get("kink_angle_deg"))
         print(f"  serial {r['name']}: {wall:.1f} s", flush=True)
+    import shutil
+
+    shutil.rmtree(folder / "batch", ignore_errors=True)      # nothing reused
+    extra = [] if args.threads_per_pair is None else ["--threads-per-pair",
+                                                      str(args.threads_per_pair)]
     t_batch = grain3d("batch", str(table), "-o", str(folder / "batch"), "--workers",
-                      str(args.workers))
+                      str(args.workers), *extra)
     summary = {r["name"]: r for r in csv.DictReader(open(folder / "batch" / "summary.csv"))}
 
     def num(v):
@@ -105,7 +124,9 @@ def main(argv=None):
         print(f"{r['name']:<12} {w:9.1f} {num(th)} {num(al)} | {num(b.get('runtime_s')):>12} "
               f"{num(b.get('theta_deg'))} {num(b.get('kink_angle_deg'))} {b.get('status')}")
     print(f"\none after another (grain3d reconstruct per pair): {t_serial:7.1f} s")
-    print(f"grain3d batch, LocalCluster of {args.workers} workers:  {t_batch:7.1f} s")
+    print(f"grain3d batch, LocalCluster of {args.workers} workers"
+          f"{'' if args.threads_per_pair is None else f', {args.threads_per_pair} threads per pair'}:"
+          f"  {t_batch:7.1f} s")
     print(f"throughput ratio (serial / batch): {t_serial / t_batch:.2f}×; load average after: "
           f"{load_average()}")
     print(f"files in {folder}")

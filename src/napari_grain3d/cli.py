@@ -20,6 +20,7 @@ toward +y (rows) in image 1.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -246,6 +247,9 @@ def cmd_batch(args) -> int:
             line = _batch_line(event, data)
             (bar.write(line, file=sys.stderr) if bar is not None else print(line, file=sys.stderr))
 
+    threads = args.threads_per_pair
+    if threads is None:
+        threads = 1 if args.scheduler else max(1, (os.cpu_count() or 1) // max(1, args.workers))
     where = args.scheduler or f"a LocalCluster of {args.workers} workers"
     print(f"{len(specs)} pairs × {args.seeds} seed(s) on {where}", file=sys.stderr)
     try:
@@ -253,7 +257,7 @@ def cmd_batch(args) -> int:
                          seeds=args.seeds, seed=args.seed, progress=report,
                          fit_settings=_settings_from(args), settings=settings,
                          pixel_size_from=args.pixel_size_from, background=args.high_pass,
-                         threads_per_task=args.threads_per_pair, options=options)
+                         threads_per_task=threads, options=options)
     finally:
         if bar is not None:
             bar.close()
@@ -289,7 +293,11 @@ def cmd_relax(args) -> int:
 
         result = drive(iter_relax_model(pos, sigma, supercell_nm=supercell, n_ranks=args.np,
                                         fmax_eV_A=args.fmax,
-                                        keep_supercell=args.write_supercell), progress)
+                                        keep_supercell=args.write_supercell,
+                                        **({} if args.max_steps is None else dict(
+                                            max_steps_per_round=args.max_steps,
+                                            max_rounds=1))),
+                       progress)
     finally:
         progress.close()
     out = Path(args.output)
@@ -499,10 +507,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "LocalCluster on this machine")
     b.add_argument("--workers", type=int, default=2,
                    help="worker processes of the LocalCluster (2)")
-    b.add_argument("--threads-per-pair", type=int, default=1, metavar="T",
-                   help="compiled-kernel threads of each reconstruction (1: a core per "
-                        "worker, the views fitted in turn; raise it for workers with more "
-                        "cores than tasks)")
+    b.add_argument("--threads-per-pair", type=int, default=None, metavar="T",
+                   help="compiled-kernel threads of each reconstruction (default: this "
+                        "machine's cores shared out among the LocalCluster's workers, at "
+                        "least 1; with --scheduler, 1); with 1 the two views are fitted in "
+                        "turn")
     b.add_argument("--seeds", type=int, default=1, metavar="K",
                    help="random restarts per pair: the best fit to both images is kept, the "
                         "spread reported (1)")
@@ -524,6 +533,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MPI ranks for LAMMPS (the cores to use; 1)")
     x.add_argument("--fmax", type=float, default=1e-3, metavar="EV_PER_A",
                    help="force target of the minimisation, eV/Å (the paper's 1e-3)")
+    x.add_argument("--max-steps", type=int, default=None, metavar="N",
+                   help="cap on the minimiser's steps per stage (default: until converged, "
+                        "up to 600,000); a capped run is marked not converged in relax.json "
+                        "and on the terminal")
     x.add_argument("--write-supercell", action="store_true",
                    help="also write the whole relaxed supercell (supercell_relaxed.extxyz)")
     _add_verbosity_args(x)

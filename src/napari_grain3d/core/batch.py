@@ -184,6 +184,29 @@ def read_pair_table(path) -> list[PairSpec]:
     return specs
 
 
+_MALLOC_DONE = []
+
+
+def _roomy_malloc():
+    """Undo dask's ``MALLOC_TRIM_THRESHOLD_=65536`` for this process (glibc).
+
+    dask.distributed starts workers with it so that they hand memory back to
+    the OS; it also fixes glibc's mmap threshold, so every large array is a
+    fresh mmap and its pages fault in again: a reconstruction ran 1.6× slower
+    in a worker (24 s against 14.5 s; the thresholds raised back, 14.5 s)."""
+    if _MALLOC_DONE or "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        return
+    _MALLOC_DONE.append(True)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 64 * 2**20)       # M_MMAP_THRESHOLD
+        libc.mallopt(-1, 128 * 2**20)      # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):      # not glibc: nothing to undo
+        pass
+
+
 def run_pair(spec: PairSpec, seed: int = 0, fit_settings=None, settings=None,
              pixel_size_from: str = "lattice", background="auto",
              n_threads: int | None = None) -> PairResult:
@@ -209,6 +232,7 @@ def run_pair(spec: PairSpec, seed: int = 0, fit_settings=None, settings=None,
     t0 = time.perf_counter()
     if spec.problem:
         return PairResult(spec.name, seed, False, error=spec.problem)
+    _roomy_malloc()
     if n_threads is not None:
         import numba
 
