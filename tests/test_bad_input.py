@@ -408,10 +408,13 @@ def test_cli_interrupt_leaves_the_previous_results(files, tmp_path, command):
     args = (["fit2d", g, "--mask", "none"] if command == "fit2d" else
             ["reconstruct", g, g, "--tilt1", "0", "--tilt2", "20", "--tilt-axis", "0",
              "--mask1", "none", "--mask2", "none"])
+    # Ctrl-C as at a terminal: a child of a background job (the suite run with
+    # `&`) would otherwise inherit SIGINT ignored
     p = subprocess.Popen([sys.executable, "-m", "napari_grain3d.cli", *args,
                           "--pixel-size", str(P_SMALL), "-o", str(out), "--verbose"],
                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+                         stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     err = ""
     t0 = time.time()
     while "starting atoms" not in err and time.time() - t0 < 120:   # the fit has begun

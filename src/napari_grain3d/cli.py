@@ -198,8 +198,7 @@ def cmd_reconstruct(args) -> int:
              "--pixel-size2" if args.pixel_size2 is not None else "--pixel-size2 (or "
              "--pixel-size)")), 1):
         vf = load_view_file(img, given, tilt_deg=args.tilt1 if k == 1 else args.tilt2,
-                            mask=msk, name=f"view {k}", option=opt)
-        _say(vf.messages)
+                            mask=msk, name=f"view {k}", option=opt, say=_say)
         files.append(vf)
     settings = _reconstruct_settings(args, tilt1_deg=args.tilt1, tilt2_deg=args.tilt2,
                                      axis_deg=args.tilt_axis, seed=args.seed)

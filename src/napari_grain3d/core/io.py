@@ -426,7 +426,8 @@ class ViewFile:
 
 
 def load_view_file(path, pixel_size=None, *, tilt_deg: float = 0.0, mask="auto",
-                   name: str | None = None, option: str = "--pixel-size") -> ViewFile:
+                   name: str | None = None, option: str = "--pixel-size",
+                   say=None) -> ViewFile:
     """Read an image file into a :class:`View` ready for the pipeline.
 
     Parameters
@@ -437,6 +438,8 @@ def load_view_file(path, pixel_size=None, *, tilt_deg: float = 0.0, mask="auto",
     mask : ``"auto"``, ``"none"`` or a mask file (see :func:`mask_argument`).
     name : the view's name (messages, the View).
     option : how the user gives the pixel size, for messages.
+    say : optional callable receiving the messages (a list of lines) as soon
+        as the pixel size is settled, before the mask is read.
 
     Raises
     ------
@@ -449,6 +452,8 @@ def load_view_file(path, pixel_size=None, *, tilt_deg: float = 0.0, mask="auto",
     image, calibration = read_image_calibrated(path)
     P, record, msgs = resolve_pixel_size(pixel_size, calibration,
                                          name=f"{name} ({Path(path).name})", option=option)
+    if say is not None:
+        say(list(msgs))
     m = mask_argument(mask, np.shape(image))
     view = View(image, P, mask=None if isinstance(m, str) else m, tilt_deg=tilt_deg, name=name)
     return ViewFile(view, isinstance(m, str) and m == "auto", record, list(msgs))
