@@ -3,6 +3,8 @@
     grain3d fit2d IMAGE [--pixel-size P] [--mask auto|none|MASK] [--seed S] -o OUTDIR
     grain3d reconstruct VIEW1 VIEW2 [--pixel-size P] [--pixel-size2 P2] --tilt1 B1
             --tilt2 B2 --tilt-axis PHI [--mask1 auto|none|M1] [--mask2 ...] [--seed S] -o OUTDIR
+    grain3d reconstruct VIEW1 VIEW2 VIEW3 … --tilts B1,B2,B3,… --tilt-axis PHI
+            [--tilt-axes PHI2,PHI3,…] [--pixel-sizes P1,P2,…] [--masks M1,M2,…] -o OUTDIR
 
 Before fitting, each image is prepared from what it shows (and every decision
 printed and recorded): the pixel size is checked on graphene's lattice
@@ -185,30 +187,96 @@ def _reconstruct_settings(args, **geometry):
                                add_atoms=not args.no_add_atoms, **geometry)
 
 
+def _number_list(text, flag):
+    """``"0,20,-15"`` → [0.0, 20.0, -15.0], with an error naming ``flag``."""
+    try:
+        values = [float(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{flag} takes numbers separated by commas (e.g. {flag} 0,20,-15), "
+                         f"got {text!r}") from None
+    if not values or not all(np.isfinite(values)):
+        raise ValueError(f"{flag} takes finite numbers separated by commas, got {text!r}")
+    return values
+
+
+def _view_arguments(args):
+    """Per view ``(image, mask, pixel size, its option's name, tilt)`` and the
+    tilt axes of the views after the first, from either the two-view flags
+    (``--tilt1 --tilt2 --tilt-axis --pixel-size2 --mask1 --mask2``) or the
+    list flags (``--tilts --tilt-axes --pixel-sizes --masks``)."""
+    images = [args.view1, args.view2] + list(args.more_views or [])
+    K = len(images)
+    if args.tilts is not None:
+        tilts = _number_list(args.tilts, "--tilts")
+        if args.tilt1 is not None or args.tilt2 is not None:
+            raise ValueError("give the tilts either as --tilts or as --tilt1/--tilt2, not both")
+    elif K == 2 and args.tilt1 is not None and args.tilt2 is not None:
+        tilts = [args.tilt1, args.tilt2]
+    else:
+        raise ValueError(f"{K} images need their tilts: --tilts B1,B2{',…' if K > 2 else ''}"
+                         + (" (or --tilt1 and --tilt2)" if K == 2 else ""))
+    if len(tilts) != K:
+        raise ValueError(f"{K} images but {len(tilts)} tilts in --tilts {args.tilts}: give "
+                         f"one tilt per image, in the order of the images")
+    if args.tilt_axes is not None:
+        axes = _number_list(args.tilt_axes, "--tilt-axes")
+        if len(axes) not in (1, K - 1):
+            raise ValueError(f"--tilt-axes takes one axis per image after the first ({K - 1}), "
+                             f"got {len(axes)}")
+    elif args.tilt_axis is not None:
+        axes = [args.tilt_axis]
+    else:
+        raise ValueError("the tilt axis is missing: --tilt-axis PHI (° from +x toward +y in "
+                         "image 1), or --tilt-axes PHI2,PHI3,… for one per image after the "
+                         "first")
+    axes = axes * (K - 1) if len(axes) == 1 else axes
+    if args.pixel_sizes is not None:
+        if args.pixel_size2 is not None:
+            raise ValueError("give --pixel-sizes or --pixel-size2, not both")
+        ps = _number_list(args.pixel_sizes, "--pixel-sizes")
+        if len(ps) != K:
+            raise ValueError(f"{K} images but {len(ps)} pixel sizes in --pixel-sizes")
+        sizes = [(p, f"--pixel-sizes (image {k})") for k, p in enumerate(ps, 1)]
+    else:
+        sizes = [(args.pixel_size, "--pixel-size")] + [
+            (args.pixel_size2 if args.pixel_size2 is not None else args.pixel_size,
+             "--pixel-size2" if args.pixel_size2 is not None else
+             "--pixel-size2 (or --pixel-size)")] + [
+            (args.pixel_size, "--pixel-sizes (or --pixel-size)")] * (K - 2)
+    if args.masks is not None:
+        masks = [m.strip() for m in args.masks.split(",")]
+        if len(masks) != K:
+            raise ValueError(f"{K} images but {len(masks)} entries in --masks (auto, none or "
+                             f"a file for each image)")
+    else:
+        masks = [args.mask1, args.mask2] + ["auto"] * (K - 2)
+    return [(img, msk, p, opt, t) for img, msk, (p, opt), t in zip(images, masks, sizes, tilts)
+            ], axes
+
+
 def cmd_reconstruct(args) -> int:
     from .core.io import write_reconstruction
-    from .core.pipeline import reconstruct_pair
+    from .core.pipeline import reconstruct_views
 
+    per_view, axes = _view_arguments(args)
     _check_output(args.output)
     files = []
-    for k, (img, msk, given, opt) in enumerate((
-            (args.view1, args.mask1, args.pixel_size, "--pixel-size"),
-            (args.view2, args.mask2,
-             args.pixel_size2 if args.pixel_size2 is not None else args.pixel_size,
-             "--pixel-size2" if args.pixel_size2 is not None else "--pixel-size2 (or "
-             "--pixel-size)")), 1):
-        vf = load_view_file(img, given, tilt_deg=args.tilt1 if k == 1 else args.tilt2,
-                            mask=msk, name=f"view {k}", option=opt, say=_say)
+    for k, (img, msk, given, opt, tilt) in enumerate(per_view, 1):
+        vf = load_view_file(img, given, tilt_deg=tilt, mask=msk, name=f"view {k}", option=opt,
+                            say=_say)
         files.append(vf)
-    settings = _reconstruct_settings(args, tilt1_deg=args.tilt1, tilt2_deg=args.tilt2,
-                                     axis_deg=args.tilt_axis, seed=args.seed)
+    tilts = [t for *_, t in per_view]
+    geometry = dict(tilt1_deg=tilts[0], tilt2_deg=tilts[1], axis_deg=axes[0])
+    if len(tilts) > 2:
+        geometry.update(tilts_deg=tuple(tilts), axes_deg=tuple(axes))
+    settings = _reconstruct_settings(args, seed=args.seed, **geometry)
     progress = _progress(args)
     try:
-        rec = reconstruct_pair(*(vf.view for vf in files), settings=settings, seed=args.seed,
-                               fit_settings=_settings_from(args), progress=progress,
-                               pixel_size_from=args.pixel_size_from,
-                               auto_mask=tuple(vf.auto_mask for vf in files),
-                               background=args.high_pass)
+        rec = reconstruct_views([vf.view for vf in files], settings=settings, seed=args.seed,
+                                fit_settings=_settings_from(args), progress=progress,
+                                pixel_size_from=args.pixel_size_from,
+                                auto_mask=tuple(vf.auto_mask for vf in files),
+                                background=args.high_pass)
     finally:
         progress.close()
     paths = write_reconstruction(rec, args.output, extra={
@@ -342,13 +410,15 @@ def _batch_line(event, row):
 
 def _print_summary(rec):
     r, m = rec.report, rec.model
-    g2 = m.geometry2
 
     def fmt(v, unit):
         return "absent" if v is None else f"{v:.2f}{unit}"
+    tilts = " / ".join([f"{m.geometry1.tilt_deg:g}°"]
+                       + [f"{g.tilt_deg:.2f}°" for g in m.geometries[1:]])
+    axes = ", ".join(f"{g.axis_deg:.2f}°" for g in m.geometries[1:])
     print(f"{m.n_atoms} atoms in 3D ({m.params['identification']['matched_fraction']:.1%} of "
-          f"the overlap identified); tilt {m.geometry1.tilt_deg:g}° / {g2.tilt_deg:.2f}°, "
-          f"axis {g2.axis_deg:.2f}°; θ = {fmt(r.theta_deg, '°')}, α = "
+          f"the overlap identified); tilt {tilts}, "
+          f"axis {axes}; θ = {fmt(r.theta_deg, '°')}, α = "
           f"{fmt(r.kink_angle_deg, '°')}, Δz = {fmt(r.delta_z_A, ' Å')}, "
           f"σz = {r.sigma_z_A:.2f} Å; {rec.runtime_s:.1f} s")
     sl, add = m.params.get("sample_slope"), m.params.get("added_atoms")
@@ -359,6 +429,11 @@ def _print_summary(rec):
     if add and add["n_added"]:
         print(f"{add['n_added']} atoms added in 3D that one view's 2D fit missed "
               f"(of {add['n_proposed']} proposed)")
+    if m.n_views > 2:
+        for k in range(1, m.n_views + 1):
+            res = m.residuals.get(f"view{k}", {})
+            print(f"view {k}: {res.get('n_atoms', m.n_atoms)} model atoms, position rms "
+                  f"{res.get('position_rms_A', float('nan')):.3f} Å")
     for w in m.warnings:
         print(f"warning: {w}", file=sys.stderr)
 
@@ -474,19 +549,33 @@ def build_parser() -> argparse.ArgumentParser:
     _add_probe_args(f)
     f.set_defaults(func=cmd_fit2d)
 
-    r = sub.add_parser("reconstruct", help="3D structure from two images at different tilts")
+    r = sub.add_parser("reconstruct", help="3D structure from two (or more) images at "
+                                           "different tilts")
     r.add_argument("view1", help="image 1 (.npy, TIFF, or via rosettasciio); NaN = masked")
     r.add_argument("view2", help="image 2, the same area at another tilt")
+    r.add_argument("more_views", nargs="*", metavar="VIEW",
+                   help="images 3, 4, …: more views of the same area (give --tilts)")
     r.add_argument("--pixel-size", type=float, default=None,
                    help="Å per pixel of image 1 (and of image 2 without --pixel-size2); "
                         "optional when the file carries a calibration")
     r.add_argument("--pixel-size2", type=float, default=None,
                    help="Å per pixel of image 2 (default: --pixel-size, else image 2's "
                         "file calibration)")
-    r.add_argument("--tilt1", type=float, required=True, help="sample tilt of image 1, °")
-    r.add_argument("--tilt2", type=float, required=True, help="sample tilt of image 2, °")
-    r.add_argument("--tilt-axis", type=float, required=True,
+    r.add_argument("--tilt1", type=float, default=None, help="sample tilt of image 1, °")
+    r.add_argument("--tilt2", type=float, default=None, help="sample tilt of image 2, °")
+    r.add_argument("--tilt-axis", type=float, default=None,
                    help="tilt axis in image 1, ° from +x (columns) toward +y (rows)")
+    r.add_argument("--tilts", default=None, metavar="B1,B2,…",
+                   help="every image's sample tilt, ° (instead of --tilt1/--tilt2; needed "
+                        "for more than two images)")
+    r.add_argument("--tilt-axes", default=None, metavar="PHI2,PHI3,…",
+                   help="the tilt axis of each image after the first, ° (instead of "
+                        "--tilt-axis, which is the same axis for all)")
+    r.add_argument("--pixel-sizes", default=None, metavar="P1,P2,…",
+                   help="Å per pixel of each image (instead of --pixel-size/--pixel-size2)")
+    r.add_argument("--masks", default=None, metavar="M1,M2,…",
+                   help="contamination mask of each image: auto, none or a file (instead "
+                        "of --mask1/--mask2; images after the second default to auto)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("-o", "--output", required=True, help="output folder")
     _add_reconstruct_options(r)

@@ -587,11 +587,14 @@ def extxyz_text(model3d, info: dict | None = None) -> str:
 
     atoms = Atoms(numbers=model3d.Z, positions=model3d.positions)
     atoms.new_array("sigma_xyz", np.asarray(model3d.uncertainties, float))
-    atoms.new_array("index_view1", np.asarray(model3d.index1, int))
-    atoms.new_array("index_view2", np.asarray(model3d.index2, int))
+    for k in range(model3d.n_views):
+        atoms.new_array(f"index_view{k + 1}", np.asarray(model3d.indices[:, k], int))
     g1, g2 = model3d.geometry1, model3d.geometry2
     atoms.info.update(tilt1_deg=g1.tilt_deg, tilt2_deg=g2.tilt_deg, tilt_axis_deg=g2.axis_deg,
                       frame="sample at zero tilt, x/y of view 1, best-fit plane z = 0")
+    for k, g in enumerate(model3d.geometries[2:], 3):
+        atoms.info[f"tilt{k}_deg"] = g.tilt_deg
+        atoms.info[f"tilt_axis{k}_deg"] = g.axis_deg
     for k, v in (info or {}).items():
         if isinstance(v, (int, float, str)) and v is not None:
             atoms.info[k] = v
@@ -622,30 +625,25 @@ def mask_npy_bytes(mask, shape=None) -> bytes:
 def reconstruction_files(rec, extra: dict | None = None) -> dict:
     """The files of a reconstruction's output folder, formatted and not yet
     written: ``{key: (file name, bytes)}`` for ``model.extxyz``,
-    ``atoms_view1.csv``, ``atoms_view2.csv``, ``report.json`` and the masks
-    used (``mask_view1.npy``, ``mask_view2.npy``).  ``extra`` (a dict) is added
-    to ``report.json``."""
+    ``atoms_view1.csv``, ``atoms_view2.csv`` (…, one per view), ``report.json``
+    and the masks used (``mask_view1.npy``, ``mask_view2.npy``, …).  ``extra``
+    (a dict) is added to ``report.json``."""
     from .pipeline import report_dict
 
     m = rec.model
     report = _jsonable(report_dict(rec))
     if extra:
         report.update(_jsonable(extra))
-    idx = []
-    for mm, ii in ((rec.model1, m.index1), (rec.model2, m.index2)):
+    texts = {"model": ("model.extxyz", extxyz_text(m, {k: report[k] for k in (
+        "theta_deg", "kink_angle_deg", "delta_z_A", "sigma_z_A") if report[k] is not None}))}
+    for v, (mm, ii) in enumerate(zip(rec.models, m.indices.T), 1):
         k = np.full(mm.n_atoms, -1)
-        ok = np.asarray(ii) >= 0         # −1: added in 3D, not in this view's 2D model
-        k[np.asarray(ii)[ok]] = np.arange(len(ii))[ok]
-        idx.append(k)
-    texts = {
-        "model": ("model.extxyz", extxyz_text(m, {k: report[k] for k in (
-            "theta_deg", "kink_angle_deg", "delta_z_A", "sigma_z_A") if report[k] is not None})),
-        "atoms_view1": ("atoms_view1.csv", atoms_csv_text(rec.model1, idx[0])),
-        "atoms_view2": ("atoms_view2.csv", atoms_csv_text(rec.model2, idx[1])),
-        "report": ("report.json", json.dumps(report, indent=2, allow_nan=False)),
-    }
+        ok = ii >= 0                     # −1: not in this view's 2D model
+        k[ii[ok]] = np.arange(len(ii))[ok]
+        texts[f"atoms_view{v}"] = (f"atoms_view{v}.csv", atoms_csv_text(mm, k))
+    texts["report"] = ("report.json", json.dumps(report, indent=2, allow_nan=False))
     files = {k: (name, text.encode("utf-8")) for k, (name, text) in texts.items()}
-    for k, v in ((1, rec.view1), (2, rec.view2)):
+    for k, v in enumerate(rec.views, 1):
         files[f"mask{k}"] = (f"mask_view{k}.npy", mask_npy_bytes(v.mask, v.shape))
     return files
 
@@ -663,8 +661,8 @@ def write_files(outdir, files: dict) -> dict:
 
 
 def write_reconstruction(rec, outdir, extra: dict | None = None) -> dict:
-    """Write ``model.extxyz``, ``atoms_view1.csv``, ``atoms_view2.csv``,
-    ``report.json`` and the masks used into ``outdir``; everything is
+    """Write ``model.extxyz``, ``atoms_view1.csv``, ``atoms_view2.csv`` (…, one
+    per view), ``report.json`` and the masks used into ``outdir``; everything is
     formatted first, then each file replaced atomically.  ``extra`` (a dict) is
     added to ``report.json``.  Returns the paths."""
     return write_files(outdir, reconstruction_files(rec, extra))

@@ -26,7 +26,7 @@ from .simulate import SyntheticView, synthetic_view
 from .structures import Structure, add_kink, add_stone_wales, grain_boundary
 from .types import Aberrations, ProbeParams
 
-__all__ = ["SAMPLE_PROBE", "SamplePair", "sample_grain_boundary", "sample_pair"]
+__all__ = ["SAMPLE_PROBE", "SamplePair", "sample_grain_boundary", "sample_pair", "sample_views"]
 
 # Residual aberrations of a well-tuned corrected probe (Å, degrees).
 SAMPLE_PROBE = ProbeParams(
@@ -148,6 +148,19 @@ def sample_pair(peak_counts: float = 15.0, background: float = 3.0, theta_deg: f
     (the Stone–Wales defect then unrelaxed); another θ builds an unrelaxed
     merged-seam boundary.
     """
+    st = _sample_structure(theta_deg, kink_deg, fov_A)
+    P = fov_A / size_px
+    common = dict(shape=(size_px, size_px), pixel_size=P, probe=SAMPLE_PROBE,
+                  axis_deg=axis_deg, peak_counts=peak_counts, background=background)
+    v1 = synthetic_view(st, tilt_deg=0.0, seed=seed, name="sample view 1 (0°)", **common)
+    v2 = synthetic_view(st, tilt_deg=tilt2_deg, shift_A=(2.0, -3.0), rotation_deg=3.0,
+                        scale=1.01, seed=seed + 1, name=f"sample view 2 ({tilt2_deg:g}°)",
+                        **common)
+    return SamplePair(v1, v2, st, 0.0, tilt2_deg, axis_deg)
+
+
+def _sample_structure(theta_deg, kink_deg, fov_A) -> Structure:
+    """The kinked boundary of :func:`sample_pair` over the field plus 10 Å."""
     margin = 10.0
     side = fov_A + 2 * margin
     sw = (-7.0, 4.0)
@@ -167,11 +180,40 @@ def sample_pair(peak_counts: float = 15.0, background: float = 3.0, theta_deg: f
         st.info["boundary_x"] -= margin
         st.info["kink_line_x"] -= margin
     st.positions[:, 2] -= st.positions[:, 2].mean()
-    P = fov_A / size_px
-    common = dict(shape=(size_px, size_px), pixel_size=P, probe=SAMPLE_PROBE,
-                  axis_deg=axis_deg, peak_counts=peak_counts, background=background)
-    v1 = synthetic_view(st, tilt_deg=0.0, seed=seed, name="sample view 1 (0°)", **common)
-    v2 = synthetic_view(st, tilt_deg=tilt2_deg, shift_A=(2.0, -3.0), rotation_deg=3.0,
-                        scale=1.01, seed=seed + 1, name=f"sample view 2 ({tilt2_deg:g}°)",
-                        **common)
-    return SamplePair(v1, v2, st, 0.0, tilt2_deg, axis_deg)
+    return st
+
+
+# views after the second, as re-found after each tilt: (shift Å, rotation °, scale)
+_MORE_VIEWS = [((-1.5, 2.0), -2.0, 0.995), ((1.0, 1.5), 1.5, 1.005), ((-2.0, -1.0), 2.5, 1.0),
+               ((2.5, 0.5), -1.0, 0.99)]
+
+
+def sample_views(tilts_deg=(0.0, 20.0, -15.0, 10.0), axes_deg=(80.0, 80.0, 60.0),
+                 peak_counts: float = 15.0, background: float = 3.0, theta_deg: float = 21.8,
+                 kink_deg: float = 10.0, size_px: int = 512, fov_A: float = 80.0,
+                 seed: int = 2018) -> list:
+    """More than two views of the bundled sample's structure (:func:`sample_pair`).
+
+    ``tilts_deg`` holds every view's tilt (view 1 first, untilted by default),
+    ``axes_deg`` the tilt axis of each view after the first.  Views 1 and 2 at
+    0° and 20° about 80° are the very images of :func:`sample_pair`; each later
+    view is re-found slightly rotated, magnified and shifted.  Returns the
+    list of :class:`SyntheticView` s (their ``.structure`` is the truth).
+    """
+    tilts = [float(t) for t in tilts_deg]
+    axes = [float(a) for a in np.broadcast_to(np.atleast_1d(axes_deg), (len(tilts) - 1,))]
+    if len(tilts) - 2 > len(_MORE_VIEWS):
+        raise ValueError(f"sample_views makes at most {len(_MORE_VIEWS) + 2} views")
+    st = _sample_structure(theta_deg, kink_deg, fov_A)
+    common = dict(shape=(size_px, size_px), pixel_size=fov_A / size_px, probe=SAMPLE_PROBE,
+                  peak_counts=peak_counts, background=background)
+    out = [synthetic_view(st, tilt_deg=tilts[0], axis_deg=axes[0], seed=seed,
+                          name=f"sample view 1 ({tilts[0]:g}°)", **common),
+           synthetic_view(st, tilt_deg=tilts[1], axis_deg=axes[0], shift_A=(2.0, -3.0),
+                          rotation_deg=3.0, scale=1.01, seed=seed + 1,
+                          name=f"sample view 2 ({tilts[1]:g}°)", **common)]
+    for k, (t, a, (shift, rot, scale)) in enumerate(zip(tilts[2:], axes[1:], _MORE_VIEWS), 3):
+        out.append(synthetic_view(st, tilt_deg=t, axis_deg=a, shift_A=shift, rotation_deg=rot,
+                                  scale=scale, seed=seed + k - 1,
+                                  name=f"sample view {k} ({t:g}°)", **common))
+    return out

@@ -255,7 +255,7 @@ class ViewGeometry:
 
 @dataclass
 class Model3D:
-    """The 3D atom model reconstructed from two views.
+    """The 3D atom model reconstructed from two or more views.
 
     Attributes
     ----------
@@ -269,7 +269,10 @@ class Model3D:
     index1, index2 : (N,) the atom's index in the view-1 and view-2 2D models
         (−1 for an atom added in 3D that this view's 2D model lacks).
     bonds : (M, 2) bonds between model atoms (from view 1's network).
-    geometry1, geometry2 : refined :class:`ViewGeometry` of each view.
+    geometry1, geometry2 : refined :class:`ViewGeometry` of views 1 and 2.
+    indices : (N, K) the atom's index in each view's 2D model (−1 where that
+        view does not have it); columns 0 and 1 are ``index1``, ``index2``.
+    geometries : the refined :class:`ViewGeometry` of every view.
     probes, backgrounds, scales : per view, after the image phase.
     trace1 : σ trace of phase 1 (χ² of projected against 2D positions).
     trace2 : σ trace of phase 2 (summed image error of both views).
@@ -295,12 +298,25 @@ class Model3D:
     params: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
     runtime_s: float = 0.0
+    indices: np.ndarray | None = None
+    geometries: list = field(default_factory=list)
+
+    def __post_init__(self):
+        if self.indices is None:
+            self.indices = np.c_[np.asarray(self.index1, int), np.asarray(self.index2, int)]
+        if not self.geometries:
+            self.geometries = [self.geometry1, self.geometry2]
 
     @property
     def n_atoms(self) -> int:
         return int(len(self.positions))
 
+    @property
+    def n_views(self) -> int:
+        return len(self.geometries)
+
     def projected(self, view: int) -> np.ndarray:
-        """(N, 2) positions in view 1 or 2 (Å) under the refined geometry."""
-        g = {1: self.geometry1, 2: self.geometry2}[view]
-        return g.project(self.positions)
+        """(N, 2) positions in view ``view`` (1, 2, …; Å) under the refined geometry."""
+        if not 1 <= view <= self.n_views:
+            raise ValueError(f"view must be 1 … {self.n_views}, got {view}")
+        return self.geometries[view - 1].project(self.positions)

@@ -1,4 +1,4 @@
-"""Two-view 3D reconstruction (the paper's two 3D optimisation phases).
+"""3D reconstruction from two or more views (the paper's two 3D optimisation phases).
 
 Geometry (see :mod:`geometry`): view k sees ``p = A_k P(R_u(β_k) r) + t_k``.
 View 1 defines the frame (``A_1 = 1``, ``t_1 = 0``, β1 fixed at its nominal
@@ -35,13 +35,23 @@ and the sample's mean slope be measured.  ``tilt_gauge`` picks one:
   only one view kept as fixed background.  Joint Gauss–Newton over all 3D
   positions, the geometry and each view's globals, solved matrix-free by
   preconditioned CG (the same machinery as the 2D refinement).
+* **More than two views** (beyond the paper, which reconstructed pairs):
+  view k ≥ 2 has its own block (β_k, φ_k, ψ_k, ln s_k, t_k) in θ; view 1 is
+  identified with each other view; an atom is in the model when view 1 and at
+  least one other view have it, and each phase sums over the views that do
+  (:func:`reconstruct_3d_views`).  The gauge is fixed in the same three ways,
+  on every view's tilt and axis.
+* **Atoms that changed between the exposures** (beyond the paper): atoms whose
+  neighbourhood differs between view 1 and another view are flagged and left
+  out of the fit (:mod:`..changes`).
 * **Atoms one view missed** (beyond the paper): after phase 2, atoms of one
   2D model that the 3D model lacks are proposed in 3D and kept where both
   images need them (:mod:`._add_atoms`); phase 2 then runs again.
 """
 
-from ._driver import iter_reconstruct_3d, reconstruct_3d
+from ._driver import (iter_reconstruct_3d, iter_reconstruct_3d_views, reconstruct_3d,
+                      reconstruct_3d_views)
 from ._settings import ReconstructionError, ReconstructSettings
 
 __all__ = ["ReconstructSettings", "reconstruct_3d", "iter_reconstruct_3d",
-           "ReconstructionError"]
+           "reconstruct_3d_views", "iter_reconstruct_3d_views", "ReconstructionError"]

@@ -79,7 +79,7 @@ class _Local:
 
 
 def propose_atoms(views, geom, th, r, models, indices, networks, valid_views, edge_A,
-                  min_gain):
+                  min_gain, exclude=None):
     """Test every one-view atom as a 3D atom; return the accepted ones.
 
     Parameters
@@ -92,6 +92,8 @@ def propose_atoms(views, geom, th, r, models, indices, networks, valid_views, ed
     valid_views : the two :class:`View` (shape, pixel size, valid pixels).
     edge_A : atoms closer than this to an edge or mask are not proposed.
     min_gain : the loss drop (noise units) the other view must show.
+    exclude : optional per view (N_k,) bool, 2D atoms never proposed nor taken
+        as partners (atoms that changed between the exposures).
 
     Returns
     -------
@@ -109,6 +111,8 @@ def propose_atoms(views, geom, th, r, models, indices, networks, valid_views, ed
         in_model = [np.zeros(m.n_atoms, bool) for m in models]
         for m, idx, flag in zip(models, indices, in_model):
             flag[idx[idx >= 0]] = True
+        if exclude is not None:         # as if in the model: neither proposed nor partner
+            in_model = [f | np.asarray(x, bool) for f, x in zip(in_model, exclude)]
         where_k = -np.ones(mk.n_atoms, int)
         ok_idx = indices[k] >= 0
         where_k[indices[k][ok_idx]] = np.nonzero(ok_idx)[0]

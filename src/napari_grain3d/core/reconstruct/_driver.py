@@ -10,6 +10,7 @@ import numpy as np
 from .._threads import blas_one_thread
 from ..progress import Progress, drive, relay
 from ..geometry import mean_slope
+from ..changes import changed_atoms
 from ..identify import EDGE_A, Identification, eligible_atoms, identify_atoms
 from ..network import bond_network
 from ..types import FitTrace, Model2D, Model3D, View
@@ -17,11 +18,16 @@ from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_
                       _solve_atoms, bond_check, geometry_covariance)
 from ._add_atoms import propose_atoms
 from ._phase2 import _ImageView, _iter_phase2, _laplacian
-from ._settings import N_GEOM, ReconstructionError, ReconstructSettings
+from ._settings import ReconstructionError, ReconstructSettings
 
 
-def _check_views(view1, model1, view2, model2):
-    for k, (v, m) in enumerate(((view1, model1), (view2, model2)), 1):
+def _check_views(views, models):
+    if len(views) != len(models):
+        raise TypeError(f"{len(views)} views but {len(models)} 2D models: give one model "
+                        f"per view")
+    if len(views) < 2:
+        raise ReconstructionError(f"a 3D model needs at least two views, got {len(views)}")
+    for k, (v, m) in enumerate(zip(views, models), 1):
         if not isinstance(v, View):
             raise TypeError(f"view{k} must be a napari_grain3d View")
         if not isinstance(m, Model2D):
@@ -39,24 +45,49 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
                         identification: Identification | None = None, **kwargs):
     """Generator form of :func:`reconstruct_3d`: yields :class:`Progress`,
     returns the :class:`Model3D`."""
+    idns = None if identification is None else [identification]
+    return (yield from iter_reconstruct_3d_views([view1, view2], [model1, model2], settings,
+                                              idns, **kwargs))
+
+
+def iter_reconstruct_3d_views(views, models, settings: ReconstructSettings | None = None,
+                           identifications=None, **kwargs):
+    """Generator form of :func:`reconstruct_3d_views`: yields :class:`Progress`,
+    returns the :class:`Model3D`."""
     with blas_one_thread():
-        return (yield from _iter_reconstruct(view1, model1, view2, model2, settings,
-                                             identification, **kwargs))
+        return (yield from _iter_reconstruct(list(views), list(models), settings,
+                                             identifications, **kwargs))
 
 
-def _iter_reconstruct(view1, model1, view2, model2, settings, identification, **kwargs):
+def _combine(pairs_per_view, n_views):
+    """Rows of model atoms from view 1's pairs with every other view: (N, K)
+    2D indices, −1 where a view does not have the atom.  Row order: view 2's
+    pairs as identified, then atoms that only later views pair."""
+    rows, where = [], {}
+    for k, pairs in enumerate(pairs_per_view, 1):
+        for a, b in pairs:
+            if a not in where:
+                where[a] = len(rows)
+                rows.append([a] + [-1] * (n_views - 1))
+            rows[where[a]][k] = b
+    return np.array(rows, int).reshape(-1, n_views)
+
+
+def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     s = settings or ReconstructSettings()
     if kwargs:
         s = replace(s, **kwargs)
-    _check_views(view1, model1, view2, model2)
+    _check_views(views, models)
+    K = len(views)
+    tilts, axes = s.view_tilts(K), s.view_axes(K)
+    view1, model1 = views[0], models[0]
     t0 = time.perf_counter()
     timings = {}
     warnings = []
 
     # identification
     # a mapped bond's end moves by the noise of four coordinates
-    sig = float(np.nanmedian(np.r_[model1.uncertainties.ravel(),
-                                   model2.uncertainties.ravel()]))
+    sig = float(np.nanmedian(np.concatenate([m.uncertainties.ravel() for m in models])))
     sig = sig if np.isfinite(sig) else 0.05
     tol = s.identify_tol_A or float(np.clip(6 * sig, 0.45, 1.0))
     # atoms cut by a field's edge are the first a noisy fit invents or misplaces:
@@ -66,90 +97,106 @@ def _iter_reconstruct(view1, model1, view2, model2, settings, identification, **
     # 0.91 Å: atoms 0.5-1.34 Å inside made phase 1 inconsistent, reduced χ² 4.7-5.1)
     edge = s.edge_A if s.edge_A is not None else float(
         np.interp(tol, [0.45, 0.9], [EDGE_A, 1.5]))
-    el1 = eligible_atoms(model1.positions, view1.pixel_size, view1.shape, view1.valid, edge)
-    el2 = eligible_atoms(model2.positions, view2.pixel_size, view2.shape, view2.valid, edge)
-    net1 = bond_network(model1.positions)
-    if identification is None:
-        net2 = bond_network(model2.positions)
-        identification = identify_atoms(
-            model1.positions, model2.positions, s.tilt1_deg, s.tilt2_deg, s.axis_deg,
-            net1, net2, el1, el2, tol_A=tol, seed=s.seed,
-            drift_A=max(1.0, 5 * np.sqrt(2) * sig),
-            fields=[(v.shape, v.pixel_size) for v in (view1, view2)])
-    idn = identification
-    warnings += idn.warnings
-    if idn.matched_fraction < s.min_matched_fraction:
+    els = [eligible_atoms(m.positions, v.pixel_size, v.shape, v.valid, edge)
+           for v, m in zip(views, models)]
+    nets = [bond_network(models[0].positions)] + [None] * (K - 1)
+    idns = list(identifications) if identifications is not None else [None] * (K - 1)
+    if len(idns) != K - 1:
+        raise TypeError(f"{K} views need {K - 1} identifications (view 1 with each other "
+                        f"view), got {len(idns)}")
+    for k in range(2, K + 1):
+        if idns[k - 2] is None:
+            nets[k - 1] = bond_network(models[k - 1].positions)
+            idns[k - 2] = identify_atoms(
+                model1.positions, models[k - 1].positions, tilts[0], tilts[k - 1],
+                axes[k - 2], nets[0], nets[k - 1], els[0], els[k - 1], tol_A=tol,
+                seed=s.seed, drift_A=max(1.0, 5 * np.sqrt(2) * sig),
+                fields=[(v.shape, v.pixel_size) for v in (view1, views[k - 1])])
+    for k, idn in enumerate(idns, 2):
+        warnings += idn.warnings if K == 2 else [f"view {k}: {w}" for w in idn.warnings]
+        if idn.matched_fraction < s.min_matched_fraction:
+            which = "the two views" if K == 2 else f"views 1 and {k}"
+            raise ReconstructionError(
+                f"identification failed: only {idn.matched_fraction:.0%} of the atoms in the "
+                f"overlap of {which} were identified (at least "
+                f"{s.min_matched_fraction:.0%} needed). Check the tilts and axis, the masks, "
+                f"and that the 2D models are clean (spurious atoms break the bond network).")
+    pairs_k = [idn.pairs[els[0][idn.pairs[:, 0]] & els[k - 1][idn.pairs[:, 1]]]
+               for k, idn in enumerate(idns, 2)]
+    # atoms whose neighbourhood differs between the views stay out of the fit
+    changes, excluded = [], [np.zeros(m.n_atoms, bool) for m in models]
+    if s.detect_changes:
+        for k, idn in enumerate(idns, 2):
+            if nets[k - 1] is None:
+                nets[k - 1] = bond_network(models[k - 1].positions)
+            ch = changed_atoms(model1.positions, models[k - 1].positions, nets[0],
+                               nets[k - 1], idn.pairs, idn.matrix, idn.shift_A,
+                               [(v.shape, v.pixel_size) for v in (view1, views[k - 1])],
+                               (view1.valid, views[k - 1].valid), view=k)
+            changes.append(ch)
+            excluded[0] |= ch.flagged1
+            excluded[k - 1] |= ch.flagged_k
+        pairs_k = [p[~excluded[0][p[:, 0]] & ~excluded[k][p[:, 1]]]
+                   for k, p in enumerate(pairs_k, 1)]
+    index = _combine(pairs_k, K)
+    if len(index) < s.min_pairs:
         raise ReconstructionError(
-            f"identification failed: only {idn.matched_fraction:.0%} of the atoms in the "
-            f"overlap of the two views were identified (at least "
-            f"{s.min_matched_fraction:.0%} needed). Check the tilts and axis, the masks, and "
-            f"that the 2D models are clean (spurious atoms break the bond network).")
-    pairs = idn.pairs[el1[idn.pairs[:, 0]] & el2[idn.pairs[:, 1]]]
-    if len(pairs) < s.min_pairs:
-        raise ReconstructionError(
-            f"only {len(pairs)} atoms are identified in both views (at least {s.min_pairs} "
+            f"only {len(index)} atoms are identified in both views (at least {s.min_pairs} "
             f"needed): do the views show the same area, and are the nominal tilts and axis "
             f"right?")
     timings["identify"] = time.perf_counter() - t0
-    yield Progress("identify", 0, float("nan"), len(pairs), 0.05,
-                   f"{len(pairs)} atoms identified ({idn.matched_fraction:.1%} of the overlap)")
+    match_min = min(idn.matched_fraction for idn in idns)
+    yield Progress("identify", 0, float("nan"), len(index), 0.05,
+                   f"{len(index)} atoms identified ({match_min:.1%} of the overlap)")
 
-    i1, i2 = pairs[:, 0], pairs[:, 1]
-    obs = (model1.positions[i1], model2.positions[i2])
-    w = []
-    for m, i in ((model1, i1), (model2, i2)):
-        sig = np.asarray(m.uncertainties, float)[i]
-        sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
-        w.append(1.0 / sig**2)
+    obs, w = _observations(models, index)
     F = _gauge_rows(obs[0], s.tilt_gauge == "level")
-    geom = _Geometry(s.tilt1_deg)
-    # start: nominal tilt and axis, view 2's rotation/scale/shift from the identification
-    th0 = np.array([s.tilt2_deg, s.axis_deg, idn.rotation_deg, np.log(idn.scale),
-                    *idn.shift_A])
-    free = np.full(N_GEOM, s.refine_geometry)
+    geom = _Geometry(tilts[0], K)
+    # start: nominal tilts and axes, each view's rotation/scale/shift from its identification
+    th0 = np.concatenate([[tilts[k - 1], axes[k - 2], idns[k - 2].rotation_deg,
+                           np.log(idns[k - 2].scale), *idns[k - 2].shift_A]
+                          for k in range(2, K + 1)])
+    free = np.full(geom.n, s.refine_geometry)
     if s.tilt_gauge == "nominal":
-        free[:2] = False
+        free[geom.gauge_index()] = False
     trace1, trace2 = FitTrace(), FitTrace()
+    terms = None
+    if s.tilt_gauge == "prior" and s.refine_geometry:
+        terms = GaugeTerms(tilts[1:], axes, s.tilt_accuracy_deg, s.axis_accuracy_deg)
 
-    def gauge_terms(th_start):
-        """The 'prior' gauge's terms for the current atoms (None otherwise)."""
-        if s.tilt_gauge != "prior" or not s.refine_geometry:
-            return None
-        return GaugeTerms(s.tilt2_deg, s.axis_deg, s.tilt_accuracy_deg, s.axis_accuracy_deg)
-
-    # phase 1; then atoms whose two views disagree (a wrong partner) go to the
+    # phase 1; then atoms whose views disagree (a wrong partner) go to the
     # background and phase 1 runs again without them
     t1 = time.perf_counter()
     n_outliers = 0
     for attempt in range(2):
-        terms = gauge_terms(th0)
         th, r = yield from relay(
             _iter_phase1(geom, th0, obs, w, F, free, s.max_iter_positions, trace1, t0, terms),
-            lambda chi2: Progress("positions", len(trace1.step), chi2, len(pairs), 0.1,
-                                  f"phase 1: χ² {chi2:.4g} over {4 * len(pairs)} "
-                                  f"coordinates"))
-        per_atom = _phase1_residual(geom, th, obs, w, F)[0].reshape(2, -1, 2)
+            lambda chi2: Progress("positions", len(trace1.step), chi2, len(index), 0.1,
+                                  f"phase 1: χ² {chi2:.4g} over "
+                                  f"{2 * int((index >= 0).sum())} coordinates"))
+        per_atom = _phase1_residual(geom, th, obs, w, F)[0].reshape(K, -1, 2)
         per_atom = np.sum(per_atom**2, axis=(0, 2))
         bad = per_atom > s.outlier_chi2
         if attempt or not bad.any() or bad.mean() > 0.2:
             break
         n_outliers = int(bad.sum())
-        keep = ~bad
-        pairs, i1, i2 = pairs[keep], i1[keep], i2[keep]
-        obs = (obs[0][keep], obs[1][keep])
-        w = [w[0][keep], w[1][keep]]
+        index = index[~bad]
+        obs, w = _observations(models, index)
         F = _gauge_rows(obs[0], s.tilt_gauge == "level")
         th0 = th
     timings["phase1_positions"] = time.perf_counter() - t1
     res1 = _phase1_residual(geom, th, obs, w, F)[0]
     chi2_1 = float(res1 @ res1)
     cov_geom = geometry_covariance(geom, th, obs, w, F, free, terms)
-    # 4 coordinates per atom fix 3: one redundant number per atom (its position
-    # along the tilt axis, the same in both views) measures the consistency
-    red = chi2_1 / max(len(pairs) - N_GEOM, 1)
+    # 2 coordinates per view and atom fix 3 numbers: with two views one redundant
+    # number per atom (its position along the tilt axis, the same in both views)
+    # measures the consistency
+    dof = 2 * int((index >= 0).sum()) - 3 * len(index) - geom.n
+    red = chi2_1 / max(dof, 1)
     if red > s.max_reduced_chi2:
+        what = "the two 2D models are" if K == 2 else f"the {K} 2D models are"
         raise ReconstructionError(
-            f"the two 2D models are not two views of one 3D structure: the reduced χ² of "
+            f"{what} not views of one 3D structure: the reduced χ² of "
             f"phase 1 is {red:.3g} (≈ 1 or less expected; the along-axis positions disagree "
             f"by {np.sqrt(red):.2g}× their noise). The identification is probably wrong (views "
             f"that do not overlap, a periodic boundary, inconsistent pixel sizes) or the tilt "
@@ -159,61 +206,62 @@ def _iter_reconstruct(view1, model1, view2, model2, settings, identification, **
                         f"than {np.sqrt(s.outlier_chi2):.0f}σ and were left out of the model")
 
     # phase 2
-    bonds = _model_bonds(net1, i1)
+    bonds = _model_bonds(nets[0], index[:, 0])
     Lz = None
     if s.prior == "bending":
         # in the loss's units: deviance, or squared counts for Gaussian noise
         var = [1.0 if m.params.get("noise_model") == "poisson" else
-               m.sigma / max(m.params.get("n_valid_pixels", 1), 1) for m in (model1, model2)]
+               m.sigma / max(m.params.get("n_valid_pixels", 1), 1) for m in models]
         Lz = _laplacian(len(r), bonds, s.prior_sigma_A / np.sqrt(np.mean(var)))
     # the images carry no information on the gauge either: in the 'prior' gauge
-    # β2 and φ stay where phase 1 (positions, goniometer, bonds) put them
+    # the tilts and axes stay where phase 1 (positions, goniometer) put them
     free2 = free.copy()
     if terms is not None:
-        free2[:2] = False
-    views = None
+        free2[geom.gauge_index()] = False
+    ivs = None
     if s.image_phase:
         t2 = time.perf_counter()
-        views = [_ImageView(view1, model1, i1, s.fit_aberrations),
-                 _ImageView(view2, model2, i2, s.fit_aberrations)]
+        ivs = _image_views(views, models, index, s.fit_aberrations)
         th, r = yield from relay(
-            _iter_phase2(views, geom, th, r, free2, Lz, F, s.max_iter_images, trace2, t0),
-            lambda L: Progress("images", len(trace2.step), L, len(pairs), 0.5,
+            _iter_phase2(ivs, geom, th, r, free2, Lz, F, s.max_iter_images, trace2, t0),
+            lambda L: Progress("images", len(trace2.step), L, len(index), 0.5,
                                f"phase 2: image error {L:.6g}"))
         timings["phase2_images"] = time.perf_counter() - t2
 
     # atoms one view missed: proposed in 3D, kept where both images need them
+    # (two views: with more, an atom need not be in every field)
     n_pairs = len(r)
     added = None
     obs_all, w_all = obs, w
-    if views is not None and s.add_atoms:
+    if ivs is not None and s.add_atoms and K == 2:
         t3 = time.perf_counter()
-        nets = (net1, bond_network(model2.positions))
-        props = propose_atoms(views, geom, th, r, (model1, model2), (i1, i2), nets,
-                              (view1, view2), edge, s.add_atoms_min_gain)
+        i1, i2 = index[:, 0], index[:, 1]
+        if nets[1] is None:
+            nets[1] = bond_network(models[1].positions)
+        props = propose_atoms(ivs, geom, th, r, models, (i1, i2), nets, views, edge,
+                              s.add_atoms_min_gain, exclude=excluded)
         acc = [p for p in props if p["accepted"]]
         if acc:
             r = np.vstack([r, [p["position_A"] for p in acc]])
             a1 = [p["index"] if p["view"] == 1 else p["partner"] for p in acc]
             a2 = [p["index"] if p["view"] == 2 else p["partner"] for p in acc]
-            i1, i2 = np.r_[i1, a1].astype(int), np.r_[i2, a2].astype(int)
-            states = [(v.pvec, v.bg, v.scale) for v in views]
-            views = [_ImageView(view1, model1, i1, s.fit_aberrations),
-                     _ImageView(view2, model2, i2, s.fit_aberrations)]
-            for v, st in zip(views, states):
+            index = np.vstack([index, np.c_[a1, a2].astype(int)])
+            states = [(v.pvec, v.bg, v.scale) for v in ivs]
+            ivs = _image_views(views, models, index, s.fit_aberrations, all_rows=True)
+            for v, st in zip(ivs, states):
                 v.pvec, v.bg, v.scale = st
-            M1_, M2_ = geom.matrices(th)
-            F = _gauge_rows(r @ M1_.T + geom.shifts(th)[0], s.tilt_gauge == "level")
+            Ms_ = geom.matrices(th)
+            F = _gauge_rows(r @ Ms_[0].T + geom.shifts(th)[0], s.tilt_gauge == "level")
             bonds = _bonds_with_added(bonds, r, n_pairs)
             if Lz is not None:
                 Lz = _laplacian(len(r), bonds, s.prior_sigma_A / np.sqrt(np.mean(var)))
             th, r = yield from relay(
-                _iter_phase2(views, geom, th, r, free2, Lz, F, min(6, s.max_iter_images),
+                _iter_phase2(ivs, geom, th, r, free2, Lz, F, min(6, s.max_iter_images),
                              trace2, t0, label="images, atoms added"),
                 lambda L: Progress("images", len(trace2.step), L, len(r), 0.9,
                                    f"phase 2 with {len(acc)} atoms added: image error {L:.6g}"))
-            obs_all, w_all = _pseudo_observations(geom, th, r, obs, w, (model1, model2),
-                                                  (i1, i2), n_pairs)
+            obs_all, w_all = _pseudo_observations(geom, th, r, obs, w, models,
+                                                  (index[:, 0], index[:, 1]), n_pairs)
         added = dict(n_added=len(acc), model_indices=list(range(n_pairs, len(r))),
                      n_added_from_view1=sum(p["view"] == 1 and p["partner"] < 0 for p in acc),
                      n_added_from_view2=sum(p["view"] == 2 for p in acc),
@@ -221,20 +269,22 @@ def _iter_reconstruct(view1, model1, view2, model2, settings, identification, **
                      n_proposed=len(props), min_gain=s.add_atoms_min_gain, proposals=props)
         timings["add_atoms"] = time.perf_counter() - t3
 
-    # uncertainties: the two-view Cramér–Rao limit from both 2D fits (an added
+    # uncertainties: the Cramér–Rao limit from every view's 2D fit (an added
     # atom's missing view counts as that view's median atom)
     _, H = _solve_atoms(geom, th, obs_all, w_all, F)
     cov = np.linalg.inv(H)
     unc = np.sqrt(np.einsum("nii->ni", cov))
-    g1, g2 = geom.views(th)
+    gs = geom.views(th)
     residuals = {}
-    for k, (g, o, m, vw) in enumerate(((g1, obs[0], model1, view1), (g2, obs[1], model2,
-                                                                        view2)), 1):
-        d = g.project(r[:n_pairs]) - o
+    for k, (g, o, wk, m) in enumerate(zip(gs, obs, w, models), 1):
+        has = index[:n_pairs, k - 1] >= 0
+        d = g.project(r[:n_pairs][has]) - o[has]
         res = dict(position_rms_A=float(np.sqrt(np.mean(d**2))),
-                   position_chi2_per_coord=float(np.mean(d**2 * w[k - 1])))
-        if views is not None:
-            v = views[k - 1]
+                   position_chi2_per_coord=float(np.mean(d**2 * wk[has])))
+        if K > 2:
+            res["n_atoms"] = int(has.sum())
+        if ivs is not None:
+            v = ivs[k - 1]
             M, t = (g.matrix(), np.asarray(g.shift_A))
             res["image_sigma"] = float(v.loss(M, t, r))
             res["image_sigma_2d_fit"] = float(m.sigma)
@@ -244,27 +294,10 @@ def _iter_reconstruct(view1, model1, view2, model2, settings, identification, **
     residuals["phase1_chi2"] = chi2_1
     residuals["phase1_reduced_chi2"] = red
     residuals["n_outliers"] = n_outliers
-    if abs(g2.scale - 1) > 0.05:
-        warnings.append(f"view 2 appears magnified {g2.scale:.3f}× relative to view 1: the "
-                        f"pixel sizes given ({view1.pixel_size:.4g}, {view2.pixel_size:.4g} Å) "
-                        f"are inconsistent; view 2's is about "
-                        f"{view2.pixel_size * g2.scale:.4g} Å")
-    d_axis = (g2.axis_deg - s.axis_deg + 180.0) % 360.0 - 180.0
-    if abs(d_axis) > 15:
-        raise ReconstructionError(
-            f"the refined tilt axis ({g2.axis_deg:.1f}°) is {abs(d_axis):.0f}° from the nominal "
-            f"{s.axis_deg}°: the identification is almost surely wrong (a lattice symmetry), "
-            f"or the axis given is. Check --tilt-axis; with tilt_gauge='nominal' the axis is "
-            f"held.")
-    if abs(d_axis) > 5:
-        warnings.append(f"refined tilt axis {g2.axis_deg:.2f}° is {abs(d_axis):.1f}° from the "
-                        f"nominal {s.axis_deg}° (a mean slope of the sample along the axis "
-                        f"does this in the 'level' gauge; see docs/conventions.md)")
-    if abs(g2.tilt_deg - s.tilt2_deg) > 3:
-        warnings.append(f"refined tilt {g2.tilt_deg:.2f}° is far from the nominal "
-                        f"{s.tilt2_deg}°: check the tilt values and their signs")
-    probes = [v.prob.probe_from(v.pvec) for v in views] if views else [model1.probe,
-                                                                       model2.probe]
+    for k in range(2, K + 1):
+        warnings += _geometry_checks(gs[k - 1], k, s, tilts[k - 1], axes[k - 2], views)
+    g2 = gs[1]
+    probes = [v.prob.probe_from(v.pvec) for v in ivs] if ivs else [m.probe for m in models]
     sd = np.sqrt(np.diag(cov_geom)[:2])
     slope = mean_slope(r, g2.axis_deg)
     slope.update(measured=s.tilt_gauge != "level",
@@ -272,42 +305,148 @@ def _iter_reconstruct(view1, model1, view2, model2, settings, identification, **
                  along_axis_sd_deg=(float(sd[1] * abs(np.tan(np.radians(g2.tilt_deg))))
                                     if terms is not None else None))
     if terms is not None:
-        d_tilt = g2.tilt_deg - s.tilt2_deg
-        if abs(d_tilt) > 2 * s.tilt_accuracy_deg:
-            warnings.append(f"the positions moved the tilt to {g2.tilt_deg:.2f}°, "
-                            f"{abs(d_tilt) / s.tilt_accuracy_deg:.1f}× the stated accuracy "
-                            f"(±{s.tilt_accuracy_deg:g}°) from the nominal {s.tilt2_deg:g}°: "
-                            f"check the nominal tilt, or state its accuracy (--tilt-accuracy)")
-    gauge = {"level": "least-squares plane of z over view 1's (x, y) is z = 0; tilt2 and axis "
+        for k in range(2, K + 1):
+            d_tilt = gs[k - 1].tilt_deg - tilts[k - 1]
+            if abs(d_tilt) > 2 * s.tilt_accuracy_deg:
+                which = "the tilt" if K == 2 else f"view {k}'s tilt"
+                warnings.append(
+                    f"the positions moved {which} to {gs[k - 1].tilt_deg:.2f}°, "
+                    f"{abs(d_tilt) / s.tilt_accuracy_deg:.1f}× the stated accuracy "
+                    f"(±{s.tilt_accuracy_deg:g}°) from the nominal {tilts[k - 1]:g}°: "
+                    f"check the nominal tilt, or state its accuracy (--tilt-accuracy)")
+    what = "tilt2 and axis" if K == 2 else "the tilts and axes"
+    gauge = {"level": f"least-squares plane of z over view 1's (x, y) is z = 0; {what} "
                       "refined; the sample's mean slope is assumed zero",
-             "nominal": "mean z = 0; tilt2 and axis held at nominal, mean slope measured",
-             "prior": f"mean z = 0; tilt2 and axis refined within the goniometer's accuracy "
+             "nominal": f"mean z = 0; {what} held at nominal, mean slope measured",
+             "prior": f"mean z = 0; {what} refined within the goniometer's accuracy "
                       f"(±{s.tilt_accuracy_deg:g}°, ±{s.axis_accuracy_deg:g}°)"
                       + "; mean slope measured"}[s.tilt_gauge]
     params = s.to_dict()
-    params.update(identification=idn.summary(), n_model_atoms=int(len(r)), edge_used_A=edge,
-                  n_background_view1=int(model1.n_atoms - np.sum(i1 >= 0)),
-                  n_background_view2=int(model2.n_atoms - np.sum(i2 >= 0)),
+    idn_summary = idns[0].summary() if K == 2 else dict(
+        matched_fraction=match_min, n_model_atoms_identified=int(n_pairs),
+        views=[dict(view=k, **idn.summary()) for k, idn in enumerate(idns, 2)])
+    params.update(identification=idn_summary, n_model_atoms=int(len(r)), edge_used_A=edge,
+                  **{f"n_background_view{k}": int(m.n_atoms - np.sum(index[:, k - 1] >= 0))
+                     for k, m in enumerate(models, 1)},
                   gauge=gauge, sample_slope=slope,
                   tilt2_sd_deg=float(sd[0]) if np.isfinite(sd[0]) else None,
                   axis_sd_deg=float(sd[1]) if np.isfinite(sd[1]) else None,
                   bonds_3d=bond_check(r[:n_pairs], cov[:n_pairs], bonds[(bonds < n_pairs).all(1)],
                                       obs[0]),
                   added_atoms=added,
-                  pixel_size1_A=view1.pixel_size, pixel_size2_A=view2.pixel_size)
+                  changed_atoms=_changed_records(changes, index),
+                  **{f"pixel_size{k}_A": v.pixel_size for k, v in enumerate(views, 1)})
+    if K > 2:
+        cg = np.sqrt(np.diag(cov_geom))
+        params["view_geometry_sd"] = [
+            dict(view=k, **{name: (float(cg[geom.block(k)][j]) if np.isfinite(
+                cg[geom.block(k)][j]) else None) for j, name in enumerate(
+                ("tilt_deg", "axis_deg", "rotation_deg", "log_scale", "shift_x_A",
+                 "shift_y_A"))}) for k in range(2, K + 1)]
+        if s.add_atoms:
+            params["added_atoms_note"] = ("atoms one view missed are added in 3D for two "
+                                          "views only")
+    if changes and any(ch.n_flagged for ch in changes):
+        n = len(params["changed_atoms"])
+        warnings.append(f"{n} atoms differ between the exposures (a bond rotated, an atom "
+                        f"gone or added) and were left out of the 3D model; see "
+                        f"changed_atoms in report.json")
     timings["total"] = time.perf_counter() - t0
+    i1 = index[:, 0]
+    Zs = np.full(len(index), 6)
+    for k in range(K - 1, -1, -1):          # view 1's Z where it has the atom
+        has = index[:, k] >= 0
+        Zs[has] = np.asarray(models[k].Z)[index[has, k]]
     model = Model3D(
-        positions=r, uncertainties=unc, index1=i1, index2=i2,
-        Z=np.where(i1 >= 0, np.asarray(model1.Z)[np.maximum(i1, 0)],
-                   np.asarray(model2.Z)[np.maximum(i2, 0)]),
-        bonds=bonds, geometry1=g1, geometry2=g2, probes=probes,
-        backgrounds=[v.bg for v in views] if views else [model1.background, model2.background],
-        scales=[v.scale for v in views] if views else [model1.scale, model2.scale],
+        positions=r, uncertainties=unc, index1=i1, index2=index[:, 1], indices=index,
+        Z=Zs, bonds=bonds, geometry1=gs[0], geometry2=gs[1], geometries=gs, probes=probes,
+        backgrounds=[v.bg for v in ivs] if ivs else [m.background for m in models],
+        scales=[v.scale for v in ivs] if ivs else [m.scale for m in models],
         trace1=trace1, trace2=trace2, residuals=residuals, timings_s=timings,
         params=params, warnings=warnings, runtime_s=timings["total"])
     yield Progress("done", 0, float(trace2.sigma[-1] if trace2.sigma else chi2_1), len(r), 1.0,
                    f"3D model of {len(r)} atoms")
     return model
+
+
+def _observations(models, index):
+    """Each view's 2D positions and weights (1/σ²) of the model atoms; a view
+    without the atom has weight 0 there."""
+    obs, w = [], []
+    for k, m in enumerate(models):
+        i = index[:, k]
+        has = i >= 0
+        o = np.zeros((len(i), 2))
+        o[has] = m.positions[i[has]]
+        sig = np.ones((len(i), 2))
+        sig[has] = np.asarray(m.uncertainties, float)[i[has]]
+        sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
+        obs.append(o)
+        w.append(np.where(has[:, None], 1.0 / sig**2, 0.0))
+    return obs, w
+
+
+def _image_views(views, models, index, fit_aberrations, all_rows=False):
+    """Phase 2's image model of each view: the model atoms it has (all of them
+    with ``all_rows``: atoms added in 3D are drawn where a view lacked them)."""
+    out = []
+    for k, (v, m) in enumerate(zip(views, models)):
+        rows = None if all_rows else np.nonzero(index[:, k] >= 0)[0]
+        if rows is not None and len(rows) == len(index):
+            rows = None
+        idx = index[:, k] if rows is None else index[rows, k]
+        out.append(_ImageView(v, m, idx, fit_aberrations, rows=rows))
+    return out
+
+
+def _geometry_checks(g, k, s, tilt_nominal, axis_nominal, views):
+    """Warnings (and errors) on view k's refined geometry."""
+    out = []
+    name = "view 2" if k == 2 else f"view {k}"
+    v1, vk = views[0], views[k - 1]
+    if abs(g.scale - 1) > 0.05:
+        out.append(f"{name} appears magnified {g.scale:.3f}× relative to view 1: the "
+                   f"pixel sizes given ({v1.pixel_size:.4g}, {vk.pixel_size:.4g} Å) "
+                   f"are inconsistent; {name}'s is about {vk.pixel_size * g.scale:.4g} Å")
+    d_axis = (g.axis_deg - axis_nominal + 180.0) % 360.0 - 180.0
+    if abs(d_axis) > 15:
+        raise ReconstructionError(
+            f"the refined tilt axis{'' if k == 2 else f' of view {k}'} ({g.axis_deg:.1f}°) is "
+            f"{abs(d_axis):.0f}° from the nominal {axis_nominal}°: the identification is "
+            f"almost surely wrong (a lattice symmetry), or the axis given is. Check "
+            f"--tilt-axis; with tilt_gauge='nominal' the axis is held.")
+    if abs(d_axis) > 5:
+        out.append(f"refined tilt axis {g.axis_deg:.2f}° is {abs(d_axis):.1f}° from the "
+                   f"nominal {axis_nominal}° (a mean slope of the sample along the axis "
+                   f"does this in the 'level' gauge; see docs/conventions.md)")
+    if abs(g.tilt_deg - tilt_nominal) > 3:
+        out.append(f"refined tilt {g.tilt_deg:.2f}° is far from the nominal "
+                   f"{tilt_nominal}°: check the tilt values and their signs")
+    return out
+
+
+def _changed_records(changes, index):
+    """``changed_atoms`` of report.json: one entry per flagged atom, merged over
+    the views, with each view's 2D index (None where absent)."""
+    K = index.shape[1] if index.ndim == 2 else 2
+    merged = {}
+    for ch in changes:
+        for rec in ch.records:
+            key = (("v1", rec["view1_index"]) if rec["view1_index"] is not None
+                   else (f"v{ch.view}", rec["view_index"]))
+            e = merged.setdefault(key, dict(kind=rec["kind"], indices=[None] * K,
+                                            views_differ=[]))
+            if rec["view1_index"] is not None:
+                e["indices"][0] = int(rec["view1_index"])
+            if rec["view_index"] is not None:
+                e["indices"][ch.view - 1] = int(rec["view_index"])
+            e["views_differ"] = sorted(set(e["views_differ"]) | set(rec["views"]))
+    out = []
+    for e in merged.values():
+        d = dict(kind=e["kind"], views_differ=e["views_differ"])
+        d.update({f"index_view{k}": e["indices"][k - 1] for k in range(1, K + 1)})
+        out.append(d)
+    return out
 
 
 def _bonds_with_added(bonds, r, n_old, max_A=1.8):
@@ -329,9 +468,9 @@ def _bonds_with_added(bonds, r, n_old, max_A=1.8):
 def _pseudo_observations(geom, th, r, obs, w, models, indices, n_old):
     """obs and weights extended to added atoms for the covariance only: a view
     that has the atom gives its 2D σ, a view that lacks it its median atom's."""
-    (M1, M2), (t1, t2) = geom.matrices(th), geom.shifts(th)
     o_new, w_new = [], []
-    for k, (M, t, m, idx) in enumerate(zip((M1, M2), (t1, t2), models, indices)):
+    for k, (M, t, m, idx) in enumerate(zip(geom.matrices(th), geom.shifts(th), models,
+                                           indices)):
         sig_all = np.asarray(m.uncertainties, float)
         med = np.nanmedian(sig_all, axis=0)
         ii = idx[n_old:]
@@ -377,3 +516,33 @@ def reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model2D,
     """
     return drive(iter_reconstruct_3d(view1, model1, view2, model2, settings,
                                       identification, **kwargs), progress)
+
+
+def reconstruct_3d_views(views, models, settings: ReconstructSettings | None = None,
+                      identifications=None, progress=None, **kwargs) -> Model3D:
+    """Reconstruct the 3D atom positions from two or more views and their 2D models.
+
+    Parameters
+    ----------
+    views : the :class:`View` s, view 1 first (it defines the frame).
+    models : their :class:`Model2D` s, in the same order.
+    settings : :class:`ReconstructSettings`; with more than two views set
+        ``tilts_deg`` (one per view) and ``axes_deg`` (one per view after the
+        first, or one for all).  Keyword arguments override its fields.
+    identifications : optional ready :class:`Identification` of view 1 with
+        each other view (found by :func:`identify_atoms` if not given).
+    progress : optional callable receiving each :class:`Progress`.
+
+    Returns
+    -------
+    Model3D
+        ``indices`` (N, K) and ``geometries`` give every view; an atom is in
+        the model when view 1 and at least one other view have it.
+
+    Examples
+    --------
+    >>> m3 = reconstruct_3d_views([v1, v2, v3], [m1, m2, m3], tilts_deg=(0, 20, -15),
+    ...                        axes_deg=(80, 70))                  # doctest: +SKIP
+    """
+    return drive(iter_reconstruct_3d_views(views, models, settings, identifications, **kwargs),
+                 progress)

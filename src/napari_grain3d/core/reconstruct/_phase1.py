@@ -12,49 +12,72 @@ from ._settings import N_GEOM
 
 
 class _Geometry:
-    """θ = (β2, φ, ψ2, ln s2, t2x, t2y) with β1 fixed; projection matrices and
-    their derivatives."""
+    """The view geometry of K views as one vector θ, with β1 fixed.
 
-    def __init__(self, tilt1):
+    θ holds one block of :data:`N_GEOM` numbers per view after the first,
+    ``(β_k, φ_k, ψ_k, ln s_k, t_kx, t_ky)``: tilt, tilt axis, in-plane
+    rotation, magnification and shift of view k.  View 1 defines the frame;
+    with β1 ≠ 0 it is tilted about view 2's axis (``θ[1]``, the common axis of
+    a single-tilt holder).  Projection matrices and their derivatives."""
+
+    def __init__(self, tilt1, n_views=2):
         self.tilt1 = float(tilt1)
+        self.n_views = int(n_views)
+        self.n = N_GEOM * (self.n_views - 1)
+
+    def block(self, k):
+        """Slice of θ that belongs to view ``k`` (1-based, k ≥ 2)."""
+        return slice(N_GEOM * (k - 2), N_GEOM * (k - 1))
+
+    def gauge_index(self):
+        """Indices of every view's tilt and axis in θ (what the gauge fixes)."""
+        return np.array([N_GEOM * b + j for b in range(self.n_views - 1) for j in (0, 1)])
+
+    def _matrix(self, th, k):
+        if k == 1:
+            return view_matrix(self.tilt1, th[1])
+        o = N_GEOM * (k - 2)
+        return view_matrix(th[o], th[o + 1], th[o + 2], np.exp(th[o + 3]))
 
     def matrices(self, th):
-        M1 = view_matrix(self.tilt1, th[1])
-        M2 = view_matrix(th[0], th[1], th[2], np.exp(th[3]))
-        return M1, M2
+        return [self._matrix(th, k) for k in range(1, self.n_views + 1)]
 
     def shifts(self, th):
-        return np.zeros(2), np.asarray(th[4:6], float)
+        return [np.zeros(2)] + [np.asarray(th[N_GEOM * b + 4:N_GEOM * b + 6], float)
+                                for b in range(self.n_views - 1)]
 
-    def derivatives(self, th):
-        """dM1/dθ_j, dM2/dθ_j for the four angle-like parameters (2, 3) each."""
-        h = np.array([1e-4, 1e-4, 1e-4, 1e-6])
-        d1, d2 = [], []
-        for j in range(4):
-            tp, tm = np.array(th, float), np.array(th, float)
-            tp[j] += h[j]
-            tm[j] -= h[j]
-            (a1, a2), (b1, b2) = self.matrices(tp), self.matrices(tm)
-            d1.append((a1 - b1) / (2 * h[j]))
-            d2.append((a2 - b2) / (2 * h[j]))
-        return d1, d2
+    def _derivative(self, th, k, j):
+        """dM_k/dθ_j by central differences."""
+        h = (1e-4, 1e-4, 1e-4, 1e-6)[j % N_GEOM]
+        tp, tm = np.array(th, float), np.array(th, float)
+        tp[j] += h
+        tm[j] -= h
+        return (self._matrix(tp, k) - self._matrix(tm, k)) / (2 * h)
 
     def point_jacobians(self, th, r):
-        """D_k (N, 2, 6): derivative of each atom's projection in view k w.r.t. θ."""
-        d1, d2 = self.derivatives(th)
+        """D_k (N, 2, n): derivative of each atom's projection in view k w.r.t. θ."""
         N = len(r)
-        D1, D2 = np.zeros((N, 2, N_GEOM)), np.zeros((N, 2, N_GEOM))
-        for j in range(4):
-            D1[:, :, j] = r @ d1[j].T
-            D2[:, :, j] = r @ d2[j].T
-        D2[:, 0, 4] = D2[:, 1, 5] = 1.0
-        return D1, D2
+        Ds = []
+        for k in range(1, self.n_views + 1):
+            D = np.zeros((N, 2, self.n))
+            if k == 1:
+                D[:, :, 1] = r @ self._derivative(th, 1, 1).T
+            else:
+                o = N_GEOM * (k - 2)
+                for j in range(4):
+                    D[:, :, o + j] = r @ self._derivative(th, k, o + j).T
+                D[:, 0, o + 4] = D[:, 1, o + 5] = 1.0
+            Ds.append(D)
+        return Ds
 
     def views(self, th):
-        g1 = ViewGeometry(self.tilt1, float(th[1]))
-        g2 = ViewGeometry(float(th[0]), float(th[1]), float(th[2]), float(np.exp(th[3])),
-                          (float(th[4]), float(th[5])))
-        return g1, g2
+        gs = [ViewGeometry(self.tilt1, float(th[1]))]
+        for b in range(self.n_views - 1):
+            o = N_GEOM * b
+            gs.append(ViewGeometry(float(th[o]), float(th[o + 1]), float(th[o + 2]),
+                                   float(np.exp(th[o + 3])),
+                                   (float(th[o + 4]), float(th[o + 5]))))
+        return gs
 
 
 def _gauge_rows(xy, level=True):
@@ -73,10 +96,10 @@ def _gauge_rows(xy, level=True):
 def _solve_atoms(geom, th, obs, w, F):
     """Atoms for a given geometry: per-atom weighted least squares with the
     gauge rows ``F`` (3, N) on z as exact constraints.  Returns (r, H)."""
-    (M1, M2), (t1, t2) = geom.matrices(th), geom.shifts(th)
     H = np.zeros((len(obs[0]), 3, 3))
     b = np.zeros((len(obs[0]), 3))
-    for M, t, o, wk in ((M1, t1, obs[0], w[0]), (M2, t2, obs[1], w[1])):
+    # a view that does not see an atom has weight 0 there (any finite obs)
+    for M, t, o, wk in zip(geom.matrices(th), geom.shifts(th), obs, w):
         H += np.einsum("ka,nk,kb->nab", M, wk, M)
         b += np.einsum("ka,nk,nk->na", M, wk, o - t)
     Hinv = np.linalg.inv(H)
@@ -89,8 +112,8 @@ def _solve_atoms(geom, th, obs, w, F):
 
 def _phase1_residual(geom, th, obs, w, F):
     r, _ = _solve_atoms(geom, th, obs, w, F)
-    (M1, M2), (t1, t2) = geom.matrices(th), geom.shifts(th)
-    res = [np.sqrt(w[0]) * (r @ M1.T + t1 - obs[0]), np.sqrt(w[1]) * (r @ M2.T + t2 - obs[1])]
+    res = [np.sqrt(wk) * (r @ M.T + t - o)
+           for M, t, o, wk in zip(geom.matrices(th), geom.shifts(th), obs, w)]
     return np.concatenate([x.ravel() for x in res]), r
 
 
@@ -103,7 +126,7 @@ def _full_residual(geom, th, obs, w, F, terms=None):
 
 
 def _jacobian(geom, th, obs, w, F, idx, terms=None):
-    steps = np.array([1e-3, 1e-3, 1e-3, 1e-6, 1e-4, 1e-4])
+    steps = np.tile([1e-3, 1e-3, 1e-3, 1e-6, 1e-4, 1e-4], geom.n_views - 1)
     cols = []
     for j in idx:
         tp, tm = th.copy(), th.copy()
@@ -115,10 +138,10 @@ def _jacobian(geom, th, obs, w, F, idx, terms=None):
 
 
 def geometry_covariance(geom, th, obs, w, F, free, terms=None):
-    """Gauss–Newton covariance (6, 6) of the geometry numbers (NaN where held),
-    in the units of θ (degrees for β2, φ, ψ2)."""
+    """Gauss–Newton covariance (n, n) of the geometry numbers (NaN where held),
+    in the units of θ (degrees for the tilts, axes and rotations)."""
     idx = np.nonzero(free)[0]
-    cov = np.full((N_GEOM, N_GEOM), np.nan)
+    cov = np.full((geom.n, geom.n), np.nan)
     if len(idx):
         J = _jacobian(geom, np.array(th, float), obs, w, F, idx, terms)
         cov[np.ix_(idx, idx)] = np.linalg.pinv(J.T @ J)
@@ -126,9 +149,10 @@ def geometry_covariance(geom, th, obs, w, F, free, terms=None):
 
 
 class GaugeTerms:
-    """The goniometer as the gauge: Gaussian priors ``(β2 − β2_nominal)/σβ``
-    and ``(φ − φ_nominal)/σφ`` on the tilt and the axis, which the positions
-    cannot fix together with the sample's mean slope (see the package notes).
+    """The goniometer as the gauge: Gaussian priors ``(β_k − β_k,nominal)/σβ``
+    and ``(φ_k − φ_k,nominal)/σφ`` on each view's tilt and axis, which the
+    positions cannot fix together with the sample's mean slope (see the
+    package notes).  ``nominal_tilts``/``nominal_axes`` list views 2, 3, …
 
     Graphene's uniform 3D bond length is *not* used here: the spread of the
     model's 3D bond lengths includes the height noise, which shrinks with the
@@ -137,12 +161,14 @@ class GaugeTerms:
     (:func:`bond_check`).
     """
 
-    def __init__(self, nominal_tilt2, nominal_axis, tilt_sd, axis_sd):
-        self.mu = np.array([nominal_tilt2, nominal_axis], float)
-        self.sd = np.array([tilt_sd, axis_sd], float)
+    def __init__(self, nominal_tilts, nominal_axes, tilt_sd, axis_sd):
+        tilts, axes = np.atleast_1d(nominal_tilts), np.atleast_1d(nominal_axes)
+        self.mu = np.ravel(np.c_[tilts, axes]).astype(float)
+        self.sd = np.tile([tilt_sd, axis_sd], len(tilts)).astype(float)
+        self.index = np.array([N_GEOM * b + j for b in range(len(tilts)) for j in (0, 1)])
 
     def residual(self, th, r):
-        return (np.asarray(th[:2], float) - self.mu) / self.sd
+        return (np.asarray(th, float)[self.index] - self.mu) / self.sd
 
 
 def bond_check(r, cov, bonds, xy1=None):
@@ -178,10 +204,10 @@ def _iter_phase1(geom, th, obs, w, F, free, max_iter, trace, t0, terms=None):
     (positions, plus the gauge terms' if given)."""
     th = np.array(th, float)
     # the paper's start: view 1's 2D model as a flat sheet (z = 0)
-    (M1, M2), (t1, t2) = geom.matrices(th), geom.shifts(th)
-    flat = np.c_[np.linalg.solve(M1[:, :2], (obs[0] - t1).T).T, np.zeros(len(obs[0]))]
-    res0 = np.concatenate([(np.sqrt(w[0]) * (flat @ M1.T + t1 - obs[0])).ravel(),
-                           (np.sqrt(w[1]) * (flat @ M2.T + t2 - obs[1])).ravel()])
+    Ms, ts = geom.matrices(th), geom.shifts(th)
+    flat = np.c_[np.linalg.solve(Ms[0][:, :2], (obs[0] - ts[0]).T).T, np.zeros(len(obs[0]))]
+    res0 = np.concatenate([(np.sqrt(wk) * (flat @ M.T + t - o)).ravel()
+                           for M, t, o, wk in zip(Ms, ts, obs, w)])
     trace.record(0, float(res0 @ res0), "flat start", len(flat), time.perf_counter() - t0)
     res, r = _full_residual(geom, th, obs, w, F, terms)
     chi2 = float(res @ res)

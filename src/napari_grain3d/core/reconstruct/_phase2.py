@@ -1,4 +1,4 @@
-"""Phase 2: the 3D atoms, the geometry and each view's globals against both images."""
+"""Phase 2: the 3D atoms, the geometry and each view's globals against all images."""
 
 from __future__ import annotations
 
@@ -11,15 +11,18 @@ from scipy import sparse
 from .. import fit2d as _f
 from ..fit2d import FitSettings, _global_images, _gn_weights, _pcg
 from ..types import Model2D, View
-from ._settings import N_GEOM
 
 
 class _ImageView:
     """One view's image model for phase 2: the model atoms (moved from 3D)
     first, then the background atoms (fixed at their 2D positions).  A model
-    atom with index −1 is not in this view's 2D model (added in 3D)."""
+    atom with index −1 is not in this view's 2D model (added in 3D).
 
-    def __init__(self, view: View, model: Model2D, index, fit_probe: bool):
+    ``rows`` picks the model atoms this view images (default all): with more
+    than two views an atom need not be in every field; ``index`` is then per
+    row."""
+
+    def __init__(self, view: View, model: Model2D, index, fit_probe: bool, rows=None):
         p = model.params
         s = FitSettings(probe=model.probe, noise=p.get("noise_model", "auto"),
                         gamma=p.get("gamma", 1.6), radius_A=p.get("radius_A", 2.5),
@@ -29,6 +32,7 @@ class _ImageView:
         self.prob = _f._Problem(view, s)
         self.P = view.pixel_size
         self.index = np.asarray(index)
+        self.rows = np.arange(len(self.index)) if rows is None else np.asarray(rows, int)
         bgmask = np.ones(model.n_atoms, bool)
         bgmask[self.index[self.index >= 0]] = False
         self.bg_px = np.ascontiguousarray(model.positions_px[bgmask])
@@ -41,7 +45,8 @@ class _ImageView:
         self.free = np.r_[np.full(7, fit_probe), fit_probe].astype(bool)
 
     def positions_px(self, M, t, r):
-        return np.ascontiguousarray(np.vstack([(r @ M.T + t) / self.P, self.bg_px]))
+        return np.ascontiguousarray(np.vstack([(r[self.rows] @ M.T + t) / self.P,
+                                               self.bg_px]))
 
     def state(self, M, t, r, pvec=None, bg=None, scale=None, derivs=True):
         pvec = self.pvec if pvec is None else pvec
@@ -69,26 +74,28 @@ class _ImageView:
 
 
 class _Joint:
-    """Normal equations of phase 2 over x = (r (3N), θ (6), globals view 1,
-    globals view 2), applied matrix-free through each view's 2D system."""
+    """Normal equations of phase 2 over x = (r (3N), θ (n), globals of each
+    view), applied matrix-free through each view's 2D system."""
 
     def __init__(self, views, geom, th, r, free_geom, Lz, rho_gauge, F):
         self.views, self.N = views, len(r)
-        M1, M2 = geom.matrices(th)
-        t1, t2 = geom.shifts(th)
-        self.M = (M1, M2)
-        D1, D2 = geom.point_jacobians(th, r)
+        self.M = geom.matrices(th)
+        ts = geom.shifts(th)
+        n_geom = geom.n
+        self.n_geom = n_geom
         fg = np.asarray(free_geom, float)
-        self.D = (D1 * fg, D2 * fg)
+        # each view's jacobian on its own rows of model atoms
+        self.D = [D[v.rows] * fg for D, v in zip(geom.point_jacobians(th, r), views)]
         self.systems, self.ng, self.loss = [], [], 0.0
-        grad = np.zeros(3 * self.N + N_GEOM)
-        grads_g = []
         N = self.N
+        grad_r = np.zeros((N, 3))
+        grad_t = np.zeros(n_geom)
+        grads_g = []
         H_aa = np.zeros((N, 3, 3))
-        H_ga_geom = np.zeros((N, N_GEOM, 3))
-        H_tt = np.zeros((N_GEOM, N_GEOM))
+        H_ga_geom = np.zeros((N, n_geom, 3))
+        H_tt = np.zeros((n_geom, n_geom))
         H_ga_views, H_tg = [], []
-        for v, M, t, D in zip(views, self.M, (t1, t2), self.D):
+        for v, M, t, D in zip(views, self.M, ts, self.D):
             pos, amp, table, model = v.state(M, t, r)
             L, g = v.prob.loss(model, grad=True)
             self.loss += L
@@ -96,19 +103,22 @@ class _Joint:
             sy = _f._GNSystem(v.prob, pos, amp, table, G, _gn_weights(v.prob, model), g, False)
             self.systems.append(sy)
             self.ng.append(sy.ng)
-            ga = sy.grad[:2 * len(pos)].reshape(-1, 2)[:N] / v.P
-            grad[:3 * N] += (ga @ M).ravel()
-            grad[3 * N:] += np.einsum("nk,nkj->j", ga, D)
+            Nk = len(v.rows)
+            ga = sy.grad[:2 * len(pos)].reshape(-1, 2)[:Nk] / v.P
+            np.add.at(grad_r, v.rows, ga @ M)
+            grad_t += np.einsum("nk,nkj->j", ga, D)
             grads_g.append(sy.grad[2 * len(pos):])
-            haa = sy.H_aa[:N] / v.P**2
-            H_aa += np.einsum("ka,nkl,lb->nab", M, haa, M)
-            MD = np.einsum("nkl,nlj->nkj", haa, D)              # (N, 2, 6)
-            H_ga_geom += np.einsum("nkj,ka->nja", MD, M)
+            haa = sy.H_aa[:Nk] / v.P**2
+            np.add.at(H_aa, v.rows, np.einsum("ka,nkl,lb->nab", M, haa, M))
+            MD = np.einsum("nkl,nlj->nkj", haa, D)              # (Nk, 2, n)
+            np.add.at(H_ga_geom, v.rows, np.einsum("nkj,ka->nja", MD, M))
             H_tt += np.einsum("nki,nkj->ij", D, MD)
-            hga = sy.H_ga[:N] / v.P                            # (N, ng, 2)
-            H_ga_views.append(np.einsum("ngk,ka->nga", hga, M))
+            hga = sy.H_ga[:Nk] / v.P                           # (Nk, ng, 2)
+            hv = np.zeros((N, sy.ng, 3))
+            hv[v.rows] = np.einsum("ngk,ka->nga", hga, M)
+            H_ga_views.append(hv)
             H_tg.append(np.einsum("nki,ngk->ig", D, hga))
-        self.grad = np.concatenate([grad] + grads_g)
+        self.grad = np.concatenate([grad_r.ravel(), grad_t] + grads_g)
         # physical prior and gauge act on z only: (Lz, rho F) as sparse/low-rank terms;
         # the gauge's stiffness is far above any atom's curvature, so it holds
         if rho_gauge is None:
@@ -121,34 +131,33 @@ class _Joint:
             self.loss += float(np.sum((Lz @ z) ** 2))
             H_aa[:, 2, 2] += 2 * np.asarray(Lz.multiply(Lz).sum(axis=0)).ravel()
         self.grad[2:3 * N:3] += 2 * rho_gauge * (F.T @ (F @ z))
-        ng1, ng2 = self.ng
-        G = N_GEOM + ng1 + ng2
+        # globals' offsets: θ first, then each view's block
+        self.offsets = np.cumsum([n_geom] + self.ng)
+        G = int(self.offsets[-1])
         H_ga = np.zeros((N, G, 3))
-        H_ga[:, :N_GEOM] = H_ga_geom
-        H_ga[:, N_GEOM:N_GEOM + ng1] = H_ga_views[0]
-        H_ga[:, N_GEOM + ng1:] = H_ga_views[1]
+        H_ga[:, :n_geom] = H_ga_geom
         H_gg = np.zeros((G, G))
-        H_gg[:N_GEOM, :N_GEOM] = H_tt
-        s1, s2 = self.systems
-        H_gg[N_GEOM:N_GEOM + ng1, N_GEOM:N_GEOM + ng1] = s1.H_gg
-        H_gg[N_GEOM + ng1:, N_GEOM + ng1:] = s2.H_gg
-        H_gg[:N_GEOM, N_GEOM:N_GEOM + ng1] = H_tg[0]
-        H_gg[:N_GEOM, N_GEOM + ng1:] = H_tg[1]
-        H_gg[N_GEOM:, :N_GEOM] = H_gg[:N_GEOM, N_GEOM:].T
+        H_gg[:n_geom, :n_geom] = H_tt
+        for k, sy in enumerate(self.systems):
+            a, b = self.offsets[k], self.offsets[k + 1]
+            H_ga[:, a:b] = H_ga_views[k]
+            H_gg[a:b, a:b] = sy.H_gg
+            H_gg[:n_geom, a:b] = H_tg[k]
+            H_gg[a:b, :n_geom] = H_tg[k].T
         self.H_aa, self.H_ga, self.H_gg = H_aa, H_ga, H_gg
         self.diag = np.concatenate([np.einsum("nii->ni", H_aa).ravel(), np.diag(H_gg)])
         # held parameters (fixed geometry numbers) and a floor against null directions
         held = np.zeros(len(self.diag), bool)
-        held[3 * N:3 * N + N_GEOM] = ~np.asarray(free_geom, bool)
+        held[3 * N:3 * N + n_geom] = ~np.asarray(free_geom, bool)
         self.floor = 1e-9 * np.maximum(self.diag, 1e-300) + held * 1e30
         self.diag = np.maximum(self.diag, 1e-12 * float(np.median(self.diag[:3 * N])))
 
     def _split(self, V):
         N = self.N
-        ng1, _ = self.ng
         dr = V[:, :3 * N].reshape(len(V), N, 3)
-        dt = V[:, 3 * N:3 * N + N_GEOM]
-        dg = (V[:, 3 * N + N_GEOM:3 * N + N_GEOM + ng1], V[:, 3 * N + N_GEOM + ng1:])
+        g = V[:, 3 * N:]
+        dt = g[:, :self.n_geom]
+        dg = tuple(g[:, self.offsets[k]:self.offsets[k + 1]] for k in range(len(self.ng)))
         return dr, dt, dg
 
     def matvec(self, v, lam):
@@ -156,15 +165,17 @@ class _Joint:
         m, N = len(V), self.N
         dr, dt, dg = self._split(V)
         out_r = np.zeros((m, N, 3))
-        out_t = np.zeros((m, N_GEOM))
+        out_t = np.zeros((m, self.n_geom))
         out_g = []
         for sy, vw, M, D, dgk in zip(self.systems, self.views, self.M, self.D, dg):
             n_all = sy.N
+            Nk = len(vw.rows)
             u = np.zeros((m, n_all, 2))
-            u[:, :N] = (np.einsum("mna,ka->mnk", dr, M) + np.einsum("nkj,mj->mnk", D, dt)) / vw.P
+            u[:, :Nk] = (np.einsum("mna,ka->mnk", dr[:, vw.rows], M)
+                         + np.einsum("nkj,mj->mnk", D, dt)) / vw.P
             o = sy.matvec(np.concatenate([u.reshape(m, -1), dgk], axis=1), 0.0)
-            oa = o[:, :2 * n_all].reshape(m, n_all, 2)[:, :N] / vw.P
-            out_r += np.einsum("mnk,ka->mna", oa, M)
+            oa = o[:, :2 * n_all].reshape(m, n_all, 2)[:, :Nk] / vw.P
+            out_r[:, vw.rows] += np.einsum("mnk,ka->mna", oa, M)
             out_t += np.einsum("mnk,nkj->mj", oa, D)
             out_g.append(o[:, 2 * n_all:])
         z = dr[:, :, 2]
@@ -214,8 +225,8 @@ def _laplacian(n, bonds, sigma):
 
 
 def _total_loss(views, geom, th, r, states, Lz, rho, F):
-    (M1, M2), (t1, t2) = geom.matrices(th), geom.shifts(th)
-    Ls = [v.loss(M, t, r, *st) for v, M, t, st in zip(views, (M1, M2), (t1, t2), states)]
+    Ls = [v.loss(M, t, r, *st)
+          for v, M, t, st in zip(views, geom.matrices(th), geom.shifts(th), states)]
     z = r[:, 2]
     extra = rho * float(np.sum((F @ z) ** 2))
     if Lz is not None:
@@ -224,7 +235,7 @@ def _total_loss(views, geom, th, r, states, Lz, rho, F):
 
 
 def _iter_phase2(views, geom, th, r, free_geom, Lz, F, max_iter, trace, t0, label="images"):
-    """Joint LM over 3D atoms, geometry and both views' globals; yields σ."""
+    """Joint LM over 3D atoms, geometry and every view's globals; yields σ."""
     r = np.array(r, float)
     th = np.array(th, float)
     N = len(r)

@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-N_GEOM = 6      # β2, φ, ψ2, ln s2, t2x, t2y
+N_GEOM = 6      # per view after the first: β, φ, ψ, ln s, tx, ty
 
 
 class ReconstructionError(ValueError):
@@ -21,6 +21,13 @@ class ReconstructSettings:
     ----------
     tilt1_deg, tilt2_deg : nominal sample tilts of the two views.
     axis_deg : nominal tilt axis, from +x toward +y in view 1's frame.
+    tilts_deg : for more than two views, every view's nominal tilt (view 1
+        first); overrides ``tilt1_deg``/``tilt2_deg``.
+    axes_deg : for more than two views, the tilt axis of each view after the
+        first (one value: the same axis for all); overrides ``axis_deg``.
+    detect_changes : flag the atoms whose neighbourhood differs between the
+        views (a bond rotated, an atom gone or added between the exposures,
+        :mod:`~napari_grain3d.core.changes`) and leave them out of the 3D fit.
     refine_geometry : refine β2, φ and view 2's rotation, scale and shift.
     image_phase : run phase 2 (fit against both images).
     fit_aberrations : refine each view's probe in phase 2.
@@ -79,8 +86,23 @@ class ReconstructSettings:
     tilt_accuracy_deg: float = 0.5
     axis_accuracy_deg: float = 1.0
     seed: int = 0
+    tilts_deg: tuple | None = None
+    axes_deg: tuple | None = None
+    detect_changes: bool = True
 
     def __post_init__(self):
+        if self.tilts_deg is not None:
+            self.tilts_deg = tuple(float(v) for v in np.atleast_1d(self.tilts_deg))
+            if len(self.tilts_deg) < 2:
+                raise ValueError(f"tilts_deg needs a tilt for each of at least two views, got "
+                                 f"{self.tilts_deg}")
+            self.tilt1_deg, self.tilt2_deg = self.tilts_deg[:2]
+        if self.axes_deg is not None:
+            self.axes_deg = tuple(float(v) for v in np.atleast_1d(self.axes_deg))
+            if not self.axes_deg:
+                raise ValueError("axes_deg is empty: give one tilt axis (degrees) per view "
+                                 "after the first, or one for all")
+            self.axis_deg = self.axes_deg[0]
         for name in ("tilt1_deg", "tilt2_deg", "axis_deg"):
             v = getattr(self, name)
             if not np.isfinite(v):
@@ -89,11 +111,19 @@ class ReconstructSettings:
             raise ValueError(f"tilts must be within ±80°, got {self.tilt1_deg:g}° and "
                              f"{self.tilt2_deg:g}° (the projection degenerates): give the "
                              f"goniometer's tilts in degrees")
-        if abs(self.tilt2_deg - self.tilt1_deg) < 1.0:
-            raise ValueError(
-                f"the tilts differ by {abs(self.tilt2_deg - self.tilt1_deg):.2g}°: two views "
-                f"at (nearly) the same tilt have no parallax and give no heights. Image the "
-                f"second view at a different tilt (the paper uses ~20°).")
+        for k, tk in enumerate(self.view_tilts()[1:], 2):
+            if not np.isfinite(tk) or abs(tk) >= 80:
+                raise ValueError(f"view {k}'s tilt must be a finite angle within ±80°, got "
+                                 f"{tk!r}")
+            if abs(tk - self.tilt1_deg) < 1.0:
+                second = "second" if k == 2 else f"view-{k}"
+                raise ValueError(
+                    f"the tilts differ by {abs(tk - self.tilt1_deg):.2g}°: two views "
+                    f"at (nearly) the same tilt have no parallax and give no heights. Image the "
+                    f"{second} view at a different tilt (the paper uses ~20°).")
+        for a in self.axes_deg or ():
+            if not np.isfinite(a):
+                raise ValueError(f"tilt axes must be finite angles in degrees, got {a!r}")
         if self.tilt_gauge not in ("prior", "level", "nominal"):
             raise ValueError(f"tilt_gauge must be 'prior', 'level' or 'nominal', got "
                              f"{self.tilt_gauge!r}")
@@ -105,6 +135,35 @@ class ReconstructSettings:
                                  f"tilt_gauge='nominal' to hold the nominal values exactly")
         if self.prior not in (None, "bending"):
             raise ValueError(f"prior must be None or 'bending', got {self.prior!r}")
+
+    @property
+    def n_views(self) -> int:
+        return 2 if self.tilts_deg is None else len(self.tilts_deg)
+
+    def view_tilts(self, n_views: int | None = None) -> list:
+        """Every view's nominal tilt (degrees), view 1 first."""
+        n = n_views or self.n_views
+        if self.tilts_deg is None:
+            if n != 2:
+                raise ValueError(f"{n} views need {n} tilts: set tilts_deg (e.g. "
+                                 f"--tilts 0,20,-15)")
+            return [self.tilt1_deg, self.tilt2_deg]
+        if len(self.tilts_deg) != n:
+            raise ValueError(f"{n} views but {len(self.tilts_deg)} tilts "
+                             f"({', '.join(f'{t:g}' for t in self.tilts_deg)}°): give one "
+                             f"tilt per view")
+        return list(self.tilts_deg)
+
+    def view_axes(self, n_views: int | None = None) -> list:
+        """The nominal tilt axis of each view after the first (degrees)."""
+        n = n_views or self.n_views
+        axes = list(self.axes_deg) if self.axes_deg is not None else [self.axis_deg]
+        if len(axes) == 1:
+            return axes * (n - 1)
+        if len(axes) != n - 1:
+            raise ValueError(f"{n} views need {n - 1} tilt axes (one per view after the "
+                             f"first) or one for all; got {len(axes)}")
+        return axes
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -1,0 +1,194 @@
+"""Atoms that changed between two exposures (the beam rotates bonds, removes
+and adds atoms).
+
+After the identification, each atom's neighbourhood is compared across the
+two views.  An atom is flagged where the views disagree on what it is bonded
+to (a bond rotated), or where it is in one view only (gone, added, or moved
+too far to be identified):
+
+* **gone / added**: an atom well inside the overlap with no partner and no
+  atom of the other view within :data:`GONE_RADIUS_A` of where the map puts it
+  (an atom the identification merely missed has one there);
+* **moved**: a gone atom and an added atom within :data:`MOVED_RADIUS_A` of
+  each other are one atom that moved (paired by the least total distance, ties
+  to the pairing that keeps more bonds to matched neighbours);
+* **bonds changed**: an atom next to a moved, gone or added one whose bonded
+  neighbours, mapped through the pairing, are not the partner's bonded
+  neighbours — counted only where the two atoms are clearly bonded in one view
+  (< :data:`BONDED_A`) and clearly apart in the other (> :data:`APART_A`), so
+  that a bond the 2D network drops in projection (a steep slope, the neighbour
+  rules) is not a change.  A bond that differs with no atom moved, gone or
+  added next to it is not flagged: a local misfit of one 2D fit (0.3–0.45 Å at
+  a boundary core, measured on 128² px synthetic views) does that, a bond
+  rotation cannot (its two atoms move by 1 Å).
+
+A Stone–Wales rotation flags four atoms: the rotated pair and the two
+neighbours that swap partners.  Flagged atoms are left out of the 3D fit
+(each view keeps its own 2D positions of them as background).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from .identify import eligible_atoms
+
+__all__ = ["changed_atoms", "ChangedAtoms", "CHANGE_MARGIN_A"]
+
+GONE_RADIUS_A = 0.7     # the partner of a missed atom sits this close to its mapped place
+MOVED_RADIUS_A = 1.6    # a gone and an added atom this close are one atom that moved
+BONDED_A = 1.75         # clearly bonded in projection (graphene's bond: ≤ 1.42 Å)
+APART_A = 2.05          # clearly not bonded (the network's cut is 2 Å)
+CHANGE_MARGIN_A = 2.5   # atoms judged: this far inside both fields, so neighbours are seen
+
+
+class ChangedAtoms:
+    """The atoms flagged between view 1 and one other view.
+
+    Attributes
+    ----------
+    view : the other view's number (2, 3, …).
+    flagged1, flagged_k : (N1,), (Nk,) bool, flagged atoms of view 1 and of
+        the other view.
+    records : one dict per flagged atom: ``kind`` (``"bonds changed"``,
+        ``"moved"``, ``"gone"``, ``"added"``), ``view1_index`` and
+        ``view_index`` (2D indices, ``None`` where the atom is not there),
+        ``views`` (the two views that differ).
+    """
+
+    def __init__(self, view, flagged1, flagged_k, records):
+        self.view = int(view)
+        self.flagged1 = flagged1
+        self.flagged_k = flagged_k
+        self.records = records
+
+    @property
+    def n_flagged(self) -> int:
+        return len(self.records)
+
+
+def _neighbour_sets(net, n):
+    nb = [set() for _ in range(n)]
+    for a, b in np.asarray(net.bonds, int).reshape(-1, 2):
+        nb[a].add(int(b))
+        nb[b].add(int(a))
+    return nb
+
+
+def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, shift_A,
+                  fields, valid=(None, None), view=2,
+                  margin_A: float = CHANGE_MARGIN_A) -> ChangedAtoms:
+    """Atoms whose neighbourhood differs between view 1 and view ``view``.
+
+    Parameters
+    ----------
+    positions1, positions_k : (N1, 2), (Nk, 2) 2D positions (Å).
+    network1, network_k : their bond networks.
+    pairs : (M, 2) identified pairs ``(view-1 index, view-k index)``.
+    matrix, shift_A : the identification's affine map view 1 → view k.
+    fields : ``((shape1, pixel_size1), (shape_k, pixel_size_k))``.
+    valid : each view's valid-pixel map (masks), or None.
+    view : the other view's number, for the records.
+    margin_A : only atoms this far inside both fields (and from masks) are judged.
+
+    Returns
+    -------
+    ChangedAtoms
+    """
+    p1 = np.asarray(positions1, float).reshape(-1, 2)
+    pk = np.asarray(positions_k, float).reshape(-1, 2)
+    M, t = np.asarray(matrix, float), np.asarray(shift_A, float)
+    q1 = p1 @ M.T + t                               # view-1 atoms in view k
+    qk = (pk - t) @ np.linalg.inv(M).T              # view-k atoms in view 1
+    (sh1, P1), (shk, Pk) = fields
+    judged1 = (eligible_atoms(p1, P1, sh1, valid[0], margin_A)
+               & eligible_atoms(q1, Pk, shk, valid[1], margin_A))
+    judgedk = (eligible_atoms(pk, Pk, shk, valid[1], margin_A)
+               & eligible_atoms(qk, P1, sh1, valid[0], margin_A))
+    part1 = -np.ones(len(p1), int)
+    partk = -np.ones(len(pk), int)
+    pairs = np.asarray(pairs, int).reshape(-1, 2)
+    part1[pairs[:, 0]] = pairs[:, 1]
+    partk[pairs[:, 1]] = pairs[:, 0]
+    nb1 = _neighbour_sets(network1, len(p1))
+    nbk = _neighbour_sets(network_k, len(pk))
+
+    # gone and added: no partner, and nothing of the other view where it should be
+    d1, _ = cKDTree(pk).query(q1)
+    dk, _ = cKDTree(q1).query(pk)
+    gone = np.nonzero(judged1 & (part1 < 0) & (d1 > GONE_RADIUS_A))[0]
+    added = np.nonzero(judgedk & (partk < 0) & (dk > GONE_RADIUS_A))[0]
+    kind1, kindk = {}, {}
+    if len(gone) and len(added):
+        # moved atoms: least total distance, ties to more bonds kept to matched neighbours
+        D = np.linalg.norm(q1[gone][:, None, :] - pk[added][None, :, :], axis=-1)
+        shared = np.array([[sum(part1[b] in nbk[c] for b in nb1[g] if part1[b] >= 0)
+                            for c in added] for g in gone], float)
+        cost = np.where(D < MOVED_RADIUS_A, D - 0.05 * shared, 1e6)
+        rows, cols = linear_sum_assignment(cost)
+        for i, j in zip(rows, cols):
+            if cost[i, j] < 1e5:
+                g, c = gone[i], added[j]
+                part1[g], partk[c] = c, g
+                kind1[int(g)] = kindk[int(c)] = "moved"
+    for g in gone:
+        kind1.setdefault(int(g), "gone")
+    for c in added:
+        kindk.setdefault(int(c), "added")
+
+    # bonds changed: a neighbour in one view that is clearly not one in the other
+    def differs(a):
+        b = part1[a]
+        for n in nb1[a]:
+            m = part1[n]
+            if m >= 0 and m not in nbk[b] and np.linalg.norm(pk[m] - pk[b]) > APART_A \
+                    and np.linalg.norm(p1[n] - p1[a]) < BONDED_A:
+                return True
+        for m in nbk[b]:
+            n = partk[m]
+            if n >= 0 and n not in nb1[a] and np.linalg.norm(p1[n] - p1[a]) > APART_A \
+                    and np.linalg.norm(pk[m] - pk[b]) < BONDED_A:
+                return True
+        return False
+
+    # judged next to the atoms that moved: bonded to one in either view
+    near = set()
+    for g, kind in kind1.items():
+        if kind == "moved":
+            near |= nb1[g] | {partk[m] for m in nbk[part1[g]] if partk[m] >= 0}
+    for a in sorted(near):
+        if judged1[a] and part1[a] >= 0 and int(a) not in kind1 and differs(a):
+            kind1[int(a)] = "bonds changed"
+            kindk.setdefault(int(part1[a]), "bonds changed")
+    # a gone or added atom's bonded neighbours lost or gained a bond
+    for g, kind in list(kind1.items()):
+        if kind == "gone":
+            for n in nb1[g]:
+                if judged1[n] and part1[n] >= 0 and int(n) not in kind1:
+                    kind1[int(n)] = "bonds changed"
+                    kindk.setdefault(int(part1[n]), "bonds changed")
+    for c, kind in list(kindk.items()):
+        if kind == "added":
+            for m in nbk[c]:
+                if judgedk[m] and partk[m] >= 0 and int(m) not in kindk:
+                    kindk[int(m)] = "bonds changed"
+                    kind1.setdefault(int(partk[m]), "bonds changed")
+
+    records = []
+    seen_k = set()
+    for a, kind in sorted(kind1.items()):
+        b = int(part1[a]) if part1[a] >= 0 else None
+        if b is not None:
+            seen_k.add(b)
+        records.append(dict(kind=kind, view1_index=a, view_index=b, views=[1, int(view)]))
+    for c, kind in sorted(kindk.items()):
+        if c not in seen_k:
+            records.append(dict(kind=kind, view1_index=None, view_index=c,
+                                views=[1, int(view)]))
+    f1 = np.zeros(len(p1), bool)
+    fk = np.zeros(len(pk), bool)
+    f1[list(kind1)] = True
+    fk[list(kindk)] = True
+    return ChangedAtoms(view, f1, fk, records)

@@ -1,0 +1,205 @@
+"""Issue 12: more than two views in one 3D model, and atoms that changed
+between the exposures.
+
+Synthetic views of the bundled sample's structure (LCBOP-relaxed, kinked
+θ = 21.8° boundary with a Stone–Wales defect), 128² px at 0.156 Å/px, at 0°,
++20° and −15° about axes at 80° and 60°, each re-found rotated, magnified and
+shifted.  Accuracy is judged against the Cramér–Rao limit of the same views at
+the truth (``compare.noise_limit_3d``), as in ``tests/test_acceptance_3d.py``.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from napari_grain3d.cli import main
+from napari_grain3d.core.compare import deviation_3d, noise_limit_3d, truth_for_model
+from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
+from napari_grain3d.core.pipeline import reconstruct_views
+from napari_grain3d.core.reconstruct import (ReconstructionError, ReconstructSettings,
+                                             reconstruct_3d, reconstruct_3d_views)
+from napari_grain3d.core.samples import SAMPLE_PROBE, _sample_structure, sample_views
+from napari_grain3d.core.simulate import synthetic_view
+from napari_grain3d.core.structures import add_stone_wales
+from napari_grain3d.core.types import Aberrations, ProbeParams, ViewGeometry
+
+TILTS = (0.0, 20.0, -15.0)
+AXES = (80.0, 60.0)
+N_PX, FOV = 128, 20.0
+START = FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=1.0e4)), seed=1)
+
+
+def true_geometry(sv):
+    p = sv.params
+    return ViewGeometry(p["tilt_deg"], p["axis_deg"], p["rotation_deg"], p["scale"],
+                        tuple(p["shift_A"]))
+
+
+@pytest.fixture(scope="module")
+def three():
+    svs = sample_views(TILTS, AXES, size_px=N_PX, fov_A=FOV)
+    return svs, [fit_atoms_2d(sv.view, START) for sv in svs]
+
+
+def scored(m3, svs, models):
+    st = svs[0].structure
+    truth, ok = truth_for_model(m3, models[0].positions, st.positions, TILTS[0], AXES[0])
+    dev = deviation_3d(m3.positions[ok], truth[ok])
+    lim = noise_limit_3d(svs, truth[ok], [true_geometry(sv) for sv in svs])
+    return dev, lim, ok
+
+
+def test_three_views_are_as_accurate_as_their_limit_and_beat_two(three):
+    svs, models = three
+    n = 3
+    m2 = reconstruct_3d_views([sv.view for sv in svs[:2]], models[:2],
+                              tilts_deg=TILTS[:2], axes_deg=AXES[:1])
+    m3 = reconstruct_3d_views([sv.view for sv in svs], models, tilts_deg=TILTS, axes_deg=AXES)
+    assert m3.indices.shape == (m3.n_atoms, n) and m3.n_views == n
+    assert (m3.indices[:, 0] >= 0).all() and ((m3.indices[:, 1:] >= 0).sum(axis=1) >= 1).all()
+    dev2, lim2, _ = scored(m2, svs[:2], models[:2])
+    dev3, lim3, ok3 = scored(m3, svs, models)
+    assert ok3.mean() > 0.97
+    for dev, lim in ((dev2, lim2), (dev3, lim3)):
+        assert dev["mean_out_of_plane_A"] <= 1.15 * lim["mean_out_of_plane_A"]
+        assert dev["mean_in_plane_A"] <= 1.15 * lim["mean_in_plane_A"]
+    # a third view at −15° (the other side) shrinks the height limit and the model's σz
+    assert lim3["mean_out_of_plane_A"] < 0.8 * lim2["mean_out_of_plane_A"]
+    assert np.median(m3.uncertainties[:, 2]) < 0.8 * np.median(m2.uncertainties[:, 2])
+    # every view's geometry is refined: view 3's rotation, scale and shift
+    g3, t3 = m3.geometries[2], true_geometry(svs[2])
+    assert abs(g3.rotation_deg - t3.rotation_deg) < 0.3
+    assert abs(g3.scale - t3.scale) < 0.005
+    assert abs(g3.tilt_deg - TILTS[2]) < 1.0 and abs(g3.axis_deg - AXES[1]) < 2.0
+    for k in (1, 2, 3):
+        assert m3.residuals[f"view{k}"]["position_chi2_per_coord"] < 2.0
+    assert m3.params["changed_atoms"] == []
+
+
+def test_two_views_through_the_many_view_call_are_todays(three):
+    svs, models = three
+    a = reconstruct_3d(svs[0].view, models[0], svs[1].view, models[1], tilt1_deg=0,
+                       tilt2_deg=20, axis_deg=80)
+    b = reconstruct_3d_views([sv.view for sv in svs[:2]], models[:2],
+                             ReconstructSettings(tilt1_deg=0, tilt2_deg=20, axis_deg=80))
+    assert np.array_equal(a.positions, b.positions)
+    assert np.array_equal(a.indices, np.c_[a.index1, a.index2])
+
+
+def test_pipeline_writes_every_view(three, tmp_path):
+    from ase.io import read
+
+    from napari_grain3d.core.io import write_reconstruction
+
+    svs, models = three
+    rec = reconstruct_views([sv.view for sv in svs], tilts_deg=TILTS, axes_deg=AXES,
+                            models=models)
+    assert len(rec.views) == len(rec.models) == 3
+    paths = write_reconstruction(rec, tmp_path)
+    for k in (1, 2, 3):
+        assert (tmp_path / f"atoms_view{k}.csv").exists()
+        assert (tmp_path / f"mask_view{k}.npy").exists()
+    rep = json.loads(paths["report"].read_text())
+    assert [v["view"] for v in rep["views"]] == [1, 2, 3]
+    for v in rep["views"]:
+        assert v["residuals"]["position_rms_A"] < 0.2
+        assert v["geometry"]["tilt_deg"] == pytest.approx(TILTS[v["view"] - 1], abs=1.0)
+    atoms = read(tmp_path / "model.extxyz")
+    assert "index_view3" in atoms.arrays and atoms.info["tilt3_deg"] == pytest.approx(-15, abs=1)
+
+
+def test_many_view_arguments_must_agree(tmp_path, capsys):
+    for k in (1, 2, 3):
+        np.save(tmp_path / f"v{k}.npy", np.ones((64, 64)))
+    base = ["reconstruct", *(str(tmp_path / f"v{k}.npy") for k in (1, 2, 3)),
+            "--pixel-size", "0.156", "-o", str(tmp_path / "out"), "-q"]
+    for extra, msg in ((["--tilt-axis", "80"], "--tilts"),
+                       (["--tilts", "0,20", "--tilt-axis", "80"], "one tilt per image"),
+                       (["--tilts", "0,20,x", "--tilt-axis", "80"], "numbers"),
+                       (["--tilts", "0,20,-15", "--tilt-axes", "80,60,50"], "one axis per"),
+                       (["--tilts", "0,20,-15"], "tilt axis is missing"),
+                       (["--tilts", "0,20,-15", "--tilt-axis", "80", "--masks", "auto"],
+                        "--masks")):
+        assert main(base + extra) == 2
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(ValueError, match="3 views but 2 tilts"):
+        ReconstructSettings(tilts_deg=(0, 20)).view_tilts(3)
+    with pytest.raises(ValueError, match="parallax"):
+        ReconstructSettings(tilts_deg=(0, 20, 0.5), axes_deg=(80,))
+
+
+def test_cli_three_views(tmp_path):
+    svs = sample_views(TILTS, AXES, size_px=96, fov_A=15.0, seed=5)
+    for k, sv in enumerate(svs, 1):
+        np.save(tmp_path / f"v{k}.npy", sv.view.image)
+    out = tmp_path / "out"
+    rc = main(["reconstruct", *(str(tmp_path / f"v{k}.npy") for k in (1, 2, 3)),
+               "--pixel-size", str(svs[0].view.pixel_size), "--tilts", "0,20,-15",
+               "--tilt-axes", "80,60", "-o", str(out), "-q"])
+    assert rc == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert len(rep["views"]) == 3 and rep["n_atoms"] > 60
+    assert rep["params"]["reconstruct"]["tilts_deg"] == [0.0, 20.0, -15.0]
+    assert {"fit2d_view1", "fit2d_view2", "fit2d_view3"} <= set(rep["params"])
+
+
+# --------------------------------------------------------------------------
+# a Stone–Wales rotation between the two exposures
+
+
+@pytest.fixture(scope="module")
+def sw_change():
+    st = _sample_structure(21.8, 10.0, FOV)
+    # a bond in the right-hand grain, 3.5 Å from the boundary, well inside both fields
+    # (view 2 is shifted by (2, −3) Å) and away from the shipped defect
+    centre = (st.info["boundary_x"] + 3.5, FOV / 2 + 1.5)
+    st2 = add_stone_wales(st, centre=centre)
+    rotated = np.nonzero(np.linalg.norm(st2.positions - st.positions, axis=1) > 0.1)[0]
+    kw = dict(shape=(N_PX, N_PX), pixel_size=FOV / N_PX, probe=SAMPLE_PROBE, axis_deg=80.0,
+              peak_counts=15.0, background=3.0)
+    v1 = synthetic_view(st, tilt_deg=0.0, seed=21, **kw)
+    g2 = dict(tilt_deg=20.0, shift_A=(2.0, -3.0), rotation_deg=3.0, scale=1.01, seed=22)
+    v2_same = synthetic_view(st, **g2, **kw)
+    v2_changed = synthetic_view(st2, **g2, **kw)
+    fits = [fit_atoms_2d(v.view, START) for v in (v1, v2_same, v2_changed)]
+    return st, st2, rotated, (v1, v2_same, v2_changed), fits
+
+
+def test_stone_wales_between_exposures_flags_its_four_atoms(sw_change):
+    from scipy.spatial import cKDTree
+
+    st, st2, rotated, (v1, v2s, v2c), (f1, f2s, f2c) = sw_change
+    same = reconstruct_3d(v1.view, f1, v2s.view, f2s, tilt1_deg=0, tilt2_deg=20, axis_deg=80)
+    changed = reconstruct_3d(v1.view, f1, v2c.view, f2c, tilt1_deg=0, tilt2_deg=20,
+                             axis_deg=80)
+    assert same.params["changed_atoms"] == []
+    flags = changed.params["changed_atoms"]
+    assert len(flags) == 4, flags
+    assert all(r["views_differ"] == [1, 2] for r in flags)
+    assert any("differ between the exposures" in w for w in changed.warnings)
+    # the structure's atom of each flagged view-1 atom (B1 = 0: x, y as in view 1)
+    xy = st.positions[:, :2]
+    tree = cKDTree(xy)
+    flagged = sorted(int(tree.query(f1.positions[r["index_view1"]])[1]) for r in flags)
+    assert set(rotated) <= set(flagged)
+    # the other two: a neighbour of each rotated atom (the two that swap partners)
+    others = set(flagged) - set(rotated)
+    assert len(others) == 2
+    for a in rotated:
+        assert len(others & (set(tree.query_ball_point(xy[a], 1.6)) - {a})) == 1
+    # the flagged atoms are not in the model; the rest is as accurate as without the change
+    in_model = {int(tree.query(f1.positions[i])[1]) for i in changed.index1 if i >= 0}
+    assert not (set(flagged) & in_model)
+    geometry = [ViewGeometry(0.0, 80.0), ViewGeometry(20.0, 80.0, 3.0, 1.01, (2.0, -3.0))]
+    ratios = []
+    for m3 in (same, changed):
+        truth, ok = truth_for_model(m3, f1.positions, st.positions, 0.0, 80.0)
+        ok &= cKDTree(xy[flagged]).query(truth[:, :2])[0] > 3.0     # the rest
+        dev = deviation_3d(m3.positions[ok], truth[ok])
+        lim = noise_limit_3d([v1, v2s], truth[ok], geometry)
+        assert dev["mean_out_of_plane_A"] <= 1.15 * lim["mean_out_of_plane_A"]
+        assert dev["mean_in_plane_A"] <= 1.15 * lim["mean_in_plane_A"]
+        ratios.append(dev["mean_out_of_plane_A"] / lim["mean_out_of_plane_A"])
+    assert ratios[1] <= ratios[0] + 0.1
