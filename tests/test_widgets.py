@@ -286,3 +286,79 @@ def test_relax_button_adds_the_relaxed_layer_on_the_model_colour_scale(
     aw.supercell.value = "72"
     aw.relax()
     assert "WIDTHxHEIGHT" in aw.status.value
+
+
+def test_three_views_through_the_widgets(make_napari_viewer, qtbot):
+    """The Views dock with three views: fitted, identified and reconstructed into
+    one model that every view feeds."""
+    from napari_grain3d.core.samples import sample_views
+
+    viewer = make_napari_viewer()
+    w = dock_all(viewer)
+    svs = sample_views((0.0, 20.0, -15.0), (80.0, 60.0), size_px=96, fov_A=15.0, seed=5)
+    vw = w[ViewsWidget]
+    vw.n_views.value = 3
+    assert not vw.image[3].native.isHidden() and not vw.axis_k[3].native.isHidden()
+    assert vw.image[4].native.isHidden()                  # only as many rows as views
+    for k, sv in enumerate(svs, 1):
+        P = sv.view.pixel_size
+        viewer.add_image(sv.view.image, name=f"img{k}", scale=(P, P),
+                         metadata={"tilt_deg": sv.view.tilt_deg})
+    for k in (1, 2, 3):
+        vw.image[k].value = f"img{k}"
+    vw.axis.value, vw.axis_k[3].value = 80.0, 60.0
+    vw.apply()
+    s = session(viewer)
+    assert s.view_numbers() == [1, 2, 3] and s.axes() == [80.0, 60.0]
+    assert "mask view 3" in viewer.layers
+    run_fit(qtbot, w)
+    assert all(s.models[k] is not None for k in (1, 2, 3))
+    nw = w[NetworkWidget]
+    nw.run()
+    assert "view 3:" in nw.status.value and "no atom changed" in nw.status.value
+    assert isinstance(s.identification, list) and len(s.identification) == 2
+    rw = w[ReconstructWidget]
+    rw.run()
+    wait(qtbot, rw)
+    m = s.model3d
+    assert m is not None and m.n_views == 3, rw.status.value
+    assert "from 3 views" in rw.status.value
+    assert "index_view3" in viewer.layers[ATOMS_3D].features.columns
+    # back to two views: view 3 is no longer used
+    vw.n_views.value = 2
+    vw.apply()
+    assert s.view_numbers() == [1, 2] and 3 not in s.views
+
+
+def test_changed_atoms_get_their_own_layers(make_napari_viewer):
+    """A Stone–Wales rotation between the exposures: the Network dock rings the
+    four atoms in each view and says so."""
+    from napari_grain3d.core.geometry import project
+    from napari_grain3d.core.structures import add_kink, add_stone_wales, grain_boundary
+
+    viewer = make_napari_viewer()
+    w = dock_all(viewer)
+    st = add_kink(grain_boundary(21.8, size=(46.0, 46.0)), 10.0)
+    st.positions[:, :2] -= 3.0
+    st2 = add_stone_wales(st, centre=(12.0, 28.0))
+    n_px, P = 256, 40.0 / 256
+    rng = np.random.default_rng(3)
+    for k, (s_k, tilt, shift) in enumerate(((st, 0.0, (0, 0)), (st2, 20.0, (1.5, -2.0))), 1):
+        viewer.add_image(rng.poisson(5.0, (n_px, n_px)).astype(float), name=f"img{k}",
+                         scale=(P, P),
+                         metadata={"tilt_deg": tilt, "axis_deg": 80.0})
+    vw = w[ViewsWidget]
+    vw.image[1].value, vw.image[2].value = "img1", "img2"
+    vw.apply()
+    for k, (s_k, tilt, shift) in enumerate(((st, 0.0, (0, 0)), (st2, 20.0, (1.5, -2.0))), 1):
+        xy = project(s_k.positions, tilt, 80.0, shift) + rng.normal(0, 0.03, (len(s_k), 2))
+        xy = xy[(xy > 0.5).all(axis=1) & (xy < 39.5).all(axis=1)]
+        viewer.add_points(xy[:, ::-1] / P, name=atoms_name(k), scale=(P, P))
+    nw = w[NetworkWidget]
+    nw.run()
+    assert "changed between the exposures" in nw.status.value, nw.status.value
+    assert "view 1 ↔ 2: 4 atoms" in nw.status.value
+    for k in (1, 2):
+        layer = viewer.layers[f"changed atoms view {k}"]
+        assert len(layer.data) == 4
+        assert viewer.layers[atoms_name(k)].features["changed"].sum() == 4

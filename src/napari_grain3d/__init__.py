@@ -1,4 +1,4 @@
-"""napari-grain3d: 3D structure of defective graphene from two tilted STEM images.
+"""napari-grain3d: 3D structure of defective graphene from two (or more) tilted STEM images.
 
 The public API is Qt-free: every stage is a plain function over the data
 classes below; the napari widgets and the ``grain3d`` command call the same
@@ -6,17 +6,19 @@ functions.
 """
 
 from .core.analysis import BoundaryReport, analyze_boundary
+from .core.changes import changed_atoms
 from .core.compare import deviation_3d, match_points
 from .core.fit2d import (FitSettings, Progress, fit_atoms_2d, fit_atoms_2d_paper,
                          iter_fit_atoms_2d, iter_fit_atoms_2d_paper)
 from .core.identify import Identification, IdentificationError, identify_atoms
 from .core.network import Network, bond_network
-from .core.pipeline import Reconstruction, iter_reconstruct_pair, reconstruct_pair
+from .core.pipeline import (Reconstruction, iter_reconstruct_pair, iter_reconstruct_views,
+                            reconstruct_pair, reconstruct_views)
 from .core.prepare import contamination_mask, high_pass, normalize
 from .core.probe import footprint_table, wavelength_A
 from .core.reconstruct import (ReconstructionError, ReconstructSettings, iter_reconstruct_3d,
-                               reconstruct_3d)
-from .core.samples import sample_grain_boundary, sample_pair
+                               iter_reconstruct_3d_views, reconstruct_3d, reconstruct_3d_views)
+from .core.samples import sample_grain_boundary, sample_pair, sample_views
 from .core.simulate import render, simulate_image, synthetic_view
 from .core.structures import (Structure, add_bump, add_kink, add_stone_wales, grain_boundary,
                               graphene)
@@ -47,6 +49,7 @@ __all__ = [
     "add_stone_wales",
     "analyze_boundary",
     "bond_network",
+    "changed_atoms",
     "contamination_mask",
     "deviation_3d",
     "fit_atoms_2d",
@@ -59,14 +62,19 @@ __all__ = [
     "iter_fit_atoms_2d",
     "iter_fit_atoms_2d_paper",
     "iter_reconstruct_3d",
+    "iter_reconstruct_3d_views",
     "iter_reconstruct_pair",
+    "iter_reconstruct_views",
     "match_points",
     "normalize",
     "reconstruct_3d",
+    "reconstruct_3d_views",
     "reconstruct_pair",
+    "reconstruct_views",
     "render",
     "sample_grain_boundary",
     "sample_pair",
+    "sample_views",
     "simulate_image",
     "synthetic_view",
     "wavelength_A",

@@ -187,11 +187,12 @@ def features3d(positions, uncertainties=None, bonds=None) -> pd.DataFrame:
 
 def points3d(model: Model3D) -> tuple[np.ndarray, pd.DataFrame]:
     """3D Points layer data ``(z, y, x)`` Å and its features: those of
-    :func:`features3d` (with the model's bonds) and each atom's row in the two
-    views' atoms (``index_view1``, ``index_view2``, −1 where a view lacks it)."""
+    :func:`features3d` (with the model's bonds) and each atom's row in every
+    view's atoms (``index_view1``, ``index_view2``, …, −1 where a view lacks it)."""
     r = model.positions
     feats = features3d(r, model.uncertainties, model.bonds)
-    feats["index_view1"], feats["index_view2"] = model.index1, model.index2
+    for k in range(model.n_views):
+        feats[f"index_view{k + 1}"] = model.indices[:, k]
     return r[:, ::-1].copy(), feats
 
 

@@ -32,9 +32,9 @@ def save_analysis(viewer, folder) -> Path:
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     info = {"format": "napari-grain3d analysis", "version": 1, "axis_deg": s.axis_deg,
-            "views": {}}
+            "axes_deg": {str(k): a for k, a in s.axes_deg.items()}, "views": {}}
     files = {}
-    for k in (1, 2):
+    for k in s.view_numbers():
         v = s.views[k]
         img = viewer.layers[v["layer"]].data
         files[f"view{k}.npy"] = _npy_bytes(img)
@@ -61,6 +61,7 @@ def save_analysis(viewer, folder) -> Path:
         files["model.extxyz"] = extxyz_text(s.model3d).encode()
         info["model3d"] = {"file": "model.extxyz", "geometry1": s.model3d.geometry1.to_dict(),
                            "geometry2": s.model3d.geometry2.to_dict(),
+                           "geometries": [g.to_dict() for g in s.model3d.geometries],
                            "residuals": s.model3d.residuals, "warnings": s.model3d.warnings}
     if s.report is not None:
         files["report.json"] = json.dumps(_jsonable(s.report.to_dict()), indent=2,
@@ -82,11 +83,12 @@ def read_analysis(folder) -> list:
     root = Path(folder)
     info = json.loads((root / MARKER).read_text())
     layers = []
-    for k in ("1", "2"):
+    axes = info.get("axes_deg", {})
+    for k in sorted(info["views"], key=int):
         v = info["views"][k]
         P = float(v["pixel_size"])
-        meta = {"pixel_size_A": P, "tilt_deg": v["tilt_deg"], "axis_deg": info["axis_deg"],
-                "grain3d_view": int(k)}
+        meta = {"pixel_size_A": P, "tilt_deg": v["tilt_deg"],
+                "axis_deg": axes.get(k, info["axis_deg"]), "grain3d_view": int(k)}
         image = np.load(root / v["image"])
         layers.append((image, {"name": v["layer"], "scale": (P, P), "metadata": meta},
                        "image"))

@@ -1,4 +1,4 @@
-"""What the dock widgets share for one viewer: the two views' settings, the
+"""What the dock widgets share for one viewer: the views' settings, the
 results of each stage, and the parameters remembered between sessions."""
 
 from __future__ import annotations
@@ -17,10 +17,12 @@ _SESSIONS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 @dataclass
 class Session:
     """The analysis of one viewer.  ``views[k]`` is None or a dict with the
-    image layer name, pixel size and tilt of view k (1, 2)."""
+    image layer name, pixel size and tilt of view k (1, 2, …); ``axis_deg`` is
+    view 2's tilt axis, ``axes_deg[k]`` that of a view k ≥ 3."""
 
     axis_deg: float = 0.0
     views: dict = field(default_factory=lambda: {1: None, 2: None})
+    axes_deg: dict = field(default_factory=dict)
     models: dict = field(default_factory=lambda: {1: None, 2: None})
     networks: dict = field(default_factory=lambda: {1: None, 2: None})
     identification: object = None
@@ -32,6 +34,18 @@ class Session:
     def view_layer_name(self, k):
         v = self.views.get(k)
         return None if v is None else v["layer"]
+
+    def view_numbers(self) -> list:
+        """The views set, 1, 2, … (at least two, set or not)."""
+        n = 2
+        while self.views.get(n + 1) is not None:
+            n += 1
+        return list(range(1, n + 1))
+
+    def axes(self) -> list:
+        """The tilt axis of each view after the first (degrees)."""
+        return [self.axis_deg if k == 2 else self.axes_deg.get(k, self.axis_deg)
+                for k in self.view_numbers()[1:]]
 
 
 def session(viewer) -> Session:
@@ -66,6 +80,10 @@ def residual_name(k):
 
 def bonds_name(k):
     return f"bonds view {k}"
+
+
+def changed_name(k):
+    return f"changed atoms view {k}"
 
 
 ATOMS_3D = "3D atoms"
@@ -103,12 +121,14 @@ def save_settings(section: str, values: dict) -> None:
         pass          # a read-only home must not break the analysis
 
 
-def current_views(viewer, which=(1, 2)):
-    """The :class:`View` s as they stand now: the chosen image layers, masks from
-    the mask Shapes layers (as drawn), pixel sizes and tilts from the Views dock."""
+def current_views(viewer, which=None):
+    """The :class:`View` s as they stand now (``which``: view numbers, default
+    every view set): the chosen image layers, masks from the mask Shapes layers
+    (as drawn), pixel sizes and tilts from the Views dock."""
     from ._layers import view_from_layers
 
     s = session(viewer)
+    which = s.view_numbers() if which is None else which
     out = {}
     for k in which:
         v = s.views.get(k)

@@ -55,8 +55,7 @@ class FitWidget(Container):
         self.viewer = napari_viewer
         self.session = session(napari_viewer)
         saved = load_settings("fit")
-        self.which = ComboBox(label="fit", choices=["both views", "view 1", "view 2"],
-                              value="both views")
+        self.which = ComboBox(label="fit", choices=self._which_choices, value="all views")
         self.seed = SpinBox(label="seed", min=0, max=2**31 - 1, value=saved.get("seed", 0))
         self.noise = ComboBox(label="noise", choices=["auto", "poisson", "gaussian"],
                               value=saved.get("noise", "auto"))
@@ -98,8 +97,17 @@ class FitWidget(Container):
                                         if self.background.value == "high-pass" else None),
                            fit_aberrations=self.fit_ab.value)
 
+    def _which_choices(self, _=None):
+        from .views import MAX_VIEWS
+
+        return ["all views"] + [f"view {k}" for k in range(1, MAX_VIEWS + 1)]
+
     def _views(self):
-        ks = {"both views": (1, 2), "view 1": (1,), "view 2": (2,)}[self.which.value]
+        w = self.which.value
+        ks = None if w == "all views" else (int(w.split()[1]),)
+        if ks and ks[0] not in self.session.view_numbers():
+            raise ValueError(f"there is no {w}: set it in the Views dock (views: "
+                             f"{len(self.session.view_numbers())})")
         return current_views(self.viewer, ks)
 
     def _edited(self, k):
@@ -140,7 +148,8 @@ class FitWidget(Container):
                               "C30": self.C30.value, "fit_ab": self.fit_ab.value})
         if self.background.value == "auto":
             # the CLI's decision, per view; masks and pixel sizes stay the Views dock's
-            s = {k: prepare_view(v, s, axis_deg=self.session.axis_deg, pixel_size_from="given",
+            axes = self.session.axes()
+            s = {k: prepare_view(v, s, axis_deg=axes[max(k - 2, 0)], pixel_size_from="given",
                                  mask="none", background="auto").settings
                  for k, v in views.items()}
         self._live = {k: ([], [], []) for k in views}
@@ -179,7 +188,7 @@ class FitWidget(Container):
     def _done(self, models):
         for k, m in models.items():
             self.show_model(k, m, self._views_running[k])
-        self.session.networks = {1: None, 2: None}
+        self.session.networks = {k: None for k in self.session.view_numbers()}
         self.session.identification = None
         show_info(self.status.value)
 

@@ -1,5 +1,6 @@
 """Dock 3, Network: bonds over each view, non-hexagonal rings highlighted,
-coordination in the features, and the atoms identified in both views."""
+coordination in the features, the atoms identified across the views, and
+the atoms that changed between the exposures (their own Points layer per view)."""
 
 from __future__ import annotations
 
@@ -8,14 +9,16 @@ import pandas as pd
 from magicgui.widgets import Container, PushButton
 from napari.utils.notifications import show_error, show_info
 
+from ..core.changes import changed_atoms
 from ..core.identify import eligible_atoms, identify_atoms, registration_text
 from ..core.network import bond_network
 from ._docking import mark_stage
 from ._layers import bond_vectors2d, network_features, positions_from_points, upsert
 from ._plots import wrapped_label
-from ._state import atoms_name, bonds_name, current_views, session
+from ._state import atoms_name, bonds_name, changed_name, current_views, session
 
 HEX, ODD, UNMATCHED = [1.0, 0.65, 0.0, 1.0], [1.0, 0.1, 0.3, 1.0], [0.4, 0.6, 1.0, 1.0]
+CHANGED = [1.0, 0.0, 1.0, 1.0]
 
 
 class NetworkWidget(Container):
@@ -35,29 +38,45 @@ class NetworkWidget(Container):
     def run(self, _=None):
         try:
             views = current_views(self.viewer)
+            ks = list(views)
             pos = {}
-            for k in (1, 2):
+            for k in ks:
                 if atoms_name(k) not in self.viewer.layers:
                     raise ValueError(f"no atoms for view {k}: fit atoms first")
                 pos[k] = positions_from_points(self.viewer.layers[atoms_name(k)],
                                                views[k].pixel_size)
-            nets = {k: bond_network(pos[k]) for k in (1, 2)}
+            nets = {k: bond_network(pos[k]) for k in ks}
             el = {k: eligible_atoms(pos[k], views[k].pixel_size, views[k].shape, views[k].valid)
-                  for k in (1, 2)}
+                  for k in ks}
             s = self.session
-            idn = identify_atoms(pos[1], pos[2], views[1].tilt_deg, views[2].tilt_deg,
-                                 s.axis_deg, nets[1], nets[2], el[1], el[2],
-                                 fields=[(views[k].shape, views[k].pixel_size) for k in (1, 2)])
+            axes = s.axes()
+            fields = {k: (views[k].shape, views[k].pixel_size) for k in ks}
+            idns = {k: identify_atoms(pos[1], pos[k], views[1].tilt_deg, views[k].tilt_deg,
+                                      axes[k - 2], nets[1], nets[k], el[1], el[k],
+                                      fields=[fields[1], fields[k]]) for k in ks[1:]}
         except ValueError as exc:
             self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return
+        changes = {k: changed_atoms(pos[1], pos[k], nets[1], nets[k], idn.pairs, idn.matrix,
+                                    idn.shift_A, [fields[1], fields[k]],
+                                    (views[1].valid, views[k].valid), view=k)
+                   for k, idn in idns.items()}
         s.networks = nets
-        s.identification = idn
-        partner = {1: -np.ones(len(pos[1]), int), 2: -np.ones(len(pos[2]), int)}
-        partner[1][idn.pairs[:, 0]] = idn.pairs[:, 1]
-        partner[2][idn.pairs[:, 1]] = idn.pairs[:, 0]
-        for k in (1, 2):
+        # the reconstruction dock takes these as they are (view 1 with each other view)
+        s.identification = idns[2] if len(ks) == 2 else [idns[k] for k in ks[1:]]
+        partner = {k: -np.ones(len(pos[k]), int) for k in ks}
+        flagged = {k: np.zeros(len(pos[k]), bool) for k in ks}
+        for k, idn in idns.items():
+            if k == 2:      # view 1's partner column: its view-2 atom
+                partner[1][idn.pairs[:, 0]] = idn.pairs[:, 1]
+            else:           # seen in a later view only
+                free = partner[1][idn.pairs[:, 0]] < 0
+                partner[1][idn.pairs[free, 0]] = -2
+            partner[k][idn.pairs[:, 1]] = idn.pairs[:, 0]
+            flagged[1] |= changes[k].flagged1
+            flagged[k] |= changes[k].flagged_k
+        for k in ks:
             net, P = nets[k], views[k].pixel_size
             layer = self.viewer.layers[atoms_name(k)]
             odd = net.non_hexagonal()
@@ -67,17 +86,39 @@ class NetworkWidget(Container):
             for col in nf.columns:
                 f[col] = nf[col].to_numpy()
             f["partner"] = partner[k]
+            f["changed"] = flagged[k]
             layer.features = f
             colour = np.where(odd[:, None], ODD, HEX)
-            colour[partner[k] < 0] = UNMATCHED
+            colour[partner[k] == -1] = UNMATCHED
             layer.face_color = colour
             upsert(self.viewer, bonds_name(k), "vectors", bond_vectors2d(pos[k], net.bonds, P),
                    scale=(P, P), edge_width=0.15 / P, edge_color="white", vector_style="line",
                    opacity=0.7)
-        self.status.value = (f"rings view 1 {nets[1].ring_size_counts()}; "
-                             f"{idn.n_pairs} atoms identified ({idn.matched_fraction:.1%} of "
-                             f"the overlap), {len(idn.unmatched1)} / {len(idn.unmatched2)} "
-                             f"unmatched (blue). Non-hexagonal ring atoms in red.\n"
-                             f"{registration_text(idn)}"
-                             + ("".join(f"\n⚠ {w}" for w in idn.warnings)))
-        show_info(f"{idn.n_pairs} atoms identified in both views")
+            xy = pos[k][flagged[k]]
+            if flagged[k].any() or changed_name(k) in self.viewer.layers:
+                upsert(self.viewer, changed_name(k), "points", xy[:, ::-1] / P, scale=(P, P),
+                       symbol="ring", size=1.6 / P, face_color="transparent",
+                       border_color=CHANGED, border_width=0.15)
+        idn = idns[2]
+        lines = [f"rings view 1 {nets[1].ring_size_counts()}; "
+                 f"{idn.n_pairs} atoms identified ({idn.matched_fraction:.1%} of "
+                 f"the overlap), {len(idn.unmatched1)} / {len(idn.unmatched2)} "
+                 f"unmatched (blue). Non-hexagonal ring atoms in red."]
+        for k in ks[2:]:
+            lines.append(f"view {k}: {idns[k].n_pairs} atoms identified with view 1 "
+                         f"({idns[k].matched_fraction:.1%} of the overlap)")
+        n_changed = {k: ch.n_flagged for k, ch in changes.items()}
+        if any(n_changed.values()):
+            lines.append("changed between the exposures (left out of the 3D fit; rings on "
+                         "'changed atoms view k'): "
+                         + ", ".join(f"view 1 ↔ {k}: {n} atoms ("
+                                     + ", ".join(sorted({r['kind'] for r in changes[k].records}))
+                                     + ")" for k, n in n_changed.items() if n))
+        else:
+            lines.append("no atom changed between the exposures (bonds, rings and atoms "
+                         "agree across the views)")
+        lines.append(registration_text(idn))
+        warn = [w for i in idns.values() for w in i.warnings]
+        self.status.value = "\n".join(lines) + "".join(f"\n⚠ {w}" for w in warn)
+        show_info(f"{idn.n_pairs} atoms identified in both views" if len(ks) == 2 else
+                  f"atoms identified across {len(ks)} views")

@@ -7,7 +7,7 @@ import numpy as np
 from magicgui.widgets import CheckBox, ComboBox, Container, FloatSpinBox, PushButton
 from napari.utils.notifications import show_error, show_info
 
-from ..core.reconstruct import iter_reconstruct_3d
+from ..core.reconstruct import iter_reconstruct_3d_views
 from ._docking import mark_stage
 from ._layers import bond_vectors3d, points3d, points_edited, upsert
 from ._plots import PlotCanvas, plot_colorbar, plot_traces, wrapped_label
@@ -64,7 +64,7 @@ class ReconstructWidget(Container):
         s = self.session
         try:
             views = current_views(self.viewer)
-            for k in (1, 2):
+            for k in views:
                 m = s.models.get(k)
                 if m is None and atoms_name(k) in self.viewer.layers:
                     from ._project import model_from_layer
@@ -79,8 +79,12 @@ class ReconstructWidget(Container):
             self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
             return
-        kw = dict(tilt1_deg=views[1].tilt_deg, tilt2_deg=views[2].tilt_deg,
-                  axis_deg=s.axis_deg, tilt_gauge=self.gauge.value,
+        ks = list(views)
+        tilts = [views[k].tilt_deg for k in ks]
+        geometry = dict(tilt1_deg=tilts[0], tilt2_deg=tilts[1], axis_deg=s.axis_deg)
+        if len(ks) > 2:
+            geometry.update(tilts_deg=tuple(tilts), axes_deg=tuple(s.axes()))
+        kw = dict(**geometry, tilt_gauge=self.gauge.value,
                   image_phase=self.image_phase.value,
                   prior="bending" if self.prior.value else None,
                   tilt_accuracy_deg=float(self.tilt_accuracy.value),
@@ -93,8 +97,13 @@ class ReconstructWidget(Container):
         from ._worker import run_generator
 
         self.cancel_btn.enabled, self.run_btn.enabled = True, False
-        self.worker = run_generator(iter_reconstruct_3d, views[1], s.models[1], views[2],
-                                    s.models[2], None, s.identification, desc="3D reconstruction",
+        idn = s.identification      # the Network dock's: one (two views) or one per view ≥ 2
+        idns = (None if idn is None else list(idn) if isinstance(idn, list) else [idn])
+        if idns is not None and len(idns) != len(ks) - 1:
+            idns = None             # made for another number of views: identify again
+        self.worker = run_generator(iter_reconstruct_3d_views, [views[k] for k in ks],
+                                    [s.models[k] for k in ks], None, idns,
+                                    desc="3D reconstruction",
                                     on_yield=self._progress, on_return=self.show_model,
                                     on_done=self._finished, status=self.status, **kw)
 
@@ -127,7 +136,6 @@ class ReconstructWidget(Container):
                 ly.visible = False
         self.viewer.dims.ndisplay = 3
         self.viewer.reset_view()
-        g = m.geometry2
         sl, add = m.params.get("sample_slope"), m.params.get("added_atoms")
         extra = ""
         if sl:
@@ -135,8 +143,13 @@ class ReconstructWidget(Container):
                       + ("" if sl["measured"] else " assumed"))
         if add and add["n_added"]:
             extra += f"; {add['n_added']} atoms added in 3D"
-        self.status.value = (f"{m.n_atoms} atoms; tilt {g.tilt_deg:.2f}°, axis "
-                             f"{g.axis_deg:.2f}°, z {lo:.2f} … {hi:.2f} Å (colour)" + extra
+        ch = m.params.get("changed_atoms") or []
+        if ch:
+            extra += f"; {len(ch)} atoms changed between the exposures, left out"
+        tilts = ", ".join(f"{g.tilt_deg:.2f}°" for g in m.geometries[1:])
+        axes = ", ".join(f"{g.axis_deg:.2f}°" for g in m.geometries[1:])
+        self.status.value = (f"{m.n_atoms} atoms from {m.n_views} views; tilt {tilts}, axis "
+                             f"{axes}, z {lo:.2f} … {hi:.2f} Å (colour)" + extra
                              + "".join(f"\n⚠ {w}" for w in m.warnings))
         plot_traces(self.plot, [m.trace1, m.trace2], "phase 1 (positions), phase 2 (images)")
         plot_colorbar(self.colorbar, lo, hi)

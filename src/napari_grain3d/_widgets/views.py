@@ -1,11 +1,11 @@
-"""Dock 1, Views: the two images, their pixel sizes, tilts and axis; a Shapes
-layer per view for contamination masks (with a suggestion from the image, as
-editable polygons); the pixel size checked on graphene's lattice; a high-pass
-preview."""
+"""Dock 1, Views: the images (two, or as many as the user picks), their pixel
+sizes, tilts and axes; a Shapes layer per view for contamination masks (with a
+suggestion from the image, as editable polygons); the pixel size checked on
+graphene's lattice; a high-pass preview."""
 
 from __future__ import annotations
 
-from magicgui.widgets import ComboBox, Container, FloatSpinBox, PushButton
+from magicgui.widgets import ComboBox, Container, FloatSpinBox, PushButton, SpinBox
 from napari.utils.notifications import show_error, show_info
 
 import numpy as np
@@ -18,8 +18,12 @@ from ._plots import wrapped_label
 from ._state import load_settings, mask_layer, mask_name, save_settings, session
 
 
+MAX_VIEWS = 6
+_DEFAULT_TILTS = {1: 0.0, 2: 20.0, 3: -15.0, 4: 10.0, 5: -10.0, 6: 5.0}
+
+
 class ViewsWidget(Container):
-    """Pick the two Image layers and say how they were taken."""
+    """Pick the Image layers (two, or more) and say how they were taken."""
 
     def __init__(self, napari_viewer):
         super().__init__(labels=True)
@@ -29,9 +33,13 @@ class ViewsWidget(Container):
         self.image = {}
         self.pixel = {}
         self.tilt = {}
+        self.axis_k = {}            # the tilt axis of a view k ≥ 3 (view 2's is self.axis)
         self.pixel_source = {}      # where each pixel size came from (shown under it)
-        self._filled = {1: None, 2: None}   # the value last filled in from a layer
-        for k in (1, 2):
+        self._filled = {k: None for k in range(1, MAX_VIEWS + 1)}   # last filled from a layer
+        self.n_views = SpinBox(label="views", min=2, max=MAX_VIEWS,
+                               value=int(saved.get("n_views", 2)),
+                               tooltip="how many images of the same area, at different tilts")
+        for k in range(1, MAX_VIEWS + 1):
             self.image[k] = ComboBox(label=f"view {k} image", choices=self._image_names)
             self.pixel[k] = FloatSpinBox(label=f"pixel size {k} (Å)", min=0.0, max=10.0,
                                          step=1e-6, value=0.0)
@@ -39,11 +47,15 @@ class ViewsWidget(Container):
             self.pixel_source[k].label = ""
             self.pixel_source[k].value = "pixel size: not known from the layer; type it in"
             self.tilt[k] = FloatSpinBox(label=f"tilt {k} (°)", min=-80.0, max=80.0, step=0.1,
-                                        value=saved.get(f"tilt{k}", 0.0 if k == 1 else 20.0))
+                                        value=saved.get(f"tilt{k}", _DEFAULT_TILTS[k]))
             self.image[k].changed.connect(lambda _=None, k=k: self._fill_from_layer(k))
             self.pixel[k].changed.connect(lambda _=None, k=k: self._pixel_typed(k))
         self.axis = FloatSpinBox(label="tilt axis (°)", min=-360.0, max=360.0, step=0.1,
                                  value=saved.get("axis", 0.0))
+        for k in range(3, MAX_VIEWS + 1):
+            self.axis_k[k] = FloatSpinBox(label=f"tilt axis {k} (°)", min=-360.0, max=360.0,
+                                          step=0.1, value=saved.get(f"axis{k}",
+                                                                    self.axis.value))
         self.sigma = FloatSpinBox(label="high-pass σ (Å)", min=0.0, max=50.0, step=0.5,
                                   value=saved.get("high_pass", 2.0))
         self.apply_btn = PushButton(text="Use these views (adds mask layers)")
@@ -55,15 +67,32 @@ class ViewsWidget(Container):
         self.preview_btn.changed.connect(self.preview)
         self.suggest_btn.changed.connect(self.suggest_masks)
         self.lattice_btn.changed.connect(self.check_lattice)
-        self.extend([self.image[1], self.pixel[1], self.pixel_source[1], self.tilt[1],
-                     self.image[2], self.pixel[2], self.pixel_source[2],
-                     self.tilt[2], self.axis, self.apply_btn, self.lattice_btn,
-                     self.suggest_btn, self.sigma, self.preview_btn])
+        rows = [self.n_views, self.image[1], self.pixel[1], self.pixel_source[1], self.tilt[1],
+                self.image[2], self.pixel[2], self.pixel_source[2], self.tilt[2], self.axis]
+        for k in range(3, MAX_VIEWS + 1):
+            rows += [self.image[k], self.pixel[k], self.pixel_source[k], self.tilt[k],
+                     self.axis_k[k]]
+        self.extend(rows + [self.apply_btn, self.lattice_btn, self.suggest_btn, self.sigma,
+                            self.preview_btn])
         self.native.layout().addWidget(self.status.native)
+        self.n_views.changed.connect(self._show_rows)
         napari_viewer.layers.events.inserted.connect(self._refresh)
         napari_viewer.layers.events.removed.connect(self._refresh)
+        self._show_rows()
         self._refresh()
         mark_stage(self, 1)   # tabs with the other stages once docked
+
+    def _ks(self):
+        """The view numbers in use: 1 … the number of views picked."""
+        return range(1, int(self.n_views.value) + 1)
+
+    def _show_rows(self, _=None):
+        n = int(self.n_views.value)
+        for k in range(3, MAX_VIEWS + 1):
+            for w in (self.image[k], self.pixel[k], self.pixel_source[k], self.tilt[k],
+                      self.axis_k[k]):
+                w.visible = k <= n
+        self._refresh()
 
     def _image_names(self, _=None):
         from napari.layers import Image, Labels
@@ -78,12 +107,18 @@ class ViewsWidget(Container):
                                                                "high-pass"))]
 
     def _refresh(self, _=None):
-        for k in (1, 2):
+        ks = list(self._ks())
+        for k in ks:
             self.image[k].reset_choices()
         names = self._image_names()
-        if len(names) >= 2 and self.image[1].value == self.image[2].value:
-            self.image[2].value = names[1]
-        for k in (1, 2):
+        # distinct layers by default: each view after the first takes the next unused one
+        for k in ks[1:]:
+            used = [self.image[j].value for j in range(1, k)]
+            if self.image[k].value in used:
+                free = [nm for nm in names if nm not in used]
+                if free:
+                    self.image[k].value = free[0]
+        for k in ks:
             self._fill_from_layer(k)
 
     def _fill_from_layer(self, k):
@@ -114,7 +149,7 @@ class ViewsWidget(Container):
         if "tilt_deg" in meta:
             self.tilt[k].value = float(meta["tilt_deg"])
         if "axis_deg" in meta:
-            self.axis.value = float(meta["axis_deg"])
+            (self.axis if k <= 2 else self.axis_k[k]).value = float(meta["axis_deg"])
 
     def _pixel_typed(self, k):
         """Say so when the pixel size is no longer the one filled in from the layer."""
@@ -125,9 +160,9 @@ class ViewsWidget(Container):
             self.pixel[k].tooltip = text
 
     def views(self):
-        """The two :class:`View` s as typed in (masks from the Shapes layers)."""
+        """The :class:`View` s as typed in (masks from the Shapes layers)."""
         out = {}
-        for k in (1, 2):
+        for k in self._ks():
             name = self.image[k].value
             if not name:
                 raise ValueError(f"pick an image layer for view {k}")
@@ -137,8 +172,13 @@ class ViewsWidget(Container):
             out[k] = view_from_layers(self.viewer.layers[name], self.pixel[k].value,
                                       self.tilt[k].value, mask_layer(self.viewer, k),
                                       name=f"view {k}")
-        if self.image[1].value == self.image[2].value:
-            raise ValueError("views 1 and 2 are the same layer: pick the two images")
+        names = [self.image[k].value for k in self._ks()]
+        for k, nm in enumerate(names[1:], 2):
+            if nm in names[:k - 1]:
+                j = names.index(nm) + 1
+                raise ValueError(f"views {j} and {k} are the same layer: pick "
+                                 + ("the two images" if len(names) == 2 else
+                                    f"{len(names)} different images"))
         return out
 
     def apply(self, _=None):
@@ -161,11 +201,20 @@ class ViewsWidget(Container):
                 # a new mask layer starts with the suggestion (the CLI's --mask auto)
                 self._mask_layer(k, v.pixel_size)
                 said.append(self._suggest(k, v))
+        for k in [k for k in s.views if k > len(views)]:   # beyond the number picked
+            del s.views[k]
         s.axis_deg = self.axis.value
-        save_settings("views", {"tilt1": self.tilt[1].value, "tilt2": self.tilt[2].value,
-                                "axis": self.axis.value, "high_pass": self.sigma.value})
-        self.status.value = (f"views set: tilts {self.tilt[1].value:g}° / "
-                             f"{self.tilt[2].value:g}°, axis {self.axis.value:g}°; "
+        s.axes_deg = {k: self.axis_k[k].value for k in self._ks() if k >= 3}
+        ks = list(self._ks())
+        save_settings("views", {"n_views": len(ks),
+                                **{f"tilt{k}": self.tilt[k].value for k in ks},
+                                "axis": self.axis.value,
+                                **{f"axis{k}": self.axis_k[k].value for k in ks if k >= 3},
+                                "high_pass": self.sigma.value})
+        tilts = " / ".join(f"{self.tilt[k].value:g}°" for k in ks)
+        axes = ", ".join([f"{self.axis.value:g}°"] + [f"{self.axis_k[k].value:g}°"
+                                                      for k in ks if k >= 3])
+        self.status.value = (f"views set: tilts {tilts}, axis {axes}; "
                              + ("suggested contamination: " + "; ".join(said) + "; "
                                 if said else "")
                              + "edit or draw contamination on the mask layers")
@@ -227,7 +276,8 @@ class ViewsWidget(Container):
             return
         said = []
         for k, v in views.items():
-            cal = measure_lattice(v.image, v.pixel_size, v.tilt_deg, self.axis.value,
+            axis = self.axis.value if k <= 2 else self.axis_k[k].value
+            cal = measure_lattice(v.image, v.pixel_size, v.tilt_deg, axis,
                                   mask=v.mask)
             P, why = choose_pixel_size(cal)
             if P != v.pixel_size:
