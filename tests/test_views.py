@@ -203,3 +203,52 @@ def test_stone_wales_between_exposures_flags_its_four_atoms(sw_change):
         assert dev["mean_in_plane_A"] <= 1.15 * lim["mean_in_plane_A"]
         ratios.append(dev["mean_out_of_plane_A"] / lim["mean_out_of_plane_A"])
     assert ratios[1] <= ratios[0] + 0.1
+
+
+@pytest.mark.parametrize("change, n_flagged, kinds", [
+    ("none", 0, set()),
+    ("stone-wales", 4, {"moved", "bonds changed"}),
+    ("vacancy made", 4, {"gone", "bonds changed"}),
+    ("vacancy filled", 4, {"added", "bonds changed"}),
+])
+def test_changed_atoms_on_known_positions(change, n_flagged, kinds):
+    """The detector alone, on the true projected positions (σ 0.05 Å) of a kinked
+    boundary with a vacancy, view 2 tilted 20° about 80° and shifted, with one
+    change between the views."""
+    from napari_grain3d.core.changes import changed_atoms
+    from napari_grain3d.core.geometry import project
+    from napari_grain3d.core.identify import identify_atoms
+    from napari_grain3d.core.network import bond_network
+    from napari_grain3d.core.structures import Structure, add_kink, grain_boundary
+
+    fov = 40.0
+    st = add_kink(grain_boundary(21.8, size=(fov + 16, fov + 16)), 10.0)
+    st.positions[:, :2] -= 8.0
+    # a vacancy in both views: the built boundary alone repeats along its line,
+    # and the change must not be what registers the views
+    common = np.argmin(np.linalg.norm(st.positions[:, :2] - [30.0, 10.0], axis=1))
+    st = Structure(np.delete(st.positions, common, axis=0), 6)
+    site = np.argmin(np.linalg.norm(st.positions[:, :2] - [12.0, 28.0], axis=1))
+    others = np.delete(st.positions, site, axis=0)
+    before, after = {"none": (st, st),
+                     "stone-wales": (st, add_stone_wales(st, centre=(12.0, 28.0))),
+                     "vacancy made": (st, Structure(others, 6)),
+                     "vacancy filled": (Structure(others, 6), st)}[change]
+    rng = np.random.default_rng(0)
+
+    def seen(s, tilt, shift):
+        p = project(s.positions, tilt, 80.0, shift) + rng.normal(0, 0.05, (len(s), 2))
+        return p[(p > 0).all(axis=1) & (p < fov).all(axis=1)]
+
+    p1, p2 = seen(before, 0.0, (0.0, 0.0)), seen(after, 20.0, (1.5, -2.0))
+    n1, n2 = bond_network(p1), bond_network(p2)
+    fields = [((256, 256), fov / 256)] * 2
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 80.0, n1, n2, fields=fields)
+    ch = changed_atoms(p1, p2, n1, n2, idn.pairs, idn.matrix, idn.shift_A, fields)
+    assert ch.n_flagged == n_flagged, ch.records
+    assert {r["kind"] for r in ch.records} == kinds
+    assert ch.flagged1.sum() + ch.flagged_k.sum() >= n_flagged
+    if n_flagged:     # all within two bonds of the change
+        where = st.positions[site, :2]
+        xy = [p1[r["view1_index"]] for r in ch.records if r["view1_index"] is not None]
+        assert max(np.linalg.norm(q - where) for q in xy) < 3.0

@@ -334,12 +334,16 @@ def test_changed_atoms_get_their_own_layers(make_napari_viewer):
     """A Stone–Wales rotation between the exposures: the Network dock rings the
     four atoms in each view and says so."""
     from napari_grain3d.core.geometry import project
-    from napari_grain3d.core.structures import add_kink, add_stone_wales, grain_boundary
+    from napari_grain3d.core.structures import (Structure, add_kink, add_stone_wales,
+                                                grain_boundary)
 
     viewer = make_napari_viewer()
     w = dock_all(viewer)
     st = add_kink(grain_boundary(21.8, size=(46.0, 46.0)), 10.0)
     st.positions[:, :2] -= 3.0
+    # a vacancy in both views registers them (the built boundary repeats along its line)
+    common = np.argmin(np.linalg.norm(st.positions[:, :2] - [30.0, 10.0], axis=1))
+    st = Structure(np.delete(st.positions, common, axis=0), 6)
     st2 = add_stone_wales(st, centre=(12.0, 28.0))
     n_px, P = 256, 40.0 / 256
     rng = np.random.default_rng(3)

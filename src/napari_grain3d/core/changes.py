@@ -77,6 +77,18 @@ def _neighbour_sets(net, n):
     return nb
 
 
+def _flag_neighbours(kind, kinds, other_kinds, neighbours, judged, partner):
+    """Flag the judged, paired neighbours of every atom of ``kind`` (in this
+    view's records ``kinds``, their partners in ``other_kinds``)."""
+    for a, k in list(kinds.items()):
+        if k != kind:
+            continue
+        for n in neighbours[a]:
+            if judged[n] and partner[n] >= 0 and int(n) not in kinds:
+                kinds[int(n)] = "bonds changed"
+                other_kinds.setdefault(int(partner[n]), "bonds changed")
+
+
 def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, shift_A,
                   fields, valid=(None, None), view=2,
                   margin_A: float = CHANGE_MARGIN_A) -> ChangedAtoms:
@@ -163,18 +175,8 @@ def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, s
             kind1[int(a)] = "bonds changed"
             kindk.setdefault(int(part1[a]), "bonds changed")
     # a gone or added atom's bonded neighbours lost or gained a bond
-    for g, kind in list(kind1.items()):
-        if kind == "gone":
-            for n in nb1[g]:
-                if judged1[n] and part1[n] >= 0 and int(n) not in kind1:
-                    kind1[int(n)] = "bonds changed"
-                    kindk.setdefault(int(part1[n]), "bonds changed")
-    for c, kind in list(kindk.items()):
-        if kind == "added":
-            for m in nbk[c]:
-                if judgedk[m] and partk[m] >= 0 and int(m) not in kindk:
-                    kindk[int(m)] = "bonds changed"
-                    kind1.setdefault(int(partk[m]), "bonds changed")
+    _flag_neighbours("gone", kind1, kindk, nb1, judged1, part1)
+    _flag_neighbours("added", kindk, kind1, nbk, judgedk, partk)
 
     records = []
     seen_k = set()
