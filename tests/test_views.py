@@ -17,9 +17,9 @@ from napari_grain3d.cli import main
 from napari_grain3d.core.compare import deviation_3d, noise_limit_3d, truth_for_model
 from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
 from napari_grain3d.core.pipeline import reconstruct_views
-from napari_grain3d.core.reconstruct import (ReconstructionError, ReconstructSettings,
+from napari_grain3d.core.reconstruct import (ReconstructSettings,
                                              reconstruct_3d, reconstruct_3d_views)
-from napari_grain3d.core.samples import SAMPLE_PROBE, _sample_structure, sample_views
+from napari_grain3d.core.samples import sample_views
 from napari_grain3d.core.simulate import synthetic_view
 from napari_grain3d.core.structures import add_stone_wales
 from napari_grain3d.core.types import Aberrations, ProbeParams, ViewGeometry
@@ -75,16 +75,11 @@ def test_three_views_are_as_accurate_as_their_limit_and_beat_two(three):
     for k in (1, 2, 3):
         assert m3.residuals[f"view{k}"]["position_chi2_per_coord"] < 2.0
     assert m3.params["changed_atoms"] == []
-
-
-def test_two_views_through_the_many_view_call_are_todays(three):
-    svs, models = three
-    a = reconstruct_3d(svs[0].view, models[0], svs[1].view, models[1], tilt1_deg=0,
-                       tilt2_deg=20, axis_deg=80)
-    b = reconstruct_3d_views([sv.view for sv in svs[:2]], models[:2],
-                             ReconstructSettings(tilt1_deg=0, tilt2_deg=20, axis_deg=80))
-    assert np.array_equal(a.positions, b.positions)
-    assert np.array_equal(a.indices, np.c_[a.index1, a.index2])
+    # two views through the many-view call are today's two-view reconstruction
+    m2_pair = reconstruct_3d(svs[0].view, models[0], svs[1].view, models[1], tilt1_deg=0,
+                             tilt2_deg=20, axis_deg=80)
+    assert np.array_equal(m2_pair.positions, m2.positions)
+    assert np.array_equal(m2_pair.indices, np.c_[m2.index1, m2.index2])
 
 
 def test_pipeline_writes_every_view(three, tmp_path):
@@ -150,27 +145,31 @@ def test_cli_three_views(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def sw_change():
-    st = _sample_structure(21.8, 10.0, FOV)
+def sw_change(three):
+    """Views 1 and 2 of ``three`` (unchanged), and view 2 again of the structure
+    with a Stone–Wales rotation made between the exposures (same geometry and
+    noise seed)."""
+    svs, models = three
+    v1, v2s = svs[:2]
+    st = v1.structure
     # a bond in the right-hand grain, 3.5 Å from the boundary, well inside both fields
     # (view 2 is shifted by (2, −3) Å) and away from the shipped defect
     centre = (st.info["boundary_x"] + 3.5, FOV / 2 + 1.5)
     st2 = add_stone_wales(st, centre=centre)
     rotated = np.nonzero(np.linalg.norm(st2.positions - st.positions, axis=1) > 0.1)[0]
-    kw = dict(shape=(N_PX, N_PX), pixel_size=FOV / N_PX, probe=SAMPLE_PROBE, axis_deg=80.0,
-              peak_counts=15.0, background=3.0)
-    v1 = synthetic_view(st, tilt_deg=0.0, seed=21, **kw)
-    g2 = dict(tilt_deg=20.0, shift_A=(2.0, -3.0), rotation_deg=3.0, scale=1.01, seed=22)
-    v2_same = synthetic_view(st, **g2, **kw)
-    v2_changed = synthetic_view(st2, **g2, **kw)
-    fits = [fit_atoms_2d(v.view, START) for v in (v1, v2_same, v2_changed)]
-    return st, st2, rotated, (v1, v2_same, v2_changed), fits
+    p = v2s.params
+    v2c = synthetic_view(st2, shape=tuple(p["shape"]), pixel_size=p["pixel_size"],
+                         probe=v2s.probe, tilt_deg=p["tilt_deg"], axis_deg=p["axis_deg"],
+                         shift_A=tuple(p["shift_A"]), rotation_deg=p["rotation_deg"],
+                         scale=p["scale"], peak_counts=p["peak_counts"],
+                         background=p["background"], seed=p["seed"])
+    return st, rotated, (v1, v2s, v2c), (models[0], models[1], fit_atoms_2d(v2c.view, START))
 
 
 def test_stone_wales_between_exposures_flags_its_four_atoms(sw_change):
     from scipy.spatial import cKDTree
 
-    st, st2, rotated, (v1, v2s, v2c), (f1, f2s, f2c) = sw_change
+    st, rotated, (v1, v2s, v2c), (f1, f2s, f2c) = sw_change
     same = reconstruct_3d(v1.view, f1, v2s.view, f2s, tilt1_deg=0, tilt2_deg=20, axis_deg=80)
     changed = reconstruct_3d(v1.view, f1, v2c.view, f2c, tilt1_deg=0, tilt2_deg=20,
                              axis_deg=80)
@@ -192,7 +191,7 @@ def test_stone_wales_between_exposures_flags_its_four_atoms(sw_change):
     # the flagged atoms are not in the model; the rest is as accurate as without the change
     in_model = {int(tree.query(f1.positions[i])[1]) for i in changed.index1 if i >= 0}
     assert not (set(flagged) & in_model)
-    geometry = [ViewGeometry(0.0, 80.0), ViewGeometry(20.0, 80.0, 3.0, 1.01, (2.0, -3.0))]
+    geometry = [true_geometry(v1), true_geometry(v2s)]
     ratios = []
     for m3 in (same, changed):
         truth, ok = truth_for_model(m3, f1.positions, st.positions, 0.0, 80.0)

@@ -109,8 +109,9 @@ class NetworkWidget(Container):
                          f"({idns[k].matched_fraction:.1%} of the overlap)")
         n_changed = {k: ch.n_flagged for k, ch in changes.items()}
         if any(n_changed.values()):
-            lines.append("changed between the exposures (left out of the 3D fit; rings on "
-                         "'changed atoms view k'): "
+            lines.append("changed between the exposures (rings on 'changed atoms view k'; "
+                         "moved atoms and their neighbours stay out of the 3D fit, a gone or "
+                         "added atom is checked against both images there): "
                          + ", ".join(f"view 1 ↔ {k}: {n} atoms ("
                                      + ", ".join(sorted({r['kind'] for r in changes[k].records}))
                                      + ")" for k, n in n_changed.items() if n))

@@ -23,8 +23,17 @@ too far to be identified):
   rotation cannot (its two atoms move by 1 Å).
 
 A Stone–Wales rotation flags four atoms: the rotated pair and the two
-neighbours that swap partners.  Flagged atoms are left out of the 3D fit
-(each view keeps its own 2D positions of them as background).
+neighbours that swap partners.  Moved atoms and their changed neighbours are
+left out of the 3D fit (each view keeps its own 2D positions of them as
+background).
+
+A gone or added atom cannot be told from an atom one 2D fit missed (or
+invented) until the images are consulted: it stays a candidate (and so do its
+neighbours), and the reconstruction's 3D phase, which proposes every atom seen
+in one view and keeps it where both images need it, decides.  An atom it
+keeps was a fit miss, not a change; the others are confirmed
+(:meth:`ChangedAtoms.confirmed`).  The candidates' neighbours stay in the fit
+(present in both views, their positions agree within the noise).
 """
 
 from __future__ import annotations
@@ -55,18 +64,36 @@ class ChangedAtoms:
     records : one dict per flagged atom: ``kind`` (``"bonds changed"``,
         ``"moved"``, ``"gone"``, ``"added"``), ``view1_index`` and
         ``view_index`` (2D indices, ``None`` where the atom is not there),
-        ``views`` (the two views that differ).
+        ``views`` (the two views that differ), ``excluded_from_fit`` (moved
+        atoms and their neighbours) and ``origin``: for a gone or added atom
+        and its neighbours, ``(view, 2D index)`` of that atom (a candidate
+        until the images decide), else None.
+    exclude1, exclude_k : the flagged atoms to leave out of the 3D fit.
     """
 
-    def __init__(self, view, flagged1, flagged_k, records):
+    def __init__(self, view, n1, nk, records):
         self.view = int(view)
-        self.flagged1 = flagged1
-        self.flagged_k = flagged_k
         self.records = records
+        self.flagged1, self.flagged_k = np.zeros(n1, bool), np.zeros(nk, bool)
+        self.exclude1, self.exclude_k = np.zeros(n1, bool), np.zeros(nk, bool)
+        for r in records:
+            for idx, flag, excl in ((r["view1_index"], self.flagged1, self.exclude1),
+                                    (r["view_index"], self.flagged_k, self.exclude_k)):
+                if idx is not None:
+                    flag[idx] = True
+                    excl[idx] |= r["excluded_from_fit"]
 
     @property
     def n_flagged(self) -> int:
         return len(self.records)
+
+    def confirmed(self, in_model1=(), in_model_k=()) -> "ChangedAtoms":
+        """Without the gone and added atoms (and their neighbours) that the 3D
+        model took in after all: 2D indices ``in_model1`` of view 1 and
+        ``in_model_k`` of the other view are atoms the images needed."""
+        kept = {(1, int(i)) for i in in_model1} | {(self.view, int(i)) for i in in_model_k}
+        recs = [r for r in self.records if r["origin"] is None or tuple(r["origin"]) not in kept]
+        return ChangedAtoms(self.view, len(self.flagged1), len(self.flagged_k), recs)
 
 
 def _neighbour_sets(net, n):
@@ -77,16 +104,20 @@ def _neighbour_sets(net, n):
     return nb
 
 
-def _flag_neighbours(kind, kinds, other_kinds, neighbours, judged, partner):
+def _flag_neighbours(kind, kinds, other_kinds, neighbours, judged, partner, origin,
+                     view):
     """Flag the judged, paired neighbours of every atom of ``kind`` (in this
-    view's records ``kinds``, their partners in ``other_kinds``)."""
+    view's records ``kinds``, their partners in ``other_kinds``); ``origin``
+    records which atom (``(view, index)``) each was flagged for."""
     for a, k in list(kinds.items()):
         if k != kind:
             continue
+        origin[(view, a)] = (view, a)
         for n in neighbours[a]:
             if judged[n] and partner[n] >= 0 and int(n) not in kinds:
                 kinds[int(n)] = "bonds changed"
                 other_kinds.setdefault(int(partner[n]), "bonds changed")
+                origin[(view, int(n))] = (view, a)
 
 
 def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, shift_A,
@@ -174,9 +205,11 @@ def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, s
         if judged1[a] and part1[a] >= 0 and int(a) not in kind1 and differs(a):
             kind1[int(a)] = "bonds changed"
             kindk.setdefault(int(part1[a]), "bonds changed")
-    # a gone or added atom's bonded neighbours lost or gained a bond
-    _flag_neighbours("gone", kind1, kindk, nb1, judged1, part1)
-    _flag_neighbours("added", kindk, kind1, nbk, judgedk, partk)
+    # a gone or added atom's bonded neighbours lost or gained a bond (candidates:
+    # the images decide whether the atom is there, see the module notes)
+    origin = {}
+    _flag_neighbours("gone", kind1, kindk, nb1, judged1, part1, origin, 1)
+    _flag_neighbours("added", kindk, kind1, nbk, judgedk, partk, origin, int(view))
 
     records = []
     seen_k = set()
@@ -184,13 +217,12 @@ def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, s
         b = int(part1[a]) if part1[a] >= 0 else None
         if b is not None:
             seen_k.add(b)
-        records.append(dict(kind=kind, view1_index=a, view_index=b, views=[1, int(view)]))
+        o = origin.get((1, a)) or (origin.get((int(view), b)) if b is not None else None)
+        records.append(dict(kind=kind, view1_index=a, view_index=b, views=[1, int(view)],
+                            excluded_from_fit=o is None, origin=o))
     for c, kind in sorted(kindk.items()):
         if c not in seen_k:
+            o = origin.get((int(view), c))
             records.append(dict(kind=kind, view1_index=None, view_index=c,
-                                views=[1, int(view)]))
-    f1 = np.zeros(len(p1), bool)
-    fk = np.zeros(len(pk), bool)
-    f1[list(kind1)] = True
-    fk[list(kindk)] = True
-    return ChangedAtoms(view, f1, fk, records)
+                                views=[1, int(view)], excluded_from_fit=o is None, origin=o))
+    return ChangedAtoms(view, len(p1), len(pk), records)

@@ -134,8 +134,8 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
                                [(v.shape, v.pixel_size) for v in (view1, views[k - 1])],
                                (view1.valid, views[k - 1].valid), view=k)
             changes.append(ch)
-            excluded[0] |= ch.flagged1
-            excluded[k - 1] |= ch.flagged_k
+            excluded[0] |= ch.exclude1
+            excluded[k - 1] |= ch.exclude_k
         pairs_k = [p[~excluded[0][p[:, 0]] & ~excluded[k][p[:, 1]]]
                    for k, p in enumerate(pairs_k, 1)]
     index = _combine(pairs_k, K)
@@ -268,6 +268,9 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
                      n_added_seen_in_both=sum(p["partner"] >= 0 for p in acc),
                      n_proposed=len(props), min_gain=s.add_atoms_min_gain, proposals=props)
         timings["add_atoms"] = time.perf_counter() - t3
+    # gone or added atoms that both images needed after all were fit misses
+    changes = [ch.confirmed(index[:, 0][index[:, 0] >= 0], index[:, ch.view - 1][
+        index[:, ch.view - 1] >= 0]) for ch in changes]
 
     # uncertainties: the Cramér–Rao limit from every view's 2D fit (an added
     # atom's missing view counts as that view's median atom)
@@ -348,8 +351,9 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
                                           "views only")
     if changes and any(ch.n_flagged for ch in changes):
         n = len(params["changed_atoms"])
+        n_out = sum(r["excluded_from_fit"] for r in params["changed_atoms"])
         warnings.append(f"{n} atoms differ between the exposures (a bond rotated, an atom "
-                        f"gone or added) and were left out of the 3D model; see "
+                        f"gone or added); {n_out} were left out of the 3D model; see "
                         f"changed_atoms in report.json")
     timings["total"] = time.perf_counter() - t0
     i1 = index[:, 0]
@@ -435,7 +439,8 @@ def _changed_records(changes, index):
             key = (("v1", rec["view1_index"]) if rec["view1_index"] is not None
                    else (f"v{ch.view}", rec["view_index"]))
             e = merged.setdefault(key, dict(kind=rec["kind"], indices=[None] * K,
-                                            views_differ=[]))
+                                            views_differ=[], excluded=False))
+            e["excluded"] |= bool(rec["excluded_from_fit"])
             if rec["view1_index"] is not None:
                 e["indices"][0] = int(rec["view1_index"])
             if rec["view_index"] is not None:
@@ -443,7 +448,8 @@ def _changed_records(changes, index):
             e["views_differ"] = sorted(set(e["views_differ"]) | set(rec["views"]))
     out = []
     for e in merged.values():
-        d = dict(kind=e["kind"], views_differ=e["views_differ"])
+        d = dict(kind=e["kind"], views_differ=e["views_differ"],
+                 excluded_from_fit=e["excluded"])
         d.update({f"index_view{k}": e["indices"][k - 1] for k in range(1, K + 1)})
         out.append(d)
     return out
