@@ -10,7 +10,8 @@ with only C30 known; then the first 2, 3 and 4 views are reconstructed with
 out-of-plane deviations after rigid alignment are compared with
 :func:`compare.noise_limit_3d` for the same views at the truth (probe known).
 Target: each within 1.15× its limit, the limits and the deviations falling as
-views are added.
+views are added.  "no v1" counts the model atoms that view 1 lacks (seen in
+two later views); "changed" the atoms flagged as changed (none should be).
 
     python benchmarks/bench_views.py [--size 256] [--fov 40] [--peak 15] [--draws 1]
 """
@@ -65,7 +66,8 @@ def one_draw(size, fov, peak, seed):
                          oop_lim=lim["mean_out_of_plane_A"],
                          sz=float(np.median(m3.uncertainties[:, 2])),
                          sz_lim=float(np.median(lim["sigma_xyz_A"][:, 2])), wall=wall,
-                         changed=len(m3.params.get("changed_atoms") or [])))
+                         changed=len(m3.params.get("changed_atoms") or []),
+                         no_v1=int(np.sum(m3.indices[:, 0] < 0))))
     return rows, t_fit
 
 
@@ -81,7 +83,7 @@ def main(argv=None):
           f"{a.peak:g} counts; load average {load_average()}")
     hdr = (f"{'draw':>4} {'views':>5} {'atoms':>5} {'ip Å':>7} {'limit':>7} {'×lim':>5} "
            f"{'oop Å':>7} {'limit':>7} {'×lim':>5} {'med σz':>7} {'CR σz':>7} "
-           f"{'changed':>7} {'3D s':>6}  verdict")
+           f"{'changed':>7} {'no v1':>5} {'3D s':>6}  verdict")
     print(hdr)
     print("-" * len(hdr))
     worst = 0.0
@@ -93,7 +95,8 @@ def main(argv=None):
             ok = "PASS" if max(ri, ro) <= TARGET else "FAIL"
             print(f"{d:>4} {r['n']:>5} {r['atoms']:>5} {r['ip']:>7.4f} {r['ip_lim']:>7.4f} "
                   f"{ri:>5.2f} {r['oop']:>7.4f} {r['oop_lim']:>7.4f} {ro:>5.2f} "
-                  f"{r['sz']:>7.4f} {r['sz_lim']:>7.4f} {r['changed']:>7} {r['wall']:>6.1f}  "
+                  f"{r['sz']:>7.4f} {r['sz_lim']:>7.4f} {r['changed']:>7} {r['no_v1']:>5} "
+                  f"{r['wall']:>6.1f}  "
                   f"{ok}")
         lims = [r["oop_lim"] for r in rows]
         devs = [r["oop"] for r in rows]

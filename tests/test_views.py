@@ -82,6 +82,51 @@ def test_three_views_are_as_accurate_as_their_limit_and_beat_two(three):
     assert np.array_equal(m2_pair.indices, np.c_[m2.index1, m2.index2])
 
 
+def test_atoms_view1_lacks_are_in_the_model_from_two_other_views(three):
+    """View 1 masked over a strip (its 2D atoms there dropped): the atoms there,
+    seen by views 2 and 3, are still in the model, where they belong, as
+    accurate as those two views allow."""
+    from dataclasses import replace
+
+    from napari_grain3d.core.types import View
+
+    svs, models = three
+    v1 = svs[0].view
+    strip = np.zeros(v1.shape, bool)
+    strip[:, : int(7.0 / v1.pixel_size)] = True            # x < 7 Å
+    keep = models[0].positions[:, 0] > 7.5
+    m1 = replace(models[0], positions=models[0].positions[keep],
+                 intensities=models[0].intensities[keep],
+                 uncertainties=models[0].uncertainties[keep], Z=models[0].Z[keep])
+    v1m = View(v1.image, v1.pixel_size, mask=strip, tilt_deg=0.0)
+    m3 = reconstruct_3d_views([v1m, svs[1].view, svs[2].view], [m1, *models[1:]],
+                              tilts_deg=TILTS, axes_deg=AXES)
+    without = m3.indices[:, 0] < 0
+    assert without.sum() >= 20
+    assert (m3.indices[without][:, 1:] >= 0).all()        # seen in views 2 and 3
+    assert m3.params["identification"]["n_model_atoms_without_view1"] == without.sum()
+    st = svs[0].structure
+    truth, ok = truth_for_model(m3, m1.positions, st.positions, TILTS[0], AXES[0])
+    assert ok[without].mean() > 0.95
+    assert np.all(truth[without & ok][:, 0] < 8.5)          # they are the strip's
+    # each part against the limit of the views that see it (one rigid alignment)
+    from napari_grain3d.core.compare import rigid_align
+
+    e = rigid_align(m3.positions[ok], truth[ok]) - truth[ok]
+    geoms = [true_geometry(sv) for sv in svs]
+    # the strip's atoms against the limit of the two views that see them.
+    # (Not the rest against the limit: view 1 was masked after its fit, so its
+    # atoms by the strip carry σ of the unmasked image.)
+    part = without[ok]
+    lim2 = noise_limit_3d(svs[1:], truth[ok][part], geoms[1:])
+    expect = np.sqrt(2 / np.pi) * np.mean(m3.uncertainties[ok][part, 2])
+    print(f"\n{part.sum()} atoms without view 1: mean |Δz| {np.mean(np.abs(e[part, 2])):.3f} Å, "
+          f"own σz predicts {expect:.3f}, two-view limit {lim2['mean_out_of_plane_A']:.3f}")
+    assert np.mean(np.abs(e[part, 2])) <= 1.15 * lim2["mean_out_of_plane_A"]
+    assert np.mean(np.hypot(*e[part, :2].T)) <= 1.15 * lim2["mean_in_plane_A"]
+    assert expect >= np.mean(np.abs(e[part, 2])) / 1.15     # σz does not promise more
+
+
 def test_pipeline_writes_every_view(three, tmp_path):
     from ase.io import read
 

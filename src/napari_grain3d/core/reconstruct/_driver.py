@@ -139,6 +139,12 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
         pairs_k = [p[~excluded[0][p[:, 0]] & ~excluded[k][p[:, 1]]]
                    for k, p in enumerate(pairs_k, 1)]
     index = _combine(pairs_k, K)
+    n_without_view1 = 0
+    if K > 2:       # atoms that view 1 lacks (outside its field) but two others show
+        index, n_without_view1, more_warnings = _beyond_view1(
+            index, idns, models, nets, [e & ~x for e, x in zip(els, excluded)], views,
+            tilts, axes, tol, s.seed)
+        warnings += more_warnings
     if len(index) < s.min_pairs:
         raise ReconstructionError(
             f"only {len(index)} atoms are identified in both views (at least {s.min_pairs} "
@@ -149,7 +155,7 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     yield Progress("identify", 0, float("nan"), len(index), 0.05,
                    f"{len(index)} atoms identified ({match_min:.1%} of the overlap)")
 
-    obs, w = _observations(models, index)
+    obs, w = _observations(models, index, idns)
     F = _gauge_rows(obs[0], s.tilt_gauge == "level")
     geom = _Geometry(tilts[0], K)
     # start: nominal tilts and axes, each view's rotation/scale/shift from its identification
@@ -181,7 +187,7 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
             break
         n_outliers = int(bad.sum())
         index = index[~bad]
-        obs, w = _observations(models, index)
+        obs, w = _observations(models, index, idns)
         F = _gauge_rows(obs[0], s.tilt_gauge == "level")
         th0 = th
     timings["phase1_positions"] = time.perf_counter() - t1
@@ -207,6 +213,10 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
 
     # phase 2
     bonds = _model_bonds(nets[0], index[:, 0])
+    if K > 2 and (index[:, 0] < 0).any():     # bonds of the atoms view 1 lacks: view 2's
+        b2 = _model_bonds(nets[1], index[:, 1])
+        bonds = np.unique(np.sort(np.vstack([bonds, b2[(index[b2, 0] < 0).any(axis=1)]]),
+                                  axis=1), axis=0).astype(int)
     Lz = None
     if s.prior == "bending":
         # in the loss's units: deviance, or squared counts for Gaussian noise
@@ -328,6 +338,8 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     idn_summary = idns[0].summary() if K == 2 else dict(
         matched_fraction=match_min, n_model_atoms_identified=int(n_pairs),
         views=[dict(view=k, **idn.summary()) for k, idn in enumerate(idns, 2)])
+    if K > 2:
+        idn_summary["n_model_atoms_without_view1"] = n_without_view1
     params.update(identification=idn_summary, n_model_atoms=int(len(r)), edge_used_A=edge,
                   **{f"n_background_view{k}": int(m.n_atoms - np.sum(index[:, k - 1] >= 0))
                      for k, m in enumerate(models, 1)},
@@ -373,21 +385,80 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     return model
 
 
-def _observations(models, index):
+def _observations(models, index, identifications=None):
     """Each view's 2D positions and weights (1/σ²) of the model atoms; a view
-    without the atom has weight 0 there."""
+    without the atom has weight 0 there.  View 1's positions of atoms it lacks
+    are those of another view mapped back by its identification (weight 0:
+    only for the gauge's and the flat start's view-1 frame)."""
     obs, w = [], []
     for k, m in enumerate(models):
         i = index[:, k]
         has = i >= 0
         o = np.zeros((len(i), 2))
         o[has] = m.positions[i[has]]
+        if k == 0 and not has.all():
+            for j in range(1, len(models)):
+                fill = ~has & (index[:, j] >= 0)
+                M, t = identifications[j - 1].matrix, identifications[j - 1].shift_A
+                o[fill] = (models[j].positions[index[fill, j]] - t) @ np.linalg.inv(M).T
+                has = has | fill
         sig = np.ones((len(i), 2))
         sig[has] = np.asarray(m.uncertainties, float)[i[has]]
         sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
         obs.append(o)
         w.append(np.where(has[:, None], 1.0 / sig**2, 0.0))
     return obs, w
+
+
+def _beyond_view1(index, idns, models, nets, eligible, views, tilts, axes, tol, seed):
+    """More views than two: view 2 identified with each later view k, on the
+    map that view 1's identifications imply (``M_2k = M_1k M_12⁻¹``).  An atom
+    that view 2 and view k both have joins the row of its view-2 atom (which
+    view 1's identification with view k may have missed), or, where view 1 lacks
+    it, becomes a row of its own: every atom seen in two views is in the model.
+    Returns the new index, the number of atoms without view 1, and warnings."""
+    from ..identify import IdentificationError
+
+    index = index.copy()
+    M12, t12 = idns[0].matrix, idns[0].shift_A
+    n_new, out = 0, []
+    for k in range(3, len(models) + 1):
+        M1k, t1k = idns[k - 2].matrix, idns[k - 2].shift_A
+        M2k = M1k @ np.linalg.inv(M12)
+        for j in (1, k - 1):
+            if nets[j] is None:
+                nets[j] = bond_network(models[j].positions)
+        try:
+            idn = identify_atoms(models[1].positions, models[k - 1].positions, tilts[1],
+                                 tilts[k - 1], axes[k - 2], nets[1], nets[k - 1],
+                                 eligible[1], eligible[k - 1], guess=(M2k, t1k - M2k @ t12),
+                                 tol_A=tol, seed=seed, drift_A=3.0,
+                                 fields=[(v.shape, v.pixel_size) for v in (views[1],
+                                                                           views[k - 1])])
+        except IdentificationError as exc:
+            out.append(f"views 2 and {k} could not be identified with each other ({exc}); "
+                       f"atoms view 1 lacks are not in the model")
+            continue
+        row_of2 = {int(b): r for r, b in enumerate(index[:, 1]) if b >= 0}
+        used_k = set(int(c) for c in index[:, k - 1] if c >= 0)
+        rows = [list(r) for r in index]
+        for b, c in idn.pairs:
+            if int(c) in used_k:
+                continue
+            if int(b) in row_of2:
+                r = row_of2[int(b)]
+                if rows[r][k - 1] < 0:
+                    rows[r][k - 1] = int(c)
+                    used_k.add(int(c))
+            else:
+                new = [-1] * len(models)
+                new[1], new[k - 1] = int(b), int(c)
+                row_of2[int(b)] = len(rows)
+                rows.append(new)
+                used_k.add(int(c))
+                n_new += 1
+        index = np.array(rows, int).reshape(-1, len(models))
+    return index, n_new, out
 
 
 def _image_views(views, models, index, fit_aberrations, all_rows=False):
