@@ -179,7 +179,10 @@ def test_cli_three_views(tmp_path):
     out = tmp_path / "out"
     rc = main(["reconstruct", *(str(tmp_path / f"v{k}.npy") for k in (1, 2, 3)),
                "--pixel-size", str(svs[0].view.pixel_size), "--tilts", "0,20,-15",
-               "--tilt-axes", "80,60", "-o", str(out), "-q"])
+               "--tilt-axes", "80,60", "-o", str(out), "-q",
+               # the probe's symmetric part given and held: a small fit's time is
+               # mostly the probe's refinement, and this test is about the files
+               "--no-fit-aberrations", "--C10", "-10", "--source-sigma", "0.35"])
     assert rc == 0
     rep = json.loads((out / "report.json").read_text())
     assert len(rep["views"]) == 3 and rep["n_atoms"] > 60

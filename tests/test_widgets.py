@@ -288,9 +288,26 @@ def test_relax_button_adds_the_relaxed_layer_on_the_model_colour_scale(
     assert "WIDTHxHEIGHT" in aw.status.value
 
 
+def _model_at_truth(sv, rng, sigma_A=0.05):
+    """A Model2D of a synthetic view's imaged atoms, placed at the truth ± σ."""
+    from napari_grain3d.core.types import Model2D
+
+    P = sv.view.pixel_size
+    inside = ((sv.truth_px >= 0) & (sv.truth_px <= np.array(sv.view.shape[::-1]) - 1)).all(1)
+    xy = sv.truth_A[inside] + rng.normal(0, sigma_A, (int(inside.sum()), 2))
+    n = len(xy)
+    return Model2D(positions=xy, intensities=np.asarray(sv.amplitudes)[inside],
+                   uncertainties=np.full((n, 2), sigma_A), Z=np.full(n, 6), probe=sv.probe,
+                   background=sv.background, scale=float(np.median(sv.amplitudes)) / 6 ** 1.6,
+                   pixel_size=P, image_shape=tuple(sv.view.shape),
+                   params={"noise_model": "poisson", "gamma": 1.6})
+
+
 def test_three_views_through_the_widgets(make_napari_viewer, qtbot):
-    """The Views dock with three views: fitted, identified and reconstructed into
-    one model that every view feeds."""
+    """The Views dock with three views: identified and reconstructed into one
+    model that every view feeds.  (The Fit dock's loop over the views is the
+    two-view one, tested above; to save time each view's 2D model is its true
+    atoms with 0.05 Å of noise, shown the way the dock shows a fit.)"""
     from napari_grain3d.core.samples import sample_views
 
     viewer = make_napari_viewer()
@@ -311,8 +328,11 @@ def test_three_views_through_the_widgets(make_napari_viewer, qtbot):
     s = session(viewer)
     assert s.view_numbers() == [1, 2, 3] and s.axes() == [80.0, 60.0]
     assert "mask view 3" in viewer.layers
-    run_fit(qtbot, w)
-    assert all(s.models[k] is not None for k in (1, 2, 3))
+    fw = w[FitWidget]
+    assert fw._views().keys() == {1, 2, 3}                # "all views": the three
+    rng = np.random.default_rng(0)
+    for k, v in fw._views().items():
+        fw.show_model(k, _model_at_truth(svs[k - 1], rng), v)
     nw = w[NetworkWidget]
     nw.run()
     assert "view 3:" in nw.status.value and "no atom changed" in nw.status.value
