@@ -227,7 +227,7 @@ def test_stone_wales_between_exposures_flags_its_four_atoms(sw_change):
     flags = changed.params["changed_atoms"]
     assert len(flags) == 4, flags
     assert all(r["views_differ"] == [1, 2] for r in flags)
-    assert any("differ between the exposures" in w for w in changed.warnings)
+    assert any("differ between the views" in w for w in changed.warnings)
     # the structure's atom of each flagged view-1 atom (B1 = 0: x, y as in view 1)
     xy = st.positions[:, :2]
     tree = cKDTree(xy)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy import fft as sfft
@@ -73,6 +74,27 @@ def chi(kx, ky, probe: ProbeParams):
     """Aberration phase χ (radians) at spatial frequencies ``kx, ky`` (1/Å)."""
     lam = wavelength_A(probe.voltage_kv)
     basis, c30 = _basis(np.asarray(kx, float), np.asarray(ky, float), lam)
+    v = probe.aberrations.to_vector()
+    out = probe.aberrations.C30 * c30
+    for c, b in zip(v, basis):
+        out = out + c * b
+    return out
+
+
+@lru_cache(maxsize=8)
+def _grid(n: int, d: float, lam: float):
+    """The probe's frequency grid and χ's basis on it, computed once per grid
+    (a fit builds its footprint table some 80 times on the same grid)."""
+    k = sfft.fftfreq(n, d)
+    kx, ky = np.meshgrid(k, k)
+    basis, c30 = _basis(kx, ky, lam)
+    for a in (k, kx, ky, c30, *basis):
+        a.setflags(write=False)
+    return k, kx, ky, basis, c30
+
+
+def _chi_on(basis, c30, probe: ProbeParams):
+    """χ from a precomputed basis (the same sums, in the same order, as :func:`chi`)."""
     v = probe.aberrations.to_vector()
     out = probe.aberrations.C30 * c30
     for c, b in zip(v, basis):
@@ -157,11 +179,10 @@ def footprint_table(probe: ProbeParams, pixel_size: float, radius_A: float = 2.5
     extent = max(40.0, 4 * (radius + 1) * pixel_size)
     lam, k_ap, d, n_sub, n = _probe_grid(probe, pixel_size, extent)
 
-    k = sfft.fftfreq(n, d)
-    kx, ky = np.meshgrid(k, k)
+    k, kx, ky, grid_basis, grid_c30 = _grid(n, d, lam)
     k2 = kx * kx + ky * ky
     aperture = (lam * np.sqrt(k2) <= probe.semiangle_mrad * 1e-3).astype(float)
-    phase = np.exp(-1j * chi(kx, ky, probe))
+    phase = np.exp(-1j * _chi_on(grid_basis, grid_c30, probe))
     psi = sfft.ifft2(aperture * phase)
     norm = 1.0 / np.sum(np.abs(psi) ** 2)          # unit integral (probe grid)
     blur = np.exp(-2 * np.pi**2 * probe.source_sigma_A**2 * k2)
@@ -199,9 +220,8 @@ def footprint_table(probe: ProbeParams, pixel_size: float, radius_A: float = 2.5
     table = FootprintTable(T=T, Tx=Tx, Ty=Ty, oversample=oversample, radius=radius,
                            pixel_size=pixel_size, probe=probe)
     if derivatives:
-        basis, _ = _basis(kx, ky, lam)
         dspecs = []
-        for b in basis:
+        for b in grid_basis:
             dpsi = sfft.ifft2(aperture * phase * (-1j * b))
             dI = 2 * np.real(np.conj(psi) * dpsi) * norm
             dspecs.append((sfft.fft2(dI) * blur)[np.ix_(band, band)])

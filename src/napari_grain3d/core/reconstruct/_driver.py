@@ -364,9 +364,10 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     if changes and any(ch.n_flagged for ch in changes):
         n = len(params["changed_atoms"])
         n_out = sum(r["excluded_from_fit"] for r in params["changed_atoms"])
-        warnings.append(f"{n} atoms differ between the exposures (a bond rotated, an atom "
-                        f"gone or added); {n_out} were left out of the 3D model; see "
-                        f"changed_atoms in report.json")
+        warnings.append(f"{n} atoms differ between the views (a bond rotated or an atom "
+                        f"gone or added between the exposures, or an atom that one 2D fit "
+                        f"invented and the other image does not show); {n_out} were left "
+                        f"out of the 3D model; see changed_atoms in report.json")
     timings["total"] = time.perf_counter() - t0
     i1 = index[:, 0]
     Zs = np.full(len(index), 6)
