@@ -386,6 +386,12 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     return model
 
 
+def _position_weights(sig):
+    """1/σ² of 2D positions, σ floored at 0.005 Å (an unknown σ counts as 1 Å)."""
+    sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
+    return 1.0 / sig**2
+
+
 def _observations(models, index, identifications=None):
     """Each view's 2D positions and weights (1/σ²) of the model atoms; a view
     without the atom has weight 0 there.  View 1's positions of atoms it lacks
@@ -405,9 +411,8 @@ def _observations(models, index, identifications=None):
                 has = has | fill
         sig = np.ones((len(i), 2))
         sig[has] = np.asarray(m.uncertainties, float)[i[has]]
-        sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
         obs.append(o)
-        w.append(np.where(has[:, None], 1.0 / sig**2, 0.0))
+        w.append(np.where(has[:, None], _position_weights(sig), 0.0))
     return obs, w
 
 
@@ -553,9 +558,8 @@ def _pseudo_observations(geom, th, r, obs, w, models, indices, n_old):
         med = np.nanmedian(sig_all, axis=0)
         ii = idx[n_old:]
         sig = np.where((ii >= 0)[:, None], sig_all[np.maximum(ii, 0)], med)
-        sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
         o_new.append(np.vstack([obs[k], r[n_old:] @ M.T + t]))
-        w_new.append(np.vstack([w[k], 1.0 / sig**2]))
+        w_new.append(np.vstack([w[k], _position_weights(sig)]))
     return tuple(o_new), w_new
 
 
