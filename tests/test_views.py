@@ -17,7 +17,7 @@ from napari_grain3d.cli import main
 from napari_grain3d.core.compare import deviation_3d, noise_limit_3d, truth_for_model
 from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
 from napari_grain3d.core.pipeline import reconstruct_views
-from napari_grain3d.core.reconstruct import (ReconstructSettings,
+from napari_grain3d.core.reconstruct import (ReconstructSettings, identify_views,
                                              reconstruct_3d, reconstruct_3d_views)
 from napari_grain3d.core.samples import sample_views
 from napari_grain3d.core.simulate import synthetic_view
@@ -80,6 +80,25 @@ def test_three_views_are_as_accurate_as_their_limit_and_beat_two(three):
                              tilt2_deg=20, axis_deg=80)
     assert np.array_equal(m2_pair.positions, m2.positions)
     assert np.array_equal(m2_pair.indices, np.c_[m2.index1, m2.index2])
+
+
+def test_identify_views_pairs_the_same_atoms(three):
+    """The reconstruction's first step, public: view 1 with each other view,
+    every pair the same true atom, at the tolerance the 2D noise sets."""
+    from scipy.spatial import cKDTree
+
+    svs, models = three
+    ident = identify_views([sv.view for sv in svs], models,
+                           ReconstructSettings(tilts_deg=TILTS, axes_deg=AXES))
+    assert len(ident.identifications) == 2 and len(ident.networks) == 3
+    assert 0.45 <= ident.tolerance_A <= 1.0
+    st = svs[0].structure
+    ids = [cKDTree(true_geometry(sv).project(st.positions)).query(m.positions)[1]
+           for sv, m in zip(svs, models)]
+    for k, idn in enumerate(ident.identifications, 2):
+        assert len(ident.eligible[k - 1]) == models[k - 1].n_atoms
+        assert (ids[0][idn.pairs[:, 0]] == ids[k - 1][idn.pairs[:, 1]]).all()
+        assert idn.matched_fraction >= 0.95
 
 
 def test_atoms_view1_lacks_are_in_the_model_from_two_other_views(three):

@@ -364,19 +364,22 @@ def make_sample(stage="all"):
 TESTDATA = Path(__file__).resolve().parents[1] / "tests" / "data"
 # test file → (source structure, centre of the crop: "boundary" or "defect")
 TEST_CROPS = {"gb_21.8_sharp_crop": "gb_21.8_sharp", "gb_21.8_annealed_crop": "gb_21.8_annealed", "gb_13.2_annealed_crop": "gb_13.2_annealed",
-              "gb_5.1_annealed_crop": "gb_5.1_annealed",
+              "gb_13.2_sharp_crop": "gb_13.2_sharp", "gb_5.1_annealed_crop": "gb_5.1_annealed",
               "addimer_crop": "addimer", "vacancy_crop": "vacancy", "flower_crop": "flower"}
 
 
-def make_testdata(half_A=20.0):
+def make_testdata(half_A=20.0, only=None):
     """≈ 40×40 Å crops of relaxed structures for the unit tests (tests/data),
     centred on the central boundary (at the cell's middle in y) or the defect;
-    written non-periodic, positions rounded to 1e-4 Å to keep the files small."""
+    written non-periodic, positions rounded to 1e-4 Å to keep the files small.
+    ``only``: the names (keys of ``TEST_CROPS``) to make, default all."""
     from ase import Atoms
     from ase.io import write as ase_write
 
     TESTDATA.mkdir(parents=True, exist_ok=True)
     for out, src in TEST_CROPS.items():
+        if only is not None and out not in only:
+            continue
         st = read(src)
         if st is None:
             print(f"    {src} not made yet: {out} skipped")
@@ -420,6 +423,8 @@ def make_testdata(half_A=20.0):
 def make(name):
     if name == "testdata":
         return make_testdata()
+    if name in TEST_CROPS:             # one crop: e.g. gb_13.2_sharp_crop
+        return make_testdata(only={name})
     if name.startswith("sample"):
         return make_sample({"sample": "all", "sample_flat": "flat", "sample_kink": "kink"}[name])
     if name in ("addimer", "vacancy", "flower"):

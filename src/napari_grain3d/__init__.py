@@ -16,8 +16,9 @@ from .core.pipeline import (Reconstruction, iter_reconstruct_pair, iter_reconstr
                             reconstruct_pair, reconstruct_views)
 from .core.prepare import contamination_mask, high_pass, normalize
 from .core.probe import footprint_table, wavelength_A
-from .core.reconstruct import (ReconstructionError, ReconstructSettings, iter_reconstruct_3d,
-                               iter_reconstruct_3d_views, reconstruct_3d, reconstruct_3d_views)
+from .core.reconstruct import (ReconstructionError, ReconstructSettings, ViewsIdentified,
+                               identify_views, iter_reconstruct_3d, iter_reconstruct_3d_views,
+                               reconstruct_3d, reconstruct_3d_views)
 from .core.samples import sample_grain_boundary, sample_pair, sample_views
 from .core.simulate import render, simulate_image, synthetic_view
 from .core.structures import (Structure, add_bump, add_kink, add_stone_wales, grain_boundary,
@@ -41,6 +42,7 @@ __all__ = [
     "Reconstruction",
     "ReconstructionError",
     "ReconstructSettings",
+    "ViewsIdentified",
     "Structure",
     "View",
     "ViewGeometry",
@@ -59,6 +61,7 @@ __all__ = [
     "graphene",
     "high_pass",
     "identify_atoms",
+    "identify_views",
     "iter_fit_atoms_2d",
     "iter_fit_atoms_2d_paper",
     "iter_reconstruct_3d",

@@ -8,8 +8,9 @@ so the lattice alone fixes the rotation modulo 60° and the magnification, and
 the shift only up to a lattice vector.  What pins the rest is whatever does not
 repeat, seen in *either* view:
 
-* **marker atoms**: atoms of any non-hexagonal ring (closed or not), atoms with
-  fewer or more than three bonds inside the field (vacancies, boundaries,
+* **marker atoms**: atoms of any non-hexagonal ring (closed or not, a face
+  too large to be a ring included), atoms with fewer or more than three bonds
+  inside the field (vacancies, boundaries,
   dangling bonds at defects, atoms next to masked contamination).  Field edges
   are not markers: the two fields end at different places on the sample.
 
@@ -81,11 +82,16 @@ def interior_atoms(positions, border_A: float = 3.0) -> np.ndarray:
 def marker_atoms(net: Network, positions, border_A: float = 3.0) -> np.ndarray:
     """(N,) bool: atoms that mark non-periodic content.
 
-    Atoms of a non-hexagonal ring, or with a coordination other than three,
-    away from the field's edge (which is not a feature of the sample; see
+    Atoms of a non-hexagonal ring, with a coordination other than three, or on
+    a face too large to be a ring (a hole), away from the field's edge (which is not a feature of the sample; see
     :func:`interior_atoms`).
     """
-    odd = net.non_hexagonal() | (net.coordination != 3)
+    # an atom on fewer rings than bonds borders a face too large to be a ring:
+    # inside the field that is a hole in the network (an open boundary core,
+    # a pore), as non-periodic as any ring; whether a wide core closes as an
+    # 11-ring or stays open differs between views and along the boundary
+    n_rings = np.array([len(r) for r in net.atom_rings], int)
+    odd = net.non_hexagonal() | (net.coordination != 3) | (n_rings < net.coordination)
     return odd & interior_atoms(positions, border_A)
 
 

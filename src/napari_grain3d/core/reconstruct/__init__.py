@@ -51,7 +51,9 @@ and the sample's mean slope be measured.  ``tilt_gauge`` picks one:
 
 from ._driver import (iter_reconstruct_3d, iter_reconstruct_3d_views, reconstruct_3d,
                       reconstruct_3d_views)
+from ._identify import ViewsIdentified, identify_views
 from ._settings import ReconstructionError, ReconstructSettings
 
 __all__ = ["ReconstructSettings", "reconstruct_3d", "iter_reconstruct_3d",
-           "reconstruct_3d_views", "iter_reconstruct_3d_views", "ReconstructionError"]
+           "reconstruct_3d_views", "iter_reconstruct_3d_views", "ReconstructionError",
+           "identify_views", "ViewsIdentified"]

@@ -11,12 +11,12 @@ from .._threads import blas_one_thread
 from ..progress import Progress, drive, relay
 from ..geometry import mean_slope
 from ..changes import changed_atoms
-from ..identify import EDGE_A, Identification, eligible_atoms, identify_atoms
-from ..network import bond_network
+from ..identify import Identification, identify_atoms
 from ..types import FitTrace, Model2D, Model3D, View
 from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_residual,
                       _solve_atoms, bond_check, geometry_covariance)
 from ._add_atoms import propose_atoms
+from ._identify import identify_views
 from ._phase2 import _ImageView, _iter_phase2, _laplacian
 from ._settings import ReconstructionError, ReconstructSettings
 
@@ -86,34 +86,11 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     warnings = []
 
     # identification
-    # a mapped bond's end moves by the noise of four coordinates
-    sig = float(np.nanmedian(np.concatenate([m.uncertainties.ravel() for m in models])))
-    sig = sig if np.isfinite(sig) else 0.05
-    tol = s.identify_tol_A or float(np.clip(6 * sig, 0.45, 1.0))
-    # atoms cut by a field's edge are the first a noisy fit invents or misplaces:
-    # the margin grows with the noise as the identification's tolerance does,
-    # from 0.5 Å where the tolerance is at its floor (the paper's dose: 2D recall
-    # 0.5 Å inside ≥ 99.8 %) to 1.5 Å from 0.9 Å up (a ninth of that dose, tolerance
-    # 0.91 Å: atoms 0.5-1.34 Å inside made phase 1 inconsistent, reduced χ² 4.7-5.1)
-    edge = s.edge_A if s.edge_A is not None else float(
-        np.interp(tol, [0.45, 0.9], [EDGE_A, 1.5]))
-    els = [eligible_atoms(m.positions, v.pixel_size, v.shape, v.valid, edge)
-           for v, m in zip(views, models)]
-    nets = [bond_network(models[0].positions)] + [None] * (K - 1)
-    idns = list(identifications) if identifications is not None else [None] * (K - 1)
-    if len(idns) != K - 1:
-        raise TypeError(f"{K} views need {K - 1} identifications (view 1 with each other "
-                        f"view), got {len(idns)}")
-    for k in range(2, K + 1):
-        if idns[k - 2] is None:
-            nets[k - 1] = bond_network(models[k - 1].positions)
-            idns[k - 2] = identify_atoms(
-                model1.positions, models[k - 1].positions, tilts[0], tilts[k - 1],
-                axes[k - 2], nets[0], nets[k - 1], els[0], els[k - 1], tol_A=tol,
-                seed=s.seed, drift_A=max(1.0, 5 * np.sqrt(2) * sig),
-                fields=[(v.shape, v.pixel_size) for v in (view1, views[k - 1])])
+    ident = identify_views(views, models, s, identifications)
+    idns, els, nets = ident.identifications, ident.eligible, ident.networks
+    tol, edge = ident.tolerance_A, ident.edge_A
+    warnings += ident.warnings
     for k, idn in enumerate(idns, 2):
-        warnings += idn.warnings if K == 2 else [f"view {k}: {w}" for w in idn.warnings]
         if idn.matched_fraction < s.min_matched_fraction:
             which = "the two views" if K == 2 else f"views 1 and {k}"
             raise ReconstructionError(
@@ -127,8 +104,6 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     changes, excluded = [], [np.zeros(m.n_atoms, bool) for m in models]
     if s.detect_changes:
         for k, idn in enumerate(idns, 2):
-            if nets[k - 1] is None:
-                nets[k - 1] = bond_network(models[k - 1].positions)
             ch = changed_atoms(model1.positions, models[k - 1].positions, nets[0],
                                nets[k - 1], idn.pairs, idn.matrix, idn.shift_A,
                                [(v.shape, v.pixel_size) for v in (view1, views[k - 1])],
@@ -246,8 +221,6 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     if ivs is not None and s.add_atoms and K == 2:
         t3 = time.perf_counter()
         i1, i2 = index[:, 0], index[:, 1]
-        if nets[1] is None:
-            nets[1] = bond_network(models[1].positions)
         props = propose_atoms(ivs, geom, th, r, models, (i1, i2), nets, views, edge,
                               s.add_atoms_min_gain, exclude=excluded)
         acc = [p for p in props if p["accepted"]]
@@ -431,9 +404,6 @@ def _beyond_view1(index, idns, models, nets, eligible, views, tilts, axes, tol, 
     for k in range(3, len(models) + 1):
         M1k, t1k = idns[k - 2].matrix, idns[k - 2].shift_A
         M2k = M1k @ np.linalg.inv(M12)
-        for j in (1, k - 1):
-            if nets[j] is None:
-                nets[j] = bond_network(models[j].positions)
         try:
             idn = identify_atoms(models[1].positions, models[k - 1].positions, tilts[1],
                                  tilts[k - 1], axes[k - 2], nets[1], nets[k - 1],
