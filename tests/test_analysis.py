@@ -151,3 +151,35 @@ def test_mismatched_network_and_parameters():
         analyze_boundary(st.positions, bond_network(st.positions[:-1]))
     with pytest.raises(ValueError, match="band_A"):
         analyze_boundary(st.positions, band_A=0)
+
+
+def test_kink_angle_uncertainty_matches_its_scatter():
+    """α of a 6° kink under 0.12 Å height noise: its reported standard deviation
+    is the scatter over noise draws, and weighting by σz beats equal weights
+    when some atoms are far noisier than the rest."""
+    st = add_kink(grain_boundary(misorientation_of(7, 1), size=(40.0, 40.0)), 6.0)
+    rng = np.random.default_rng(5)
+    n = len(st.positions)
+    sz = np.full(n, 0.12)
+    sz[rng.random(n) < 0.2] = 0.6            # a fifth of the atoms seen badly
+    al_w, al_u, sd_w = [], [], []
+    for _ in range(25):
+        p = st.positions + np.c_[rng.normal(0, 0.04, (n, 2)), rng.normal(0, sz)]
+        rw = analyze_boundary(p, sigma_z_A=sz)
+        al_w.append(rw.kink_angle_deg)
+        sd_w.append(rw.kink_angle_sd_deg)
+        al_u.append(analyze_boundary(p).kink_angle_deg)
+    al_w, al_u = np.array(al_w), np.array(al_u)
+    emp = np.std(al_w)
+    assert 0.6 * emp <= np.mean(sd_w) <= 1.6 * emp
+    assert abs(al_w.mean() - 6.0) < 3 * emp / np.sqrt(len(al_w)) + 0.2
+    assert np.sqrt(np.mean((al_w - 6.0) ** 2)) < np.sqrt(np.mean((al_u - 6.0) ** 2))
+    assert rw.params["plane_weights"] == "1/sigma_z^2"
+    # without σz: the scatter about each plane stands in (0 for exact positions)
+    assert analyze_boundary(st.positions).kink_angle_sd_deg < 0.05
+
+
+def test_kink_uncertainty_needs_one_sigma_per_atom():
+    st = grain_boundary(21.8, size=(30.0, 30.0))
+    with pytest.raises(ValueError, match="one finite positive height uncertainty"):
+        analyze_boundary(st.positions, sigma_z_A=np.ones(3))

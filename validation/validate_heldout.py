@@ -365,6 +365,7 @@ def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
     row["matched_fraction"] = report.get("matched_fraction")
     row["theta_deg"] = report.get("theta_deg")
     row["kink_deg"] = report.get("kink_angle_deg")
+    row["kink_sd_deg"] = report.get("kink_angle_sd_deg")      # the pipeline's own ± for α
     # the reference: the same analysis on the true atoms of the overlap (a rippled
     # grain's plane is not the one it was built with); the structure's own numbers too
     from napari_grain3d.core.analysis import analyze_boundary

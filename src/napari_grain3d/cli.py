@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .core.analysis import plus_minus
 from .core.fit2d import FitSettings, fit_atoms_2d
 from .core.io import (atomic_write_bytes, load_view_file, mask_argument, mask_npy_bytes,
                       pixel_size_calibration, pixel_size_record, read_image_calibrated, resolve_pixel_size,
@@ -419,7 +420,8 @@ def _print_summary(rec):
     print(f"{m.n_atoms} atoms in 3D ({m.params['identification']['matched_fraction']:.1%} of "
           f"the overlap identified); tilt {tilts}, "
           f"axis {axes}; θ = {fmt(r.theta_deg, '°')}, α = "
-          f"{fmt(r.kink_angle_deg, '°')}, Δz = {fmt(r.delta_z_A, ' Å')}, "
+          f"{fmt(r.kink_angle_deg, '°')}{plus_minus(r.kink_angle_sd_deg, '°')}, "
+          f"Δz = {fmt(r.delta_z_A, ' Å')}, "
           f"σz = {r.sigma_z_A:.2f} Å; {rec.runtime_s:.1f} s")
     sl, add = m.params.get("sample_slope"), m.params.get("added_atoms")
     if sl:

@@ -14,13 +14,14 @@ import numpy as np
 from magicgui.widgets import Container, FileEdit, LineEdit, PushButton, SpinBox, Table
 from napari.utils.notifications import show_error, show_info
 
-from ..core.analysis import analyze_boundary
+from ..core.analysis import analyze_model, plus_minus
 from ..core.io import atomic_write_text
 from ._docking import mark_stage
 from ._plots import PlotCanvas, fit_table, wrapped_label
 from ._state import ATOMS_3D, RELAXED_3D, session
 
 ROWS = (("misorientation θ (°)", "theta_deg"), ("kink angle α (°)", "kink_angle_deg"),
+        ("α standard deviation (°)", "kink_angle_sd_deg"),
         ("max. corrugation Δz (Å)", "delta_z_A"), ("height variation σz (Å)", "sigma_z_A"),
         ("atoms", "n_atoms"))
 
@@ -83,7 +84,7 @@ class AnalyzeWidget(Container):
         if m is None:
             return
         try:
-            rep = analyze_boundary(m.positions)
+            rep = analyze_model(m)
         except ValueError as exc:
             self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
@@ -94,7 +95,8 @@ class AnalyzeWidget(Container):
         fit_table(self.table)
         self._plot_profiles(rep, m.positions)
         self.status.value = ("no boundary found: θ and α are absent" if rep.theta_deg is None
-                             else f"θ = {rep.theta_deg:.2f}°, α = {rep.kink_angle_deg:.2f}°")
+                             else f"θ = {rep.theta_deg:.2f}°, α = {rep.kink_angle_deg:.2f}"
+                             f"{plus_minus(rep.kink_angle_sd_deg)}°")
 
     def _plot_profiles(self, rep, r):
         ax = self.profiles.axes(2)

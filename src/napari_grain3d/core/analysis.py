@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 
 from .network import Network, bond_network
 
-__all__ = ["BoundaryReport", "analyze_boundary"]
+__all__ = ["BoundaryReport", "analyze_boundary", "analyze_model", "plus_minus"]
 
 _MIN_DIFF_DEG = 1.0        # two clusters closer than this are one grain
 _MIN_GRAIN_FRACTION = 0.5  # a grain holds most of its cluster (noise splits are scattered)
@@ -46,6 +46,12 @@ class BoundaryReport:
     kink_angle_deg : float or None
         Angle α between the two grains' planes (0 for a flat boundary); None
         without a boundary.
+    kink_angle_sd_deg : float or None
+        Standard deviation of α from the planes' uncertainties: the atoms'
+        height uncertainties (``sigma_z_A``) where given, else the scatter of
+        each grain about its plane (ripples included).  A small α is biased
+        up by noise (it is the length of a difference of two normals), so
+        α below ~2 sd is hardly distinguishable from a flat boundary.
     sigma_z_A : float
         Standard deviation of all atoms' z about their mean (Å).
     delta_z_A : float or None
@@ -98,6 +104,7 @@ class BoundaryReport:
     profile_across: dict = field(default_factory=dict)
     line_atoms: np.ndarray | None = None
     params: dict = field(default_factory=dict)
+    kink_angle_sd_deg: float | None = None
 
     @property
     def has_boundary(self) -> bool:
@@ -183,6 +190,40 @@ def _fit_plane(p):
     _, _, vt = np.linalg.svd(p - p.mean(axis=0), full_matrices=False)
     n = vt[-1]
     return n if n[2] >= 0 else -n
+
+
+def _plane_slopes(p, sz=None):
+    """Weighted least-squares plane z = a x + b y + c through p (K, 3):
+    the slopes (a, b) and their 2×2 covariance, from the heights' standard
+    deviations ``sz`` (K,) where given, else from the residual scatter."""
+    X = np.c_[p[:, 0] - p[:, 0].mean(), p[:, 1] - p[:, 1].mean(), np.ones(len(p))]
+    w = np.ones(len(p)) if sz is None else 1.0 / np.maximum(np.asarray(sz, float), 1e-3) ** 2
+    A = X.T @ (w[:, None] * X)
+    coef = np.linalg.solve(A, X.T @ (w * p[:, 2]))
+    cov = np.linalg.inv(A)
+    if sz is None:
+        res = p[:, 2] - X @ coef
+        cov = cov * float(res @ res) / max(len(p) - 3, 1)
+    return coef[:2], cov[:2, :2]
+
+
+def _normal_from_slopes(ab):
+    n = np.array([-ab[0], -ab[1], 1.0])
+    return n / np.linalg.norm(n)
+
+
+def _kink_sd(fit_pos, fit_sz, n_draws=400, seed=0):
+    """Standard deviation (°) of the angle between two fitted planes, by
+    drawing their slopes from their covariances."""
+    rng = np.random.default_rng(seed)
+    draws = []
+    for p, sz in zip(fit_pos, fit_sz):
+        ab, cov = _plane_slopes(p, sz)
+        draws.append(rng.multivariate_normal(ab, cov, n_draws))
+    n = [np.c_[-d[:, 0], -d[:, 1], np.ones(n_draws)] for d in draws]
+    n = [v / np.linalg.norm(v, axis=1, keepdims=True) for v in n]
+    a = np.degrees(np.arccos(np.clip(np.abs(np.sum(n[0] * n[1], axis=1)), 0, 1)))
+    return float(np.std(a))
 
 
 def _rotation(a, b):
@@ -328,7 +369,7 @@ def _fit_line(pos, net, grains):
     return point, direction, atoms, source
 
 
-def analyze_boundary(positions, network=None, *, band_A=10.0, exclude_A=5.0,
+def analyze_boundary(positions, network=None, *, sigma_z_A=None, band_A=10.0, exclude_A=5.0,
                      min_grain_atoms=30, bin_A=2.5) -> BoundaryReport:
     """Misorientation, kink angle and corrugation of a 3D grain boundary.
 
@@ -338,6 +379,10 @@ def analyze_boundary(positions, network=None, *, band_A=10.0, exclude_A=5.0,
         Atom positions (x, y, z) in Å, z out of plane.
     network : Network, optional
         Bonds and rings of the atoms; ``bond_network(positions)`` if None.
+    sigma_z_A : (N,) array_like, optional
+        Standard deviation of each atom's height (Å), e.g. a 3D model's
+        ``uncertainties[:, 2]``: the grains' planes are then fitted weighted
+        by 1/σz², and α's standard deviation comes from them.
     band_A : float
         Half width (Å, in projection) of the band around the boundary line
         whose atoms make the profile along the boundary and Δz.
@@ -376,9 +421,11 @@ def analyze_boundary(positions, network=None, *, band_A=10.0, exclude_A=5.0,
     grains; with fewer than 6 of those, the grain atoms within 4 Å of the other
     grain are added.
 
-    *θ and α.*  A plane is fitted (SVD) to each grain's atoms farther than
-    `exclude_A` from the line (all its atoms if fewer than 3 are left); α is
-    the angle between the two normals.  Each grain's bonds are rotated about
+    *θ and α.*  A plane z = a x + b y + c is fitted (least squares in z,
+    weighted by 1/σz² with `sigma_z_A`) to each grain's atoms farther than `exclude_A` from the line
+    (all its atoms if fewer than 3 are left); α is the angle between the two
+    normals, and its standard deviation is drawn from the planes' slope
+    covariances.  Each grain's bonds are rotated about
     the planes' intersection line into the plane with the mean normal (no
     rotation for parallel planes) and their 60°-periodic orientation is taken
     there; θ is the difference folded into [0°, 30°].
@@ -395,6 +442,13 @@ def analyze_boundary(positions, network=None, *, band_A=10.0, exclude_A=5.0,
     params = {"band_A": float(band_A), "exclude_A": float(exclude_A),
               "min_grain_atoms": int(min_grain_atoms), "bin_A": float(bin_A),
               "network": dict(net.params)}
+    sz = None
+    if sigma_z_A is not None:
+        sz = np.asarray(sigma_z_A, float).reshape(-1)
+        if sz.shape != (n,) or not np.all(np.isfinite(sz) & (sz > 0)):
+            raise ValueError(f"sigma_z_A must hold one finite positive height uncertainty (Å) "
+                             f"per atom: {n} expected, got shape {np.shape(sigma_z_A)}")
+    params["plane_weights"] = "1/sigma_z^2" if sz is not None else "equal"
     grains = _find_grains(pos, net, int(min_grain_atoms))
 
     point = direction = None
@@ -426,7 +480,11 @@ def analyze_boundary(positions, network=None, *, band_A=10.0, exclude_A=5.0,
     for g in grains:
         sel = g[far[g]]
         fit_sets.append(sel if len(sel) >= 3 else g)
-    normals = [_fit_plane(pos[s]) for s in fit_sets]
+    # z regressed on (x, y): a reconstruction's heights are 2-3× less certain
+    # than its in-plane positions, and an orthogonal (SVD) fit, which treats
+    # them alike, scattered α by 0.54° against 0.30° on a 13° boundary
+    normals = [_normal_from_slopes(_plane_slopes(pos[f], None if sz is None else sz[f])[0])
+               if len(f) >= 3 else _fit_plane(pos[f]) for f in fit_sets]
 
     # unfold into the common plane and measure each grain's lattice orientation
     orient = []
@@ -442,10 +500,13 @@ def analyze_boundary(positions, network=None, *, band_A=10.0, exclude_A=5.0,
             s = _lattice_phase(np.c_[v @ e1, v @ e2]).sum()
             orient.append(float(_circ_diff(np.degrees(np.angle(s)) / 6, 0.0)))
 
-    theta = alpha = None
+    theta = alpha = alpha_sd = None
     if len(grains) == 2:
         theta = float(abs(_circ_diff(orient[0], orient[1])))
         alpha = float(np.degrees(np.arccos(np.clip(abs(normals[0] @ normals[1]), 0, 1))))
+        if all(len(f) >= 4 for f in fit_sets):
+            alpha_sd = _kink_sd([pos[f] for f in fit_sets],
+                                [None if sz is None else sz[f] for f in fit_sets])
 
     delta = delta_raw = None
     empty = _profile(np.zeros(0), np.zeros(0), bin_A)
@@ -460,9 +521,28 @@ def analyze_boundary(positions, network=None, *, band_A=10.0, exclude_A=5.0,
             delta = float(np.ptp(along_p["bin_mean_z_A"]))
 
     return BoundaryReport(
-        theta_deg=theta, kink_angle_deg=alpha, sigma_z_A=float(np.std(z)),
+        theta_deg=theta, kink_angle_deg=alpha, kink_angle_sd_deg=alpha_sd,
+        sigma_z_A=float(np.std(z)),
         delta_z_A=delta, delta_z_raw_A=delta_raw, n_atoms=n,
         boundary_point_A=point, boundary_direction=direction, grain_labels=labels,
         grain_orientation_deg=orient, plane_normals=normals,
         profile_along=along_p, profile_across=across_p, line_atoms=line_atoms,
         params=params)
+
+
+def analyze_model(model, **kwargs) -> BoundaryReport:
+    """:func:`analyze_boundary` of a 3D model (a :class:`Model3D`), its grains'
+    planes weighted by the atoms' height uncertainties where every atom has
+    one (``model.uncertainties[:, 2]``, finite and positive)."""
+    sz = None
+    u = getattr(model, "uncertainties", None)
+    if u is not None and np.shape(u) == (len(model.positions), 3):
+        z = np.asarray(u, float)[:, 2]
+        if np.all(np.isfinite(z) & (z > 0)):
+            sz = z
+    return analyze_boundary(model.positions, sigma_z_A=sz, **kwargs)
+
+
+def plus_minus(sd, unit: str = "") -> str:
+    """``" ± 0.31°"`` for a standard deviation (nothing when it is unknown)."""
+    return "" if sd is None or not np.isfinite(sd) else f" ± {sd:.2f}{unit}"

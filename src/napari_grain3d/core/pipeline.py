@@ -9,7 +9,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .analysis import BoundaryReport, analyze_boundary
+from .analysis import BoundaryReport, analyze_model
 from .fit2d import FitSettings, iter_fit_atoms_2d
 from .progress import Progress, drive, relay
 from ._threads import side_by_side
@@ -149,7 +149,7 @@ def iter_reconstruct_views(images, pixel_size=None, tilts_deg=(0.0, 20.0), axes_
                                             inner_phase=p.phase, inner_fraction=p.fraction))
     timings.update(m3.timings_s)
     t = time.perf_counter()
-    report = analyze_boundary(m3.positions)
+    report = analyze_model(m3)
     timings["analyze"] = time.perf_counter() - t
     yield Progress("analyze", 0, float("nan"), m3.n_atoms, 1.0,
                    "θ = " + ("absent" if report.theta_deg is None else f"{report.theta_deg:.2f}°"))
@@ -228,6 +228,7 @@ def report_dict(rec: Reconstruction) -> dict:
     return {
         "theta_deg": rep.theta_deg,
         "kink_angle_deg": rep.kink_angle_deg,
+        "kink_angle_sd_deg": rep.kink_angle_sd_deg,
         "delta_z_A": rep.delta_z_A,
         "sigma_z_A": rep.sigma_z_A,
         "n_atoms": m.n_atoms,
