@@ -16,28 +16,9 @@ from ..types import FitTrace, Model2D, Model3D, View
 from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_residual,
                       _solve_atoms, bond_check, geometry_covariance)
 from ._add_atoms import propose_atoms
-from ._identify import identify_views
+from ._identify import _check_views, identify_views
 from ._phase2 import _ImageView, _iter_phase2, _laplacian
 from ._settings import ReconstructionError, ReconstructSettings
-
-
-def _check_views(views, models):
-    if len(views) != len(models):
-        raise TypeError(f"{len(views)} views but {len(models)} 2D models: give one model "
-                        f"per view")
-    if len(views) < 2:
-        raise ReconstructionError(f"a 3D model needs at least two views, got {len(views)}")
-    for k, (v, m) in enumerate(zip(views, models), 1):
-        if not isinstance(v, View):
-            raise TypeError(f"view{k} must be a napari_grain3d View")
-        if not isinstance(m, Model2D):
-            raise TypeError(f"model{k} must be the Model2D fitted to view {k}")
-        if tuple(m.image_shape) != tuple(v.shape) or not np.isclose(m.pixel_size,
-                                                                    v.pixel_size):
-            raise ReconstructionError(
-                f"model{k} was fitted to a {m.image_shape} image at {m.pixel_size} Å/px, "
-                f"but view{k} is {v.shape} at {v.pixel_size} Å/px: pass the view the model "
-                f"was fitted to")
 
 
 def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model2D,

@@ -9,7 +9,27 @@ import numpy as np
 
 from ..identify import EDGE_A, eligible_atoms, identify_atoms
 from ..network import Network, bond_network
-from ._settings import ReconstructSettings
+from ..types import Model2D, View
+from ._settings import ReconstructionError, ReconstructSettings
+
+
+def _check_views(views, models):
+    if len(views) != len(models):
+        raise TypeError(f"{len(views)} views but {len(models)} 2D models: give one model "
+                        f"per view")
+    if len(views) < 2:
+        raise ReconstructionError(f"a 3D model needs at least two views, got {len(views)}")
+    for k, (v, m) in enumerate(zip(views, models), 1):
+        if not isinstance(v, View):
+            raise TypeError(f"view{k} must be a napari_grain3d View")
+        if not isinstance(m, Model2D):
+            raise TypeError(f"model{k} must be the Model2D fitted to view {k}")
+        if tuple(m.image_shape) != tuple(v.shape) or not np.isclose(m.pixel_size,
+                                                                    v.pixel_size):
+            raise ReconstructionError(
+                f"model{k} was fitted to a {m.image_shape} image at {m.pixel_size} Å/px, "
+                f"but view{k} is {v.shape} at {v.pixel_size} Å/px: pass the view the model "
+                f"was fitted to")
 
 
 @dataclass
@@ -63,6 +83,8 @@ def identify_views(views, models, settings: ReconstructSettings | None = None,
         If a pair of views cannot be registered (see :func:`identify_atoms`).
     """
     s = settings or ReconstructSettings()
+    views, models = list(views), list(models)
+    _check_views(views, models)
     K = len(views)
     tilts, axes = s.view_tilts(K), s.view_axes(K)
     # a mapped bond's end moves by the noise of four coordinates
