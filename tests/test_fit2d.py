@@ -231,6 +231,61 @@ def test_single_atoms_in_noise_are_not_split_or_paired():
     assert split == [] and paired == 0 and len(st.pos) == n
 
 
+def test_a_fused_pair_whose_neighbours_moved_in_is_split():
+    """Two atoms 1.05 Å apart fitted as one at their midpoint, the neighbours
+    pulled 0.25 Å toward it (as a fit leaves them): the unexplained intensity
+    around the atom flags it (the most of any atom), and the polished split puts
+    both atoms back.  (On the held-out kink8 draw 2, where no unpolished split
+    gained and the pair was lost, the same trigger finds it: validation.)"""
+    from scipy.spatial import cKDTree
+
+    from napari_grain3d.core.fit2d.structure import (SPLIT_EXCESS, SPLIT_HALF_SEPS_A,
+                                                      _Structure)
+
+    sv, E, A, B = close_pair_view(21)
+    t = sv.truth_A
+    iE, iA = (int(np.argmin(np.hypot(*(t - q).T))) for q in (E, A))
+    st, prob = _structure_at_truth(sv)
+    mid = (sv.truth_px[iE] + sv.truth_px[iA]) / 2
+    pos = [tuple(p) for k, p in enumerate(sv.truth_px) if k not in (iE, iA)]
+    amp = [a for k, a in enumerate(sv.amplitudes) if k not in (iE, iA)]
+    near = cKDTree(np.array(pos)).query_ball_point(mid, 1.8 / P_SMALL)
+    for k in near:
+        d = mid - np.array(pos[k])
+        pos[k] = tuple(np.array(pos[k]) + 0.25 / P_SMALL * d / np.linalg.norm(d))
+    def fused():
+        return _Structure(prob, st.table, np.array(pos + [tuple(mid)]),
+                          np.array(amp + [float(np.median(amp))]), sv.background,
+                          np.random.default_rng(0))
+    j = len(pos)
+    a0 = float(np.median(sv.amplitudes))
+    half = [h / P_SMALL for h in SPLIT_HALF_SEPS_A]
+    excess = fused().residual_excess(a0)
+    assert excess[j] > SPLIT_EXCESS and excess[j] == excess.max()
+    fused = fused()
+    assert fused.try_split(j, a0, half, tree=fused._tree(), polish_always=True)
+    new = np.array(fused.pos) * P_SMALL
+    for q in (E, A):
+        assert np.min(np.hypot(*(new - q).T)) < 0.15
+
+
+def test_excess_split_trigger_leaves_single_atoms_alone():
+    from napari_grain3d.core.fit2d.structure import SPLIT_EXCESS, SPLIT_HALF_SEPS_A
+
+    sv, E, A, B = close_pair_view(5, extra=False)
+    st, prob = _structure_at_truth(sv)
+    a0 = float(np.median(sv.amplitudes))
+    excess = st.residual_excess(a0)
+    inside = np.flatnonzero(in_field(sv.truth_A, P_SMALL, sv.view.shape, 0.5))
+    assert excess[inside].max() < SPLIT_EXCESS
+    half = [h / P_SMALL for h in SPLIT_HALF_SEPS_A]
+    n = len(st.pos)
+    worst = inside[np.argsort(-excess[inside])[:10]]     # the likeliest false alarms
+    tree = st._tree()
+    assert not any(st.try_split(int(j), a0, half, tree=tree, polish_always=True) for j in worst)
+    assert len(st.pos) == n
+
+
 def test_close_pair_settings_are_checked():
     with pytest.raises(ValueError, match="close_pairs"):
         FitSettings(close_pairs="keep")

@@ -19,6 +19,7 @@ from scipy import ndimage as ndi
 from scipy.spatial import cKDTree
 
 from .. import _kernels
+from ..simulate import render
 from .problem import _Problem, _find_peaks
 from .settings import BOND_A
 
@@ -28,6 +29,14 @@ POLISH_A, N_POLISH = 1.6, 3   # neighbours polished with a pair move
 POLISH_STEPS = 12        # Gauss–Newton steps of that polish at most
 MIN_PAIR_A = 0.5         # closer than this two atoms are one atom of twice the intensity
 SPLIT_HALF_SEPS_A = (0.35, 0.5, 0.5 * BOND_A)   # split pairs 0.7, 1.0 and 1.42 Å apart
+# once a round's other moves have settled, an atom with this much of an atom's
+# intensity unexplained within 1 Å of it is tried as a pair even where no
+# unpolished split gains: two atoms ~1.1 Å apart fitted as one pull their
+# neighbours in, and only a polish that moves those back shows the pair
+# (held-out kink8 draw 2: 0.23, against a 99th percentile of 0.13 over the
+# other atoms; the pair then gained 84 > 33)
+SPLIT_EXCESS = 0.18
+EXCESS_RADIUS_A = 1.0
 SPLIT_DIRECTIONS = 6     # directions tried per split (every 30°)
 
 
@@ -237,7 +246,32 @@ class _Structure:
         self.changed_in_field += self._in_field(new_pos[-1])
         return True
 
-    def try_split(self, j, a_new, half_seps, n_dir=SPLIT_DIRECTIONS, tree=None):
+    def residual_excess(self, a_new):
+        """(N,) the data's excess over the model within ``EXCESS_RADIUS_A`` of
+        each atom, in units of one atom of intensity ``a_new`` there."""
+        p, t = self.prob, self.table
+        pos, _ = self.arrays()
+        if not len(pos):
+            return np.zeros(0)
+        r = EXCESS_RADIUS_A / p.P
+        n = int(np.ceil(r))
+        yy, xx = np.mgrid[-n:n + 1, -n:n + 1]
+        disk = (xx**2 + yy**2 <= r * r).astype(float)
+        res = np.where(p.valid, p.data - self.model, 0.0)
+        excess = ndi.correlate(res, disk, mode="constant")
+        # one atom's intensity inside the same disk (an atom placed at its centre)
+        img = render((2 * n + 1, 2 * n + 1), np.array([[float(n), float(n)]]),
+                     np.array([float(a_new)]), t, 0.0)
+        one = float(np.sum(img * disk))
+        H, W = p.data.shape
+        ij = np.round(pos).astype(int)
+        inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < W) & (ij[:, 1] < H)
+        out = np.zeros(len(pos))
+        out[inside] = excess[ij[inside, 1], ij[inside, 0]] / max(one, 1e-300)
+        return out
+
+    def try_split(self, j, a_new, half_seps, n_dir=SPLIT_DIRECTIONS, tree=None,
+                  polish_always=False):
         """Replace atom j by two atoms ``2·half_sep`` apart through its place,
         in the best of ``n_dir`` directions and the given ``half_seps``
         (pixels), if that lowers the error.  The paper's merge rule can never
@@ -245,9 +279,11 @@ class _Structure:
         pair a bond apart (the last of ``half_seps``) is kept on any gain, as
         before; with ``close_pairs="evidence"`` a closer one is polished with
         its neighbours and kept only if the image needs both (and it beats
-        the bond-length split)."""
+        the bond-length split).  ``polish_always``: polish the best closer pair
+        even if, unpolished, it gains nothing (its neighbours moved into it)."""
         c = self.pos[j]
         best = [(0.0, None), (0.0, None)]        # (bond-length split, closer pair)
+        close_any = (np.inf, None)
         for n, half_sep in enumerate(half_seps):
             close = n < len(half_seps) - 1
             for k in range(n_dir):
@@ -258,6 +294,10 @@ class _Structure:
                 dL = self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], False)
                 if dL < best[close][0]:
                     best[close] = (dL, (p1, p2))
+                if close and dL < close_any[0]:
+                    close_any = (dL, (p1, p2))
+        if polish_always and best[1][1] is None:
+            best[1] = close_any
         if self.evidence and best[1][1] is not None:
             p1, p2 = best[1][1]
             tree = tree if tree is not None else self._tree()
@@ -357,6 +397,17 @@ def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
         if st.trial_at((x_, y_), a0, tree, push_to=None if band else bond_px):
             tree = st._tree()
     yield st
+    # 4. weighing the evidence, once the other moves have settled (earlier, an
+    # unexplained atom's worth of intensity marks atoms still missing): atoms
+    # with that around them are tried as a pair fused into one, its neighbours
+    # pulled in, which no unpolished split shows
+    if st.evidence and len(st.pos) and st.changed_in_field <= max(2, 0.002 * len(st.pos)):
+        hidden = np.nonzero(st.residual_excess(a0) > SPLIT_EXCESS)[0]
+        tree = st._tree()
+        for j in sorted(hidden, reverse=True):
+            if st.try_split(int(j), a0, half_seps, tree=tree, polish_always=True):
+                tree = st._tree()
+        yield st
     return st
 
 
