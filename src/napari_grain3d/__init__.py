@@ -5,7 +5,7 @@ classes below; the napari widgets and the ``grain3d`` command call the same
 functions.
 """
 
-from .core.analysis import BoundaryReport, analyze_boundary
+from .core.analysis import BoundaryReport, analyze_boundary, analyze_model
 from .core.changes import changed_atoms
 from .core.compare import deviation_3d, match_points
 from .core.fit2d import (FitSettings, Progress, fit_atoms_2d, fit_atoms_2d_paper,
@@ -50,6 +50,7 @@ __all__ = [
     "add_kink",
     "add_stone_wales",
     "analyze_boundary",
+    "analyze_model",
     "bond_network",
     "changed_atoms",
     "contamination_mask",
