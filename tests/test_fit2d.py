@@ -260,8 +260,8 @@ def test_a_fused_pair_whose_neighbours_moved_in_is_split():
     j = len(pos)
     a0 = float(np.median(sv.amplitudes))
     half = [h / P_SMALL for h in SPLIT_HALF_SEPS_A]
-    excess = fused().residual_excess(a0)
-    assert excess[j] > SPLIT_EXCESS and excess[j] == excess.max()
+    excess, sd = fused().residual_excess(a0)
+    assert excess[j] > SPLIT_EXCESS and excess[j] == excess.max() and excess[j] > 4 * sd[j]
     fused = fused()
     assert fused.try_split(j, a0, half, tree=fused._tree(), polish_always=True)
     new = np.array(fused.pos) * P_SMALL
@@ -275,9 +275,11 @@ def test_excess_split_trigger_leaves_single_atoms_alone():
     sv, E, A, B = close_pair_view(5, extra=False)
     st, prob = _structure_at_truth(sv)
     a0 = float(np.median(sv.amplitudes))
-    excess = st.residual_excess(a0)
+    excess, sd = st.residual_excess(a0)
     inside = np.flatnonzero(in_field(sv.truth_A, P_SMALL, sv.view.shape, 0.5))
     assert excess[inside].max() < SPLIT_EXCESS
+    # the noise of the excess is what it says: its scatter over the true atoms
+    assert 0.7 < np.std(excess[inside]) / np.median(sd[inside]) < 1.4
     half = [h / P_SMALL for h in SPLIT_HALF_SEPS_A]
     n = len(st.pos)
     worst = inside[np.argsort(-excess[inside])[:10]]     # the likeliest false alarms

@@ -36,6 +36,7 @@ SPLIT_HALF_SEPS_A = (0.35, 0.5, 0.5 * BOND_A)   # split pairs 0.7, 1.0 and 1.42 
 # (held-out kink8 draw 2: 0.23, against a 99th percentile of 0.13 over the
 # other atoms; the pair then gained 84 > 33)
 SPLIT_EXCESS = 0.18
+EXCESS_SIGMAS = 4.0       # and that many standard deviations of its noise
 EXCESS_RADIUS_A = 1.0
 SPLIT_DIRECTIONS = 6     # directions tried per split (every 30°)
 
@@ -247,8 +248,9 @@ class _Structure:
         return True
 
     def residual_excess(self, a_new):
-        """(N,) the data's excess over the model within ``EXCESS_RADIUS_A`` of
-        each atom, in units of one atom of intensity ``a_new`` there."""
+        """The data's excess over the model within ``EXCESS_RADIUS_A`` of each
+        atom, in units of one atom of intensity ``a_new`` there, and its noise
+        standard deviation in the same units: two (N,) arrays."""
         p, t = self.prob, self.table
         pos, _ = self.arrays()
         if not len(pos):
@@ -259,6 +261,13 @@ class _Structure:
         disk = (xx**2 + yy**2 <= r * r).astype(float)
         res = np.where(p.valid, p.data - self.model, 0.0)
         excess = ndi.correlate(res, disk, mode="constant")
+        # its noise: the disk's summed pixel variance (counts: the model itself)
+        if p.poisson:
+            var = ndi.correlate(np.where(p.valid, np.maximum(self.model, 0.0), 0.0), disk,
+                                mode="constant")
+        else:
+            var = float(np.mean(res[p.valid] ** 2)) * ndi.correlate(p.valid.astype(float), disk,
+                                                                    mode="constant")
         # one atom's intensity inside the same disk (an atom placed at its centre)
         img = render((2 * n + 1, 2 * n + 1), np.array([[float(n), float(n)]]),
                      np.array([float(a_new)]), t, 0.0)
@@ -266,9 +275,10 @@ class _Structure:
         H, W = p.data.shape
         ij = np.round(pos).astype(int)
         inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < W) & (ij[:, 1] < H)
-        out = np.zeros(len(pos))
+        out, sd = np.zeros(len(pos)), np.full(len(pos), np.inf)
         out[inside] = excess[ij[inside, 1], ij[inside, 0]] / max(one, 1e-300)
-        return out
+        sd[inside] = np.sqrt(var[ij[inside, 1], ij[inside, 0]]) / max(one, 1e-300)
+        return out, sd
 
     def try_split(self, j, a_new, half_seps, n_dir=SPLIT_DIRECTIONS, tree=None,
                   polish_always=False):
@@ -402,7 +412,10 @@ def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
     # with that around them are tried as a pair fused into one, its neighbours
     # pulled in, which no unpolished split shows
     if st.evidence and len(st.pos) and st.changed_in_field <= max(2, 0.002 * len(st.pos)):
-        hidden = np.nonzero(st.residual_excess(a0) > SPLIT_EXCESS)[0]
+        excess, sd = st.residual_excess(a0)
+        # clearly above the noise, too (at a low dose the excess of every atom
+        # scatters past SPLIT_EXCESS, and a split there cannot be significant)
+        hidden = np.nonzero((excess > SPLIT_EXCESS) & (excess > EXCESS_SIGMAS * sd))[0]
         tree = st._tree()
         for j in sorted(hidden, reverse=True):
             if st.try_split(int(j), a0, half_seps, tree=tree, polish_always=True):
