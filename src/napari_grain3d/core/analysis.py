@@ -212,14 +212,12 @@ def _normal_from_slopes(ab):
     return n / np.linalg.norm(n)
 
 
-def _kink_sd(fit_pos, fit_sz, n_draws=400, seed=0):
+def _kink_sd(planes, n_draws=400, seed=0):
     """Standard deviation (°) of the angle between two fitted planes, by
-    drawing their slopes from their covariances."""
+    drawing their slopes from their covariances (``planes``: two
+    :func:`_plane_slopes` results)."""
     rng = np.random.default_rng(seed)
-    draws = []
-    for p, sz in zip(fit_pos, fit_sz):
-        ab, cov = _plane_slopes(p, sz)
-        draws.append(rng.multivariate_normal(ab, cov, n_draws))
+    draws = [rng.multivariate_normal(ab, cov, n_draws) for ab, cov in planes]
     n = [np.c_[-d[:, 0], -d[:, 1], np.ones(n_draws)] for d in draws]
     n = [v / np.linalg.norm(v, axis=1, keepdims=True) for v in n]
     a = np.degrees(np.arccos(np.clip(np.abs(np.sum(n[0] * n[1], axis=1)), 0, 1)))
@@ -483,8 +481,10 @@ def analyze_boundary(positions, network=None, *, sigma_z_A=None, band_A=10.0, ex
     # z regressed on (x, y): a reconstruction's heights are 2-3× less certain
     # than its in-plane positions, and an orthogonal (SVD) fit, which treats
     # them alike, scattered α by 0.54° against 0.30° on a 13° boundary
-    normals = [_normal_from_slopes(_plane_slopes(pos[f], None if sz is None else sz[f])[0])
-               if len(f) >= 3 else _fit_plane(pos[f]) for f in fit_sets]
+    planes = [_plane_slopes(pos[f], None if sz is None else sz[f]) if len(f) >= 3 else None
+              for f in fit_sets]
+    normals = [_fit_plane(pos[f]) if pl is None else _normal_from_slopes(pl[0])
+               for f, pl in zip(fit_sets, planes)]
 
     # unfold into the common plane and measure each grain's lattice orientation
     orient = []
@@ -505,8 +505,7 @@ def analyze_boundary(positions, network=None, *, sigma_z_A=None, band_A=10.0, ex
         theta = float(abs(_circ_diff(orient[0], orient[1])))
         alpha = float(np.degrees(np.arccos(np.clip(abs(normals[0] @ normals[1]), 0, 1))))
         if all(len(f) >= 4 for f in fit_sets):
-            alpha_sd = _kink_sd([pos[f] for f in fit_sets],
-                                [None if sz is None else sz[f] for f in fit_sets])
+            alpha_sd = _kink_sd(planes)
 
     delta = delta_raw = None
     empty = _profile(np.zeros(0), np.zeros(0), bin_A)

@@ -254,20 +254,17 @@ class _Structure:
         p, t = self.prob, self.table
         pos, _ = self.arrays()
         if not len(pos):
-            return np.zeros(0)
+            return np.zeros(0), np.zeros(0)
         r = EXCESS_RADIUS_A / p.P
         n = int(np.ceil(r))
         yy, xx = np.mgrid[-n:n + 1, -n:n + 1]
         disk = (xx**2 + yy**2 <= r * r).astype(float)
         res = np.where(p.valid, p.data - self.model, 0.0)
         excess = ndi.correlate(res, disk, mode="constant")
-        # its noise: the disk's summed pixel variance (counts: the model itself)
-        if p.poisson:
-            var = ndi.correlate(np.where(p.valid, np.maximum(self.model, 0.0), 0.0), disk,
-                                mode="constant")
-        else:
-            var = float(np.mean(res[p.valid] ** 2)) * ndi.correlate(p.valid.astype(float), disk,
-                                                                    mode="constant")
+        # its noise: the disk's summed pixel variance, from the fit's noise model
+        iv = p.inv_var(self.model, pos)
+        var = ndi.correlate(np.divide(1.0, iv, out=np.zeros_like(iv), where=iv > 0), disk,
+                            mode="constant")
         # one atom's intensity inside the same disk (an atom placed at its centre)
         img = render((2 * n + 1, 2 * n + 1), np.array([[float(n), float(n)]]),
                      np.array([float(a_new)]), t, 0.0)

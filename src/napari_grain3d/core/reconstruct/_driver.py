@@ -16,7 +16,7 @@ from ..types import FitTrace, Model2D, Model3D, View
 from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_residual,
                       _solve_atoms, bond_check, geometry_covariance)
 from ._add_atoms import propose_atoms
-from ._identify import _check_views, identify_views
+from ._identify import identify_views
 from ._phase2 import _ImageView, _iter_phase2, _laplacian
 from ._settings import ReconstructionError, ReconstructSettings
 
@@ -58,16 +58,15 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     s = settings or ReconstructSettings()
     if kwargs:
         s = replace(s, **kwargs)
-    _check_views(views, models)
-    K = len(views)
-    tilts, axes = s.view_tilts(K), s.view_axes(K)
-    view1, model1 = views[0], models[0]
     t0 = time.perf_counter()
     timings = {}
     warnings = []
 
-    # identification
+    # identification (it checks the views and models first)
     ident = identify_views(views, models, s, identifications)
+    K = len(views)
+    tilts, axes = s.view_tilts(K), s.view_axes(K)
+    view1, model1 = views[0], models[0]
     idns, els, nets = ident.identifications, ident.eligible, ident.networks
     tol, edge = ident.tolerance_A, ident.edge_A
     warnings += ident.warnings
