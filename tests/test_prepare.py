@@ -263,3 +263,25 @@ def test_prepare_view_keeps_an_isotropic_lattice_and_can_leave_a_stretch_alone()
     assert any(m.startswith("warning") and "not corrected" in m for m in off.messages)
     with pytest.raises(ValueError, match="anisotropy"):
         prepare_view(sv.view, anisotropy="maybe")
+
+
+def test_auto_high_pass_keeps_the_lattice_and_removes_a_contamination_halo():
+    """The automatic filter is narrow, so it must still leave graphene's atomic
+    contrast: the honeycomb's image after the filter correlates with the image
+    before it, with ≥ 90 % of its amplitude, while a halo a few Å wide is mostly gone."""
+    from napari_grain3d.core.prepare import AUTO_HIGH_PASS_A
+    from napari_grain3d.core.simulate import simulate_image
+    from napari_grain3d.core.structures import graphene
+
+    P, n = 0.12, 256
+    lattice = simulate_image(graphene((n * P, n * P)).positions[:, :2], (n, n), P)
+    yy, xx = np.indices((n, n)) * P
+    halo = 0.5 * lattice.max() * np.exp(-((xx - 15) ** 2 + (yy - 15) ** 2) / (2 * 4.0**2))
+    inner = (slice(40, -40), slice(40, -40))
+    atoms = (lattice - lattice[inner].mean())[inner]
+    kept = high_pass(lattice, P, AUTO_HIGH_PASS_A)[inner]
+    gain = float(np.sum(kept * atoms) / np.sum(atoms * atoms))
+    assert 0.9 <= gain <= 1.0
+    assert np.corrcoef(kept.ravel(), atoms.ravel())[0, 1] > 0.98
+    left = high_pass(halo, P, AUTO_HIGH_PASS_A)[inner]
+    assert np.sqrt(np.mean(left**2)) < 0.1 * np.sqrt(np.mean((halo[inner] - halo[inner].mean())**2))

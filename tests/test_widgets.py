@@ -337,6 +337,18 @@ def test_three_views_through_the_widgets(make_napari_viewer, qtbot):
     nw.run()
     assert "view 3:" in nw.status.value and "no atom changed" in nw.status.value
     assert isinstance(s.identification, list) and len(s.identification) == 2
+    # the dock identifies as the reconstruction does (its noise-scaled tolerance)
+    from napari_grain3d import ReconstructSettings, identify_views
+
+    views = fw._views()
+    ref = identify_views([views[k] for k in (1, 2, 3)], [s.models[k] for k in (1, 2, 3)],
+                         ReconstructSettings(tilt1_deg=views[1].tilt_deg,
+                                             tilt2_deg=views[2].tilt_deg, axis_deg=80.0,
+                                             tilts_deg=tuple(views[k].tilt_deg for k in (1, 2, 3)),
+                                             axes_deg=(80.0, 60.0)))
+    assert f"tolerance {ref.tolerance_A:.2f} Å" in nw.status.value
+    for mine, theirs in zip(s.identification, ref.identifications):
+        assert np.array_equal(mine.pairs, theirs.pairs)
     rw = w[ReconstructWidget]
     rw.run()
     wait(qtbot, rw)
@@ -382,6 +394,8 @@ def test_changed_atoms_get_their_own_layers(make_napari_viewer):
     nw.run()
     assert "changed between the exposures" in nw.status.value, nw.status.value
     assert "view 1 ↔ 2: 4 atoms" in nw.status.value
+    # points with no fit behind them: the tolerance's floor
+    assert "tolerance 0.45 Å" in nw.status.value, nw.status.value
     for k in (1, 2):
         layer = viewer.layers[f"changed atoms view {k}"]
         assert len(layer.data) == 4

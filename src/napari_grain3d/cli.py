@@ -91,8 +91,8 @@ def _add_preparation_args(p, masks):
                         "keep the given one")
     g.add_argument("--high-pass", type=_high_pass, default="auto", metavar="auto|none|SIGMA_A",
                    help="'auto' (default): raw counts are fitted raw (Poisson), other "
-                        "intensities or a slow background high-pass filtered at 2 Å "
-                        "(Gaussian noise); 'none' fits the raw image; a number is the "
+                        "intensities with Gaussian noise, and an image with a slow "
+                        "background high-pass filtered at 0.8 Å (Gaussian noise); 'none' fits the raw image; a number is the "
                         "filter width in Å")
 
 

@@ -17,7 +17,7 @@ from magicgui.widgets import (
 from napari.utils.notifications import show_error, show_info
 
 from ..core.fit2d import FitSettings, iter_fit_atoms_2d
-from ..core.prepare import prepare_view
+from ..core.prepare import AUTO_HIGH_PASS_A, prepare_view
 from ..core.progress import relay
 from ..core.simulate import simulate_image
 from ..core.types import Aberrations, ProbeParams
@@ -64,8 +64,9 @@ class FitWidget(Container):
                                    tooltip="auto: raw counts fitted raw (Poisson); other "
                                            "intensities or a slow background high-pass "
                                            "filtered (Gaussian noise), as the CLI decides")
-        self.high_pass = FloatSpinBox(label="high-pass σ (Å)", min=0.5, max=50, step=0.5,
-                                      value=max(saved.get("high_pass", 2.0) or 2.0, 0.5))
+        self.high_pass = FloatSpinBox(label="high-pass σ (Å)", min=0.5, max=50, step=0.1,
+                                      value=max(saved.get("high_pass", AUTO_HIGH_PASS_A)
+                                                or AUTO_HIGH_PASS_A, 0.5))
         self.C30 = FloatSpinBox(label="C30 (Å, held)", min=-1e7, max=1e7, step=1000,
                                 value=saved.get("C30", 1.0e4))
         self.fit_ab = CheckBox(text="fit aberrations", value=saved.get("fit_ab", True))

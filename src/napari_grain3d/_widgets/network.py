@@ -10,10 +10,12 @@ from magicgui.widgets import Container, PushButton
 from napari.utils.notifications import show_error, show_info
 
 from ..core.changes import changed_atoms
-from ..core.identify import eligible_atoms, identify_atoms, registration_text
-from ..core.network import bond_network
+from ..core.identify import registration_text
+from ..core.reconstruct import ReconstructSettings, identify_views
+from ..core.types import Model2D, ProbeParams
 from ._docking import mark_stage
-from ._layers import bond_vectors2d, network_features, positions_from_points, upsert
+from ._layers import (bond_vectors2d, network_features, points_edited,
+                      positions_from_points, upsert)
 from ._plots import wrapped_label
 from ._state import atoms_name, bonds_name, changed_name, current_views, session
 
@@ -35,6 +37,29 @@ class NetworkWidget(Container):
         self.native.layout().addWidget(self.status.native)
         mark_stage(self, 3)   # tabs with the other stages once docked
 
+    def _models_now(self, views, pos):
+        """A 2D model per view with the atoms as the layer holds them now: the
+        fit's model where unedited, else the layer's positions with the fit's
+        uncertainties where the features still carry them (NaN otherwise; the
+        identification's tolerance takes their median)."""
+        out = {}
+        for k, v in views.items():
+            layer = self.viewer.layers[atoms_name(k)]
+            m = self.session.models.get(k)
+            if m is not None and not points_edited(layer, m):
+                out[k] = m
+                continue
+            f, n = layer.features, len(pos[k])
+            sig = (np.c_[f["sigma_x_A"], f["sigma_y_A"]].astype(float)
+                   if len(f) == n and {"sigma_x_A", "sigma_y_A"} <= set(f.columns)
+                   else np.full((n, 2), np.nan))
+            out[k] = Model2D(positions=pos[k], intensities=np.full(n, np.nan),
+                             uncertainties=sig, Z=np.full(n, 6), probe=ProbeParams(),
+                             background=float("nan"), scale=float("nan"),
+                             pixel_size=v.pixel_size, image_shape=tuple(v.shape),
+                             params={"positions": "points layer as edited"})
+        return out
+
     def run(self, _=None):
         try:
             views = current_views(self.viewer)
@@ -45,15 +70,19 @@ class NetworkWidget(Container):
                     raise ValueError(f"no atoms for view {k}: fit atoms first")
                 pos[k] = positions_from_points(self.viewer.layers[atoms_name(k)],
                                                views[k].pixel_size)
-            nets = {k: bond_network(pos[k]) for k in ks}
-            el = {k: eligible_atoms(pos[k], views[k].pixel_size, views[k].shape, views[k].valid)
-                  for k in ks}
             s = self.session
-            axes = s.axes()
+            tilts = [views[k].tilt_deg for k in ks]
+            geometry = dict(tilt1_deg=tilts[0], tilt2_deg=tilts[1], axis_deg=s.axis_deg)
+            if len(ks) > 2:
+                geometry.update(tilts_deg=tuple(tilts), axes_deg=tuple(s.axes()))
+            models = self._models_now(views, pos)
+            # the reconstruction's own identification step, with its noise-scaled
+            # tolerance and edge margin, so that the dock shows what it will use
+            found = identify_views([views[k] for k in ks], [models[k] for k in ks],
+                                   ReconstructSettings(**geometry))
+            nets = dict(zip(ks, found.networks))
+            idns = dict(zip(ks[1:], found.identifications))
             fields = {k: (views[k].shape, views[k].pixel_size) for k in ks}
-            idns = {k: identify_atoms(pos[1], pos[k], views[1].tilt_deg, views[k].tilt_deg,
-                                      axes[k - 2], nets[1], nets[k], el[1], el[k],
-                                      fields=[fields[1], fields[k]]) for k in ks[1:]}
         except ValueError as exc:
             self.status.value = "⚠ " + str(exc)
             show_error(str(exc))
@@ -119,7 +148,9 @@ class NetworkWidget(Container):
             lines.append("no atom changed between the exposures (bonds, rings and atoms "
                          "agree across the views)")
         lines.append(registration_text(idn))
-        warn = [w for i in idns.values() for w in i.warnings]
+        lines.append(f"tolerance {found.tolerance_A:.2f} Å, edge margin {found.edge_A:.2f} Å "
+                     f"(from the fits' noise, as the reconstruction uses them)")
+        warn = found.warnings
         self.status.value = "\n".join(lines) + "".join(f"\n⚠ {w}" for w in warn)
         show_info(f"{idn.n_pairs} atoms identified in both views" if len(ks) == 2 else
                   f"atoms identified across {len(ks)} views")

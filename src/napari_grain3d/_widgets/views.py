@@ -11,7 +11,7 @@ from napari.utils.notifications import show_error, show_info
 import numpy as np
 
 from ..core.calibrate import choose_pixel_size, measure_lattice
-from ..core.prepare import contamination_mask, high_pass
+from ..core.prepare import AUTO_HIGH_PASS_A, contamination_mask, high_pass
 from ._docking import mark_stage
 from ._layers import calibration_of, read_by_rosettasciio, upsert, view_from_layers
 from ._plots import wrapped_label
@@ -56,8 +56,8 @@ class ViewsWidget(Container):
             self.axis_k[k] = FloatSpinBox(label=f"tilt axis {k} (°)", min=-360.0, max=360.0,
                                           step=0.1, value=saved.get(f"axis{k}",
                                                                     self.axis.value))
-        self.sigma = FloatSpinBox(label="high-pass σ (Å)", min=0.0, max=50.0, step=0.5,
-                                  value=saved.get("high_pass", 2.0))
+        self.sigma = FloatSpinBox(label="high-pass σ (Å)", min=0.0, max=50.0, step=0.1,
+                                  value=saved.get("high_pass", AUTO_HIGH_PASS_A))
         self.apply_btn = PushButton(text="Use these views (adds mask layers)")
         self.preview_btn = PushButton(text="High-pass preview")
         self.suggest_btn = PushButton(text="Suggest contamination mask (editable polygons)")
@@ -228,7 +228,8 @@ class ViewsWidget(Container):
             show_error(str(exc))
             return
         for k, v in views.items():
-            hp = high_pass(v.image, v.pixel_size, self.sigma.value or 2.0, mask=v.mask)
+            hp = high_pass(v.image, v.pixel_size, self.sigma.value or AUTO_HIGH_PASS_A,
+                         mask=v.mask)
             upsert(self.viewer, f"high-pass view {k}", "image", hp,
                    scale=(v.pixel_size, v.pixel_size), colormap="gray", visible=True)
 

@@ -18,7 +18,7 @@ __all__ = [
     "validate_image", "validate_mask", "validate_pixel_size", "check_resolvable",
     "high_pass", "normalize", "estimate_noise_model", "contamination_mask",
     "slow_background", "Preparation", "prepare_view", "anisotropy_transform",
-    "resample_affine", "to_original_pixels",
+    "resample_affine", "to_original_pixels", "AUTO_HIGH_PASS_A",
 ]
 
 # Carbon–carbon bond in graphene (Å); images must sample it.
@@ -314,8 +314,16 @@ def to_original_pixels(positions_A, pixel_size: float, record: dict) -> np.ndarr
 # --------------------------------------------------------------------------
 # the preparation of one view before its fit: every decision, recorded
 
-#: high-pass width (Å) used when a background must go (see ``prepare_view``)
-AUTO_HIGH_PASS_A = 2.0
+#: high-pass width (Å) used when a background must go (see ``prepare_view``).
+#: As narrow as keeps the lattice: the filter takes exp(−2π²σ²/d²) of the
+#: honeycomb's first order (d = 2.13 Å), 6 % at 0.8 Å (2 Å: 0 %), and more of
+#: what is not atoms (probe tails over the neighbours, contamination at a few Å).
+#: Measured on the 6 nm AICrystallographer image, AtomNet's atoms found within
+#: 0.5 Å (seed 0): 93.6 % at 2 Å, 94.1 % at 1.5, 94.9 % at 1.2, 94.8 % at 1.0,
+#: 95.2 % at 0.9, 96.1 % at 0.8 (96.0 % seed 1), 96.8 % at 0.7; extra 2.7 %.
+#: On abTEM held-out views made non-count with a slow background, 0.8 Å and
+#: 2 Å gave the same recall and relative deviation (validation/README.md).
+AUTO_HIGH_PASS_A = 0.8
 #: slow variation over atomic contrast above which counts count as having a background
 SLOW_BACKGROUND_RATIO = 0.15
 
