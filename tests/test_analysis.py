@@ -179,6 +179,48 @@ def test_kink_angle_uncertainty_matches_its_scatter():
     assert analyze_boundary(st.positions).kink_angle_sd_deg < 0.05
 
 
+def test_theta_and_corrugation_uncertainties_match_their_scatter():
+    """θ, Δz and σz of a rippled, kinked boundary under position noise: the
+    standard deviations analyze_model draws from the atoms' σ are the scatter
+    of the measured values over noise draws."""
+    from types import SimpleNamespace
+
+    from napari_grain3d.core.analysis import analyze_model
+
+    st = add_kink(grain_boundary(misorientation_of(7, 1), size=(40.0, 40.0)), 6.0)
+    pos0 = st.positions.copy()
+    pos0[:, 2] += 0.4 * np.sin(2 * np.pi * pos0[:, 1] / 17.0)     # ripples along the line
+    n = len(pos0)
+    sig = np.c_[np.full((n, 2), 0.04), np.full(n, 0.15)]
+    rng = np.random.default_rng(11)
+    got = {k: [] for k in ("theta_deg", "delta_z_A", "sigma_z_A")}
+    sds = {k: [] for k in got}
+    for i in range(25):
+        m = SimpleNamespace(positions=pos0 + rng.normal(size=pos0.shape) * sig, uncertainties=sig)
+        r = analyze_model(m, draws=30, seed=i)
+        for k in got:
+            got[k].append(getattr(r, k))
+            sds[k].append(getattr(r, k.replace("_deg", "_sd_deg").replace("_A", "_sd_A")))
+    for k in got:
+        emp = np.std(got[k], ddof=1)
+        assert 0.6 * emp <= np.mean(sds[k]) <= 1.6 * emp, (k, emp, np.mean(sds[k]))
+    assert r.params["uncertainty"]["draws"] == 30
+    # noise inflates σz by its own variance; the corrected σz takes it out
+    true_sz = analyze_boundary(pos0).sigma_z_A
+    corr = []
+    for i in range(10):
+        m = SimpleNamespace(positions=pos0 + rng.normal(size=pos0.shape) * sig, uncertainties=sig)
+        corr.append(analyze_model(m, draws=0).sigma_z_corrected_A)
+    assert np.mean(got["sigma_z_A"]) - true_sz > 3 * np.std(got["sigma_z_A"]) / np.sqrt(25)
+    assert abs(np.mean(corr) - true_sz) < 3 * np.std(corr, ddof=1) / np.sqrt(10) + 0.003
+    assert abs(r.params["uncertainty"]["rms_sigma_z_A"] - 0.15) < 1e-9
+    # without uncertainties there is nothing to draw from
+    bare = analyze_model(SimpleNamespace(positions=pos0, uncertainties=None))
+    assert bare.theta_sd_deg is None and bare.delta_z_sd_A is None and bare.sigma_z_sd_A is None
+    with pytest.raises(ValueError, match="draws must be a whole number"):
+        analyze_model(m, draws=-1)
+
+
 def test_kink_uncertainty_needs_one_sigma_per_atom():
     st = grain_boundary(21.8, size=(30.0, 30.0))
     with pytest.raises(ValueError, match="one finite positive height uncertainty"):

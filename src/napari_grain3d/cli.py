@@ -419,10 +419,10 @@ def _print_summary(rec):
     axes = ", ".join(f"{g.axis_deg:.2f}°" for g in m.geometries[1:])
     print(f"{m.n_atoms} atoms in 3D ({m.params['identification']['matched_fraction']:.1%} of "
           f"the overlap identified); tilt {tilts}, "
-          f"axis {axes}; θ = {fmt(r.theta_deg, '°')}, α = "
+          f"axis {axes}; θ = {fmt(r.theta_deg, '°')}{plus_minus(r.theta_sd_deg, '°')}, α = "
           f"{fmt(r.kink_angle_deg, '°')}{plus_minus(r.kink_angle_sd_deg, '°')}, "
-          f"Δz = {fmt(r.delta_z_A, ' Å')}, "
-          f"σz = {r.sigma_z_A:.2f} Å; {rec.runtime_s:.1f} s")
+          f"Δz = {fmt(r.delta_z_A, ' Å')}{plus_minus(r.delta_z_sd_A, ' Å')}, "
+          f"σz = {r.sigma_z_A:.2f}{plus_minus(r.sigma_z_sd_A)} Å; {rec.runtime_s:.1f} s")
     sl, add = m.params.get("sample_slope"), m.params.get("added_atoms")
     if sl:
         print(f"mean slope of the sample: {sl['x_deg']:+.2f}° along x, {sl['y_deg']:+.2f}° along "

@@ -20,9 +20,12 @@ from ._docking import mark_stage
 from ._plots import PlotCanvas, fit_table, wrapped_label
 from ._state import ATOMS_3D, RELAXED_3D, session
 
-ROWS = (("misorientation θ (°)", "theta_deg"), ("kink angle α (°)", "kink_angle_deg"),
+ROWS = (("misorientation θ (°)", "theta_deg"), ("θ standard deviation (°)", "theta_sd_deg"),
+        ("kink angle α (°)", "kink_angle_deg"),
         ("α standard deviation (°)", "kink_angle_sd_deg"),
-        ("max. corrugation Δz (Å)", "delta_z_A"), ("height variation σz (Å)", "sigma_z_A"),
+        ("max. corrugation Δz (Å)", "delta_z_A"), ("Δz standard deviation (Å)", "delta_z_sd_A"),
+        ("height variation σz (Å)", "sigma_z_A"), ("σz standard deviation (Å)", "sigma_z_sd_A"),
+        ("σz, own noise taken out (Å)", "sigma_z_corrected_A"),
         ("atoms", "n_atoms"))
 
 
@@ -95,8 +98,8 @@ class AnalyzeWidget(Container):
         fit_table(self.table)
         self._plot_profiles(rep, m.positions)
         self.status.value = ("no boundary found: θ and α are absent" if rep.theta_deg is None
-                             else f"θ = {rep.theta_deg:.2f}°, α = {rep.kink_angle_deg:.2f}"
-                             f"{plus_minus(rep.kink_angle_sd_deg)}°")
+                             else f"θ = {rep.theta_deg:.2f}{plus_minus(rep.theta_sd_deg)}°, "
+                             f"α = {rep.kink_angle_deg:.2f}{plus_minus(rep.kink_angle_sd_deg)}°")
 
     def _plot_profiles(self, rep, r):
         ax = self.profiles.axes(2)

@@ -87,6 +87,16 @@ class BoundaryReport:
         The atoms the boundary line was fitted to.
     params : dict
         The parameters used, how the line was found and the network's rules.
+    theta_sd_deg, delta_z_sd_A, sigma_z_sd_A : float or None
+        Standard deviations of θ, Δz and σz that the atoms' own position
+        uncertainties give (:func:`analyze_model`: the model re-measured with
+        its atoms displaced by draws of their σ, the network held); None
+        without uncertainties (:func:`analyze_boundary` alone).
+    sigma_z_corrected_A : float or None
+        σz with the atoms' own height noise taken out, √(σz² − mean σz_i²):
+        independent noise adds its variance to the heights' (Δz is biased up
+        too, by an amount that depends on the bins).  None without
+        uncertainties (:func:`analyze_model` only).
     """
 
     theta_deg: float | None
@@ -105,6 +115,10 @@ class BoundaryReport:
     line_atoms: np.ndarray | None = None
     params: dict = field(default_factory=dict)
     kink_angle_sd_deg: float | None = None
+    theta_sd_deg: float | None = None
+    delta_z_sd_A: float | None = None
+    sigma_z_sd_A: float | None = None
+    sigma_z_corrected_A: float | None = None
 
     @property
     def has_boundary(self) -> bool:
@@ -529,17 +543,63 @@ def analyze_boundary(positions, network=None, *, sigma_z_A=None, band_A=10.0, ex
         params=params)
 
 
-def analyze_model(model, **kwargs) -> BoundaryReport:
-    """:func:`analyze_boundary` of a 3D model (a :class:`Model3D`), its grains'
-    planes weighted by the atoms' height uncertainties where every atom has
-    one (``model.uncertainties[:, 2]``, finite and positive)."""
-    sz = None
+#: draws of the atoms' uncertainties behind θ's, Δz's and σz's standard deviations
+UNCERTAINTY_DRAWS = 50
+
+
+def analyze_model(model, *, draws: int = UNCERTAINTY_DRAWS, seed: int = 0,
+                  **kwargs) -> BoundaryReport:
+    """:func:`analyze_boundary` of a 3D model (a :class:`Model3D`), with
+    uncertainties where every atom has finite positive ones
+    (``model.uncertainties``, (N, 3) Å): the grains' planes are weighted by
+    the heights' (α's standard deviation follows from them), and θ, Δz and σz
+    are measured again on ``draws`` copies of the model whose atoms are
+    displaced by independent normal draws of their σ (x, y, z), with the
+    bond network held, for their standard deviations.
+
+    Errors shared by all atoms (a common tilt or height scale of the whole
+    model) are not in the per-atom σ, so not in these standard deviations.
+    """
+    if not (isinstance(draws, (int, np.integer)) and draws >= 0):
+        raise ValueError(f"draws must be a whole number ≥ 0, got {draws!r}")
+    pos = np.asarray(model.positions, float)
     u = getattr(model, "uncertainties", None)
-    if u is not None and np.shape(u) == (len(model.positions), 3):
-        z = np.asarray(u, float)[:, 2]
-        if np.all(np.isfinite(z) & (z > 0)):
-            sz = z
-    return analyze_boundary(model.positions, sigma_z_A=sz, **kwargs)
+    sig = None
+    if u is not None and np.shape(u) == pos.shape:
+        u = np.asarray(u, float)
+        if np.all(np.isfinite(u) & (u > 0)):
+            sig = u
+    net = kwargs.pop("network", None)
+    net = bond_network(pos) if net is None else net
+    sz = None if sig is None else sig[:, 2]
+    rep = analyze_boundary(pos, net, sigma_z_A=sz, **kwargs)
+    if sig is None:
+        return rep
+    rep.sigma_z_corrected_A = float(np.sqrt(max(rep.sigma_z_A**2 - np.mean(sz**2), 0.0)))
+    if draws < 2:
+        return rep
+    rng = np.random.default_rng(seed)
+    th, dz, sd_z = [], [], []
+    for _ in range(int(draws)):
+        r = analyze_boundary(pos + rng.normal(size=pos.shape) * sig, net, sigma_z_A=sz,
+                             **kwargs)
+        sd_z.append(r.sigma_z_A)
+        if rep.has_boundary and r.has_boundary:
+            th.append(r.theta_deg)
+        if rep.delta_z_A is not None and r.delta_z_A is not None:
+            dz.append(r.delta_z_A)
+
+    def sd(v):
+        return float(np.std(v, ddof=1)) if len(v) >= max(2, draws // 2) else None
+
+    rep.theta_sd_deg = sd(th) if rep.has_boundary else None
+    rep.delta_z_sd_A = sd(dz) if rep.delta_z_A is not None else None
+    rep.sigma_z_sd_A = sd(sd_z)
+    rep.params["uncertainty"] = {
+        "draws": int(draws), "seed": int(seed),
+        "from": "the atoms' own sigma (x, y, z), independent draws, network held",
+        "rms_sigma_z_A": float(np.sqrt(np.mean(sz**2)))}
+    return rep
 
 
 def plus_minus(sd, unit: str = "") -> str:
