@@ -380,6 +380,13 @@ def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
     # alone do to α (the overlap's reference also differs in which atoms it has)
     same = analyze_boundary(truth_m[ok]) if ok.sum() > 60 else None
     row["true_kink_same_atoms_deg"] = None if same is None else same.kink_angle_deg
+    # θ's, Δz's and σz's own ± (analyze_model, from the atoms' σ), and σz with
+    # the height noise taken out, against the true atoms of the model
+    for k in ("theta_sd_deg", "delta_z_A", "delta_z_sd_A", "sigma_z_A", "sigma_z_sd_A",
+              "sigma_z_corrected_A"):
+        row[k] = report.get(k)
+    row["true_delta_z_same_atoms_A"] = None if same is None else same.delta_z_A
+    row["true_sigma_z_same_atoms_A"] = None if same is None else same.sigma_z_A
     row["tilt2_refined_deg"] = report.get("tilt2_deg")
     row["registration"] = json.dumps(report.get("identification", {}).get("registration"))[:200] \
         if isinstance(report.get("identification"), dict) else None
@@ -450,6 +457,41 @@ def _fmt(v, spec, width):
     return format(v, spec).rjust(width)
 
 
+def uncertainty_summary(rows):
+    """How the report's own ± compare with the errors against the truth."""
+    def pairs(val, ref, sd=None):
+        out = []
+        for r in rows:
+            if r.get("refused") or r.get(val) is None or r.get(ref) is None:
+                continue
+            if sd is not None and not r.get(sd):
+                continue
+            out.append((r[val] - r[ref], r[sd] if sd else None))
+        return out
+
+    lines = []
+    for lab, val, ref, sd in (("θ", "theta_deg", "true_theta_deg", "theta_sd_deg"),
+                              ("α", "kink_deg", "true_kink_same_atoms_deg", "kink_sd_deg"),
+                              ("Δz", "delta_z_A", "true_delta_z_same_atoms_A", "delta_z_sd_A")):
+        e = pairs(val, ref, sd)
+        if e:
+            err, s = np.array([x for x, _ in e]), np.array([y for _, y in e])
+            lines.append(f"{lab}: {len(e)} runs, error rms {np.sqrt(np.mean(err**2)):.3f}, mean "
+                         f"{err.mean():+.3f}; reported sd median {np.median(s):.3f}; "
+                         f"rms of error/sd {np.sqrt(np.mean((err / s) ** 2)):.2f} (1 if right)")
+    raw, cor = pairs("sigma_z_A", "true_sigma_z_same_atoms_A"), \
+        pairs("sigma_z_corrected_A", "true_sigma_z_same_atoms_A")
+    if raw and cor:
+        lines.append(f"σz: {len(raw)} runs, mean error {np.mean([x for x, _ in raw]):+.3f} Å "
+                     f"as measured, {np.mean([x for x, _ in cor]):+.3f} Å with the height "
+                     f"noise taken out (rms {np.sqrt(np.mean([x * x for x, _ in raw])):.3f} / "
+                     f"{np.sqrt(np.mean([x * x for x, _ in cor])):.3f} Å)")
+    if lines:
+        print("\nthe report's uncertainties against the truth (true atoms of the model):")
+        for ln in lines:
+            print("  " + ln)
+
+
 def print_table(rows):
     def pf(j, k):
         v = j.get(k)
@@ -488,6 +530,7 @@ def print_table(rows):
               f"{r['interior_missing']:>5}{_fmt(r['theta_deg'], '.2f', 7)}"
               f"{_fmt(r['true_theta_deg'], '.2f', 7)}{_fmt(r['kink_deg'], '.1f', 6)}"
               f"{_fmt(r['true_kink_deg'], '.1f', 6)}{r['wall_s']:>7.0f}  {v}")
+    uncertainty_summary(rows)
     print("\nrec = 2D recall (%), prec = precision (%), r2D = mean |Δ| / mean Cramér–Rao "
           "E|Δ|, ip/oop = mean in-plane / out-of-plane deviation after rigid alignment, "
           "×lim = over compare.noise_limit_3d at the truth; rec3D = true atoms of the overlap "
