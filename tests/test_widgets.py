@@ -113,8 +113,10 @@ def test_pipeline_through_the_widgets(make_napari_viewer, qtbot, small_pair, tmp
     assert viewer.dims.ndisplay == 3
     aw = w[AnalyzeWidget]
     aw.run()
-    vals = dict(aw.rows())
+    vals = {q: v for q, v, _ in aw.rows()}
     assert [r[1] for r in aw.table.value["data"]] == list(vals.values())   # what the table shows
+    sds = {q: sd for q, _, sd in aw.rows()}
+    assert float(sds["misorientation θ (°)"]) == pytest.approx(s.report.theta_sd_deg, abs=1e-3)
     assert float(vals["misorientation θ (°)"]) == pytest.approx(21.79, abs=1.0)
     csv_path = aw.export(tmp_path / "table.csv")
     assert "kink angle" in csv_path.read_text()

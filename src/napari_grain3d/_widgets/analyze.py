@@ -20,13 +20,13 @@ from ._docking import mark_stage
 from ._plots import PlotCanvas, fit_table, wrapped_label
 from ._state import ATOMS_3D, RELAXED_3D, session
 
-ROWS = (("misorientation θ (°)", "theta_deg"), ("θ standard deviation (°)", "theta_sd_deg"),
-        ("kink angle α (°)", "kink_angle_deg"),
-        ("α standard deviation (°)", "kink_angle_sd_deg"),
-        ("max. corrugation Δz (Å)", "delta_z_A"), ("Δz standard deviation (Å)", "delta_z_sd_A"),
-        ("height variation σz (Å)", "sigma_z_A"), ("σz standard deviation (Å)", "sigma_z_sd_A"),
-        ("σz, own noise taken out (Å)", "sigma_z_corrected_A"),
-        ("atoms", "n_atoms"))
+#: (label, value, its standard deviation): a row each, the sd in its own column
+ROWS = (("misorientation θ (°)", "theta_deg", "theta_sd_deg"),
+        ("kink angle α (°)", "kink_angle_deg", "kink_angle_sd_deg"),
+        ("max. corrugation Δz (Å)", "delta_z_A", "delta_z_sd_A"),
+        ("height variation σz (Å)", "sigma_z_A", "sigma_z_sd_A"),
+        ("σz, own noise taken out (Å)", "sigma_z_corrected_A", None),
+        ("atoms", "n_atoms", None))
 
 
 def _fmt(v):
@@ -41,7 +41,8 @@ class AnalyzeWidget(Container):
         self.viewer = napari_viewer
         self.session = session(napari_viewer)
         self.run_btn = PushButton(text="Analyze boundary")
-        self.table = Table(value={"quantity": [r[0] for r in ROWS], "value": [""] * len(ROWS)})
+        self.table = Table(value={"quantity": [r[0] for r in ROWS], "value": [""] * len(ROWS),
+                                  "± sd": [""] * len(ROWS)})
         fit_table(self.table)
         self.export_path = FileEdit(mode="w", label="export", filter="*.csv",
                                     value="grain3d_report.csv")
@@ -93,8 +94,9 @@ class AnalyzeWidget(Container):
             show_error(str(exc))
             return
         self.session.report = rep
-        self.table.value = {"quantity": [r[0] for r in ROWS],
-                            "value": [_fmt(getattr(rep, key)) for _, key in ROWS]}
+        rows = self.rows()
+        self.table.value = {"quantity": [r[0] for r in rows], "value": [r[1] for r in rows],
+                            "± sd": [r[2] for r in rows]}
         fit_table(self.table)
         self._plot_profiles(rep, m.positions)
         self.status.value = ("no boundary found: θ and α are absent" if rep.theta_deg is None
@@ -120,7 +122,8 @@ class AnalyzeWidget(Container):
         rep = self.session.report
         if rep is None:
             raise ValueError("analyze first")
-        return [(q, _fmt(getattr(rep, key))) for q, key in ROWS]
+        return [(q, _fmt(getattr(rep, key)), "" if sd is None or getattr(rep, sd) is None
+                 else _fmt(getattr(rep, sd))) for q, key, sd in ROWS]
 
     def export(self, path):
         try:
@@ -131,7 +134,7 @@ class AnalyzeWidget(Container):
             return None
         buf = _io.StringIO()
         w = csv.writer(buf)
-        w.writerow(["quantity", "value"])
+        w.writerow(["quantity", "value", "sd"])
         w.writerows(rows)
         atomic_write_text(Path(path), buf.getvalue())
         show_info(f"table written to {path}")
