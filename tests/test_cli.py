@@ -92,6 +92,11 @@ def test_demo_runs_the_whole_pipeline_and_scores_itself(tmp_path):
     rep = json.loads((tmp_path / "report.json").read_text())
     assert abs(rep["theta_deg"] - truth["sample"]["theta_deg"]) < 0.5
     assert abs(rep["kink_angle_deg"] - truth["sample"]["kink_deg"]) < 1.0
+    # against the model's own atoms at their true positions the report's ± hold
+    ref = truth["true_atoms_of_the_model"]
+    assert abs(rep["theta_deg"] - ref["theta_deg"]) < 4 * rep["theta_sd_deg"] + 0.02
+    assert abs(rep["kink_angle_deg"] - ref["kink_angle_deg"]) < 4 * rep["kink_angle_sd_deg"] + 0.05
+    assert abs(rep["delta_z_A"] - ref["delta_z_A"]) < 4 * rep["delta_z_sd_A"] + 0.02
     for f in ("fit2d.png", "reconstruction.png"):
         assert (tmp_path / f).stat().st_size > 10_000
     for f in ("model.extxyz", "atoms_view1.csv", "atoms_view2.csv"):

@@ -471,6 +471,12 @@ def cmd_demo(args) -> int:
     truth, ok = truth_for_model(rec.model, rec.model1.positions, st.positions,
                                 pair.tilt1_deg, pair.axis_deg)
     dev = deviation_3d(rec.model.positions[ok], truth[ok])
+    # the reference for the report's numbers (and their ±): the same analysis of
+    # the true positions of the model's atoms; the built kink's nominal angle is
+    # not what the field's own planes give (a rippled grain's plane moves)
+    from .core.analysis import analyze_boundary
+
+    ref = analyze_boundary(truth[ok])
     score2d = [_field_score(sv.truth_A, m.positions, sv.view.pixel_size, sv.view.shape)
                for sv, m in ((v1, rec.model1), (v2, rec.model2))]
     paths = write_reconstruction(rec, out)
@@ -481,7 +487,11 @@ def cmd_demo(args) -> int:
     truth_info = {"sample": {"theta_deg": st.info["theta_deg"], "kink_deg": st.info["kink_deg"],
                              "tilt1_deg": pair.tilt1_deg, "tilt2_deg": pair.tilt2_deg,
                              "axis_deg": pair.axis_deg, "view2": v2.params},
-                  "deviation_3d": dev, "fit2d_view1": score2d[0], "fit2d_view2": score2d[1]}
+                  "deviation_3d": dev, "fit2d_view1": score2d[0], "fit2d_view2": score2d[1],
+                  "true_atoms_of_the_model": {"theta_deg": ref.theta_deg,
+                                              "kink_angle_deg": ref.kink_angle_deg,
+                                              "delta_z_A": ref.delta_z_A,
+                                              "sigma_z_A": ref.sigma_z_A}}
     atomic_write_text(out / "against_truth.json",
                       json.dumps(_jsonable(truth_info), indent=2, allow_nan=False))
     fig1 = fit2d_figure(v1.view, rec.model1, out / "fit2d.png", truth_A=v1.truth_A)
@@ -491,11 +501,25 @@ def cmd_demo(args) -> int:
     print(f"against the known truth: 2D recall {score2d[0]['recall']:.4f} / "
           f"{score2d[1]['recall']:.4f}; 3D mean deviation in-plane "
           f"{dev['mean_in_plane_A']:.3f} Å, out-of-plane {dev['mean_out_of_plane_A']:.3f} Å; "
-          f"θ error {abs(r.theta_deg - st.info['theta_deg']) if r.theta_deg is not None else float('nan'):.2f}°, "
-          f"α error {abs(r.kink_angle_deg - st.info['kink_deg']) if r.kink_angle_deg is not None else float('nan'):.2f}°")
+          f"θ, α, Δz errors {_error(r.theta_deg, ref.theta_deg, '°', '.3f')}, "
+          f"{_error(r.kink_angle_deg, ref.kink_angle_deg, '°', '.3f')}, "
+          f"{_error(r.delta_z_A, ref.delta_z_A, ' Å', '.3f')} against the same analysis of "
+          f"the model's atoms at their true positions (θ {_fmt_or(ref.theta_deg, '.2f')}°, "
+          f"α {_fmt_or(ref.kink_angle_deg, '.2f')}°; the sample was built with θ = "
+          f"{st.info['theta_deg']:.2f}° and a {st.info['kink_deg']:g}° kink)")
     print(f"wrote {', '.join(str(p) for p in paths.values())}, {out / 'against_truth.json'}, "
           f"{fig1}, {fig3}")
     return 0
+
+
+def _fmt_or(v, spec):
+    return "absent" if v is None else format(v, spec)
+
+
+def _error(value, reference, unit, spec):
+    if value is None or reference is None:
+        return "n/a"
+    return f"{value - reference:+{spec}}{unit}"
 
 
 def _field_score(truth_A, found_A, pixel_size, shape):
