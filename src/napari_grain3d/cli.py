@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.analysis import plus_minus
+from .core.analysis import analyze_boundary, plus_minus
 from .core.fit2d import FitSettings, fit_atoms_2d
 from .core.io import (atomic_write_bytes, load_view_file, mask_argument, mask_npy_bytes,
                       pixel_size_calibration, pixel_size_record, read_image_calibrated, resolve_pixel_size,
@@ -474,8 +474,6 @@ def cmd_demo(args) -> int:
     # the reference for the report's numbers (and their ±): the same analysis of
     # the true positions of the model's atoms; the built kink's nominal angle is
     # not what the field's own planes give (a rippled grain's plane moves)
-    from .core.analysis import analyze_boundary
-
     ref = analyze_boundary(truth[ok])
     score2d = [_field_score(sv.truth_A, m.positions, sv.view.pixel_size, sv.view.shape)
                for sv, m in ((v1, rec.model1), (v2, rec.model2))]
