@@ -30,3 +30,16 @@ def small_gb_fit(small_gb):
 
     start = ProbeParams(aberrations=Aberrations(C30=1.0e4))
     return fit_atoms_2d(small_gb.view, FitSettings(probe=start, seed=1))
+
+
+def assert_bonds_physical(m3, max_A=2.0):
+    """The invariant of every Model3D's bonds (issue 27): each joins two model
+    atoms (no index out of range, none from a view's −1 "not here") and is
+    shorter than the network's bond rule in 3D."""
+    import numpy as np
+
+    b = np.asarray(m3.bonds)
+    assert b.ndim == 2 and b.shape[1] == 2 and len(b) > 0
+    assert (b >= 0).all() and (b < m3.n_atoms).all() and (b[:, 0] != b[:, 1]).all()
+    length = np.linalg.norm(m3.positions[b[:, 0]] - m3.positions[b[:, 1]], axis=1)
+    assert length.max() < max_A, f"bond of {length.max():.2f} Å"

@@ -142,6 +142,31 @@ def test_reconstruct_writes_model_csvs_and_report(pair_files, tmp_path):
     assert np.allclose(xy, np.c_[v1["x_A"][inm], v1["y_A"][inm]], atol=0.2)
     assert abs(rep["theta_deg"] - pair.structure.info["theta_deg"]) < 1.0
     assert rep["views"][1]["n_masked_pixels"] >= 6 * 192
+    # a real 0°/20° pair: the lattices and the slope agree with the stated tilts
+    assert rep["params"]["reconstruct"]["tilt_check"]["consistent"] is True
+    assert not [w for w in rep["warnings"] if "mislabelled" in w], rep["warnings"]
+
+
+def test_reconstruct_warns_when_both_views_have_one_tilt(tmp_path, capsys):
+    """Issue 27: two exposures at 0° given as 0° and 20° are not taken silently."""
+    from napari_grain3d.core.samples import sample_pair
+
+    pair = sample_pair(size_px=128, fov_A=20.0, tilt2_deg=0.0)
+    for k, sv in ((1, pair.view1), (2, pair.view2)):
+        np.save(tmp_path / f"v{k}.npy", sv.view.image)
+    out = tmp_path / "out"
+    rc = main(["reconstruct", str(tmp_path / "v1.npy"), str(tmp_path / "v2.npy"),
+               "--pixel-size", str(pair.view1.view.pixel_size), "--tilt1", "0", "--tilt2",
+               "20", "--tilt-axis", str(pair.axis_deg), "-o", str(out), "-q",
+               "--no-fit-aberrations", "--C10", "-10", "--source-sigma", "0.35"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    rep = json.loads((out / "report.json").read_text())
+    tc = rep["params"]["reconstruct"]["tilt_check"]
+    assert tc["consistent"] is False and tc["slope_across_axis_deg"] < -5.0
+    said = [w for w in rep["warnings"] if "mislabelled" in w]
+    assert len(said) == 2 and all(f"warning: {w}" in err for w in said)
+    assert "20°" in said[0] and "sloped" in said[0]
 
 
 @pytest.mark.parametrize("extra, msg", [

@@ -13,6 +13,7 @@ import json
 import numpy as np
 import pytest
 
+from conftest import assert_bonds_physical
 from napari_grain3d.cli import main
 from napari_grain3d.core.compare import deviation_3d, noise_limit_3d, truth_for_model
 from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
@@ -58,6 +59,8 @@ def test_three_views_are_as_accurate_as_their_limit_and_beat_two(three):
     m3 = reconstruct_3d_views([sv.view for sv in svs], models, tilts_deg=TILTS, axes_deg=AXES)
     assert m3.indices.shape == (m3.n_atoms, n) and m3.n_views == n
     assert (m3.indices[:, 0] >= 0).all() and ((m3.indices[:, 1:] >= 0).sum(axis=1) >= 1).all()
+    for m in (m2, m3):
+        assert_bonds_physical(m)
     dev2, lim2, _ = scored(m2, svs[:2], models[:2])
     dev3, lim3, ok3 = scored(m3, svs, models)
     assert ok3.mean() > 0.97
@@ -120,6 +123,7 @@ def test_atoms_view1_lacks_are_in_the_model_from_two_other_views(three):
     v1m = View(v1.image, v1.pixel_size, mask=strip, tilt_deg=0.0)
     m3 = reconstruct_3d_views([v1m, svs[1].view, svs[2].view], [m1, *models[1:]],
                               tilts_deg=TILTS, axes_deg=AXES)
+    assert_bonds_physical(m3)
     without = m3.indices[:, 0] < 0
     assert without.sum() >= 20
     assert (m3.indices[without][:, 1:] >= 0).all()        # seen in views 2 and 3
@@ -157,6 +161,7 @@ def test_pipeline_writes_every_view(three, tmp_path):
     rec = reconstruct_views([sv.view for sv in svs], tilts_deg=TILTS, axes_deg=AXES,
                             models=models)
     assert len(rec.views) == len(rec.models) == 3
+    assert_bonds_physical(rec.model)
     paths = write_reconstruction(rec, tmp_path)
     for k in (1, 2, 3):
         assert (tmp_path / f"atoms_view{k}.csv").exists()
@@ -168,6 +173,44 @@ def test_pipeline_writes_every_view(three, tmp_path):
         assert v["geometry"]["tilt_deg"] == pytest.approx(TILTS[v["view"] - 1], abs=1.0)
     atoms = read(tmp_path / "model.extxyz")
     assert "index_view3" in atoms.arrays and atoms.info["tilt3_deg"] == pytest.approx(-15, abs=1)
+
+
+def test_bonds_join_each_view_s_own_atoms():
+    """Issue 27: view 1 lacks a strip on the left and view 2 one on the right,
+    so some model atoms have no view-1 and some no view-2 index (−1).  Bonds
+    come from each view's own network through that view's own indices: none
+    joins the far ends of the model (a −1 once addressed view 2's last atom)."""
+    from napari_grain3d.core.geometry import project
+    from napari_grain3d.core.structures import grain_boundary
+    from napari_grain3d.core.types import Model2D, ProbeParams, View
+
+    P, shape = 0.15625, (200, 200)
+    W = shape[0] * P
+    st = grain_boundary(13.2, size=(W + 6, W + 6))
+    r = st.positions - [3.0, 3.0, 0.0]
+    r[:, 2] = 0.5 * np.sin(r[:, 0] / 5.0)
+    rng = np.random.default_rng(0)
+    shifts = [(0, 0), (2.3, -1.7), (-1.5, 1.0)]
+    models = []
+    for k, (t, a, sh) in enumerate(zip(TILTS, (AXES[0], *AXES), shifts)):
+        xy = project(r, t, a, sh) + rng.normal(0, 0.02, (len(r), 2))
+        keep = np.all((xy > 1.0) & (xy < W - 1.0), axis=1)
+        keep &= {0: xy[:, 0] > 7.0, 1: xy[:, 0] < W - 7.0, 2: True}[k]
+        n = int(keep.sum())
+        models.append(Model2D(positions=xy[keep], intensities=np.ones(n),
+                              uncertainties=np.full((n, 2), 0.02), Z=np.full(n, 6),
+                              probe=ProbeParams(), background=0.0, scale=1.0, pixel_size=P,
+                              image_shape=shape))
+    views = [View(np.random.default_rng(k).random(shape), P) for k in range(3)]
+    m3 = reconstruct_3d_views(views, models, tilts_deg=TILTS, axes_deg=AXES, image_phase=False)
+    idx = m3.indices
+    assert (idx[:, 0] < 0).sum() > 20 and (idx[:, 1] < 0).sum() > 20
+    assert_bonds_physical(m3)
+    # the unrelaxed seam has a bond or two near 2 Å: in 3D just over, not a bond
+    assert m3.params["n_bonds_dropped_over_max_A"] <= 2
+    # the atoms view 1 lacks are bonded (view 2's and view 3's networks)
+    lacks1 = np.flatnonzero(idx[:, 0] < 0)
+    assert np.isin(lacks1, m3.bonds).mean() > 0.95
 
 
 def test_many_view_arguments_must_agree(tmp_path, capsys):
@@ -207,6 +250,7 @@ def test_cli_three_views(tmp_path):
     assert len(rep["views"]) == 3 and rep["n_atoms"] > 60
     assert rep["params"]["reconstruct"]["tilts_deg"] == [0.0, 20.0, -15.0]
     assert {"fit2d_view1", "fit2d_view2", "fit2d_view3"} <= set(rep["params"])
+    assert rep["params"]["reconstruct"]["n_bonds_dropped_over_max_A"] == 0
 
 
 # --------------------------------------------------------------------------

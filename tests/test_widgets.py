@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import assert_bonds_physical
 
 napari = pytest.importorskip("napari")
 
@@ -358,6 +359,10 @@ def test_three_views_through_the_widgets(make_napari_viewer, qtbot):
     assert m is not None and m.n_views == 3, rw.status.value
     assert "from 3 views" in rw.status.value
     assert "index_view3" in viewer.layers[ATOMS_3D].features.columns
+    # issue 27: no bond across the model, in the model or in the layer
+    assert_bonds_physical(m)
+    drawn = np.linalg.norm(viewer.layers[BONDS_3D].data[:, 1], axis=1)
+    assert len(drawn) == len(m.bonds) and drawn.max() < 2.0
     # back to two views: view 3 is no longer used
     vw.n_views.value = 2
     vw.apply()
@@ -402,3 +407,32 @@ def test_changed_atoms_get_their_own_layers(make_napari_viewer):
         layer = viewer.layers[f"changed atoms view {k}"]
         assert len(layer.data) == 4
         assert viewer.layers[atoms_name(k)].features["changed"].sum() == 4
+
+
+def test_reconstruct_dock_names_a_mislabelled_tilt(make_napari_viewer, qtbot):
+    """Issue 27: two exposures at one tilt, labelled 0° and 20°, reconstruct as a
+    sheet sloped −10°; the dock says that a tilt may be mislabelled.  (Each
+    view's 2D model is its true atoms ± 0.05 Å, as in the three-view test.)"""
+    from napari_grain3d.core.samples import sample_views
+
+    viewer = make_napari_viewer()
+    w = dock_all(viewer)
+    svs = sample_views((0.0, 0.0), (80.0,), size_px=128, fov_A=20.0, seed=5)
+    for k, (sv, said) in enumerate(zip(svs, (0.0, 20.0)), 1):
+        P = sv.view.pixel_size
+        viewer.add_image(sv.view.image, name=f"img{k}", scale=(P, P),
+                         metadata={"tilt_deg": said, "axis_deg": 80.0})
+    vw = w[ViewsWidget]
+    vw.image[1].value, vw.image[2].value = "img1", "img2"
+    vw.apply()
+    fw = w[FitWidget]
+    rng = np.random.default_rng(0)
+    for k, v in fw._views().items():
+        fw.show_model(k, _model_at_truth(svs[k - 1], rng), v)
+    rw = w[ReconstructWidget]
+    rw.run()
+    wait(qtbot, rw)
+    m = session(viewer).model3d
+    assert m is not None, rw.status.value
+    assert m.params["sample_slope"]["across_axis_deg"] < -5.0
+    assert "mislabelled" in rw.status.value and "sloped" in rw.status.value

@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["Network", "bond_network", "network_from_bonds"]
+__all__ = ["MAX_BOND_A", "Network", "bond_network", "network_from_bonds"]
+
+MAX_BOND_A = 2.0    # the paper's bond rule: atoms closer than this are bonded
 
 
 @dataclass
@@ -121,7 +123,7 @@ def _crosses(p, q, a, b) -> bool:
     return d1 * d2 < 0 and d3 * d4 < 0
 
 
-def bond_network(positions, max_bond_A: float = 2.0, max_neighbours: int = 3,
+def bond_network(positions, max_bond_A: float = MAX_BOND_A, max_neighbours: int = 3,
                  max_ring: int = 12) -> Network:
     """Bonds and rings of an atom model by the paper's rules.
 

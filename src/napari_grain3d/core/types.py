@@ -268,7 +268,10 @@ class Model3D:
     Z : (N,) atomic numbers.
     index1, index2 : (N,) the atom's index in the view-1 and view-2 2D models
         (−1 for an atom added in 3D that this view's 2D model lacks).
-    bonds : (M, 2) bonds between model atoms (from view 1's network).
+    bonds : (M, 2) bonds between model atoms: view 1's network, at atoms view 1
+        lacks the other views' (each through its own index), and the added
+        atoms' nearest neighbours; only those shorter than 2 Å in 3D
+        (``params["n_bonds_dropped_over_max_A"]`` counts the rest).
     geometry1, geometry2 : refined :class:`ViewGeometry` of views 1 and 2.
     indices : (N, K) the atom's index in each view's 2D model (−1 where that
         view does not have it); columns 0 and 1 are ``index1``, ``index2``.

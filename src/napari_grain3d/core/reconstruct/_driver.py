@@ -12,6 +12,8 @@ from ..progress import Progress, drive, relay
 from ..geometry import mean_slope
 from ..changes import changed_atoms
 from ..identify import Identification, identify_atoms
+from ..network import MAX_BOND_A
+from ..tilt_check import check_tilts, lattice_compression
 from ..types import FitTrace, Model2D, Model3D, View
 from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_residual,
                       _solve_atoms, bond_check, geometry_covariance)
@@ -167,11 +169,7 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
                         f"than {np.sqrt(s.outlier_chi2):.0f}σ and were left out of the model")
 
     # phase 2
-    bonds = _model_bonds(nets[0], index[:, 0])
-    if K > 2 and (index[:, 0] < 0).any():     # bonds of the atoms view 1 lacks: view 2's
-        b2 = _model_bonds(nets[1], index[:, 1])
-        bonds = np.unique(np.sort(np.vstack([bonds, b2[(index[b2, 0] < 0).any(axis=1)]]),
-                                  axis=1), axis=0).astype(int)
+    bonds = _model_bonds(nets, index)
     Lz = None
     if s.prior == "bending":
         # in the loss's units: deviance, or squared counts for Gaussian noise
@@ -270,6 +268,11 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
                  across_axis_sd_deg=float(sd[0]) if terms is not None else None,
                  along_axis_sd_deg=(float(sd[1] * abs(np.tan(np.radians(g2.tilt_deg))))
                                     if terms is not None else None))
+    tilt_check = check_tilts(
+        [lattice_compression(n, m.uncertainties) for n, m in zip(nets, models)], tilts,
+        axes, slope["across_axis_deg"] if slope["measured"] else None,
+        slope["across_axis_sd_deg"])
+    warnings += tilt_check.warnings
     if terms is not None:
         for k in range(2, K + 1):
             d_tilt = gs[k - 1].tilt_deg - tilts[k - 1]
@@ -296,7 +299,7 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     params.update(identification=idn_summary, n_model_atoms=int(len(r)), edge_used_A=edge,
                   **{f"n_background_view{k}": int(m.n_atoms - np.sum(index[:, k - 1] >= 0))
                      for k, m in enumerate(models, 1)},
-                  gauge=gauge, sample_slope=slope,
+                  gauge=gauge, sample_slope=slope, tilt_check=tilt_check.to_dict(),
                   tilt2_sd_deg=float(sd[0]) if np.isfinite(sd[0]) else None,
                   axis_sd_deg=float(sd[1]) if np.isfinite(sd[1]) else None,
                   bonds_3d=bond_check(r[:n_pairs], cov[:n_pairs], bonds[(bonds < n_pairs).all(1)],
@@ -322,6 +325,8 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
                         f"invented and the other image does not show); {n_out} were left "
                         f"out of the 3D model; see changed_atoms in report.json")
     timings["total"] = time.perf_counter() - t0
+    bonds, n_long = _bonds_in_3d(bonds, r)
+    params["n_bonds_dropped_over_max_A"] = n_long
     i1 = index[:, 0]
     Zs = np.full(len(index), 6)
     for k in range(K - 1, -1, -1):          # view 1's Z where it has the atom
@@ -513,12 +518,34 @@ def _pseudo_observations(geom, th, r, obs, w, models, indices, n_old):
     return tuple(o_new), w_new
 
 
-def _model_bonds(net, index):
-    """Bonds of the view-1 network between model atoms, in model indices."""
-    where = -np.ones(net.n_atoms, int)
-    where[index] = np.arange(len(index))
-    b = where[net.bonds]
-    return b[(b >= 0).all(axis=1)]
+def _model_bonds(nets, index):
+    """Bonds between model atoms, in model indices: view 1's network between
+    the atoms it has and, at an atom view 1 lacks, the network of every other
+    view that has both atoms.  Each view's network is addressed only through
+    that view's own index (a −1, "not in this view", never addresses an atom)."""
+    out = [np.zeros((0, 2), int)]
+    for k, net in enumerate(nets):
+        col = index[:, k]
+        has = col >= 0
+        if not has.any() or len(net.bonds) == 0:
+            continue
+        where = np.full(net.n_atoms, -1)
+        where[col[has]] = np.flatnonzero(has)
+        b = where[np.asarray(net.bonds, int)]
+        b = b[(b >= 0).all(axis=1)]
+        if k > 0:
+            b = b[(index[b, 0] < 0).any(axis=1)]
+        out.append(b)
+    return np.unique(np.sort(np.vstack(out), axis=1), axis=0).astype(int)
+
+
+def _bonds_in_3d(bonds, r, max_A=MAX_BOND_A):
+    """The model's bonds that are bonds in 3D (shorter than ``max_A``), and
+    how many were not: a bond is the network's rule applied to the model
+    itself, whatever a view's projection or an identification suggested."""
+    b = np.asarray(bonds, int).reshape(-1, 2)
+    keep = np.linalg.norm(r[b[:, 0]] - r[b[:, 1]], axis=1) < max_A
+    return b[keep], int((~keep).sum())
 
 
 def reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model2D,
