@@ -23,6 +23,7 @@ from .core.samples import sample_grain_boundary, sample_pair, sample_views
 from .core.simulate import render, simulate_image, synthetic_view
 from .core.structures import (Structure, add_bump, add_kink, add_stone_wales, grain_boundary,
                               graphene)
+from .core.tilt_check import TiltCheck, check_tilts, lattice_compression
 from .core.types import Aberrations, FitTrace, Model2D, Model3D, ProbeParams, View, ViewGeometry
 
 __version__ = "0.1.0"
@@ -44,6 +45,7 @@ __all__ = [
     "ReconstructSettings",
     "ViewsIdentified",
     "Structure",
+    "TiltCheck",
     "View",
     "ViewGeometry",
     "add_bump",
@@ -53,6 +55,7 @@ __all__ = [
     "analyze_model",
     "bond_network",
     "changed_atoms",
+    "check_tilts",
     "contamination_mask",
     "deviation_3d",
     "fit_atoms_2d",
@@ -69,6 +72,7 @@ __all__ = [
     "iter_reconstruct_3d_views",
     "iter_reconstruct_pair",
     "iter_reconstruct_views",
+    "lattice_compression",
     "match_points",
     "normalize",
     "reconstruct_3d",
