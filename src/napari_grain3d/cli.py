@@ -298,7 +298,7 @@ def cmd_batch(args) -> int:
                if k not in ("func", "command", "table", "output", "scheduler", "workers",
                             "threads_per_pair", "quiet", "verbose")}
     bar = None
-    if not args.quiet:
+    if not (args.quiet or args.verbose):     # -v: a line per task instead of the bar
         from tqdm import tqdm
 
         bar = tqdm(total=None, unit="task", desc="grain3d batch", file=sys.stderr,
@@ -311,6 +311,9 @@ def cmd_batch(args) -> int:
             bar.update(1)
             bar.set_postfix_str(f"{data.name} seed {data.seed}: "
                                 f"{'ok' if data.ok else 'failed'}")
+        elif event == "task" and args.verbose:
+            print(f"task {data.name} seed {data.seed}: {'ok' if data.ok else 'failed'} "
+                  f"({data.runtime_s:.1f} s)", file=sys.stderr)
         elif event in ("pair", "reused") and not args.quiet:
             line = _batch_line(event, data)
             (bar.write(line, file=sys.stderr) if bar is not None else print(line, file=sys.stderr))

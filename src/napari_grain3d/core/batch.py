@@ -34,7 +34,7 @@ import numpy as np
 
 from .io import _jsonable, atomic_write_text
 
-__all__ = ["PairSpec", "PairResult", "read_pair_table", "run_pair", "pair_folder_complete",
+__all__ = ["PairSpec", "PairResult", "read_pair_table", "run_pair", "seed_score", "pair_folder_complete",
            "write_pair_folder", "summary_row", "summary_csv_text", "iter_batch", "run_batch",
            "batch_client", "REQUIRED_COLUMNS", "OPTIONAL_COLUMNS", "SUMMARY_COLUMNS"]
 
@@ -81,7 +81,7 @@ class PairResult:
     seed: int
     ok: bool
     numbers: dict = field(default_factory=dict)   # θ, α, Δz, σz, n_atoms, matched_fraction
-    score: float = math.inf                       # total image deviance: lower fits better
+    score: float = math.inf                       # seed_score: lower fits better
     files: dict = field(default_factory=dict)     # {key: (file name, bytes)}
     error: str = ""
     traceback: str = ""
@@ -259,7 +259,7 @@ def run_pair(spec: PairSpec, seed: int = 0, fit_settings=None, settings=None,
         numbers = {"theta_deg": r.theta_deg, "kink_angle_deg": r.kink_angle_deg,
                    "delta_z_A": r.delta_z_A, "sigma_z_A": r.sigma_z_A, "n_atoms": m.n_atoms,
                    "matched_fraction": m.params.get("identification", {}).get("matched_fraction")}
-        score = float(sum(m.residuals[f"view{k}"]["image_sigma"] for k in (1, 2)))
+        score = seed_score(rec)
         msgs = [msg for vf in files for msg in vf.messages] + list(m.warnings)
         return PairResult(spec.name, seed, True, numbers, score, out,
                           runtime_s=time.perf_counter() - t0, messages=msgs)
@@ -268,6 +268,19 @@ def run_pair(spec: PairSpec, seed: int = 0, fit_settings=None, settings=None,
                           if not isinstance(exc, ValueError) else str(exc),
                           traceback=traceback.format_exc(),
                           runtime_s=time.perf_counter() - t0)
+
+
+def seed_score(rec) -> float:
+    """How well a reconstruction fits its images, to choose among seeds (lower
+    is better): the summed image error (deviance, or χ² for Gaussian noise) of
+    every view's final model, phase 2's where it ran, else each 2D fit's (the
+    seeds vary the fits; without phase 2 the fits are the model's evidence)."""
+    m = rec.model
+    out = 0.0
+    for k, m2 in enumerate(rec.models, 1):
+        res = m.residuals.get(f"view{k}", {})
+        out += float(res["image_sigma"] if "image_sigma" in res else m2.sigma)
+    return out
 
 
 def _record(spec: PairSpec, seeds, options) -> dict:
