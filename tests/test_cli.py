@@ -203,3 +203,40 @@ def test_fit2d_prepares_by_itself_and_says_so(image_files, capsys):
     assert prep["background"]["high_pass_A"] is None and info["noise_model"] == "poisson"
     mask = np.load(out / "mask.npy")
     assert mask.shape == sv.view.shape and not mask.any()
+
+
+def test_api_and_cli_defaults_give_the_same_model(tmp_path):
+    """Issue 25: ``reconstruct_pair`` with its defaults is ``grain3d reconstruct``
+    with its defaults (the defaults live in the settings' dataclasses)."""
+    from ase.io import read
+
+    from napari_grain3d.cli import build_parser
+    from napari_grain3d.core.fit2d import FitSettings
+    from napari_grain3d.core.pipeline import reconstruct_pair
+    from napari_grain3d.core.reconstruct import ReconstructSettings
+    from napari_grain3d.core.samples import sample_pair
+
+    args = build_parser().parse_args(["reconstruct", "a", "b", "-o", "x"])
+    fit, rec = FitSettings(), ReconstructSettings()
+    assert args.C30 == fit.probe.aberrations.C30 == 1.0e4          # the sign of defocus
+    assert (args.voltage, args.semiangle, args.C10, args.source_sigma) == (
+        fit.probe.voltage_kv, fit.probe.semiangle_mrad, fit.probe.aberrations.C10,
+        fit.probe.source_sigma_A)
+    assert (args.init, args.noise, args.seed) == (fit.init, fit.noise, fit.seed)
+    assert (args.tilt_gauge, args.tilt_accuracy, args.prior) == (
+        rec.tilt_gauge, rec.tilt_accuracy_deg, rec.prior)
+    pair = sample_pair(size_px=128, fov_A=20.0)
+    for k, sv in ((1, pair.view1), (2, pair.view2)):
+        np.save(tmp_path / f"v{k}.npy", sv.view.image)
+    P = pair.view1.view.pixel_size
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(tmp_path / "v1.npy"), str(tmp_path / "v2.npy"),
+                 "--pixel-size", str(P), "--tilt1", "0", "--tilt2", str(pair.tilt2_deg),
+                 "--tilt-axis", str(pair.axis_deg), "-o", str(out), "-q"]) == 0
+    api = reconstruct_pair(pair.view1.view.image, pair.view2.view.image, P, 0.0,
+                           pair.tilt2_deg, pair.axis_deg)
+    atoms = read(out / "model.extxyz")
+    rep = json.loads((out / "report.json").read_text())
+    assert len(atoms) == api.model.n_atoms
+    assert np.abs(atoms.get_positions() - api.model.positions).max() < 1e-3
+    assert abs(rep["theta_deg"] - api.report.theta_deg) < 1e-3

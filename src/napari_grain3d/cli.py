@@ -33,20 +33,29 @@ from .core.fit2d import FitSettings, fit_atoms_2d
 from .core.io import (atomic_write_bytes, load_view_file, mask_argument, mask_npy_bytes,
                       pixel_size_calibration, pixel_size_record, read_image_calibrated, resolve_pixel_size,
                       write_model2d)
+from .core.reconstruct import ReconstructSettings
 from .core.types import Aberrations, ProbeParams, View
+
+# the defaults live in the settings' dataclasses; the options read them there
+_START = FitSettings().probe
+_FIT = FitSettings()
+_REC = ReconstructSettings()
 
 
 def _add_probe_args(p):
     g = p.add_argument_group("probe (Å, degrees, kV, mrad)")
-    g.add_argument("--voltage", type=float, default=60.0, help="acceleration voltage, kV (60)")
-    g.add_argument("--semiangle", type=float, default=30.0,
-                   help="convergence semi-angle, mrad (30)")
-    g.add_argument("--C30", type=float, default=1.0e4,
-                   help="spherical aberration C30 in Å, held fixed (1e4 = 1 µm); it fixes "
+    g.add_argument("--voltage", type=float, default=_START.voltage_kv,
+                   help="acceleration voltage, kV (%(default)g)")
+    g.add_argument("--semiangle", type=float, default=_START.semiangle_mrad,
+                   help="convergence semi-angle, mrad (%(default)g)")
+    g.add_argument("--C30", type=float, default=_START.aberrations.C30,
+                   help="spherical aberration C30 in Å, held fixed (%(default)g); it fixes "
                         "the sign of defocus, which the image alone cannot")
-    g.add_argument("--C10", type=float, default=0.0, help="starting defocus C10, Å")
-    g.add_argument("--source-sigma", type=float, default=0.3,
-                   help="starting Gaussian source size (standard deviation), Å")
+    g.add_argument("--C10", type=float, default=_START.aberrations.C10,
+                   help="starting defocus C10, Å (%(default)g)")
+    g.add_argument("--source-sigma", type=float, default=_START.source_sigma_A,
+                   help="starting Gaussian source size (standard deviation), Å "
+                        "(%(default)g)")
     g.add_argument("--no-fit-aberrations", action="store_true",
                    help="keep the aberrations at their starting values")
 
@@ -531,19 +540,20 @@ def _field_score(truth_A, found_A, pixel_size, shape):
 
 def _add_reconstruct_options(p):
     """The options of a reconstruction, shared by reconstruct and batch."""
-    p.add_argument("--init", choices=["peaks", "empty"], default="peaks",
+    p.add_argument("--init", choices=["peaks", "empty"], default=_FIT.init,
                    help="start each 2D fit from image peaks (default) or from no atoms")
-    p.add_argument("--noise", choices=["auto", "poisson", "gaussian"], default="auto")
-    p.add_argument("--prior", choices=["bending"], default=None,
+    p.add_argument("--noise", choices=["auto", "poisson", "gaussian"], default=_FIT.noise)
+    p.add_argument("--prior", choices=["bending"], default=_REC.prior,
                    help="optional physical prior on the heights (off by default)")
     p.add_argument("--no-image-phase", action="store_true",
                    help="stop after phase 1 (fit to the 2D positions only)")
-    p.add_argument("--tilt-gauge", choices=["prior", "level", "nominal"], default="prior",
+    p.add_argument("--tilt-gauge", choices=["prior", "level", "nominal"],
+                   default=_REC.tilt_gauge,
                    help="what fixes the two-view gauge (tilt vs. height scale and slope): "
                         "the goniometer within --tilt-accuracy (prior, default), a level "
                         "field of view (level), or the nominal tilt and axis held (nominal)")
-    p.add_argument("--tilt-accuracy", type=float, default=0.5, metavar="DEG",
-                   help="the goniometer's accuracy of the tilt difference, ° (1 sd; 0.5)")
+    p.add_argument("--tilt-accuracy", type=float, default=_REC.tilt_accuracy_deg, metavar="DEG",
+                   help="the goniometer's accuracy of the tilt difference, ° (1 sd; %(default)g)")
     p.add_argument("--no-add-atoms", action="store_true",
                    help="do not add atoms that one view's 2D fit missed where both images "
                         "need them")
@@ -565,11 +575,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "lattice is measured)")
     f.add_argument("--tilt-axis", type=float, default=0.0,
                    help="tilt axis, ° from +x (columns) toward +y (rows)")
-    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--seed", type=int, default=_FIT.seed)
     f.add_argument("-o", "--output", required=True, help="output folder")
-    f.add_argument("--init", choices=["peaks", "empty"], default="peaks",
+    f.add_argument("--init", choices=["peaks", "empty"], default=_FIT.init,
                    help="start from image peaks (default) or from no atoms (paper)")
-    f.add_argument("--noise", choices=["auto", "poisson", "gaussian"], default="auto",
+    f.add_argument("--noise", choices=["auto", "poisson", "gaussian"], default=_FIT.noise,
                    help="noise model: Poisson for raw counts, Gaussian otherwise (auto)")
     _add_verbosity_args(f)
     _add_preparation_args(f, ["--mask"])
@@ -603,7 +613,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--masks", default=None, metavar="M1,M2,…",
                    help="contamination mask of each image: auto, none or a file (instead "
                         "of --mask1/--mask2; images after the second default to auto)")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=int, default=_FIT.seed)
     r.add_argument("-o", "--output", required=True, help="output folder")
     _add_reconstruct_options(r)
     _add_verbosity_args(r)
@@ -630,7 +640,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seeds", type=int, default=1, metavar="K",
                    help="random restarts per pair: the best fit to both images is kept, the "
                         "spread reported (1)")
-    b.add_argument("--seed", type=int, default=0, help="first seed (seeds SEED … SEED+K−1)")
+    b.add_argument("--seed", type=int, default=_FIT.seed, help="first seed (seeds SEED … SEED+K−1)")
     _add_reconstruct_options(b)
     _add_verbosity_args(b)
     _add_preparation_args(b, [])
@@ -659,7 +669,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="run the pipeline on the bundled synthetic sample")
     d.add_argument("-o", "--output", default="grain3d-demo", help="output folder")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--seed", type=int, default=_FIT.seed)
     _add_verbosity_args(d)
     d.set_defaults(func=cmd_demo)
     return ap

@@ -16,11 +16,10 @@ from magicgui.widgets import (
 )
 from napari.utils.notifications import show_error, show_info
 
-from ..core.fit2d import FitSettings, iter_fit_atoms_2d
+from ..core.fit2d import FitSettings, iter_fit_atoms_2d, start_probe
 from ..core.prepare import AUTO_HIGH_PASS_A, prepare_view
 from ..core.progress import relay
 from ..core.simulate import simulate_image
-from ..core.types import Aberrations, ProbeParams
 from ._docking import mark_stage
 from ._layers import (atoms_features, points_edited, points_from_model,
                       positions_from_points, upsert)
@@ -68,7 +67,7 @@ class FitWidget(Container):
                                       value=max(saved.get("high_pass", AUTO_HIGH_PASS_A)
                                                 or AUTO_HIGH_PASS_A, 0.5))
         self.C30 = FloatSpinBox(label="C30 (Å, held)", min=-1e7, max=1e7, step=1000,
-                                value=saved.get("C30", 1.0e4))
+                                value=saved.get("C30", start_probe().aberrations.C30))
         self.fit_ab = CheckBox(text="fit aberrations", value=saved.get("fit_ab", True))
         self.run_btn = PushButton(text="Fit atoms")
         self.refine_btn = PushButton(text="Refine from current points")
@@ -92,7 +91,9 @@ class FitWidget(Container):
 
     # ---------------------------------------------------------------- inputs
     def settings(self) -> FitSettings:
-        return FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=self.C30.value)),
+        start = start_probe()
+        return FitSettings(probe=replace(start, aberrations=replace(start.aberrations,
+                                                                    C30=self.C30.value)),
                            seed=self.seed.value, noise=self.noise.value,
                            high_pass_A=(self.high_pass.value
                                         if self.background.value == "high-pass" else None),

@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..probe import PROBE_PARAM_KEYS
-from ..types import ProbeParams
+from ..types import Aberrations, ProbeParams
 
 N_PROBE = len(PROBE_PARAM_KEYS)
 BOND_A = 1.42             # C–C bond: the spacing split and push moves assume
@@ -23,6 +23,16 @@ BRANCH_CLEAR_DEVIANCE = 100.0
 BRANCH_REFINE_STEPS = 3   # Gauss–Newton steps given to each branch
 
 
+# A fit's starting spherical aberration (Å), held: 1 µm, a corrected 60 kV
+# probe's residual.  With C30 = 0 the sign of the defocus is not measurable.
+START_C30_A = 1.0e4
+
+
+def start_probe() -> ProbeParams:
+    """The default starting probe of a fit (the CLI's and the Fit dock's too)."""
+    return ProbeParams(aberrations=Aberrations(C30=START_C30_A))
+
+
 @dataclass
 class FitSettings:
     """Parameters of the 2D fit (lengths in Å).
@@ -30,7 +40,8 @@ class FitSettings:
     Attributes
     ----------
     probe : starting :class:`ProbeParams` (voltage, aperture, aberrations,
-        source size).  ``C30`` stays fixed.
+        source size); by default :func:`start_probe` (C30 = 1 µm).  ``C30``
+        stays fixed.
     init : ``"peaks"`` (matched-filter peaks), ``"empty"`` (no atoms, as in
         the paper) or an (N, 2) array of ``(x, y)`` positions in Å.
     noise : ``"auto"``, ``"poisson"`` (raw counts) or ``"gaussian"``.
@@ -64,7 +75,7 @@ class FitSettings:
         Leave unset for raw counts, whose statistics the filter would destroy.
     """
 
-    probe: ProbeParams = field(default_factory=ProbeParams)
+    probe: ProbeParams = field(default_factory=start_probe)
     init: object = "peaks"
     noise: str = "auto"
     r_cut_A: float = 0.5
