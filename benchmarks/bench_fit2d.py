@@ -46,13 +46,14 @@ def run_mode(mode, cap_s, peak, seed):
     import numpy as np
 
     from napari_grain3d.core import fit2d
+    from napari_grain3d.core.image_model import ImageModel
     from napari_grain3d.core.samples import sample_grain_boundary
     from napari_grain3d.core.types import Aberrations, ProbeParams
 
     sv = sample_grain_boundary(peak_counts=peak)
     settings = fit2d.FitSettings(probe=ProbeParams(aberrations=Aberrations(C30=1e4)),
                                  seed=seed)
-    prob = fit2d._Problem(sv.view, settings)
+    prob = ImageModel(sv.view, settings)
     floor = prob.loss(sv.expected)          # the σ of the noise-free truth
     phases, reached = {}, None
     t0 = last = time.perf_counter()

@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from napari_grain3d.core import _kernels
+from napari_grain3d.core import kernels
 from napari_grain3d.core.probe import footprint_table
 from napari_grain3d.core.samples import sample_grain_boundary
 
@@ -66,7 +66,7 @@ def main():
 
     def numba_render():
         img = np.zeros(shape)
-        _kernels.render_into(img, pos, amp, table.T, table.oversample, table.radius)
+        kernels.render_into(img, pos, amp, table.T, table.oversample, table.radius)
         return img
 
     def numpy_render():
@@ -82,7 +82,7 @@ def main():
     xy = np.array([[256.3, 255.7]])
 
     def numba_trial():
-        return _kernels.local_delta(model, data, valid, xy, np.array([amp[0]]), table.T,
+        return kernels.local_delta(model, data, valid, xy, np.array([amp[0]]), table.T,
                                     table.oversample, table.radius, True, False)
 
     def numpy_trial():
@@ -106,10 +106,10 @@ def main():
     def numba_op():
         # as the fit does it: footprints sampled into patches once per step
         # (counted here in every call), then the two products over them
-        F, org = _kernels.footprint_patches(pos, amp, table.T, table.Tx, table.Ty,
+        F, org = kernels.footprint_patches(pos, amp, table.T, table.Tx, table.Ty,
                                             table.oversample, table.radius, table.radius)
-        img = _kernels.jvp_patches(F, org, dpos, damp, shape, 2)
-        return _kernels.vjp_patches(np.ascontiguousarray(img * w[:, :, None]), F, org)
+        img = kernels.jvp_patches(F, org, dpos, damp, shape, 2)
+        return kernels.vjp_patches(np.ascontiguousarray(img * w[:, :, None]), F, org)
 
     def numpy_op():
         vt, idx = numpy_patches(pos, table, shape)

@@ -177,10 +177,10 @@ def test_fit_keeps_both_atoms_of_a_close_pair(d_near, d_far, seed):
 
 def _structure_at_truth(sv, drop=None, **kw):
     """A structure-phase state at the true atoms (optionally one left out)."""
-    from napari_grain3d.core.fit2d import _Problem
+    from napari_grain3d.core.image_model import ImageModel
     from napari_grain3d.core.fit2d.structure import _Structure
 
-    prob = _Problem(sv.view, FitSettings(probe=sv.probe, **kw))
+    prob = ImageModel(sv.view, FitSettings(probe=sv.probe, **kw))
     table = prob.table(prob.probe_vector(sv.probe))
     keep = np.ones(len(sv.truth_px), bool)
     if drop is not None:

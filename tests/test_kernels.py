@@ -12,8 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from napari_grain3d.core import _kernels as K
-from napari_grain3d.core.fit2d.uncertainty import _local_sd_by_inverse
+from napari_grain3d.core import kernels as K
+from napari_grain3d.core.image_model import _local_sd_by_inverse
 from napari_grain3d.core.probe import footprint_table
 from napari_grain3d.core.simulate import render
 from napari_grain3d.core.structures import graphene

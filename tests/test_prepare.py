@@ -95,7 +95,7 @@ def _with_blob(sv, amp=40.0, r_px=12.0, centre=(90, 40), seed=1):
 
 def test_prepare_view_masks_contamination_and_records_it():
     from conftest import small_view
-    from napari_grain3d.core.prepare import prepare_view
+    from napari_grain3d.core.preparation import prepare_view
 
     sv = small_view(n_px=128, seed=2)
     img, (xx, yy) = _with_blob(sv)
@@ -120,7 +120,7 @@ def test_prepare_view_masks_contamination_and_records_it():
 
 def test_prepare_view_corrects_a_wrong_pixel_size_and_says_so():
     from conftest import small_view
-    from napari_grain3d.core.prepare import prepare_view
+    from napari_grain3d.core.preparation import prepare_view
 
     sv = small_view(n_px=256, seed=4)
     P = sv.view.pixel_size
@@ -136,7 +136,7 @@ def test_prepare_view_corrects_a_wrong_pixel_size_and_says_so():
 
 def test_prepare_view_background_and_noise_decisions():
     from conftest import small_view
-    from napari_grain3d.core.prepare import AUTO_HIGH_PASS_A, prepare_view
+    from napari_grain3d.core.preparation import AUTO_HIGH_PASS_A, prepare_view
 
     sv = small_view(n_px=128, seed=5)
     P = sv.view.pixel_size
@@ -215,7 +215,8 @@ def test_prepare_view_corrects_a_stretched_lattice_and_maps_back():
     image has graphene's own geometry, and its atoms map back onto the image
     as given."""
     from napari_grain3d.core.compare import match_points
-    from napari_grain3d.core.prepare import prepare_view, to_original_pixels
+    from napari_grain3d.core.prepare import to_original_pixels
+    from napari_grain3d.core.preparation import prepare_view
 
     sv = _stretched_graphene()
     prep = prepare_view(sv.view, anisotropy="auto")
@@ -251,7 +252,8 @@ def test_prepare_view_corrects_a_stretched_lattice_and_maps_back():
 
 def test_prepare_view_keeps_an_isotropic_lattice_and_can_leave_a_stretch_alone():
     from conftest import small_view
-    from napari_grain3d.core.prepare import prepare_view, to_original_pixels
+    from napari_grain3d.core.prepare import to_original_pixels
+    from napari_grain3d.core.preparation import prepare_view
 
     sv = small_view(n_px=128, seed=2)
     prep = prepare_view(sv.view, anisotropy="auto")
@@ -269,7 +271,7 @@ def test_auto_high_pass_keeps_the_lattice_and_removes_a_contamination_halo():
     """The automatic filter is narrow, so it must still leave graphene's atomic
     contrast: the honeycomb's image after the filter correlates with the image
     before it, with ≥ 90 % of its amplitude, while a halo a few Å wide is mostly gone."""
-    from napari_grain3d.core.prepare import AUTO_HIGH_PASS_A
+    from napari_grain3d.core.preparation import AUTO_HIGH_PASS_A
     from napari_grain3d.core.simulate import simulate_image
     from napari_grain3d.core.structures import graphene
 

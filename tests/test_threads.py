@@ -5,8 +5,8 @@ import time
 
 import pytest
 
-from napari_grain3d.core import _threads
-from napari_grain3d.core._threads import blas_one_thread, side_by_side
+from napari_grain3d.core import threads
+from napari_grain3d.core.threads import blas_one_thread, side_by_side
 from napari_grain3d.core.progress import relay
 
 
@@ -68,7 +68,7 @@ def test_closing_it_stops_both_at_their_next_yield():
 
 
 def blas_threads():
-    return _threads._blas_threads()
+    return threads._blas_threads()
 
 
 def test_blas_is_held_to_one_thread_while_the_fits_run_and_freed_after():
@@ -84,6 +84,6 @@ def test_blas_is_held_to_one_thread_while_the_fits_run_and_freed_after():
 
     for _ in side_by_side([fit_like(5), fit_like(8)]):
         pass
-    assert seen and all(all(n == 1 for n in s) for s in seen), (seen, _threads._blas_users)
-    if _threads._blas_users == 0:          # no fit left suspended by an earlier test
+    assert seen and all(all(n == 1 for n in s) for s in seen), (seen, threads._blas_users)
+    if threads._blas_users == 0:          # no fit left suspended by an earlier test
         assert blas_threads() == before

@@ -73,10 +73,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from napari_grain3d.core import fit2d
 from napari_grain3d.core.compare import (detection_score, deviation_3d, noise_limit_3d,
                                          truth_for_model)
 from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
+from napari_grain3d.core.image_model import ImageModel, fisher_uncertainties
 from napari_grain3d.core.geometry import mean_slope, project
 from napari_grain3d.core.pipeline import reconstruct_pair
 from napari_grain3d.core.reconstruct import ReconstructSettings
@@ -169,8 +169,8 @@ def crlb_at_truth(sv):
     """Median per-coordinate Cramér–Rao σ (Å) of a view at its true atoms,
     probe and dose (probe refined too, as in the fit)."""
     s = FitSettings(probe=sv.probe, noise="poisson")
-    prob = fit2d._Problem(sv.view, s)
-    sig, _, _ = fit2d._uncertainties(prob, sv.truth_px, sv.amplitudes, sv.background,
+    prob = ImageModel(sv.view, s)
+    sig, _, _ = fisher_uncertainties(prob, sv.truth_px, sv.amplitudes, sv.background,
                                      prob.probe_vector(sv.probe), True)
     H, W = sv.view.shape
     m = 1.5 / sv.view.pixel_size
@@ -376,11 +376,11 @@ def print_tables(cases, size):
                       f"{r['prior'] or r['control'] or 'default'}]: {w}")
 
 
-def _jsonable(o):
+def jsonable(o):
     if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
+        return {str(k): jsonable(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
+        return [jsonable(v) for v in o]
     if isinstance(o, (np.floating, float)):
         return float(o) if math.isfinite(o) else None
     if isinstance(o, (np.integer,)):
@@ -388,7 +388,7 @@ def _jsonable(o):
     if isinstance(o, np.bool_):
         return bool(o)
     if isinstance(o, np.ndarray):
-        return _jsonable(o.tolist())
+        return jsonable(o.tolist())
     return o
 
 
@@ -441,7 +441,7 @@ def main():
                                   a.given_all or level == "3x", not a.no_crlb_check, rng, log,
                                   a))
             meta["wall_s"] = time.perf_counter() - t0
-            out.write_text(json.dumps(_jsonable(dict(meta=meta, cases=cases)), indent=2,
+            out.write_text(json.dumps(jsonable(dict(meta=meta, cases=cases)), indent=2,
                                       allow_nan=False))
     print_tables(cases, a.size)
     print(f"\nwrote {out} ({time.perf_counter() - t0:.0f} s)")

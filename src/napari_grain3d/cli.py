@@ -154,7 +154,7 @@ def _check_output(path):
 
 
 def cmd_fit2d(args) -> int:
-    from .core.prepare import prepare_view
+    from .core.preparation import prepare_view
 
     _check_output(args.output)
     image, calibration = read_image_calibrated(args.image)
@@ -492,7 +492,7 @@ def cmd_demo(args) -> int:
     paths = write_reconstruction(rec, out)
     import json
 
-    from .core.io import _jsonable, atomic_write_text
+    from .core.io import jsonable, atomic_write_text
 
     truth_info = {"sample": {"theta_deg": st.info["theta_deg"], "kink_deg": st.info["kink_deg"],
                              "tilt1_deg": pair.tilt1_deg, "tilt2_deg": pair.tilt2_deg,
@@ -503,7 +503,7 @@ def cmd_demo(args) -> int:
                                               "delta_z_A": ref.delta_z_A,
                                               "sigma_z_A": ref.sigma_z_A}}
     atomic_write_text(out / "against_truth.json",
-                      json.dumps(_jsonable(truth_info), indent=2, allow_nan=False))
+                      json.dumps(jsonable(truth_info), indent=2, allow_nan=False))
     fig1 = fit2d_figure(v1.view, rec.model1, out / "fit2d.png", truth_A=v1.truth_A)
     fig3 = reconstruction_figure(rec, out / "reconstruction.png")
     _print_summary(rec)

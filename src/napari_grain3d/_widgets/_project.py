@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..core.io import _jsonable, atomic_write_bytes, atomic_write_text, extxyz_text
+from ..core.io import jsonable, atomic_write_bytes, atomic_write_text, extxyz_text
 from ._layers import features3d, positions_from_points
 from ._state import ATOMS_3D, atoms_name, mask_name, session
 
@@ -64,10 +64,10 @@ def save_analysis(viewer, folder) -> Path:
                            "geometries": [g.to_dict() for g in s.model3d.geometries],
                            "residuals": s.model3d.residuals, "warnings": s.model3d.warnings}
     if s.report is not None:
-        files["report.json"] = json.dumps(_jsonable(s.report.to_dict()), indent=2,
+        files["report.json"] = json.dumps(jsonable(s.report.to_dict()), indent=2,
                                           allow_nan=False).encode()
     # everything is formatted before anything is written
-    text = json.dumps(_jsonable(info), indent=2, allow_nan=False)
+    text = json.dumps(jsonable(info), indent=2, allow_nan=False)
     for name, data in files.items():
         atomic_write_bytes(out / name, data)
     atomic_write_text(out / MARKER, text)

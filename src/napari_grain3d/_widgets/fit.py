@@ -17,7 +17,7 @@ from magicgui.widgets import (
 from napari.utils.notifications import show_error, show_info
 
 from ..core.fit2d import FitSettings, iter_fit_atoms_2d, start_probe
-from ..core.prepare import AUTO_HIGH_PASS_A, prepare_view
+from ..core.preparation import AUTO_HIGH_PASS_A, prepare_view
 from ..core.progress import relay
 from ..core.simulate import simulate_image
 from ._docking import mark_stage

@@ -11,7 +11,8 @@ from napari.utils.notifications import show_error, show_info
 import numpy as np
 
 from ..core.calibrate import choose_pixel_size, measure_lattice
-from ..core.prepare import AUTO_HIGH_PASS_A, contamination_mask, high_pass
+from ..core.prepare import contamination_mask, high_pass
+from ..core.preparation import AUTO_HIGH_PASS_A
 from ._docking import mark_stage
 from ._layers import calibration_of, read_by_rosettasciio, upsert, view_from_layers
 from ._plots import wrapped_label

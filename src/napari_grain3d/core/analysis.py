@@ -127,16 +127,16 @@ class BoundaryReport:
 
     def to_dict(self) -> dict:
         """JSON-serialisable copy: arrays become lists, None stays None."""
-        return {k: _jsonable(getattr(self, k)) for k in self.__dataclass_fields__}
+        return {k: jsonable(getattr(self, k)) for k in self.__dataclass_fields__}
 
 
-def _jsonable(v):
+def jsonable(v):
     if v is None or isinstance(v, (bool, str)):
         return v
     if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
+        return {str(k): jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
+        return [jsonable(x) for x in v]
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, (np.bool_,)):

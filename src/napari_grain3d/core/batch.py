@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import _jsonable, atomic_write_text
+from .io import jsonable, atomic_write_text
 
 __all__ = ["PairSpec", "PairResult", "read_pair_table", "run_pair", "seed_score", "pair_folder_complete",
            "write_pair_folder", "summary_row", "summary_csv_text", "iter_batch", "run_batch",
@@ -296,7 +296,7 @@ def pair_folder_complete(out, spec: PairSpec, seeds, options) -> dict | None:
         done = json.loads(f.read_text())
     except (OSError, ValueError):
         return None
-    want = _jsonable(_record(spec, seeds, options))
+    want = jsonable(_record(spec, seeds, options))
     return done if all(done.get(k) == want[k] for k in want) else None
 
 
@@ -312,7 +312,7 @@ def write_pair_folder(out, name: str, files: dict, record: dict) -> Path:
     try:
         for fname, data in files.values():
             (tmp / fname).write_bytes(data)
-        (tmp / COMPLETE_FILE).write_text(json.dumps(_jsonable(record), indent=2,
+        (tmp / COMPLETE_FILE).write_text(json.dumps(jsonable(record), indent=2,
                                                     allow_nan=False))
         final = out / name
         old = None
@@ -426,7 +426,7 @@ def iter_batch(specs, out, client, *, seeds: int = 1, seed: int = 0, fit_setting
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seed_list = [seed + k for k in range(max(1, int(seeds)))]
-    opts = _jsonable(options or {})
+    opts = jsonable(options or {})
     rows = {}
     todo = []
     for spec in specs:

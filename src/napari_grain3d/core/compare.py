@@ -170,12 +170,13 @@ def noise_limit_3d(synthetic_views, truth_3d, geometries, n_draws=400, seed=0) -
     known (what is left after a rigid alignment); the views are independent.
     Returns the per-atom (σx, σy, σz) and the expected mean in-plane and
     out-of-plane deviations (Monte Carlo over the per-atom 3×3 covariances)."""
-    from .fit2d import FitSettings, _Problem, _uncertainties
+    from .fit2d import FitSettings
+    from .image_model import ImageModel, fisher_uncertainties
 
     H = 0.0
     for sv, g in zip(synthetic_views, geometries):
-        prob = _Problem(sv.view, FitSettings(probe=sv.probe, noise="poisson"))
-        sig, _, _ = _uncertainties(prob, np.ascontiguousarray(sv.truth_px, float),
+        prob = ImageModel(sv.view, FitSettings(probe=sv.probe, noise="poisson"))
+        sig, _, _ = fisher_uncertainties(prob, np.ascontiguousarray(sv.truth_px, float),
                                 np.ascontiguousarray(sv.amplitudes, float), sv.background,
                                 prob.probe_vector(sv.probe), with_probe=False)
         _, nn = cKDTree(sv.truth_A).query(g.project(truth_3d))

@@ -23,7 +23,7 @@ __all__ = ["read_image", "read_image_calibrated", "read_calibration", "Calibrati
            "read_mask", "write_model2d", "atomic_write_text", "read_atoms_csv",
            "write_reconstruction", "reconstruction_files", "write_files", "extxyz_text",
            "read_model3d", "mask_argument", "load_view_file", "ViewFile", "pixel_size_record",
-           "atomic_write_bytes", "mask_npy_bytes", "pixel_size_calibration"]
+           "atomic_write_bytes", "mask_npy_bytes", "pixel_size_calibration", "jsonable"]
 
 
 # --------------------------------------------------------------------------
@@ -463,7 +463,7 @@ def pixel_size_record(chosen: dict, prep_record: dict | None) -> dict:
     """Where a view's pixel size came from, for ``fit.json`` / ``report.json``:
     the given one, the file's (unit and value), the lattice's, and the one
     used.  ``chosen`` is :func:`resolve_pixel_size`'s record, ``prep_record``
-    :func:`~napari_grain3d.core.prepare.prepare_view`'s."""
+    :func:`~napari_grain3d.core.preparation.prepare_view`'s."""
     ps = (prep_record or {}).get("pixel_size", {})
     lat = ps.get("lattice") or {}
     used_from = ps.get("from", chosen["from"])
@@ -501,13 +501,15 @@ def atomic_write_bytes(path, data: bytes) -> None:
         raise
 
 
-def _jsonable(obj):
+def jsonable(obj):
+    """``obj`` with numpy arrays, scalars and tuples turned into JSON's lists,
+    numbers and strings (dict keys as strings), recursively."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
+        return jsonable(obj.tolist())
     if isinstance(obj, (np.floating, float)):
         return float(obj) if np.isfinite(obj) else None
     if isinstance(obj, np.integer):
@@ -535,7 +537,7 @@ def atoms_csv_text(model: Model2D, model_index=None) -> str:
 
 
 def fit_json_dict(model: Model2D) -> dict:
-    return _jsonable({
+    return jsonable({
         "n_atoms": model.n_atoms,
         "residual": model.sigma,
         "residual_per_pixel": model.sigma / max(model.params.get("n_valid_pixels", 1), 1),
@@ -563,7 +565,7 @@ def write_model2d(model: Model2D, outdir, extra: dict | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     info = fit_json_dict(model)
     if extra:
-        info.update(_jsonable(extra))
+        info.update(jsonable(extra))
     # everything is formatted before anything is written, so a failure while
     # preparing leaves no file behind, and each file is replaced atomically
     atoms = atoms_csv_text(model)
@@ -631,9 +633,9 @@ def reconstruction_files(rec, extra: dict | None = None) -> dict:
     from .pipeline import report_dict
 
     m = rec.model
-    report = _jsonable(report_dict(rec))
+    report = jsonable(report_dict(rec))
     if extra:
-        report.update(_jsonable(extra))
+        report.update(jsonable(extra))
     texts = {"model": ("model.extxyz", extxyz_text(m, {k: report[k] for k in (
         "theta_deg", "kink_angle_deg", "delta_z_A", "sigma_z_A") if report[k] is not None}))}
     for v, (mm, ii) in enumerate(zip(rec.models, m.indices.T), 1):

@@ -14,9 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .constants import MAX_BOND_A
+
 __all__ = ["MAX_BOND_A", "Network", "bond_network", "network_from_bonds"]
 
-MAX_BOND_A = 2.0    # the paper's bond rule: atoms closer than this are bonded
 
 
 @dataclass

@@ -12,9 +12,9 @@ import numpy as np
 from .analysis import BoundaryReport, analyze_model
 from .fit2d import FitSettings, iter_fit_atoms_2d
 from .progress import Progress, drive, relay
-from ._threads import side_by_side
+from .threads import side_by_side
 from .identify import Identification
-from .prepare import prepare_view
+from .preparation import prepare_view
 from .reconstruct import ReconstructSettings, iter_reconstruct_3d_views
 from .types import Model2D, Model3D, View
 
@@ -202,7 +202,7 @@ def reconstruct_pair(image1, image2, pixel_size=None, tilt1_deg=0.0, tilt2_deg=2
     settings : :class:`ReconstructSettings` (overrides the tilts and axis).
     model1, model2 : ready 2D models (e.g. edited by hand) instead of fitting.
     prepare : decide from each image, before its fit, what the defaults of
-        ``grain3d`` decide (:func:`~napari_grain3d.core.prepare.prepare_view`):
+        ``grain3d`` decide (:func:`~napari_grain3d.core.preparation.prepare_view`):
     pixel_size_from : ``"lattice"`` (default: the pixel size measured on
         graphene's lattice where the given one is > 2 % off) or ``"given"``.
     auto_mask : add the suggested contamination mask to each view's mask (a

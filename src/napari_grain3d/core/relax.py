@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import _jsonable
+from .io import jsonable
 from .structures import Structure
 
 __all__ = ["lammps_available", "lcbop_potential_file", "relax_lcbop", "iter_relax_lcbop_mpi",
@@ -419,7 +419,7 @@ def iter_relax_lcbop_mpi(structure: Structure, cell=None, *, n_ranks: int = 1, *
         np.savez(run / "in.npz", positions=structure.positions, Z=structure.Z,
                  cell=np.asarray(cell if cell is not None else [], float))
         (run / "kwargs.json").write_text(json.dumps(kwargs))
-        (run / "info.json").write_text(json.dumps(_jsonable(structure.info)))
+        (run / "info.json").write_text(json.dumps(jsonable(structure.info)))
         with open(run / "stderr.txt", "w") as err:
             proc = subprocess.Popen(cmd + [str(run)], stdout=subprocess.PIPE, stderr=err,
                                     text=True, bufsize=1)
@@ -455,7 +455,7 @@ def _main(run_dir: str) -> int:
     if rank == 0:
         out.info.setdefault("relax", {})["n_ranks"] = int(os.environ.get("PMI_SIZE", "1"))
         np.savez(run / "out.npz", positions=out.positions)
-        (run / "out_info.json").write_text(json.dumps(_jsonable(out.info)))
+        (run / "out_info.json").write_text(json.dumps(jsonable(out.info)))
     return 0
 
 

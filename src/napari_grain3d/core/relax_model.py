@@ -296,7 +296,7 @@ def relax_files(result: RelaxedModel, extra: dict | None = None) -> dict:
     from ase import Atoms
     from ase.io import write
 
-    from .io import _jsonable
+    from .io import jsonable
 
     atoms = Atoms(numbers=np.full(len(result.relaxed), 6), positions=result.relaxed)
     atoms.new_array("deviation_xyz", result.deviations)
@@ -318,9 +318,9 @@ def relax_files(result: RelaxedModel, extra: dict | None = None) -> dict:
         w.writerow([i, *(f"{v:.4f}" for v in (*a, *b, *d)),
                     *("" if not np.isfinite(v) else f"{v:.4f}" for v in e)])
     out["deviations"] = ("deviations.csv", s.getvalue().encode())
-    rec = _jsonable(result.to_dict())
+    rec = jsonable(result.to_dict())
     if extra:
-        rec.update(_jsonable(extra))
+        rec.update(jsonable(extra))
     out["report"] = ("relax.json", json.dumps(rec, indent=2, allow_nan=False).encode())
     if result.supercell is not None:
         sc = Atoms(numbers=result.supercell.Z, positions=result.supercell.positions,

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _kernels
+from . import kernels
+from .constants import FOOTPRINT_RADIUS_A, GAMMA_Z
 from .geometry import project
 from .probe import FootprintTable, footprint_table
 from .structures import Structure
@@ -22,7 +23,7 @@ from .types import ProbeParams, View
 
 __all__ = ["render", "simulate_image", "SyntheticView", "synthetic_view"]
 
-GAMMA_DEFAULT = 1.6
+GAMMA_DEFAULT = GAMMA_Z
 RENDER_SPLIT_ABOVE = 200   # atoms above which a render is split over the threads
 
 
@@ -37,19 +38,19 @@ def render(shape, positions_px, amplitudes, table: FootprintTable, background=0.
     pos = np.ascontiguousarray(positions_px, dtype=np.float64).reshape(-1, 2)
     amp = np.ascontiguousarray(np.broadcast_to(amplitudes, (len(pos),)), dtype=np.float64)
     if len(pos) and T.ndim == 3:
-        _kernels.render_stack_into(img, pos, amp, np.ascontiguousarray(T), table.oversample,
+        kernels.render_stack_into(img, pos, amp, np.ascontiguousarray(T), table.oversample,
                                    table.radius)
     elif len(pos) > RENDER_SPLIT_ABOVE:
-        _kernels.render_chunks_into(img, pos, amp, T, table.oversample, table.radius,
-                                    _kernels.N_CHUNKS)
+        kernels.render_chunks_into(img, pos, amp, T, table.oversample, table.radius,
+                                    kernels.N_CHUNKS)
     elif len(pos):
-        _kernels.render_into(img, pos, amp, T, table.oversample, table.radius)
+        kernels.render_into(img, pos, amp, T, table.oversample, table.radius)
     return img
 
 
 def simulate_image(positions_A, shape, pixel_size, probe: ProbeParams | None = None,
                    Z=6, scale=1.0, gamma=GAMMA_DEFAULT, background=0.0,
-                   radius_A=2.5, table=None):
+                   radius_A=FOOTPRINT_RADIUS_A, table=None):
     """Noise-free image of atoms at ``positions_A`` ((N, 2) ``(x, y)`` Å)."""
     probe = probe or ProbeParams()
     table = table or footprint_table(probe, pixel_size, radius_A)
@@ -77,7 +78,7 @@ def synthetic_view(structure: Structure, shape=(512, 512), pixel_size=80.0 / 512
                    probe: ProbeParams | None = None, tilt_deg=0.0, axis_deg=0.0,
                    shift_A=(0.0, 0.0), rotation_deg=0.0, scale=1.0,
                    peak_counts=15.0, background=3.0,
-                   gamma=GAMMA_DEFAULT, radius_A=2.5, seed=0, noise="poisson",
+                   gamma=GAMMA_DEFAULT, radius_A=FOOTPRINT_RADIUS_A, seed=0, noise="poisson",
                    name=None) -> SyntheticView:
     """Image ``structure`` at a sample tilt with counting noise.
 

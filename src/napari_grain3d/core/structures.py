@@ -11,12 +11,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .constants import A_GRAPHENE_A, HONEYCOMB_BOND_A
+
 __all__ = ["Structure", "graphene", "grain_boundary", "misorientation_of",
            "add_ripple_and_slope", "add_kink", "add_bump", "add_stone_wales", "graphene_cell", "tilt_bicrystal",
            "fold_periodic", "periodic_images", "add_dimer", "add_vacancy", "add_flower"]
 
-A_GRAPHENE = 2.46          # lattice constant, Å
-CC_BOND = A_GRAPHENE / math.sqrt(3)
+A_GRAPHENE = A_GRAPHENE_A        # lattice constant, Å (core.constants)
+CC_BOND = HONEYCOMB_BOND_A
 
 
 @dataclass

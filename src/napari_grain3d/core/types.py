@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 __all__ = ["Aberrations", "ProbeParams", "View", "FitTrace", "Model2D", "ViewGeometry",
-           "Model3D"]
+           "Model3D", "validate_image", "validate_mask", "validate_pixel_size"]
 
 # Order of the Cartesian aberration vector used inside the optimiser.
 ABERRATION_KEYS = ("C10", "C12a", "C12b", "C21a", "C21b", "C23a", "C23b")
@@ -107,6 +107,75 @@ class ProbeParams:
         return d
 
 
+def validate_pixel_size(pixel_size) -> float:
+    if pixel_size is None:
+        raise ValueError(
+            "pixel size is missing: pass the pixel size in Å per pixel "
+            "(field of view in Å divided by the number of pixels).")
+    try:
+        p = float(pixel_size)
+    except (TypeError, ValueError):
+        raise ValueError(f"pixel size must be a number in Å per pixel, got {pixel_size!r}.")
+    if not np.isfinite(p) or p <= 0:
+        raise ValueError(
+            f"pixel size must be a positive number of Å per pixel, got {pixel_size!r}.")
+    return p
+
+
+def validate_image(image) -> np.ndarray:
+    """Return ``image`` as a float64 2D array or raise a ``ValueError`` saying why not."""
+    arr = np.asarray(image)
+    if arr.dtype.kind not in "biuf":
+        raise ValueError(f"image must be numeric, got dtype {arr.dtype}.")
+    if arr.ndim != 2:
+        if arr.ndim == 3 and arr.shape[-1] in (3, 4):
+            hint = "it looks like an RGB(A) picture: load the raw detector image, or pick one channel"
+        elif arr.ndim == 3:
+            hint = "it looks like a stack: pick one frame (e.g. image[0]) or sum the frames"
+        else:
+            hint = "pass a single 2D image"
+        raise ValueError(f"image must be 2D [row, col], got shape {arr.shape}; {hint}.")
+    arr = arr.astype(np.float64, copy=True)
+    finite = np.isfinite(arr)
+    if not finite.any():
+        raise ValueError("image has no finite pixels (all NaN/inf): nothing to fit; check "
+                         "the export (NaN marks masked pixels) and pass the recorded image.")
+    vals = arr[finite]
+    if np.ptp(vals) == 0:
+        n_bad = int(arr.size - vals.size)
+        if n_bad:
+            kinds = "/".join(k for k, m in (("+inf", np.isposinf(arr)), ("-inf", np.isneginf(arr)),
+                                            ("NaN", np.isnan(arr))) if m.any())
+            raise ValueError(
+                f"image has {n_bad} non-finite pixels ({kinds}) and all its finite pixels "
+                f"are {float(vals[0]):g}: no atomic contrast is left; check the export "
+                f"(saturated or overflowed pixels?) and pass the raw detector image.")
+        raise ValueError(
+            f"image is constant ({float(vals[0]):g} everywhere): it carries no atomic "
+            f"contrast; pass the recorded image (not a blank or dark frame).")
+    arr[~finite] = np.nan
+    return arr
+
+
+def validate_mask(mask, image: np.ndarray) -> np.ndarray | None:
+    """Return a boolean mask (True = excluded) of ``image``'s shape, or None."""
+    if mask is None:
+        return None
+    m = np.asarray(mask)
+    if m.shape != image.shape:
+        raise ValueError(
+            f"mask has shape {m.shape} but the image has shape {image.shape}: "
+            "draw or load the mask on the same image.")
+    m = m.astype(bool)
+    usable = ~m & np.isfinite(image)
+    if not usable.any():
+        raise ValueError(
+            "the mask (together with NaN pixels) covers the whole image: "
+            "nothing is left to fit; mask only the contaminated areas.")
+    return m
+
+
+
 @dataclass
 class View:
     """One STEM image with what is needed to interpret it.
@@ -131,8 +200,6 @@ class View:
     name: str = "view"
 
     def __post_init__(self):
-        from .prepare import validate_image, validate_mask, validate_pixel_size
-
         self.pixel_size = validate_pixel_size(self.pixel_size)
         self.image = validate_image(self.image)
         self.mask = validate_mask(self.mask, self.image)

@@ -30,16 +30,10 @@ The phases live in their own modules: :mod:`.settings`, :mod:`.problem`
 :mod:`.paper`.
 """
 
-from ..progress import Progress, drive, relay  # noqa: F401  (relay, drive: old home)
+from ..progress import Progress
 from .driver import fit_atoms_2d, iter_fit_atoms_2d
 from .paper import fit_atoms_2d_paper, iter_fit_atoms_2d_paper
-from .problem import _Problem  # noqa: F401  (used by other modules)
-from .refine import (_global_images, _gn_weights, _GNSystem, _pcg,  # noqa: F401
-                     schur_preconditioner)
 from .settings import START_C30_A, FitSettings, start_probe
-from .uncertainty import _uncertainties  # noqa: F401
-
-_drive = drive     # the old private name, still used by other modules
 
 __all__ = ["START_C30_A", "FitSettings", "start_probe", "Progress", "fit_atoms_2d", "iter_fit_atoms_2d",
            "fit_atoms_2d_paper", "iter_fit_atoms_2d_paper"]

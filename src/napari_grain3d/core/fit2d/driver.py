@@ -10,17 +10,17 @@ from scipy import ndimage as ndi
 from scipy.spatial import cKDTree
 
 from ..prepare import check_resolvable
-from .._threads import blas_one_thread
+from ..threads import blas_one_thread
 from ..progress import Progress, drive
 from ..probe import PROBE_PARAM_KEYS
 from ..types import FitTrace, Model2D, View
 from .aberration import _aberration_round, _mirror_branch
-from .problem import _background_guess, _peak_start, _Problem
+from ..image_model import ImageModel, fisher_uncertainties
+from .problem import _background_guess, _peak_start
 from .refine import _iter_refine, _refine
 from .settings import (BOND_A, BRANCH_CLEAR_DEVIANCE, BRANCH_DECISIVE_DEVIANCE,
                        BRANCH_REFINE_STEPS, FitSettings)
 from .structure import _drop_outside, _structure_round
-from .uncertainty import _uncertainties
 
 
 def _settings(settings, kwargs):
@@ -41,7 +41,7 @@ def _iter_fit(view, settings, **kwargs):
     check_resolvable(view.shape, view.pixel_size)
     t0 = time.perf_counter()
     rng = np.random.default_rng(s.seed)
-    prob = _Problem(view, s)
+    prob = ImageModel(view, s)
     trace = FitTrace()
     moves = {}                 # accepted structure moves, summed over the rounds
     step = 0
@@ -194,7 +194,7 @@ def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
     table = prob.table(pvec)
     sigma = prob.loss(prob.model(pos, amp, bg, table))
     if len(pos):
-        sig, probe_sig, common = _uncertainties(prob, pos, amp, bg, pvec, with_probe)
+        sig, probe_sig, common = fisher_uncertainties(prob, pos, amp, bg, pvec, with_probe)
     else:
         sig, probe_sig, common = np.zeros((0, 2)), {}, None
     Zs = np.full(len(pos), 6)

@@ -13,7 +13,8 @@ from ..progress import Progress, drive
 from ..types import FitTrace, View
 from .aberration import _probe_steps
 from .driver import _finish, _settings
-from .problem import _background_guess, _Problem
+from ..image_model import ImageModel
+from .problem import _background_guess
 from .settings import N_PROBE, FitSettings
 
 
@@ -32,7 +33,7 @@ def iter_fit_atoms_2d_paper(view: View, settings: FitSettings | None = None,
     check_resolvable(view.shape, view.pixel_size)
     t0 = time.perf_counter()
     rng = np.random.default_rng(s.seed)
-    prob = _Problem(view, s)
+    prob = ImageModel(view, s)
     trace = FitTrace()
     pvec = prob.probe_vector(s.probe)
     table = prob.table(pvec)

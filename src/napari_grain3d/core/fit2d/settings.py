@@ -6,11 +6,12 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from ..constants import CC_BOND_A, FOOTPRINT_RADIUS_A, GAMMA_Z
 from ..probe import PROBE_PARAM_KEYS
 from ..types import Aberrations, ProbeParams
 
 N_PROBE = len(PROBE_PARAM_KEYS)
-BOND_A = 1.42             # C–C bond: the spacing split and push moves assume
+BOND_A = CC_BOND_A        # the spacing split and push moves assume
 # deviance difference above which the sign branch of the even aberrations
 # counts as determined: posterior odds exp(Δ/2) ≈ 150:1 for a binary choice
 # (Δ = 4, odds 7:1, was exceeded by wrong branches at Δ = 4.3 and 5.2 on the
@@ -85,8 +86,8 @@ class FitSettings:
     fit_aberrations: bool = True
     fit_source_size: bool = True
     per_atom_intensity: bool = False
-    gamma: float = 1.6
-    radius_A: float = 2.5
+    gamma: float = GAMMA_Z
+    radius_A: float = FOOTPRINT_RADIUS_A
     oversample: int = 8
     max_rounds: int = 4
     uniform_trials: int = 2000

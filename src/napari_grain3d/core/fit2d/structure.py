@@ -18,9 +18,10 @@ import numpy as np
 from scipy import ndimage as ndi
 from scipy.spatial import cKDTree
 
-from .. import _kernels
+from .. import kernels
 from ..simulate import render
-from .problem import _Problem, _find_peaks
+from ..image_model import ImageModel
+from .problem import _find_peaks
 from .settings import BOND_A
 
 SPLIT_ABOVE = 0.9        # atoms brighter than this × median are tried as two
@@ -44,7 +45,7 @@ SPLIT_DIRECTIONS = 6     # directions tried per split (every 30°)
 class _Structure:
     """Mutable atom list with the current model image, for stochastic trials."""
 
-    def __init__(self, prob: _Problem, table, pos, amp, bg, rng):
+    def __init__(self, prob: ImageModel, table, pos, amp, bg, rng):
         self.prob, self.table, self.rng = prob, table, rng
         self.pos = [tuple(p) for p in np.asarray(pos, float).reshape(-1, 2)]
         self.amp = list(np.asarray(amp, float))
@@ -67,7 +68,7 @@ class _Structure:
 
     def _delta(self, pos, amp, apply):
         t, p = self.table, self.prob
-        return _kernels.local_delta(
+        return kernels.local_delta(
             self.model, p.data, p.valid, np.asarray(pos, float).reshape(-1, 2),
             np.asarray(amp, float), t.T, t.oversample, t.radius, p.poisson, apply)
 
@@ -194,7 +195,7 @@ class _Structure:
         ramp = np.array([self.amp[i] for i in removed], float)
         ppos = np.array([q for q, _ in placed], float).reshape(-1, 2)
         pamp = np.array([a for _, a in placed], float)
-        dL, q = _kernels.polish_positions(self.model, p.data, p.valid, rpos, ramp, ppos, pamp,
+        dL, q = kernels.polish_positions(self.model, p.data, p.valid, rpos, ramp, ppos, pamp,
                                           t.T, t.Tx, t.Ty, t.oversample, t.radius, p.poisson,
                                           1.0 / p.P, POLISH_STEPS)
         return float(dL), [(float(a), float(b)) for a, b in q]
@@ -351,7 +352,7 @@ def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
     bright = []
     if len(amps):
         pos_now, _ = st.arrays()
-        gains = _kernels.split_deltas(st.model, prob.data, prob.valid, pos_now, amps, a0,
+        gains = kernels.split_deltas(st.model, prob.data, prob.valid, pos_now, amps, a0,
                                       np.asarray(half_seps), SPLIT_DIRECTIONS, table.T,
                                       table.oversample, table.radius, prob.poisson)
         bright = np.nonzero((amps > SPLIT_ABOVE * np.median(amps))

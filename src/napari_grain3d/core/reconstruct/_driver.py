@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from .._threads import blas_one_thread
+from ..threads import blas_one_thread
 from ..progress import Progress, drive, relay
 from ..geometry import mean_slope
 from ..changes import changed_atoms

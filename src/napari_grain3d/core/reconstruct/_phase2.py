@@ -8,8 +8,10 @@ from dataclasses import replace
 import numpy as np
 from scipy import sparse
 
-from .. import fit2d as _f
-from ..fit2d import FitSettings, _global_images, _gn_weights, _pcg
+from ..constants import FOOTPRINT_RADIUS_A, GAMMA_Z
+from ..fit2d import FitSettings
+from ..image_model import (GaussNewtonSystem, ImageModel, gauss_newton_weights, global_images,
+                           schur_preconditioner, solve_pcg)
 from ..types import Model2D, View
 
 
@@ -25,11 +27,11 @@ class _ImageView:
     def __init__(self, view: View, model: Model2D, index, fit_probe: bool, rows=None):
         p = model.params
         s = FitSettings(probe=model.probe, noise=p.get("noise_model", "auto"),
-                        gamma=p.get("gamma", 1.6), radius_A=p.get("radius_A", 2.5),
+                        gamma=p.get("gamma", GAMMA_Z), radius_A=p.get("radius_A", FOOTPRINT_RADIUS_A),
                         oversample=p.get("oversample", 8), high_pass_A=p.get("high_pass_A"))
         if s.high_pass_A:
             s = replace(s, noise="gaussian")
-        self.prob = _f._Problem(view, s)
+        self.prob = ImageModel(view, s)
         self.P = view.pixel_size
         self.index = np.asarray(index)
         self.rows = np.arange(len(self.index)) if rows is None else np.asarray(rows, int)
@@ -99,8 +101,8 @@ class _Joint:
             pos, amp, table, model = v.state(M, t, r)
             L, g = v.prob.loss(model, grad=True)
             self.loss += L
-            G = _global_images(v.prob, pos, amp, table, v.free, False, v.Zg)
-            sy = _f._GNSystem(v.prob, pos, amp, table, G, _gn_weights(v.prob, model), g, False)
+            G = global_images(v.prob, pos, amp, table, v.free, False, v.Zg)
+            sy = GaussNewtonSystem(v.prob, pos, amp, table, G, gauss_newton_weights(v.prob, model), g, False)
             self.systems.append(sy)
             self.ng.append(sy.ng)
             Nk = len(v.rows)
@@ -191,7 +193,7 @@ class _Joint:
         d = lam * self.diag + self.floor
         Haa = self.H_aa + d[:3 * N].reshape(N, 3)[:, :, None] * np.eye(3)
         Hgg = self.H_gg + np.diag(d[3 * N:])
-        base = _f.schur_preconditioner(Haa, self.H_ga, Hgg)
+        base = schur_preconditioner(Haa, self.H_ga, Hgg)
         # the gauge penalty couples every atom's z: add it back exactly (Woodbury)
         n = len(self.diag)
         k = len(self.F)
@@ -206,7 +208,7 @@ class _Joint:
         return apply
 
     def solve(self, lam, maxiter=40, rtol=1e-2):
-        return _pcg(lambda v: self.matvec(v, lam), self.preconditioner(lam), -self.grad,
+        return solve_pcg(lambda v: self.matvec(v, lam), self.preconditioner(lam), -self.grad,
                     maxiter, rtol)
 
 

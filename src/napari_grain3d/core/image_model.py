@@ -1,0 +1,381 @@
+"""The image model of one view: the forward model, its Gauss–Newton system
+and its Fisher information.
+
+One documented interface shared by the 2D fit (:mod:`~napari_grain3d.core.fit2d`),
+the image phase of the 3D reconstruction and :mod:`~napari_grain3d.core.compare`:
+
+- :class:`ImageModel`: a view's data, valid pixels and noise model (Poisson
+  deviance for raw counts, least squares otherwise), the probe's footprint
+  table, the rendered model ``b + s Σ T(r − r_j)`` and its loss.
+- :func:`global_images`, :func:`gauss_newton_weights`, :class:`GaussNewtonSystem`,
+  :func:`schur_preconditioner`, :func:`solve_pcg`: the Gauss–Newton normal
+  equations of atoms, background and probe, solved matrix-free by
+  preconditioned conjugate gradients.
+- :func:`fisher_uncertainties`: the Cramér–Rao standard deviations of the
+  atoms from the Fisher information of the same system.
+
+Positions and the footprint table are in pixels inside; ``ImageModel.P`` is
+the pixel size in Å.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import kernels
+from .prepare import estimate_noise_model, high_pass
+from .probe import PROBE_PARAM_KEYS, FootprintTable, footprint_table
+from .simulate import render
+from .types import Aberrations, ProbeParams, View
+
+__all__ = ["ImageModel", "global_images", "gauss_newton_weights", "GaussNewtonSystem",
+           "schur_preconditioner", "solve_pcg", "fisher_uncertainties", "HESSIAN_RADIUS_A"]
+
+N_PROBE = len(PROBE_PARAM_KEYS)
+PCG_RTOL = 1e-2                 # relative residual of each Gauss–Newton step's CG solve
+
+# The conjugate-gradient products use each footprint out to this radius only:
+# beyond it lie 0.1 % of the position derivatives' energy, so the solve's
+# curvature is as good while each product touches a third of the pixels.
+# The gradient, the loss and every accepted step use the whole footprint.
+HESSIAN_RADIUS_A = 1.75
+
+
+class ImageModel:
+    """Data, noise model and the image model for one view, in pixel units."""
+
+    def __init__(self, view: View, settings):
+        self.view = view
+        self.s = settings
+        self.P = view.pixel_size
+        valid = view.valid
+        self.valid = valid
+        image = view.image
+        noise = settings.noise
+        if settings.high_pass_A:
+            image = high_pass(image, view.pixel_size, settings.high_pass_A, mask=view.mask)
+            if noise == "poisson":
+                raise ValueError("a high-pass filtered image has no counting statistics: "
+                                 "use noise='gaussian' (or 'auto') with high_pass_A")
+            noise = "gaussian"
+        self.data = np.where(valid, image, 0.0)
+        if noise == "auto":
+            noise = estimate_noise_model(view.image, valid)
+        self.noise = noise
+        self.poisson = noise == "poisson"
+        if self.poisson and view.image[valid].min() < 0:
+            raise ValueError("noise='poisson' needs non-negative counts; use noise='gaussian' "
+                             "for background-subtracted or filtered images.")
+        self.n_valid = int(valid.sum())
+        self.C30 = settings.probe.aberrations.C30
+        self._cache = None
+
+    # probe parameter vector ↔ ProbeParams
+    def probe_vector(self, probe: ProbeParams) -> np.ndarray:
+        return np.r_[probe.aberrations.to_vector(), probe.source_sigma_A]
+
+    def probe_from(self, v) -> ProbeParams:
+        return replace(self.s.probe, aberrations=Aberrations.from_vector(v[:7], self.C30),
+                       source_sigma_A=float(max(v[7], 0.0)))
+
+    def table(self, v, derivatives=False) -> FootprintTable:
+        key = (tuple(np.round(v, 12)), derivatives)
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        if self._cache is not None and derivatives is False and self._cache[0][0] == key[0]:
+            return self._cache[1]
+        t = footprint_table(self.probe_from(v), self.P, self.s.radius_A, self.s.oversample,
+                            derivatives=derivatives)
+        self._cache = (key, t)
+        return t
+
+    def model(self, pos, amp, bg, table):
+        return render(self.data.shape, pos, amp, table, bg)
+
+    def loss(self, model, grad=False):
+        d, v = self.data, self.valid
+        if self.poisson:
+            m = np.maximum(model, 1e-9)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                term = np.where(d > 0, d * np.log(d / m), 0.0) - (d - m)
+            L = 2.0 * float(np.sum(term[v]))
+            if grad:
+                g = np.where(v, 2.0 * (1.0 - d / m), 0.0)
+                # below the floor the deviance is flat; push the model up again
+                g = np.where(model < 1e-9, -2.0 * d / 1e-9, g) * v
+                return L, g
+            return L
+        r = np.where(v, model - d, 0.0)
+        L = float(np.sum(r * r))
+        return (L, 2.0 * r) if grad else L
+
+    def inv_var(self, model, pos=None, amp=None):
+        """Inverse noise variance per pixel (0 where masked)."""
+        if self.poisson:
+            return np.where(self.valid, 1.0 / np.maximum(model, 1e-6), 0.0)
+        r = np.where(self.valid, model - self.data, 0.0)
+        n_par = 3 * (0 if pos is None else len(pos)) + 1
+        var = float(np.sum(r * r)) / max(self.n_valid - n_par, 1)
+        return np.where(self.valid, 1.0 / max(var, 1e-30), 0.0)
+
+
+def global_images(prob, pos, amp, table, free_probe, per_atom, Zg):
+    """Image derivatives w.r.t. the global parameters: background, the free
+    probe parameters and (without per-atom intensities) the scale."""
+    G = [prob.valid.astype(float)]
+    if free_probe is not None and free_probe.any():
+        dT = table.probe_derivative_tables()
+        G += list(render(prob.data.shape, pos, amp, table, T=dT[np.nonzero(free_probe)[0]]))
+    if not per_atom:
+        G.append(render(prob.data.shape, pos, Zg, table))
+    return np.ascontiguousarray(np.array(G))
+
+
+def gauss_newton_weights(prob, model):
+    """Gauss–Newton (Fisher-scoring) curvature of the per-pixel loss."""
+    if prob.poisson:
+        return np.where(prob.valid, 2.0 / np.maximum(model, 1e-6), 0.0)
+    return 2.0 * prob.valid
+
+
+class GaussNewtonSystem:
+    """The Gauss–Newton normal equations ``(JᵀWJ + λD) δ = −∇L`` at one point,
+    applied matrix-free (render the perturbation, weight it, gather it back),
+    so atoms are coupled to each other and to the globals; the products use
+    the footprints out to ``hessian_radius_A`` (``None``: all of them, as the
+    Fisher information of the uncertainties needs)."""
+
+    def __init__(self, prob, pos, amp, table, G, w, g, per_atom, floor_scale=1.0,
+                 hessian_radius_A=HESSIAN_RADIUS_A):
+        self.hessian_radius_A = hessian_radius_A     # None: the whole footprint
+        self.prob, self.pos, self.amp, self.table, self.G, self.w = prob, pos, amp, table, G, w
+        self.k = 3 if per_atom else 2
+        N, ng = len(pos), len(G)
+        self.N, self.ng = N, ng
+        grad_a = np.zeros((N, 3))
+        H_aa = np.zeros((N, 3, 3))
+        H_ga = np.zeros((N, ng, 3))
+        self._full = None
+        if N:
+            # every atom's footprint and derivatives, sampled once for this system
+            self._full = kernels.footprint_patches(pos, amp, table.T, table.Tx, table.Ty,
+                                                    table.oversample, table.radius, table.radius)
+            grad_a = kernels.vjp_patches(np.ascontiguousarray(g[:, :, None]), *self._full)[0]
+            H_aa = kernels.patch_gram(w, *self._full)
+            if ng:
+                GW = np.ascontiguousarray(np.moveaxis(G * w, 0, -1))
+                H_ga = kernels.vjp_patches(GW, *self._full).transpose(1, 0, 2)
+        self.Gf = G.reshape(ng, -1)
+        self.grad = np.concatenate([grad_a[:, :self.k].ravel(), self.Gf @ g.ravel()])
+        self.H_aa = H_aa[:, :self.k, :self.k]
+        self.H_ga = H_ga[:, :, :self.k]
+        self.H_gg = (self.Gf * w.ravel()) @ self.Gf.T
+        self.diag = np.concatenate([np.einsum("nii->ni", self.H_aa).ravel(), np.diag(self.H_gg)])
+        # Parameters the data barely see (atoms at the very edge) get a floor of
+        # curvature, a step prior of ~0.5 px and ~50 % intensity; the rest a
+        # negligible one (~5 px).  In loss units: deviance, or squared counts
+        # scaled by the noise variance.
+        # (the Fisher system passes g = 0 and weights 1/variance: unit scale)
+        v = (1.0 if prob.poisson or not np.any(g)
+             else max(float(np.sum((g / 2) ** 2)) / max(prob.n_valid, 1), 1e-30))
+        a_typ = float(np.median(amp)) if N else 1.0
+        fl_atom = np.array([8.0, 8.0, 8.0 / (0.5 * a_typ) ** 2])[:self.k] * v * floor_scale
+        d_atoms = self.diag[:N * self.k].reshape(N, self.k)
+        med = np.median(d_atoms, axis=0) if N else np.ones(self.k)
+        weak = d_atoms < 0.2 * med
+        # weak atoms are held in the joint step and moved by _weak_sweep
+        fl = np.where(weak, fl_atom * 1e6, 0.01 * fl_atom)
+        self.weak = np.nonzero(weak.any(axis=1))[0]
+        fl_g = 1e-9 * np.maximum(np.diag(self.H_gg), 1e-300)
+        self.floor = np.concatenate([fl.ravel(), fl_g])
+        self.diag = np.maximum(self.diag, self.floor)
+        self._patches = None
+
+    def patches(self):
+        """Each atom's footprint and derivatives sampled once for this system."""
+        if self._patches is None:
+            R = Rh = self.table.radius
+            if self.hessian_radius_A is not None:
+                Rh = min(R, max(2, int(np.ceil(self.hessian_radius_A / self.prob.P))))
+            F, org = self._full
+            off = R - Rh                     # the central (2Rh+2)² of each patch
+            self._patches = (np.ascontiguousarray(F[:, off:off + 2 * Rh + 2,
+                                                    off:off + 2 * Rh + 2]), org + off)
+        return self._patches
+
+    def matvec(self, v, lam):
+        """``(JᵀWJ + λD + floor) v`` for one vector (n,) or several (m, n)."""
+        V = np.atleast_2d(v)
+        m = len(V)
+        N, k = self.N, self.k
+        va = V[:, :N * k].reshape(m, N, k)
+        dpos = np.ascontiguousarray(va[:, :, :2])
+        damp = np.ascontiguousarray(va[:, :, 2]) if k == 3 else np.zeros((m, N))
+        shape = self.prob.data.shape
+        img = (V[:, N * k:] @ self.Gf).T.reshape(shape + (m,))
+        if N:
+            F, org = self.patches()
+            img += kernels.jvp_patches(F, org, dpos, damp, shape, kernels.N_CHUNKS)
+        r = np.ascontiguousarray(img * self.w[:, :, None])
+        oa = (kernels.vjp_patches(r, *self.patches())[:, :, :k] if N
+              else np.zeros((m, 0, k)))
+        r = r.reshape(-1, m).T
+        out = (np.concatenate([oa.reshape(m, -1), r.reshape(m, -1) @ self.Gf.T], axis=1)
+               + (lam * self.diag + self.floor) * V)
+        return out if np.ndim(v) == 2 else out[0]
+
+    def preconditioner(self, lam):
+        """Exact inverse of the system with the atom–atom coupling dropped."""
+        N, k = self.N, self.k
+        dg = self.diag[:N * k].reshape(N, k)
+        fa = self.floor[:N * k].reshape(N, k)
+        Haa = self.H_aa + (lam * dg + fa)[:, :, None] * np.eye(k)
+        Hgg = self.H_gg + np.diag(lam * self.diag[N * k:] + self.floor[N * k:])
+        return schur_preconditioner(Haa, self.H_ga, Hgg)
+
+    def solve(self, lam, maxiter=30, rtol=None):
+        """The damped GN step by preconditioned conjugate gradients."""
+        rtol = PCG_RTOL if rtol is None else rtol
+        return solve_pcg(lambda v: self.matvec(v, lam), self.preconditioner(lam), -self.grad,
+                         maxiter, rtol)
+
+    def atom_matvec(self, va):
+        """``H_aa · v`` (atoms only, no damping) for (m, N·k) vectors."""
+        v = np.concatenate([va, np.zeros((len(va), self.ng))], axis=1)
+        return self.matvec(v, 0.0)[:, :self.N * self.k]
+
+    def atom_preconditioner(self):
+        k, N = self.k, self.N
+        fa = self.floor[:N * k].reshape(N, k)
+        eps = 1e-12 * float(self.diag.max()) + 1e-300
+        inv_aa = np.linalg.inv(self.H_aa + (fa + eps)[:, :, None] * np.eye(k))
+        return lambda r: np.einsum("nij,mnj->mni", inv_aa, r.reshape(len(r), N, k)).reshape(len(r), -1)
+
+
+def schur_preconditioner(H_aa, H_ga, H_gg):
+    """Inverse of a block system with per-atom blocks ``H_aa`` (N, k, k), dense
+    globals ``H_gg`` (g, g) and their coupling ``H_ga`` (N, g, k), the
+    atom–atom coupling dropped: joined exactly by the globals' Schur
+    complement.  Returns ``apply(r)`` for (n,) or (m, n) vectors ordered
+    (atoms, globals)."""
+    N, k = H_aa.shape[0], H_aa.shape[-1]
+    inv_aa = np.linalg.inv(H_aa) if N else np.zeros((0, k, k))
+    Y = np.einsum("nij,ngj->nig", inv_aa, H_ga)            # H_aa⁻¹ H_ag, (N, k, g)
+    inv_s = np.linalg.inv(H_gg - np.einsum("ngi,nih->gh", H_ga, Y))
+
+    def apply(r):
+        R2 = np.atleast_2d(r)
+        ra = R2[:, :N * k].reshape(len(R2), N, k)
+        xa = np.einsum("nij,mnj->mni", inv_aa, ra)
+        xg = (R2[:, N * k:] - np.einsum("ngi,mni->mg", H_ga, xa)) @ inv_s.T
+        xa = xa - np.einsum("nig,mg->mni", Y, xg)
+        out = np.concatenate([xa.reshape(len(R2), -1), xg], axis=1)
+        return out if np.ndim(r) == 2 else out[0]
+    return apply
+
+
+def solve_pcg(matvec, M, b, maxiter, rtol):
+    """Preconditioned conjugate gradients for ``A x = b`` (A symmetric
+    positive definite); ``b`` may hold several right-hand sides (m, n),
+    solved in lockstep so each operator application serves all of them."""
+    B = np.atleast_2d(b)
+    X = M(B)
+    Rr = B - matvec(X)
+    Z = M(Rr)
+    Pp = Z.copy()
+    rz = np.einsum("mi,mi->m", Rr, Z)
+    b_norm = np.sqrt(np.maximum(np.einsum("mi,mi->m", B, M(B)), 0.0))
+    for _ in range(maxiter):
+        active = np.sqrt(np.abs(rz)) > rtol * b_norm
+        if not active.any():
+            break
+        Ap = matvec(Pp)
+        pAp = np.einsum("mi,mi->m", Pp, Ap)
+        alpha = np.where(active, rz / np.where(pAp != 0, pAp, 1.0), 0.0)
+        X += alpha[:, None] * Pp
+        Rr -= alpha[:, None] * Ap
+        Z = M(Rr)
+        rz_new = np.einsum("mi,mi->m", Rr, Z)
+        beta = np.where(active, rz_new / np.where(rz != 0, rz, 1.0), 0.0)
+        Pp = Z + beta[:, None] * Pp
+        rz = rz_new
+    return X if np.ndim(b) == 2 else X[0]
+
+
+UNCERTAINTY_RTOL = 3e-3   # CG tolerance of the Schur solves (their error enters squared)
+COMMON_BORDER_A = 0.5     # the common offset is that of the atoms this far inside the field
+
+
+def fisher_uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
+    """Cramér–Rao standard deviations: per atom (col, row), of the probe params,
+    and (with the probe free) the 2×2 covariance (Å²) of the common offset of
+    the atoms inside the field (``COMMON_BORDER_A`` in from its edge), which is
+    part of each atom's uncertainty (None with the probe known)."""
+    table = prob.table(pvec, derivatives=True)
+    pos = np.ascontiguousarray(pos, float)
+    amp = np.ascontiguousarray(amp, float)
+    model = prob.model(pos, amp, bg, table)
+    iv = prob.inv_var(model, pos, amp)
+    N = len(pos)
+    S, R = table.oversample, table.radius
+    tree = cKDTree(pos)
+    nbrs = tree.query_ball_point(pos, r_local_A / prob.P)
+    ptr = np.zeros(N + 1, np.int64)
+    ptr[1:] = np.cumsum([len(n) for n in nbrs])
+    idx = np.fromiter((k for n in nbrs for k in sorted(n)), np.int64, count=ptr[-1])
+    blocks = np.zeros((ptr[-1], 3, 3))
+    kernels.fisher_blocks(pos, amp, table.T, table.Tx, table.Ty, S, R, iv, ptr, idx, blocks)
+    sig = kernels.local_position_sd(ptr, idx, blocks)
+    for i in np.nonzero(np.isnan(sig[:, 0]))[0]:
+        # numerically not positive definite (an atom the data barely see):
+        # the general inverse, as far as it goes
+        sig[i] = _local_sd_by_inverse(i, ptr, idx, blocks)
+    probe_sig, common = {}, None
+    if with_probe:
+        # Exact Schur complement of the atoms (coupled to each other through
+        # overlapping footprints): the probe's uncertainty includes every
+        # collective atom motion that mimics it (coma looks like a shift).
+        G = global_images(prob, pos, amp, table, np.ones(N_PROBE, bool), True, None)
+        fisher = GaussNewtonSystem(prob, pos, amp, table, G, iv, np.zeros_like(model), True,
+                           floor_scale=1e-6, hessian_radius_A=None)
+        M = fisher.atom_preconditioner()
+        rhs = fisher.H_ga.reshape(N, len(G), 3).transpose(1, 0, 2).reshape(len(G), -1)
+        X = solve_pcg(fisher.atom_matvec, M, rhs, 60, UNCERTAINTY_RTOL)          # (ng, 3N)
+        Sg = fisher.H_gg - rhs @ X.T
+        try:
+            cov = np.linalg.inv(0.5 * (Sg + Sg.T))
+            keys = ("background",) + PROBE_PARAM_KEYS
+            probe_sig = {k_: float(np.sqrt(abs(v))) for k_, v in zip(keys, np.diag(cov))}
+            # positions inherit the globals' uncertainty through their coupling
+            Xa = X.T.reshape(N, 3, len(G))[:, :2, :]
+            extra = np.einsum("nag,gh,nah->na", Xa, cov, Xa)
+            sig = np.sqrt(sig**2 + extra)
+            # the part every atom shares: the whole set's position (coma moves
+            # all atom images alike), the covariance of the atoms' mean offset
+            # (the atoms' own noise averages out over N).  The mean is over the
+            # atoms in the field, COMMON_BORDER_A or more inside (as scored):
+            # atoms fitted beyond the edge, seen by part of their footprint,
+            # follow the odd aberrations several times less, and averaging them
+            # in (a third of a 200² field's atoms) shrank the reported offset
+            # sd by a quarter
+            Hh, Ww = prob.data.shape
+            b = COMMON_BORDER_A / prob.P
+            inside = ((pos[:, 0] >= -0.5 + b) & (pos[:, 0] <= Ww - 0.5 - b)
+                      & (pos[:, 1] >= -0.5 + b) & (pos[:, 1] <= Hh - 0.5 - b))
+            Xm = Xa[inside].mean(axis=0) if inside.any() else Xa.mean(axis=0)
+            common = Xm @ cov @ Xm.T * prob.P**2
+        except np.linalg.LinAlgError:
+            probe_sig = {}
+    return sig * prob.P, probe_sig, common
+
+
+def _local_sd_by_inverse(i, ptr, idx, blocks):
+    """:func:`kernels.local_position_sd` for one atom, by a general inverse."""
+    F, me = kernels.local_fisher(i, ptr, idx, blocks)
+    try:
+        return np.sqrt(np.abs(np.diag(np.linalg.inv(F))[3 * me:3 * me + 2]))
+    except np.linalg.LinAlgError:
+        return np.full(2, np.nan)
