@@ -15,7 +15,7 @@ MAX_LINES = 80
 # functions of core/ still longer than MAX_LINES (lines, docstring included),
 # to be split by phase; none may grow, and no other may join them
 STILL_LONG = {
-    "relax.py:relax_lcbop": 209, "preparation.py:prepare_view": 208,
+    "relax.py:relax_lcbop": 209, "preparation.py:prepare_view": 202,
     "calibrate.py:measure_lattice": 177, "identify.py:identify_atoms": 169,
     "analysis.py:analyze_boundary": 160, "fit2d/driver.py:_iter_fit": 154,
     "embedding.py:embed_model": 114, "changes.py:changed_atoms": 106,
@@ -52,7 +52,9 @@ def imports(mods):
                     continue
                 names = [a.name for a in node.names]
                 sub = [f"{target}.{n}" for n in names if f"{target}.{n}" in mods]
-                yield m, target, [n for n in names if f"{target}.{n}" not in mods], pkg
+                rest = [n for n in names if f"{target}.{n}" not in mods]
+                if rest or not sub:     # "from . import mod" imports mod, not the package
+                    yield m, target, rest, pkg
                 for s in sub:
                     yield m, s, [], pkg
             elif isinstance(node, ast.Import):

@@ -159,6 +159,23 @@ def _predicted(T1, tilt1, tilt_k, axis_deg):
 _SCAN = np.arange(-60.0, 60.0001, 0.1)
 
 
+def _lattice_warning(c, pred, tilts, lat_tilts, slope, slope_miss, tol):
+    """The warning when the lattices contradict the stated tilts: both readings."""
+    tilt_txt = ", ".join(f"{t:g}°" for t in tilts)
+    seen = ", ".join(f"{100 * (1 - x):.1f} % in view {k}" for k, x in enumerate(c, 1))
+    want = ", ".join(f"{100 * (1 - p):.1f} % in view {k}" for k, p in enumerate(pred, 2))
+    mislabel = "; ".join(f"view {k} at {t:+.0f}° (stated {tilts[k - 1]:g}°)"
+                         for k, t in enumerate(lat_tilts, 2))
+    fits = ("" if slope_miss <= tol else
+            f", though no slope fits every view within {100 * tol:.1f} %")
+    return (f"the views' lattices contradict the stated tilts ({tilt_txt}): they are "
+            f"foreshortened {seen}, where view 1's lattice tilted as stated would be "
+            f"foreshortened {want}. Either a tilt is mislabelled or a file is not the view "
+            f"meant (with view 1 at {tilts[0]:g}° the lattices put {mislabel}), or the sample "
+            f"is sloped about {slope:+.0f}° across the tilt axis{fits}. Check --tilt1/--tilt2 "
+            f"(or --tilts) and the files.")
+
+
 def check_tilts(compressions, tilts_deg, axes_deg, slope_across_deg=None, slope_sd_deg=None,
                 tol=COMPRESSION_TOL, slope_warn_deg=SLOPE_WARN_DEG) -> TiltCheck:
     """Compare the stated tilts with the views' lattices and the measured slope.
@@ -209,21 +226,7 @@ def check_tilts(compressions, tilts_deg, axes_deg, slope_across_deg=None, slope_
         i = int(near[np.argmin(np.abs(_SCAN[near]))])
         slope, slope_miss = float(_SCAN[i]), float(worst[i])
         if not ok:
-            seen = ", ".join(f"{100 * (1 - x):.1f} % in view {k}" for k, x in enumerate(c, 1))
-            want = ", ".join(f"{100 * (1 - p):.1f} % in view {k}"
-                             for k, p in enumerate(pred, 2))
-            mislabel = "; ".join(f"view {k} at {t:+.0f}° (stated {tilts[k - 1]:g}°)"
-                                 for k, t in enumerate(lat_tilts, 2))
-            fits = ("" if slope_miss <= tol else
-                    f", though no slope fits every view within {100 * tol:.1f} %")
-            warnings.append(
-                f"the views' lattices contradict the stated tilts ({tilt_txt}): they are "
-                f"foreshortened {seen}, where view 1's lattice tilted as stated would be "
-                f"foreshortened {want}. "
-                f"Either a tilt is mislabelled or a file is not the view meant (with view 1 "
-                f"at {tilts[0]:g}° the lattices put {mislabel}), or the sample is sloped "
-                f"about {slope:+.0f}° across the tilt axis{fits}. Check --tilt1/--tilt2 "
-                f"(or --tilts) and the files.")
+            warnings.append(_lattice_warning(c, pred, tilts, lat_tilts, slope, slope_miss, tol))
     if slope_across_deg is not None and np.isfinite(slope_across_deg):
         sd = slope_sd_deg if slope_sd_deg is not None and np.isfinite(slope_sd_deg) else 0.0
         if abs(slope_across_deg) > max(slope_warn_deg, 3 * sd):
