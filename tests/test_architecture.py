@@ -12,18 +12,6 @@ import networkx as nx
 ROOT = Path(__file__).resolve().parents[1] / "src" / "napari_grain3d"
 PKG = "napari_grain3d"
 MAX_LINES = 80
-# functions of core/ still longer than MAX_LINES (lines, docstring included),
-# to be split by phase; none may grow, and no other may join them
-STILL_LONG = {
-    "relax.py:relax_lcbop": 209, "preparation.py:prepare_view": 202,
-    "calibrate.py:measure_lattice": 177, "identify.py:identify_atoms": 169,
-    "analysis.py:analyze_boundary": 160, "fit2d/driver.py:_iter_fit": 154,
-    "embedding.py:embed_model": 114, "changes.py:changed_atoms": 106,
-    "reconstruct/_add_atoms.py:propose_atoms": 104, "relax_model.py:iter_relax_model": 99,
-    "fit2d/refine.py:_iter_refine": 95, "fit2d/structure.py:_structure_round": 85,
-    "batch.py:iter_batch": 85, "fit2d/paper.py:iter_fit_atoms_2d_paper": 84,
-    "threads.py:side_by_side": 82,
-}
 
 
 def modules():
@@ -95,6 +83,8 @@ def test_no_private_name_crosses_a_package_folder():
 
 
 def test_core_functions_are_short_enough_to_hold_in_the_head():
+    """No function of core/ (its docstring included) is longer than MAX_LINES,
+    except the numba loops of kernels.py."""
     core = ROOT / "core"
     too_long = {}
     for p in core.rglob("*.py"):
@@ -105,7 +95,4 @@ def test_core_functions_are_short_enough_to_hold_in_the_head():
                 n = node.end_lineno - node.lineno + 1
                 if n > MAX_LINES:
                     too_long[f"{p.relative_to(core).as_posix()}:{node.name}"] = n
-    grown = {k: n for k, n in too_long.items() if n > STILL_LONG.get(k, MAX_LINES)}
-    assert grown == {}
-    # a function split since is taken off the list
-    assert set(STILL_LONG) <= set(too_long), set(STILL_LONG) - set(too_long)
+    assert too_long == {}

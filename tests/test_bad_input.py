@@ -611,9 +611,9 @@ def test_widget_cancel_reconstruct_keeps_the_last_model(docks, pair96, qtbot):
     rw = w[ReconstructWidget]
     n = 12
     prev = Model3D(positions=np.random.default_rng(0).normal(0, 3, (n, 3)),
-                   uncertainties=np.full((n, 3), 0.1), Z=np.full(n, 6), index1=np.arange(n),
-                   index2=np.arange(n), bonds=np.zeros((0, 2), int),
-                   geometry1=ViewGeometry(0, 0), geometry2=ViewGeometry(20, 0))
+                   uncertainties=np.full((n, 3), 0.1), Z=np.full(n, 6),
+                   indices=np.c_[np.arange(n), np.arange(n)], bonds=np.zeros((0, 2), int),
+                   geometries=[ViewGeometry(0, 0), ViewGeometry(20, 0)])
     rw.show_model(prev)
     before = layer_state(viewer)
     rw.run()

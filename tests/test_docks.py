@@ -56,9 +56,9 @@ def model3d():
     n = len(st)
     rng = np.random.default_rng(0)
     return Model3D(positions=st.positions, uncertainties=rng.uniform(0.01, 0.1, (n, 3)),
-                   Z=st.Z, index1=np.arange(n), index2=np.arange(n),
+                   Z=st.Z, indices=np.c_[np.arange(n), np.arange(n)],
                    bonds=bond_network(st.positions).bonds,
-                   geometry1=ViewGeometry(0, 0), geometry2=ViewGeometry(20, 0))
+                   geometries=[ViewGeometry(0, 0), ViewGeometry(20, 0)])
 
 
 def test_stages_opened_one_by_one_from_the_menu_tab_in_pipeline_order(make_napari_viewer,

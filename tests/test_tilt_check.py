@@ -99,6 +99,18 @@ def test_a_sloped_sample_gives_both_readings():
     assert len(quiet.warnings) == 1
 
 
+def test_a_gently_sloped_sample_is_no_warning():
+    """A sheet sloped 3° (the held-out 5° slope about another axis reads +3° to
+    +4° across the tilt axis): the lattices miss the flat prediction by more
+    than 2 %, but a gentle slope explains both views."""
+    r = sheet(slope_deg=3.5)
+    c = [compression_of(view_of(r, 0.0, seed=1)), compression_of(view_of(r, 20.0, seed=2))]
+    tc = check_tilts(c, (0.0, 20.0), (AXIS,), slope_across_deg=3.5, slope_sd_deg=0.5)
+    assert tc.consistent is False                  # the flat prediction is missed
+    assert tc.lattice_slope_deg == pytest.approx(3.5, abs=1.5)
+    assert tc.warnings == []
+
+
 def as_model(xy, sigma=0.03):
     n = len(xy)
     return Model2D(positions=xy, intensities=np.ones(n), uncertainties=np.full((n, 2), sigma),

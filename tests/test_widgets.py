@@ -208,8 +208,8 @@ def test_3d_view_is_rendered(make_napari_viewer, small_pair, qtbot):
     st = add_kink(grain_boundary(21.8, size=(30.0, 30.0)), 15.0)
     n = len(st)
     m = Model3D(positions=st.positions, uncertainties=np.full((n, 3), 0.1), Z=st.Z,
-                index1=np.arange(n), index2=np.arange(n), bonds=np.zeros((0, 2), int),
-                geometry1=ViewGeometry(0, 0), geometry2=ViewGeometry(20, 0))
+                indices=np.c_[np.arange(n), np.arange(n)], bonds=np.zeros((0, 2), int),
+                geometries=[ViewGeometry(0, 0), ViewGeometry(20, 0)])
     w = ReconstructWidget(viewer)
     w.show_model(m)
     qtbot.wait(200)

@@ -254,7 +254,7 @@ def reconstruct(pair, m1, m2, prior, tilt2, rng, fit_aberrations=True, gauge="pr
         delta_z_A=rep.delta_z_A, sigma_z_A=rep.sigma_z_A,
         tilt2_refined_deg=g2.tilt_deg, axis_refined_deg=g2.axis_deg,
         view2_rotation_deg=g2.rotation_deg, view2_scale=g2.scale,
-        view2_shift_A=list(g2.shift_A), identification=idn, residuals=m3.residuals,
+        view2_shift_A=list(g2.shift_A), identification=idn, residuals=m3.residuals.to_dict(),
         sample_slope=m3.params.get("sample_slope"),
         true_slope=mean_slope(truth[ok], AXIS),
         n_added_atoms=(m3.params.get("added_atoms") or {}).get("n_added"),

@@ -389,7 +389,7 @@ def main(argv=None):
         "tilt2_nominal_deg": tilt2, "axis_nominal_deg": axis,
         "runtime_s": rec.runtime_s, "timings_s": rec.timings_s,
         "warnings": list(m3.warnings), "ours_z": ours_stats, "fit2d": fit2d,
-        "residuals": m3.residuals, "tilt_gauge": m3.params.get("tilt_gauge"),
+        "residuals": m3.residuals.to_dict(), "tilt_gauge": m3.params.get("tilt_gauge"),
         "sample_slope": m3.params.get("sample_slope"),
     }
 

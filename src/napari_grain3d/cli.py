@@ -276,10 +276,8 @@ def cmd_reconstruct(args) -> int:
                             say=_say)
         files.append(vf)
     tilts = [t for *_, t in per_view]
-    geometry = dict(tilt1_deg=tilts[0], tilt2_deg=tilts[1], axis_deg=axes[0])
-    if len(tilts) > 2:
-        geometry.update(tilts_deg=tuple(tilts), axes_deg=tuple(axes))
-    settings = _reconstruct_settings(args, seed=args.seed, **geometry)
+    settings = _reconstruct_settings(args, seed=args.seed, tilts_deg=tuple(tilts),
+                                     axes_deg=tuple(axes))
     progress = _progress(args)
     try:
         rec = reconstruct_views([vf.view for vf in files], settings=settings, seed=args.seed,
@@ -445,9 +443,9 @@ def _print_summary(rec):
               f"(of {add['n_proposed']} proposed)")
     if m.n_views > 2:
         for k in range(1, m.n_views + 1):
-            res = m.residuals.get(f"view{k}", {})
-            print(f"view {k}: {res.get('n_atoms', m.n_atoms)} model atoms, position rms "
-                  f"{res.get('position_rms_A', float('nan')):.3f} Å")
+            res = m.residuals.view(k)
+            print(f"view {k}: {res.n_atoms} model atoms, position rms "
+                  f"{res.position_rms_A:.3f} Å")
     for w in m.warnings:
         print(f"warning: {w}", file=sys.stderr)
 

@@ -62,7 +62,7 @@ def save_analysis(viewer, folder) -> Path:
         info["model3d"] = {"file": "model.extxyz", "geometry1": s.model3d.geometry1.to_dict(),
                            "geometry2": s.model3d.geometry2.to_dict(),
                            "geometries": [g.to_dict() for g in s.model3d.geometries],
-                           "residuals": s.model3d.residuals, "warnings": s.model3d.warnings}
+                           "residuals": s.model3d.residuals.to_dict(), "warnings": s.model3d.warnings}
     if s.report is not None:
         files["report.json"] = json.dumps(jsonable(s.report.to_dict()), indent=2,
                                           allow_nan=False).encode()

@@ -71,15 +71,11 @@ class NetworkWidget(Container):
                 pos[k] = positions_from_points(self.viewer.layers[atoms_name(k)],
                                                views[k].pixel_size)
             s = self.session
-            tilts = [views[k].tilt_deg for k in ks]
-            geometry = dict(tilt1_deg=tilts[0], tilt2_deg=tilts[1], axis_deg=s.axis_deg)
-            if len(ks) > 2:
-                geometry.update(tilts_deg=tuple(tilts), axes_deg=tuple(s.axes()))
             models = self._models_now(views, pos)
             # the reconstruction's own identification step, with its noise-scaled
             # tolerance and edge margin, so that the dock shows what it will use
             found = identify_views([views[k] for k in ks], [models[k] for k in ks],
-                                   ReconstructSettings(**geometry))
+                                   ReconstructSettings(axes_deg=tuple(s.axes())))
             nets = dict(zip(ks, found.networks))
             idns = dict(zip(ks[1:], found.identifications))
             fields = {k: (views[k].shape, views[k].pixel_size) for k in ks}

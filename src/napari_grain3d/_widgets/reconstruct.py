@@ -80,11 +80,7 @@ class ReconstructWidget(Container):
             show_error(str(exc))
             return
         ks = list(views)
-        tilts = [views[k].tilt_deg for k in ks]
-        geometry = dict(tilt1_deg=tilts[0], tilt2_deg=tilts[1], axis_deg=s.axis_deg)
-        if len(ks) > 2:
-            geometry.update(tilts_deg=tuple(tilts), axes_deg=tuple(s.axes()))
-        kw = dict(**geometry, tilt_gauge=self.gauge.value,
+        kw = dict(axes_deg=tuple(s.axes()), tilt_gauge=self.gauge.value,
                   image_phase=self.image_phase.value,
                   prior="bending" if self.prior.value else None,
                   tilt_accuracy_deg=float(self.tilt_accuracy.value),

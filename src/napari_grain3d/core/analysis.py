@@ -13,6 +13,43 @@ measures them from atom positions alone:
 5. σz and Δz come from the heights, Δz along the line.
 
 Angles are in degrees, measured from +x toward +y; lengths are in Å.
+
+Notes on :func:`analyze_boundary`
+---------------------------------
+*Grains.*  An atom's local orientation is the circular mean of 6·φ over
+the projected bonds of the atom and of its hexagonal neighbours (φ the
+bond angle, a lattice at 0° has bonds at 30° + k·60°).  Atoms of hexagons
+only are split into two orientation clusters (circular 2-means seeded at
+the histogram peak); the largest bond-connected patch of each cluster is a
+grain if it has ≥ `min_grain_atoms` atoms and most of its cluster (a noise
+split gives scattered patches).  When there are not two grains whose
+orientations differ by more than 1°, there is no boundary: θ, α, Δz,
+the line and the profiles are None/empty, and only the largest grain's
+plane and orientation are reported.  σz is always reported.
+
+*Line.*  PCA line through the non-hexagonal-ring atoms within 4 Å of both
+grains; with fewer than 6 of those, the grain atoms within 4 Å of the other
+grain are added.
+
+*θ and α.*  A plane z = a x + b y + c is fitted (least squares in z,
+weighted by 1/σz² with `sigma_z_A`) to each grain's atoms farther than `exclude_A` from the line
+(all its atoms if fewer than 3 are left); α is the angle between the two
+normals, and its standard deviation is drawn from the planes' slope
+covariances.  Each grain's bonds are rotated about
+the planes' intersection line into the plane with the mean normal (no
+rotation for parallel planes) and their 60°-periodic orientation is taken
+there; θ is the difference folded into [0°, 30°].
+
+*Heights.*  σz is the standard deviation of all z about the mean.  Δz is
+the peak to peak of the mean z in bins of `bin_A` along the line (bins
+with ≥ 3 atoms) of the atoms within `band_A` of it; ``delta_z_raw_A`` is
+the unbinned peak to peak of those atoms.  Distances to the line are
+measured in projection (x, y).
+
+Notes on :func:`analyze_model`
+------------------------------
+Errors shared by all atoms (a common tilt or height scale of the whole model)
+are not in the per-atom σ, so not in the standard deviations it reports.
 """
 
 from __future__ import annotations
@@ -39,14 +76,14 @@ _MIN_BIN_ATOMS = 3         # a profile bin needs this many atoms
 class BoundaryReport:
     """What :func:`analyze_boundary` measured.
 
-    Attributes
+    Parameters
     ----------
     theta_deg : float or None
         Misorientation of the two grains in [0, 30]°; None without a boundary.
     kink_angle_deg : float or None
         Angle α between the two grains' planes (0 for a flat boundary); None
         without a boundary.
-    kink_angle_sd_deg : float or None
+    kink_angle_sd_deg : float or None, optional
         Standard deviation of α from the planes' uncertainties: the atoms'
         height uncertainties (``sigma_z_A``) where given, else the scatter of
         each grain about its plane (ripples included).  A small α is biased
@@ -71,28 +108,28 @@ class BoundaryReport:
     grain_labels : (N,) int ndarray
         0 and 1 for the grains (0 on the negative side of the line), −1 for
         boundary and unassigned atoms.
-    grain_orientation_deg : list of float
+    grain_orientation_deg : list of float, optional
         Lattice orientation of each grain in [−30, 30)°, measured in the
         unfolded common plane; 0° is ``graphene(angle_deg=0)``: lattice
         vector (zigzag) along x, a bond along y.  In-plane x is +x projected
         into the plane.
-    plane_normals : list of (3,) ndarray
+    plane_normals : list of (3,) ndarray, optional
         Unit normal (n_z ≥ 0) of the plane fitted to each grain.
-    profile_along, profile_across : dict of ndarray
+    profile_along, profile_across : dict of ndarray, optional
         Height profiles along the line (atoms in the band) and across it (all
         atoms).  Keys: ``coord_A`` (position along the line / signed distance
         from it), ``z_A``, and the bins ``bin_centre_A``, ``bin_mean_z_A``,
         ``bin_count`` (bins with ≥ 3 atoms only).  Empty without a line.
-    line_atoms : (N,) bool ndarray
+    line_atoms : (N,) bool ndarray or None, optional
         The atoms the boundary line was fitted to.
-    params : dict
+    params : dict, optional
         The parameters used, how the line was found and the network's rules.
-    theta_sd_deg, delta_z_sd_A, sigma_z_sd_A : float or None
+    theta_sd_deg, delta_z_sd_A, sigma_z_sd_A : float or None, optional
         Standard deviations of θ, Δz and σz that the atoms' own position
         uncertainties give (:func:`analyze_model`: the model re-measured with
         its atoms displaced by draws of their σ, the network held); None
         without uncertainties (:func:`analyze_boundary` alone).
-    sigma_z_corrected_A : float or None
+    sigma_z_corrected_A : float or None, optional
         σz with the atoms' own height noise taken out, √(σz² − mean σz_i²):
         independent noise adds its variance to the heights' (Δz is biased up
         too, by an amount that depends on the bins).  None without
@@ -126,7 +163,14 @@ class BoundaryReport:
         return self.theta_deg is not None
 
     def to_dict(self) -> dict:
-        """JSON-serialisable copy: arrays become lists, None stays None."""
+        """JSON-serialisable copy: arrays become lists, None stays None.
+
+        Returns
+        -------
+        dict
+            Every field by name, with ndarrays (also inside dicts and lists)
+            as lists and NumPy scalars as Python ones.
+        """
         return {k: jsonable(getattr(self, k)) for k in self.__dataclass_fields__}
 
 
@@ -418,51 +462,56 @@ def analyze_boundary(positions, network=None, *, sigma_z_A=None, band_A=10.0, ex
 
     Notes
     -----
-    *Grains.*  An atom's local orientation is the circular mean of 6·φ over
-    the projected bonds of the atom and of its hexagonal neighbours (φ the
-    bond angle, a lattice at 0° has bonds at 30° + k·60°).  Atoms of hexagons
-    only are split into two orientation clusters (circular 2-means seeded at
-    the histogram peak); the largest bond-connected patch of each cluster is a
-    grain if it has ≥ `min_grain_atoms` atoms and most of its cluster (a noise
-    split gives scattered patches).  When there are not two grains whose
-    orientations differ by more than 1°, there is no boundary: θ, α, Δz,
-    the line and the profiles are None/empty, and only the largest grain's
-    plane and orientation are reported.  σz is always reported.
-
-    *Line.*  PCA line through the non-hexagonal-ring atoms within 4 Å of both
-    grains; with fewer than 6 of those, the grain atoms within 4 Å of the other
-    grain are added.
-
-    *θ and α.*  A plane z = a x + b y + c is fitted (least squares in z,
-    weighted by 1/σz² with `sigma_z_A`) to each grain's atoms farther than `exclude_A` from the line
-    (all its atoms if fewer than 3 are left); α is the angle between the two
-    normals, and its standard deviation is drawn from the planes' slope
-    covariances.  Each grain's bonds are rotated about
-    the planes' intersection line into the plane with the mean normal (no
-    rotation for parallel planes) and their 60°-periodic orientation is taken
-    there; θ is the difference folded into [0°, 30°].
-
-    *Heights.*  σz is the standard deviation of all z about the mean.  Δz is
-    the peak to peak of the mean z in bins of `bin_A` along the line (bins
-    with ≥ 3 atoms) of the atoms within `band_A` of it; ``delta_z_raw_A`` is
-    the unbinned peak to peak of those atoms.  Distances to the line are
-    measured in projection (x, y).
+    How grains, the line, θ, α and the heights are found: see the module's
+    notes (:mod:`napari_grain3d.core.analysis`).
     """
     pos, net = _validate(positions, network, band_A, exclude_A, min_grain_atoms, bin_A)
     n = len(pos)
-    xy, z = pos[:, :2], pos[:, 2]
     params = {"band_A": float(band_A), "exclude_A": float(exclude_A),
               "min_grain_atoms": int(min_grain_atoms), "bin_A": float(bin_A),
               "network": dict(net.params)}
-    sz = None
-    if sigma_z_A is not None:
-        sz = np.asarray(sigma_z_A, float).reshape(-1)
-        if sz.shape != (n,) or not np.all(np.isfinite(sz) & (sz > 0)):
-            raise ValueError(f"sigma_z_A must hold one finite positive height uncertainty (Å) "
-                             f"per atom: {n} expected, got shape {np.shape(sigma_z_A)}")
+    sz = _height_sd(sigma_z_A, n)
     params["plane_weights"] = "1/sigma_z^2" if sz is not None else "equal"
     grains = _find_grains(pos, net, int(min_grain_atoms))
+    point, direction, line_atoms, dist, along, labels, grains = _line_and_grains(
+        pos, net, grains, params)
+    far = np.ones(n, bool) if dist is None else np.abs(dist) > exclude_A
+    fit_sets, planes, normals = _grain_planes(pos, grains, far, sz)
+    orient = _orientations(pos, net, grains, fit_sets, normals)
+    theta = alpha = alpha_sd = None
+    if len(grains) == 2:
+        theta = float(abs(_circ_diff(orient[0], orient[1])))
+        alpha = float(np.degrees(np.arccos(np.clip(abs(normals[0] @ normals[1]), 0, 1))))
+        if all(len(f) >= 4 for f in fit_sets):
+            alpha_sd = _kink_sd(planes)
+    delta, delta_raw, along_p, across_p = _heights(dist, along, pos[:, 2], band_A, bin_A)
+    return BoundaryReport(
+        theta_deg=theta, kink_angle_deg=alpha, kink_angle_sd_deg=alpha_sd,
+        sigma_z_A=float(np.std(pos[:, 2])),
+        delta_z_A=delta, delta_z_raw_A=delta_raw, n_atoms=n,
+        boundary_point_A=point, boundary_direction=direction, grain_labels=labels,
+        grain_orientation_deg=orient, plane_normals=normals,
+        profile_along=along_p, profile_across=across_p, line_atoms=line_atoms,
+        params=params)
 
+
+def _height_sd(sigma_z_A, n):
+    """``sigma_z_A`` checked: one finite positive height sd per atom, or None."""
+    if sigma_z_A is None:
+        return None
+    sz = np.asarray(sigma_z_A, float).reshape(-1)
+    if sz.shape != (n,) or not np.all(np.isfinite(sz) & (sz > 0)):
+        raise ValueError(f"sigma_z_A must hold one finite positive height uncertainty (Å) "
+                         f"per atom: {n} expected, got shape {np.shape(sigma_z_A)}")
+    return sz
+
+
+def _line_and_grains(pos, net, grains, params):
+    """The boundary line (point, direction, its atoms), each atom's distance
+    across and along it, and the grain labels (grain 0 on the line's negative
+    side; the remaining hexagonal atoms join the grain on their side)."""
+    n = len(pos)
+    xy = pos[:, :2]
     point = direction = None
     line_atoms = np.zeros(n, bool)
     dist = along = None
@@ -471,10 +520,8 @@ def analyze_boundary(positions, network=None, *, sigma_z_A=None, band_A=10.0, ex
         if point is not None:
             normal = np.array([direction[1], -direction[0]])
             dist, along = (xy - point) @ normal, (xy - point) @ direction
-            # grain 0 on the negative side of the line
             if dist[grains[0]].mean() > dist[grains[1]].mean():
                 grains = grains[::-1]
-
     labels = np.full(n, -1)
     for k, g in enumerate(grains):
         labels[g] = k
@@ -485,9 +532,12 @@ def analyze_boundary(positions, network=None, *, sigma_z_A=None, band_A=10.0, ex
         rest = (labels < 0) & _hexagonal_atoms(net)
         labels[rest] = (dist[rest] > 0).astype(int)
         grains = [np.flatnonzero(labels == k) for k in (0, 1)]
-    far = np.ones(n, bool) if dist is None else np.abs(dist) > exclude_A
+    return point, direction, line_atoms, dist, along, labels, grains
 
-    # planes, with fallbacks to the whole grain when the exclusion leaves too few
+
+def _grain_planes(pos, grains, far, sz):
+    """Each grain's atoms for its plane (those far from the line, or the whole
+    grain when fewer than 3 are), the planes' slopes and their normals."""
     fit_sets = []
     for g in grains:
         sel = g[far[g]]
@@ -499,28 +549,31 @@ def analyze_boundary(positions, network=None, *, sigma_z_A=None, band_A=10.0, ex
               for f in fit_sets]
     normals = [_fit_plane(pos[f]) if pl is None else _normal_from_slopes(pl[0])
                for f, pl in zip(fit_sets, planes)]
+    return fit_sets, planes, normals
 
-    # unfold into the common plane and measure each grain's lattice orientation
+
+def _orientations(pos, net, grains, fit_sets, normals):
+    """Each grain's lattice orientation (degrees), its bonds unfolded into the
+    plane of the mean normal."""
     orient = []
-    if normals:
-        m = normals[0] if len(normals) == 1 else normals[0] + normals[1]
-        m = m / np.linalg.norm(m)
-        e1, e2 = _in_plane_frame(m)
-        for k, (g, nk) in enumerate(zip(grains, normals)):
-            inside = np.zeros(n, bool)
-            inside[fit_sets[k]] = True
-            b = net.bonds[inside[net.bonds[:, 0]] & inside[net.bonds[:, 1]]]
-            v = (pos[b[:, 1]] - pos[b[:, 0]]) @ _rotation(nk, m).T
-            s = _lattice_phase(np.c_[v @ e1, v @ e2]).sum()
-            orient.append(float(_circ_diff(np.degrees(np.angle(s)) / 6, 0.0)))
+    if not normals:
+        return orient
+    n = len(pos)
+    m = normals[0] if len(normals) == 1 else normals[0] + normals[1]
+    m = m / np.linalg.norm(m)
+    e1, e2 = _in_plane_frame(m)
+    for k, (g, nk) in enumerate(zip(grains, normals)):
+        inside = np.zeros(n, bool)
+        inside[fit_sets[k]] = True
+        b = net.bonds[inside[net.bonds[:, 0]] & inside[net.bonds[:, 1]]]
+        v = (pos[b[:, 1]] - pos[b[:, 0]]) @ _rotation(nk, m).T
+        s = _lattice_phase(np.c_[v @ e1, v @ e2]).sum()
+        orient.append(float(_circ_diff(np.degrees(np.angle(s)) / 6, 0.0)))
+    return orient
 
-    theta = alpha = alpha_sd = None
-    if len(grains) == 2:
-        theta = float(abs(_circ_diff(orient[0], orient[1])))
-        alpha = float(np.degrees(np.arccos(np.clip(abs(normals[0] @ normals[1]), 0, 1))))
-        if all(len(f) >= 4 for f in fit_sets):
-            alpha_sd = _kink_sd(planes)
 
+def _heights(dist, along, z, band_A, bin_A):
+    """Δz (binned along the line), its unbinned twin, and both profiles."""
     delta = delta_raw = None
     empty = _profile(np.zeros(0), np.zeros(0), bin_A)
     along_p, across_p = empty, dict(empty)
@@ -532,15 +585,7 @@ def analyze_boundary(positions, network=None, *, sigma_z_A=None, band_A=10.0, ex
             delta_raw = float(np.ptp(z[band]))
         if len(along_p["bin_mean_z_A"]) >= 2:
             delta = float(np.ptp(along_p["bin_mean_z_A"]))
-
-    return BoundaryReport(
-        theta_deg=theta, kink_angle_deg=alpha, kink_angle_sd_deg=alpha_sd,
-        sigma_z_A=float(np.std(z)),
-        delta_z_A=delta, delta_z_raw_A=delta_raw, n_atoms=n,
-        boundary_point_A=point, boundary_direction=direction, grain_labels=labels,
-        grain_orientation_deg=orient, plane_normals=normals,
-        profile_along=along_p, profile_across=across_p, line_atoms=line_atoms,
-        params=params)
+    return delta, delta_raw, along_p, across_p
 
 
 #: draws of the atoms' uncertainties behind θ's, Δz's and σz's standard deviations
@@ -555,10 +600,35 @@ def analyze_model(model, *, draws: int = UNCERTAINTY_DRAWS, seed: int = 0,
     the heights' (α's standard deviation follows from them), and θ, Δz and σz
     are measured again on ``draws`` copies of the model whose atoms are
     displaced by independent normal draws of their σ (x, y, z), with the
-    bond network held, for their standard deviations.
+    bond network held, for their standard deviations (see the module notes).
 
-    Errors shared by all atoms (a common tilt or height scale of the whole
-    model) are not in the per-atom σ, so not in these standard deviations.
+    Parameters
+    ----------
+    model : Model3D
+        The 3D model: its ``positions`` ((N, 3) Å) and, optionally, its
+        ``uncertainties`` ((N, 3) Å).
+    draws : int, optional
+        Number (≥ 0) of displaced copies measured for the standard deviations;
+        fewer than 2 gives none (only ``sigma_z_corrected_A``).
+    seed : int, optional
+        Seed of the random draws.
+    **kwargs
+        ``network`` (a :class:`Network`, held for all draws; ``bond_network`` of
+        the positions if None or absent) and the keywords of :func:`analyze_boundary`
+        but ``sigma_z_A`` (``band_A``, ``exclude_A``, ``min_grain_atoms``, ``bin_A``).
+
+    Returns
+    -------
+    BoundaryReport
+        The measurement of the undisplaced model, with ``theta_sd_deg``,
+        ``delta_z_sd_A``, ``sigma_z_sd_A`` and ``sigma_z_corrected_A`` filled
+        in when the model has uncertainties, and ``params["uncertainty"]``
+        describing the draws.
+
+    Raises
+    ------
+    ValueError
+        If `draws` is not a whole number ≥ 0.
     """
     if not (isinstance(draws, (int, np.integer)) and draws >= 0):
         raise ValueError(f"draws must be a whole number ≥ 0, got {draws!r}")
@@ -603,5 +673,18 @@ def analyze_model(model, *, draws: int = UNCERTAINTY_DRAWS, seed: int = 0,
 
 
 def plus_minus(sd, unit: str = "") -> str:
-    """``" ± 0.31°"`` for a standard deviation (nothing when it is unknown)."""
+    """A standard deviation as text.
+
+    Parameters
+    ----------
+    sd : float or None
+        The standard deviation.
+    unit : str, optional
+        Its unit, e.g. ``"°"`` or ``" Å"``.
+
+    Returns
+    -------
+    str
+        E.g. ``" ± 0.31°"``; empty when ``sd`` is None or not finite.
+    """
     return "" if sd is None or not np.isfinite(sd) else f" ± {sd:.2f}{unit}"

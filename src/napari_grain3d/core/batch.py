@@ -7,6 +7,22 @@ are named after ``grain3d reconstruct``'s arguments), runs each pair (and with
 per pair as ``reconstruct`` does, a ``summary.csv`` with a row per pair, and
 the paper's Fig. 7 (α, σz and Δz against θ).
 
+The table: a CSV with a header row and the columns ``name, view1, view2,
+pixel_size, tilt1, tilt2, tilt_axis``, and optionally ``pixel_size2, mask1,
+mask2``; file paths are relative to the table's folder (or absolute);
+``pixel_size`` may be left empty where the files carry a calibration; a mask
+is ``auto`` (default when empty), ``none`` or a mask file.  Lengths in Å,
+angles in degrees.
+
+:func:`iter_batch`'s events, ``(event, data)``: ``("reused", row)`` for a
+pair whose folder is complete, ``("submitted", n_tasks)``, ``("task",
+PairResult)`` as each task ends, ``("pair", row)`` as each pair is written.
+A pair runs at the seeds ``seed``, ``seed + 1``, …; each task's kernels use
+``threads_per_task`` threads (1: one core per worker thread, as the
+LocalCluster has; None: all of the worker's).
+``summary.csv`` is rewritten (atomically) after every pair, so an interrupted
+batch leaves a summary of the pairs that finished, and no half folder.
+
 Where things run: the workers read the images (so they must see the table's
 files: one machine, or a shared file system) and return the formatted output
 files; this process writes them.  A pair's folder appears complete or not at
@@ -54,8 +70,26 @@ COMPLETE_FILE = "batch.json"
 class PairSpec:
     """One row of a batch table, its paths resolved against the table's folder.
 
-    ``problem`` is set (and the pair not run) when the row itself is unusable,
-    e.g. a tilt that is not a number."""
+    Parameters
+    ----------
+    name : str
+        The pair's name (its output folder).
+    view1, view2 : str
+        The two images' files.
+    pixel_size : float or None
+        View 1's pixel size (Å); None to take the file's calibration.
+    tilt1, tilt2 : float
+        The views' tilts (degrees).
+    tilt_axis : float
+        The tilt axis (degrees, +x toward +y).
+    pixel_size2 : float or None, optional
+        View 2's pixel size (Å) where it differs from ``pixel_size``.
+    mask1, mask2 : str, optional
+        ``"auto"``, ``"none"`` or a mask file.
+    problem : str or None, optional
+        Set (and the pair not run) when the row itself is unusable, e.g. a
+        tilt that is not a number.
+    """
 
     name: str
     view1: str
@@ -70,12 +104,44 @@ class PairSpec:
     problem: str | None = None
 
     def to_dict(self) -> dict:
+        """The fields as a plain dict.
+
+        Returns
+        -------
+        dict
+            Field name to value.
+        """
         return asdict(self)
 
 
 @dataclass
 class PairResult:
-    """What one task (a pair at one seed) returns to the client."""
+    """What one task (a pair at one seed) returns to the client.
+
+    Parameters
+    ----------
+    name : str
+        The pair's name.
+    seed : int
+        The random seed it ran at (-1 for a task that was lost).
+    ok : bool
+        Whether the reconstruction succeeded.
+    numbers : dict, optional
+        θ, α, Δz, σz (``theta_deg``, ``kink_angle_deg``, ``delta_z_A``,
+        ``sigma_z_A``), ``n_atoms`` and ``matched_fraction``.
+    score : float, optional
+        :func:`seed_score`: lower fits better.
+    files : dict, optional
+        The output files, ``{key: (file name, bytes)}``.
+    error : str, optional
+        Why it failed.
+    traceback : str, optional
+        The failure's traceback.
+    runtime_s : float, optional
+        The task's wall time (s).
+    messages : list of str, optional
+        What loading and reconstructing said.
+    """
 
     name: str
     seed: int
@@ -105,19 +171,18 @@ def _number(row, key, line, required=True):
 
 
 def read_pair_table(path) -> list[PairSpec]:
-    """Read a batch table (CSV with a header row).
+    """Read a batch table (its columns: see the module docstring).
 
-    Columns ``name, view1, view2, pixel_size, tilt1, tilt2, tilt_axis``, and
-    optionally ``pixel_size2, mask1, mask2``; file paths are relative to the
-    table's folder (or absolute); ``pixel_size`` may be left empty where the
-    files carry a calibration; a mask is ``auto`` (default when empty),
-    ``none`` or a mask file.  Lengths in Å, angles in degrees.
+    Parameters
+    ----------
+    path : str or path-like
+        The CSV file, with a header row.
 
     Returns
     -------
     list of PairSpec
-        One per row, in the table's order.  A row that cannot be used has its
-        ``problem`` set and is reported as a failed pair; the others run.
+        One per row, in order; an unusable row has ``problem`` set (reported
+        as a failed pair), the others run.
 
     Raises
     ------
@@ -217,11 +282,29 @@ def run_pair(spec: PairSpec, seed: int = 0, fit_settings=None, settings=None,
     the row's tilts, axis, pixel sizes and masks, and returns the formatted
     output files.  Never raises for a bad pair: the error is in the result.
 
-    ``fit_settings`` (:class:`FitSettings`) and ``settings``
-    (:class:`ReconstructSettings`, whose tilts and axis the row replaces)
-    default to ``grain3d reconstruct``'s defaults.  ``n_threads`` holds the
-    compiled kernels (and the two views' fits, then run in turn if 1) to that
-    many threads, so that workers sharing a machine do not oversubscribe it.
+    Parameters
+    ----------
+    spec : PairSpec
+        The pair.
+    seed : int, optional
+        The random seed.
+    fit_settings : FitSettings, optional
+        The 2D fits' settings (default: ``grain3d reconstruct``'s).
+    settings : ReconstructSettings, optional
+        The reconstruction's (default: ``grain3d reconstruct``'s); the row
+        replaces its tilts and axis.
+    pixel_size_from : {"lattice", "given"}, optional
+        As for :func:`~napari_grain3d.core.preparation.prepare_view`.
+    background : {"auto", "none"} or float, optional
+        As for :func:`~napari_grain3d.core.preparation.prepare_view`.
+    n_threads : int or None, optional
+        Threads of the compiled kernels (and the two views' fits, then run in
+        turn if 1), so that workers sharing a machine do not oversubscribe it.
+
+    Returns
+    -------
+    PairResult
+        The numbers and files, or the error.
     """
     from dataclasses import replace
 
@@ -246,8 +329,8 @@ def run_pair(spec: PairSpec, seed: int = 0, fit_settings=None, settings=None,
             files.append(load_view_file(img, ps, tilt_deg=spec.tilt1 if k == 1 else spec.tilt2,
                                         mask=mask, name=f"view {k}",
                                         option=f"the table's '{opt}' column"))
-        rs = replace(settings or ReconstructSettings(), tilt1_deg=spec.tilt1,
-                     tilt2_deg=spec.tilt2, axis_deg=spec.tilt_axis, seed=seed)
+        rs = replace(settings or ReconstructSettings(), tilts_deg=(spec.tilt1, spec.tilt2),
+                     axes_deg=(spec.tilt_axis,), seed=seed)
         rec = reconstruct_pair(*(vf.view for vf in files), settings=rs, seed=seed,
                                fit_settings=fit_settings, pixel_size_from=pixel_size_from,
                                auto_mask=tuple(vf.auto_mask for vf in files),
@@ -271,16 +354,24 @@ def run_pair(spec: PairSpec, seed: int = 0, fit_settings=None, settings=None,
 
 
 def seed_score(rec) -> float:
-    """How well a reconstruction fits its images, to choose among seeds (lower
-    is better): the summed image error (deviance, or χ² for Gaussian noise) of
-    every view's final model, phase 2's where it ran, else each 2D fit's (the
-    seeds vary the fits; without phase 2 the fits are the model's evidence)."""
-    m = rec.model
-    out = 0.0
-    for k, m2 in enumerate(rec.models, 1):
-        res = m.residuals.get(f"view{k}", {})
-        out += float(res["image_sigma"] if "image_sigma" in res else m2.sigma)
-    return out
+    """How well a reconstruction fits its images, to choose among seeds.
+
+    Parameters
+    ----------
+    rec : Reconstruction
+        A result of :func:`~napari_grain3d.core.pipeline.reconstruct_pair`.
+
+    Returns
+    -------
+    float
+        The summed image error (deviance, or χ² for Gaussian noise) of every
+        view's final model, phase 2's where it ran, else each 2D fit's (the
+        seeds vary the fits; without phase 2 the fits are the model's
+        evidence); lower is better.
+    """
+    res = rec.model.residuals
+    return float(sum(m2.sigma if res.view(k).image_sigma is None else res.view(k).image_sigma
+                     for k, m2 in enumerate(rec.models, 1)))
 
 
 def _record(spec: PairSpec, seeds, options) -> dict:
@@ -289,8 +380,25 @@ def _record(spec: PairSpec, seeds, options) -> dict:
 
 
 def pair_folder_complete(out, spec: PairSpec, seeds, options) -> dict | None:
-    """The completion record of ``out/NAME`` if that folder is complete and
-    was made from this row, these seeds and options; else None."""
+    """The completion record of a pair's folder, if it can be reused.
+
+    Parameters
+    ----------
+    out : str or path-like
+        The batch's output folder.
+    spec : PairSpec
+        The row.
+    seeds : sequence of int
+        The seeds it is to run at.
+    options : dict
+        The batch's options (plain JSON).
+
+    Returns
+    -------
+    dict or None
+        ``out/NAME/batch.json``'s record if that folder is complete and was
+        made from this row, these seeds and options; else None.
+    """
     f = Path(out) / spec.name / COMPLETE_FILE
     try:
         done = json.loads(f.read_text())
@@ -301,10 +409,28 @@ def pair_folder_complete(out, spec: PairSpec, seeds, options) -> dict | None:
 
 
 def write_pair_folder(out, name: str, files: dict, record: dict) -> Path:
-    """Write a pair's folder so that it appears complete or not at all: the
-    files into a hidden temporary folder, the completion record
+    """Write a pair's folder so that it appears complete or not at all.
+
+    The files go into a hidden temporary folder, the completion record
     (``batch.json``) last, then one rename into place (an older folder of
-    that name is replaced)."""
+    that name is replaced).
+
+    Parameters
+    ----------
+    out : str or path-like
+        The batch's output folder.
+    name : str
+        The pair's name (its folder).
+    files : dict
+        ``{key: (file name, bytes)}``.
+    record : dict
+        The completion record.
+
+    Returns
+    -------
+    Path
+        The folder, ``out/name``.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / f".{name}.partial-{uuid.uuid4().hex[:8]}"
@@ -335,8 +461,27 @@ def _sd(values):
 
 def summary_row(name, results: list[PairResult] | None = None, *, error: str = "",
                 record: dict | None = None, folder: str = "") -> dict:
-    """One row of ``summary.csv``: from the seeds' results (the best one's
-    numbers, the seeds' spread), or from a reused folder's record."""
+    """One row of ``summary.csv``.
+
+    Parameters
+    ----------
+    name : str
+        The pair's name.
+    results : list of PairResult, optional
+        The seeds' results: the row has the best one's numbers and the seeds'
+        spread (``*_sd``).
+    error : str, optional
+        The error, where the pair did not run.
+    record : dict, optional
+        A reused folder's completion record, whose summary the row takes.
+    folder : str, optional
+        The pair's folder.
+
+    Returns
+    -------
+    dict
+        Column name to value (None where absent).
+    """
     row = {c: None for c in SUMMARY_COLUMNS + _EXTRA_COLUMNS}
     row.update(name=name, error=error, folder=folder, reused=record is not None)
     if record is not None:
@@ -364,9 +509,20 @@ def summary_row(name, results: list[PairResult] | None = None, *, error: str = "
 
 
 def summary_csv_text(rows) -> str:
-    """``summary.csv``: the fixed columns (``name, status, theta_deg,
-    kink_angle_deg, delta_z_A, sigma_z_A, n_atoms, error``), then any others
-    the rows have; absent numbers are empty."""
+    """The text of ``summary.csv``.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Rows of :func:`summary_row`.
+
+    Returns
+    -------
+    str
+        The CSV: the fixed columns (``name, status, theta_deg,
+        kink_angle_deg, delta_z_A, sigma_z_A, n_atoms, error``), then any
+        others the rows have; absent numbers are empty.
+    """
     cols = list(SUMMARY_COLUMNS) + [c for c in _EXTRA_COLUMNS
                                     if any(c in r for r in rows)]
     buf = _io.StringIO()
@@ -386,9 +542,23 @@ def _cell(v):
 
 
 def batch_client(scheduler: str | None = None, n_workers: int = 2, threads_per_worker: int = 1):
-    """A dask.distributed ``Client``: on an existing scheduler (``scheduler``
-    = its address, e.g. ``tcp://host:8786``) or on a new ``LocalCluster`` of
-    ``n_workers`` processes (closed with the client)."""
+    """A dask.distributed ``Client``.
+
+    Parameters
+    ----------
+    scheduler : str or None, optional
+        An existing scheduler's address, e.g. ``tcp://host:8786``; None for a
+        new ``LocalCluster``.
+    n_workers : int, optional
+        The new cluster's worker processes.
+    threads_per_worker : int, optional
+        Threads of each of its workers.
+
+    Returns
+    -------
+    distributed.Client
+        On the scheduler, or on the new cluster (closed with the client).
+    """
     try:
         from distributed import Client, LocalCluster
     except ImportError as e:          # pragma: no cover - a dependency
@@ -408,19 +578,61 @@ def batch_client(scheduler: str | None = None, n_workers: int = 2, threads_per_w
     return client
 
 
+def _write_pair(out, spec, results, seed_list, opts) -> dict:
+    """A pair whose every seed has run: its folder (the best seed's files, the
+    seeds' table, the completion record), or its tracebacks in
+    ``OUT/errors/NAME.txt``; returns its summary row."""
+    row = summary_row(spec.name, results)
+    if row["status"] == "ok":
+        best = next(r for r in results if r.ok and r.seed == row["best_seed"])
+        files = dict(best.files)
+        if len(results) > 1:
+            files["seeds"] = ("seeds.csv", _seeds_csv(results, best.seed).encode())
+        record = dict(_record(spec, seed_list, opts), summary=row,
+                      seed_results=[{"seed": r.seed, "ok": r.ok, "score": r.score,
+                                     "error": r.error, "runtime_s": r.runtime_s, **r.numbers}
+                                    for r in results],
+                      messages=best.messages)
+        try:
+            row["folder"] = str(write_pair_folder(out, spec.name, files, record))
+        except OSError as exc:
+            row.update(status="failed", error=f"cannot write {out / spec.name}: {exc}")
+    else:
+        tb = "\n".join(r.traceback for r in results if r.traceback)
+        if tb:
+            (out / "errors").mkdir(exist_ok=True)
+            atomic_write_text(out / "errors" / f"{spec.name}.txt", tb)
+    return row
+
+
 def iter_batch(specs, out, client, *, seeds: int = 1, seed: int = 0, fit_settings=None,
                settings=None, pixel_size_from: str = "lattice", background="auto",
                threads_per_task: int | None = 1, options: dict | None = None):
-    """Run a batch on ``client``; yields ``(event, data)`` as it goes and
-    returns the summary rows (in the table's order).
+    """Run a batch on ``client``, reporting as it goes (see the module docstring).
 
-    Events: ``("reused", row)`` for a pair whose folder is complete,
-    ``("submitted", n_tasks)``, ``("task", PairResult)`` as each task ends,
-    ``("pair", row)`` as each pair is written.  Each task's kernels use
-    ``threads_per_task`` threads (1: one core per worker thread, as the
-    LocalCluster has; None: all of the worker's).  ``summary.csv`` is rewritten
-    (atomically) after every pair, so an interrupted batch leaves a summary of
-    the pairs that finished, and no half folder."""
+    Parameters
+    ----------
+    specs : list of PairSpec
+        The pairs.
+    out : str or path-like
+        The output folder.
+    client : distributed.Client
+        Where the tasks run.
+    seeds, seed, fit_settings, settings, pixel_size_from, background, threads_per_task : optional
+        As for :func:`run_batch`, :func:`run_pair` (``threads_per_task``: its ``n_threads``).
+    options : dict, optional
+        Recorded, so that a rerun reuses only the folders made with them.
+
+    Yields
+    ------
+    tuple
+        ``(event, data)``.
+
+    Returns
+    -------
+    list of dict
+        The summary rows, in the table's order.
+    """
     from distributed import as_completed
 
     out = Path(out)
@@ -469,27 +681,7 @@ def iter_batch(specs, out, client, *, seeds: int = 1, seed: int = 0, fit_setting
         if len(pending[spec.name]) < len(seed_list):
             continue
         results = sorted(pending.pop(spec.name), key=lambda r: r.seed)
-        row = summary_row(spec.name, results)
-        if row["status"] == "ok":
-            best = next(r for r in results if r.ok and r.seed == row["best_seed"])
-            files = dict(best.files)
-            if len(results) > 1:
-                files["seeds"] = ("seeds.csv", _seeds_csv(results, best.seed).encode())
-            record = dict(_record(spec, seed_list, opts), summary=row,
-                          seed_results=[{"seed": r.seed, "ok": r.ok, "score": r.score,
-                                  "error": r.error, "runtime_s": r.runtime_s, **r.numbers}
-                                 for r in results],
-                          messages=best.messages)
-            try:
-                row["folder"] = str(write_pair_folder(out, spec.name, files, record))
-            except OSError as exc:
-                row.update(status="failed", error=f"cannot write {out / spec.name}: {exc}")
-        else:
-            tb = "\n".join(r.traceback for r in results if r.traceback)
-            if tb:
-                (out / "errors").mkdir(exist_ok=True)
-                atomic_write_text(out / "errors" / f"{spec.name}.txt", tb)
-        rows[spec.name] = row
+        row = rows[spec.name] = _write_pair(out, spec, results, seed_list, opts)
         write_summary()
         yield "pair", row
     return [rows[n] for n in order]
@@ -515,17 +707,30 @@ def run_batch(table, out, client=None, *, scheduler: str | None = None, n_worker
 
     Parameters
     ----------
-    table : path of the CSV (see :func:`read_pair_table`) or a list of
-        :class:`PairSpec`.
-    out : output folder: ``OUT/NAME/`` per pair, ``OUT/summary.csv``,
+    table : str, path-like or list of PairSpec
+        The CSV (see :func:`read_pair_table`) or its rows.
+    out : str or path-like
+        The output folder: ``OUT/NAME/`` per pair, ``OUT/summary.csv``,
         ``OUT/fig7.png`` and ``.svg``.
-    client : a ``distributed.Client`` to use; else one on ``scheduler`` or on
-        a new ``LocalCluster`` of ``n_workers`` (closed at the end).
-    seeds : random restarts per pair; the best fit to both images is kept and
+    client : distributed.Client, optional
+        The client to use; else one on ``scheduler`` or on a new
+        ``LocalCluster`` of ``n_workers`` (closed at the end).
+    scheduler : str or None, optional
+        A scheduler's address (see :func:`batch_client`).
+    n_workers : int, optional
+        The new ``LocalCluster``'s workers.
+    seeds : int, optional
+        Random restarts per pair; the best fit to both images is kept and
         the spread reported.
-    progress : optional callable receiving each ``(event, data)`` of
-        :func:`iter_batch`.
-    kwargs : passed to :func:`iter_batch` (``fit_settings``, ``settings``, …).
+    progress : callable, optional
+        Receives each ``(event, data)`` of :func:`iter_batch`.
+    **kwargs
+        Passed to :func:`iter_batch` (``fit_settings``, ``settings``, …).
+
+    Returns
+    -------
+    list of dict
+        The summary rows, in the table's order.
     """
     from .figures import collection_figure
 

@@ -37,32 +37,45 @@ _SEARCH = (0.77, 1.30)
 class LatticeCalibration:
     """What the lattice says about the pixel size.
 
-    Attributes
+    Parameters
     ----------
-    given_pixel_size_A : the pixel size the measurement started from.
-    pixel_size_A : the measured pixel size (Å/pixel), ``nan`` when no lattice
-        was found.
-    uncertainty_A : its standard error (Å/pixel).
-    method : how it was measured, in words.
-    ok : whether a lattice was found.
-    n_spots_100, n_spots_110 : refined spots used (one per Friedel pair).
-    n_lattices : lattices (orientations) seen; two at a grain boundary.
-    orientations_deg : in-plane orientation of each lattice (degrees, mod 60).
-    tilt_deg, axis_deg : the tilt whose foreshortening was undone.
-    measured_compression, measured_compression_axis_deg : the free fit of the
-        lattice metric: the ratio of the shortest to the longest spacing scale
-        (cos β for a tilted flat sheet, 1 for β = 0) and the direction of the
-        compression, degrees from +x toward +y.  A value far from cos β points
-        to a wrong tilt or scan distortion.
-    principal_pixel_sizes_A : the pixel sizes implied along the uncompressed
-        and the compressed direction of that free fit (tilt not undone).
-    metric_px : that free fit's metric ``G`` (2×2, (x, y) order, Å⁻²·px²):
-        a spot at ``k`` cycles/pixel has spacing ``d`` with ``kᵀ G k = 1/d²``.
-    compression_uncertainty : standard error of ``measured_compression``
-        (from the scatter of the spots about the fitted metric).
-    spots : per spot ``(kx, ky)`` in cycles/pixel, its order (100 or 110),
-        the pixel size it alone implies and its strength over the noise.
-    message : one line for the terminal.
+    given_pixel_size_A : float
+        The pixel size the measurement started from (Å/pixel).
+    pixel_size_A : float, optional
+        The measured pixel size (Å/pixel), ``nan`` when no lattice was found.
+    uncertainty_A : float, optional
+        Its standard error (Å/pixel).
+    method : str, optional
+        How it was measured, in words.
+    ok : bool, optional
+        Whether a lattice was found.
+    n_spots_100, n_spots_110 : int, optional
+        Refined spots used (one per Friedel pair).
+    n_lattices : int, optional
+        Lattices (orientations) seen; two at a grain boundary.
+    orientations_deg : list of float, optional
+        In-plane orientation of each lattice (degrees, mod 60).
+    tilt_deg, axis_deg : float, optional
+        The tilt whose foreshortening was undone (degrees).
+    measured_compression, measured_compression_axis_deg : float, optional
+        The free fit of the lattice metric: the ratio of the shortest to the
+        longest spacing scale (cos β for a tilted flat sheet, 1 for β = 0)
+        and the direction of the compression, degrees from +x toward +y.  A
+        value far from cos β points to a wrong tilt or scan distortion.
+    principal_pixel_sizes_A : list of float, optional
+        The pixel sizes (Å/pixel) implied along the uncompressed and the
+        compressed direction of that free fit (tilt not undone).
+    metric_px : list, optional
+        That free fit's metric ``G`` (2×2, (x, y) order, Å⁻²·px²): a spot at
+        ``k`` cycles/pixel has spacing ``d`` with ``kᵀ G k = 1/d²``.
+    compression_uncertainty : float, optional
+        Standard error of ``measured_compression`` (from the scatter of the
+        spots about the fitted metric).
+    spots : list, optional
+        Per spot ``(kx, ky)`` in cycles/pixel, its order (100 or 110), the
+        pixel size it alone implies and its strength over the noise.
+    message : str, optional
+        One line for the terminal.
     """
 
     given_pixel_size_A: float
@@ -90,6 +103,13 @@ class LatticeCalibration:
         return self.pixel_size_A / self.given_pixel_size_A - 1.0
 
     def to_dict(self) -> dict:
+        """The fields as plain JSON.
+
+        Returns
+        -------
+        dict
+            The fields and ``relative_difference`` (None without a lattice).
+        """
         d = asdict(self)
         d["relative_difference"] = self.relative_difference if self.ok else None
         return d
@@ -196,15 +216,18 @@ def measure_lattice(image, pixel_size: float, tilt_deg: float = 0.0, axis_deg: f
 
     Parameters
     ----------
-    image : 2D array (any intensity scale; NaN = masked).
-    pixel_size : the nominal pixel size (Å/pixel); the true one must lie
-        within 0.77–1.30× of it.
-    tilt_deg, axis_deg : the view's known sample tilt and tilt axis (degrees,
-        axis from +x toward +y); the foreshortening ``cos β`` across the axis
-        is undone before the spacing is compared with graphene's.
-    mask : optional boolean array, ``True`` = excluded (contamination).
-    min_snr : a spot counts when its power exceeds the median power at its
-        spatial frequency by this factor.
+    image : (H, W) array_like
+        The image (any intensity scale; NaN = masked).
+    pixel_size : float
+        The nominal pixel size (Å/pixel); the true one within 0.77–1.30× of it.
+    tilt_deg, axis_deg : float, optional
+        The view's sample tilt and tilt axis (degrees, axis from +x toward
+        +y); the foreshortening ``cos β`` across the axis is undone first.
+    mask : (H, W) ndarray of bool, optional
+        ``True`` = excluded (contamination).
+    min_snr : float, optional
+        A spot counts when its power exceeds the median power at its spatial
+        frequency by this factor.
 
     Returns
     -------
@@ -252,22 +275,55 @@ def measure_lattice(image, pixel_size: float, tilt_deg: float = 0.0, axis_deg: f
         return cal
     four = _Fourier(img)
     step = 1.0 / n
-    spots = []
-    for (i, j), s in zip(cand[keep][:12], snr[keep][:12]):
-        k, pw = four.refine(np.array([KX[i, j], KY[i, j]]), step)
-        spots.append(dict(k=_half_plane(k), order=100, snr=pw / noise_at(k)))
-    # drop duplicates (two maxima of one spot), keep the strongest
-    uniq = []
-    for s in spots:
-        if all(np.linalg.norm(s["k"] - u["k"]) > 2 * step for u in uniq):
-            uniq.append(s)
-    spots = _with_partners(uniq, M)
+    spots = _with_partners(_spots_100(cand[keep][:12], KX, KY, four, step, noise_at), M)
     if len(spots) < 2:
         cal.message = ("no graphene lattice found: no two {100} spots 60° apart at "
                        f"1/{D100_A:.2f} Å⁻¹ for pixel sizes {_SEARCH[0]:.2f}–"
                        f"{_SEARCH[1]:.2f}× the given one")
         return cal
-    # {110} spots sit at the sum of two {100} spots 60° apart on the same lattice
+    spots += _spots_110(spots, M, four, step, noise_at, min_snr)
+    spots, P, se = _pixel_size(spots, M, ny, nx)
+    _free_metric(cal, spots, ny, nx)
+    _record_lattice(cal, spots, _lattices(spots, M), P, se, tilt_deg, axis_deg, P0)
+    return cal
+
+
+def _record_lattice(cal, spots, groups, P, se, tilt_deg, axis_deg, P0):
+    """The measurement's results and its one-line message into ``cal``."""
+    n100 = sum(s["order"] == 100 for s in spots)
+    n110 = len(spots) - n100
+    cal.pixel_size_A, cal.uncertainty_A, cal.ok = P, float(se), True
+    cal.n_spots_100, cal.n_spots_110, cal.n_lattices = n100, n110, len(groups)
+    cal.orientations_deg = [float(np.mean(g)) for g in groups]
+    cal.spots = [dict(k_cycles_per_px=[float(s["k"][0]), float(s["k"][1])],
+                      order=s["order"], pixel_size_A=s["pixel_size_A"], snr=float(s["snr"]))
+                 for s in spots]
+    tilt_txt = (f", foreshortening of the {tilt_deg:g}° tilt about {axis_deg:g}° undone"
+                if tilt_deg else "")
+    cal.method = (f"graphene reciprocal lattice: {n100} {{100}} and {n110} {{110}} FFT spots "
+                  f"from {len(groups)} lattice(s){tilt_txt}")
+    cal.message = (f"lattice: pixel size {P:.5f} ± {se:.5f} Å "
+                   f"({100 * cal.relative_difference:+.2f} % from the given {P0:.5f} Å; "
+                   f"{cal.method})")
+
+
+def _spots_100(cand, KX, KY, four, step, noise_at):
+    """The {100} spots refined from the strongest candidate maxima, duplicates
+    (two maxima of one spot) dropped, the strongest kept."""
+    spots = []
+    for i, j in cand:
+        k, pw = four.refine(np.array([KX[i, j], KY[i, j]]), step)
+        spots.append(dict(k=_half_plane(k), order=100, snr=pw / noise_at(k)))
+    uniq = []
+    for s in spots:
+        if all(np.linalg.norm(s["k"] - u["k"]) > 2 * step for u in uniq):
+            uniq.append(s)
+    return uniq
+
+
+def _spots_110(spots, M, four, step, noise_at, min_snr):
+    """The {110} spots, at the sum of two {100} spots 60° apart on one lattice."""
+    out = []
     full = [s["k"] for s in spots] + [-s["k"] for s in spots]
     sheet = [M.T @ k for k in full]
     done = []
@@ -283,7 +339,13 @@ def measure_lattice(image, pixel_size: float, tilt_deg: float = 0.0, axis_deg: f
             k, pw = four.refine(k0, step)
             s = pw / noise_at(k0)
             if s > min_snr and np.linalg.norm(k - k0) < 3 * step:
-                spots.append(dict(k=_half_plane(k), order=110, snr=s))
+                out.append(dict(k=_half_plane(k), order=110, snr=s))
+    return out
+
+
+def _pixel_size(spots, M, ny, nx):
+    """The pixel size each spot implies (``P = d |Mᵀ k|``), strays dropped,
+    and their weighted mean with its standard error: (spots, P, se)."""
     # each spot alone: P = d |Mᵀ k| (k in cycles/pixel, d in Å)
     for s in spots:
         d = D100_A if s["order"] == 100 else D110_A
@@ -304,7 +366,12 @@ def measure_lattice(image, pixel_size: float, tilt_deg: float = 0.0, axis_deg: f
     # at least a tenth of a Fourier bin of the unpadded image on the outermost spot
     kmax = max(np.hypot(*s["k"]) for s in spots)
     se = max(se, P * 0.1 / (max(ny, nx) * kmax))
-    # free metric kᵀ G k = 1/d²: the compression the image shows by itself
+    return spots, P, se
+
+
+def _free_metric(cal, spots, ny, nx):
+    """The free metric ``kᵀ G k = 1/d²`` (the compression the image shows by
+    itself) into ``cal``: metric, compression, its axis and sd, principal sizes."""
     rows = [[s["k"][0] ** 2, 2 * s["k"][0] * s["k"][1], s["k"][1] ** 2] for s in spots]
     rhs = [1 / (D100_A if s["order"] == 100 else D110_A) ** 2 for s in spots]
     if len(spots) >= 3 and np.linalg.matrix_rank(np.array(rows)) == 3:
@@ -339,7 +406,10 @@ def measure_lattice(image, pixel_size: float, tilt_deg: float = 0.0, axis_deg: f
             cal.measured_compression = float(math.sqrt(lam[0] / lam[1]))
             cal.measured_compression_axis_deg = float(
                 math.degrees(math.atan2(vec[1, 1], vec[0, 1])) % 180.0)
-    # lattices: {100} spots grouped by orientation mod 60° on the sheet
+
+
+def _lattices(spots, M):
+    """{100} spots grouped by orientation mod 60° on the sheet (one group per lattice)."""
     ang = sorted(math.degrees(math.atan2(*(M.T @ s["k"])[::-1])) % 60.0
                  for s in spots if s["order"] == 100)
     groups = []
@@ -351,22 +421,7 @@ def measure_lattice(image, pixel_size: float, tilt_deg: float = 0.0, axis_deg: f
     if len(groups) > 1 and min(abs(groups[0][0] - groups[-1][-1]),
                                60 - abs(groups[0][0] - groups[-1][-1])) < 3.0:
         groups[0] = groups.pop() + groups[0]
-    n100 = sum(s["order"] == 100 for s in spots)
-    n110 = len(spots) - n100
-    cal.pixel_size_A, cal.uncertainty_A, cal.ok = P, float(se), True
-    cal.n_spots_100, cal.n_spots_110, cal.n_lattices = n100, n110, len(groups)
-    cal.orientations_deg = [float(np.mean(g)) for g in groups]
-    cal.spots = [dict(k_cycles_per_px=[float(s["k"][0]), float(s["k"][1])],
-                      order=s["order"], pixel_size_A=s["pixel_size_A"], snr=float(s["snr"]))
-                 for s in spots]
-    tilt_txt = (f", foreshortening of the {tilt_deg:g}° tilt about {axis_deg:g}° undone"
-                if tilt_deg else "")
-    cal.method = (f"graphene reciprocal lattice: {n100} {{100}} and {n110} {{110}} FFT spots "
-                  f"from {len(groups)} lattice(s){tilt_txt}")
-    cal.message = (f"lattice: pixel size {P:.5f} ± {se:.5f} Å "
-                   f"({100 * cal.relative_difference:+.2f} % from the given {P0:.5f} Å; "
-                   f"{cal.method})")
-    return cal
+    return groups
 
 
 def choose_pixel_size(cal: LatticeCalibration, pixel_size_from: str = "lattice",
@@ -377,9 +432,23 @@ def choose_pixel_size(cal: LatticeCalibration, pixel_size_from: str = "lattice",
     ``"lattice"``, a lattice was found, and the two differ by more than
     ``tolerance`` (relative) and by more than three standard errors.
 
+    Parameters
+    ----------
+    cal : LatticeCalibration
+        The lattice's measurement.
+    pixel_size_from : {"lattice", "given"}, optional
+        ``"given"`` always keeps the given pixel size.
+    tolerance : float, optional
+        The relative difference within which the given one stands (raised to
+        the lattice's anisotropy beyond the tilt, which a corrugated sheet
+        shows).
+
     Returns
     -------
-    (pixel_size_A, reason)
+    pixel_size_A : float
+        The pixel size to use (Å/pixel).
+    reason : str
+        Why, in words (its first word ``"lattice"`` or ``"given"``).
     """
     if pixel_size_from not in ("lattice", "given"):
         raise ValueError(f"pixel_size_from must be 'lattice' or 'given', got "

@@ -56,19 +56,27 @@ CHANGE_MARGIN_A = 2.5   # atoms judged: this far inside both fields, so neighbou
 class ChangedAtoms:
     """The atoms flagged between view 1 and one other view.
 
-    Attributes
+    Parameters
     ----------
-    view : the other view's number (2, 3, …).
-    flagged1, flagged_k : (N1,), (Nk,) bool, flagged atoms of view 1 and of
-        the other view.
-    records : one dict per flagged atom: ``kind`` (``"bonds changed"``,
+    view : int
+        The other view's number (2, 3, …).
+    n1, nk : int
+        The number of 2D atoms of view 1 and of the other view.
+    records : list of dict
+        One dict per flagged atom: ``kind`` (``"bonds changed"``,
         ``"moved"``, ``"gone"``, ``"added"``), ``view1_index`` and
         ``view_index`` (2D indices, ``None`` where the atom is not there),
         ``views`` (the two views that differ), ``excluded_from_fit`` (moved
         atoms and their neighbours) and ``origin``: for a gone or added atom
         and its neighbours, ``(view, 2D index)`` of that atom (a candidate
         until the images decide), else None.
-    exclude1, exclude_k : the flagged atoms to leave out of the 3D fit.
+
+    Attributes
+    ----------
+    flagged1, flagged_k : (N1,), (Nk,) ndarray of bool
+        The flagged atoms of view 1 and of the other view.
+    exclude1, exclude_k : (N1,), (Nk,) ndarray of bool
+        The flagged atoms to leave out of the 3D fit.
     """
 
     def __init__(self, view, n1, nk, records):
@@ -85,12 +93,25 @@ class ChangedAtoms:
 
     @property
     def n_flagged(self) -> int:
+        """The number of flagged atoms (records)."""
         return len(self.records)
 
     def confirmed(self, in_model1=(), in_model_k=()) -> "ChangedAtoms":
         """Without the gone and added atoms (and their neighbours) that the 3D
-        model took in after all: 2D indices ``in_model1`` of view 1 and
-        ``in_model_k`` of the other view are atoms the images needed."""
+        model took in after all.
+
+        Parameters
+        ----------
+        in_model1 : sequence of int, optional
+            2D indices of view 1's atoms that the images needed.
+        in_model_k : sequence of int, optional
+            2D indices of the other view's atoms that the images needed.
+
+        Returns
+        -------
+        ChangedAtoms
+            The confirmed changes.
+        """
         kept = {(1, int(i)) for i in in_model1} | {(self.view, int(i)) for i in in_model_k}
         recs = [r for r in self.records if r["origin"] is None or tuple(r["origin"]) not in kept]
         return ChangedAtoms(self.view, len(self.flagged1), len(self.flagged_k), recs)
@@ -127,18 +148,27 @@ def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, s
 
     Parameters
     ----------
-    positions1, positions_k : (N1, 2), (Nk, 2) 2D positions (Å).
-    network1, network_k : their bond networks.
-    pairs : (M, 2) identified pairs ``(view-1 index, view-k index)``.
-    matrix, shift_A : the identification's affine map view 1 → view k.
-    fields : ``((shape1, pixel_size1), (shape_k, pixel_size_k))``.
-    valid : each view's valid-pixel map (masks), or None.
-    view : the other view's number, for the records.
-    margin_A : only atoms this far inside both fields (and from masks) are judged.
+    positions1, positions_k : (N1, 2), (Nk, 2) array_like
+        The two views' 2D positions (Å).
+    network1, network_k : Network
+        Their bond networks.
+    pairs : (M, 2) array_like of int
+        Identified pairs ``(view-1 index, view-k index)``.
+    matrix, shift_A : (2, 2), (2,) array_like
+        The identification's affine map view 1 → view k (shift in Å).
+    fields : tuple
+        ``((shape1, pixel_size1), (shape_k, pixel_size_k))``.
+    valid : tuple of (ndarray of bool or None), optional
+        Each view's valid-pixel map (masks), or None.
+    view : int, optional
+        The other view's number, for the records.
+    margin_A : float, optional
+        Only atoms this far inside both fields (and from masks) are judged (Å).
 
     Returns
     -------
     ChangedAtoms
+        The flagged atoms and their records.
     """
     p1 = np.asarray(positions1, float).reshape(-1, 2)
     pk = np.asarray(positions_k, float).reshape(-1, 2)
@@ -165,36 +195,11 @@ def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, s
     added = np.nonzero(judgedk & (partk < 0) & (dk > GONE_RADIUS_A))[0]
     kind1, kindk = {}, {}
     if len(gone) and len(added):
-        # moved atoms: least total distance, ties to more bonds kept to matched neighbours
-        D = np.linalg.norm(q1[gone][:, None, :] - pk[added][None, :, :], axis=-1)
-        shared = np.array([[sum(part1[b] in nbk[c] for b in nb1[g] if part1[b] >= 0)
-                            for c in added] for g in gone], float)
-        cost = np.where(D < MOVED_RADIUS_A, D - 0.05 * shared, 1e6)
-        rows, cols = linear_sum_assignment(cost)
-        for i, j in zip(rows, cols):
-            if cost[i, j] < 1e5:
-                g, c = gone[i], added[j]
-                part1[g], partk[c] = c, g
-                kind1[int(g)] = kindk[int(c)] = "moved"
+        _pair_moved(gone, added, q1, pk, part1, partk, nb1, nbk, kind1, kindk)
     for g in gone:
         kind1.setdefault(int(g), "gone")
     for c in added:
         kindk.setdefault(int(c), "added")
-
-    # bonds changed: a neighbour in one view that is clearly not one in the other
-    def differs(a):
-        b = part1[a]
-        for n in nb1[a]:
-            m = part1[n]
-            if m >= 0 and m not in nbk[b] and np.linalg.norm(pk[m] - pk[b]) > APART_A \
-                    and np.linalg.norm(p1[n] - p1[a]) < BONDED_A:
-                return True
-        for m in nbk[b]:
-            n = partk[m]
-            if n >= 0 and n not in nb1[a] and np.linalg.norm(p1[n] - p1[a]) > APART_A \
-                    and np.linalg.norm(pk[m] - pk[b]) < BONDED_A:
-                return True
-        return False
 
     # judged next to the atoms that moved: bonded to one in either view
     near = set()
@@ -202,7 +207,8 @@ def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, s
         if kind == "moved":
             near |= nb1[g] | {partk[m] for m in nbk[part1[g]] if partk[m] >= 0}
     for a in sorted(near):
-        if judged1[a] and part1[a] >= 0 and int(a) not in kind1 and differs(a):
+        if (judged1[a] and part1[a] >= 0 and int(a) not in kind1
+                and _bonds_differ(a, p1, pk, part1, partk, nb1, nbk)):
             kind1[int(a)] = "bonds changed"
             kindk.setdefault(int(part1[a]), "bonds changed")
     # a gone or added atom's bonded neighbours lost or gained a bond (candidates:
@@ -211,18 +217,56 @@ def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, s
     _flag_neighbours("gone", kind1, kindk, nb1, judged1, part1, origin, 1)
     _flag_neighbours("added", kindk, kind1, nbk, judgedk, partk, origin, int(view))
 
+    records = _records(kind1, kindk, part1, origin, int(view))
+    return ChangedAtoms(view, len(p1), len(pk), records)
+
+
+def _pair_moved(gone, added, q1, pk, part1, partk, nb1, nbk, kind1, kindk):
+    """Gone and added atoms that are one atom moved: least total distance, ties
+    to more bonds kept to matched neighbours (partners and kinds set in place)."""
+    D = np.linalg.norm(q1[gone][:, None, :] - pk[added][None, :, :], axis=-1)
+    shared = np.array([[sum(part1[b] in nbk[c] for b in nb1[g] if part1[b] >= 0)
+                        for c in added] for g in gone], float)
+    cost = np.where(D < MOVED_RADIUS_A, D - 0.05 * shared, 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    for i, j in zip(rows, cols):
+        if cost[i, j] < 1e5:
+            g, c = gone[i], added[j]
+            part1[g], partk[c] = c, g
+            kind1[int(g)] = kindk[int(c)] = "moved"
+
+
+def _bonds_differ(a, p1, pk, part1, partk, nb1, nbk):
+    """Bonds changed at view-1 atom ``a``: a neighbour in one view that is
+    clearly not one in the other."""
+    b = part1[a]
+    for n in nb1[a]:
+        m = part1[n]
+        if m >= 0 and m not in nbk[b] and np.linalg.norm(pk[m] - pk[b]) > APART_A \
+                and np.linalg.norm(p1[n] - p1[a]) < BONDED_A:
+            return True
+    for m in nbk[b]:
+        n = partk[m]
+        if n >= 0 and n not in nb1[a] and np.linalg.norm(p1[n] - p1[a]) > APART_A \
+                and np.linalg.norm(pk[m] - pk[b]) < BONDED_A:
+            return True
+    return False
+
+
+def _records(kind1, kindk, part1, origin, view):
+    """One record per flagged atom: view 1's first, then view k's alone."""
     records = []
     seen_k = set()
     for a, kind in sorted(kind1.items()):
         b = int(part1[a]) if part1[a] >= 0 else None
         if b is not None:
             seen_k.add(b)
-        o = origin.get((1, a)) or (origin.get((int(view), b)) if b is not None else None)
-        records.append(dict(kind=kind, view1_index=a, view_index=b, views=[1, int(view)],
+        o = origin.get((1, a)) or (origin.get((view, b)) if b is not None else None)
+        records.append(dict(kind=kind, view1_index=a, view_index=b, views=[1, view],
                             excluded_from_fit=o is None, origin=o))
     for c, kind in sorted(kindk.items()):
         if c not in seen_k:
-            o = origin.get((int(view), c))
+            o = origin.get((view, c))
             records.append(dict(kind=kind, view1_index=None, view_index=c,
-                                views=[1, int(view)], excluded_from_fit=o is None, origin=o))
-    return ChangedAtoms(view, len(p1), len(pk), records)
+                                views=[1, view], excluded_from_fit=o is None, origin=o))
+    return records

@@ -14,7 +14,31 @@ __all__ = ["match_points", "MatchScore", "DetectionScore", "detection_score", "r
 
 @dataclass
 class MatchScore:
-    """One-to-one matching of ``found`` against ``reference`` within ``tolerance``."""
+    """One-to-one matching of ``found`` against ``reference`` within ``tolerance``.
+
+    Made by :func:`match_points`; lengths in the units of the points.
+
+    Parameters
+    ----------
+    n_reference : int
+        Number of reference points.
+    n_found : int
+        Number of found points.
+    n_matched : int
+        Number of matched pairs M.
+    recall : float
+        ``n_matched / n_reference`` (NaN without reference points).
+    precision : float
+        ``n_matched / n_found`` (NaN without found points).
+    mean_error : float
+        Mean Euclidean distance of the matched pairs (NaN if none).
+    rms_error_per_coord : float
+        ``sqrt(mean(dx² + dy²) / 2)`` over the matched pairs (NaN if none).
+    pairs : (M, 2) int ndarray
+        Indices ``(reference, found)`` of the matched pairs.
+    errors : (M, 2) ndarray
+        ``found − reference`` of each pair.
+    """
 
     n_reference: int
     n_found: int
@@ -27,13 +51,35 @@ class MatchScore:
     errors: np.ndarray           # (M, 2) found − reference
 
     def as_dict(self) -> dict:
+        """The scalar scores.
+
+        Returns
+        -------
+        dict
+            Counts, recall, precision and errors (not ``pairs``, ``errors``).
+        """
         return {k: getattr(self, k) for k in (
             "n_reference", "n_found", "n_matched", "recall", "precision",
             "mean_error", "rms_error_per_coord")}
 
 
 def match_points(reference, found, tolerance: float) -> MatchScore:
-    """Optimal one-to-one assignment of points within ``tolerance`` (same units)."""
+    """Optimal one-to-one assignment of points within ``tolerance``.
+
+    Parameters
+    ----------
+    reference : (N, 2) array_like
+        Reference points.
+    found : (K, 2) array_like
+        Points to match against them, same units.
+    tolerance : float
+        Only points closer than this are paired.
+
+    Returns
+    -------
+    MatchScore
+        The pairs (the assignment of least total distance) and the scores.
+    """
     ref = np.asarray(reference, float).reshape(-1, 2)
     fnd = np.asarray(found, float).reshape(-1, 2)
     pairs = np.zeros((0, 2), int)
@@ -64,7 +110,27 @@ def match_points(reference, found, tolerance: float) -> MatchScore:
 
 @dataclass
 class DetectionScore:
-    """Recall and precision of atoms inside the field of view."""
+    """Recall and precision of atoms inside the field of view.
+
+    Made by :func:`detection_score`.
+
+    Parameters
+    ----------
+    recall : float
+        Fraction of the truth atoms in the field matched to a found atom.
+    precision : float
+        Fraction of the found atoms in the field matched to a truth atom.
+    mean_error_A : float
+        Mean distance of the matched pairs in the field, Å.
+    rms_error_per_coord_A : float
+        rms error per coordinate of those pairs, Å.
+    n_truth : int
+        Truth atoms in the field.
+    n_found : int
+        Found atoms in the field.
+    match : MatchScore
+        The matching of all atoms, in the field or not.
+    """
 
     recall: float
     precision: float
@@ -75,6 +141,13 @@ class DetectionScore:
     match: MatchScore
 
     def as_dict(self) -> dict:
+        """The scores.
+
+        Returns
+        -------
+        dict
+            Recall, precision, errors and the atom counts in the field.
+        """
         return {"recall": self.recall, "precision": self.precision,
                 "mean_error_A": self.mean_error_A,
                 "rms_error_per_coord_A": self.rms_error_per_coord_A,
@@ -95,7 +168,30 @@ def detection_score(truth_A, found_A, pixel_size, shape, tolerance_A=0.5,
     """Score atoms within the field, ``border_A`` in from its edge (and on
     valid pixels, if given): recall counts truth atoms there matched to any
     found atom, precision found atoms there matched to any truth atom, one to
-    one within ``tolerance_A``."""
+    one within ``tolerance_A``.
+
+    Parameters
+    ----------
+    truth_A : (N, 2) array_like
+        True atom positions ``(x, y)`` in Å.
+    found_A : (K, 2) array_like
+        Found atom positions ``(x, y)`` in Å.
+    pixel_size : float
+        Pixel size in Å.
+    shape : tuple of int
+        ``(rows, cols)`` of the image.
+    tolerance_A : float, optional
+        Match radius in Å.
+    border_A : float, optional
+        Atoms within this distance (Å) of the image's edge are not scored.
+    valid : (rows, cols) bool ndarray, optional
+        Only atoms on valid pixels are scored.
+
+    Returns
+    -------
+    DetectionScore
+        The scores of the atoms in the field.
+    """
     t = np.asarray(truth_A, float).reshape(-1, 2)
     f = np.asarray(found_A, float).reshape(-1, 2)
     m = match_points(t, f, tolerance_A)
@@ -122,7 +218,20 @@ def detection_score(truth_A, found_A, pixel_size, shape, tolerance_A=0.5,
 
 def rigid_align(moving, reference):
     """Best rigid motion (rotation + translation, no mirror) of ``moving`` onto
-    ``reference`` ((N, 3) each, same order; Kabsch).  Returns the moved points."""
+    ``reference`` (Kabsch).
+
+    Parameters
+    ----------
+    moving : (N, 3) array_like
+        The points to move.
+    reference : (N, 3) array_like
+        The points to align to, in the same order.
+
+    Returns
+    -------
+    (N, 3) ndarray
+        The moved points.
+    """
     a = np.asarray(moving, float)
     b = np.asarray(reference, float)
     ca, cb = a.mean(axis=0), b.mean(axis=0)
@@ -133,9 +242,25 @@ def rigid_align(moving, reference):
 
 
 def deviation_3d(found, truth, align=True) -> dict:
-    """Mean in-plane (x, y distance) and out-of-plane (|z|) deviation of a 3D
-    model from the truth (same atom order) after the best rigid alignment, as
-    in the paper's validation (Å)."""
+    """Mean in-plane (x, y distance) and out-of-plane (``|z|``) deviation of a
+    3D model from the truth after the best rigid alignment, as in the paper's
+    validation (Å).
+
+    Parameters
+    ----------
+    found : (N, 3) array_like
+        The model's positions in Å.
+    truth : (N, 3) array_like
+        The true positions in Å, same atom order.
+    align : bool, optional
+        Rigidly align ``found`` onto ``truth`` first (:func:`rigid_align`).
+
+    Returns
+    -------
+    dict
+        ``n_atoms``, ``mean_in_plane_A``, ``mean_out_of_plane_A``, ``rms_z_A``
+        and ``max_out_of_plane_A`` (Å).
+    """
     f = rigid_align(found, truth) if align else np.asarray(found, float)
     e = f - np.asarray(truth, float)
     return {"n_atoms": int(len(e)),
@@ -148,7 +273,32 @@ def deviation_3d(found, truth, align=True) -> dict:
 def truth_for_model(model3d, model1_positions, structure_positions, tilt1_deg, axis_deg,
                     tolerance_A=0.5):
     """The true 3D position of each model atom: its view-1 atom matched to the
-    structure projected into view 1.  Returns (truth (N, 3), found mask (N,))."""
+    structure projected into view 1.
+
+    Parameters
+    ----------
+    model3d : Model3D
+        The 3D model (its ``index1``; atoms added in 3D are projected with
+        its ``geometry1``).
+    model1_positions : (M, 2) array_like
+        View 1's 2D model positions ``(x, y)`` in Å.
+    structure_positions : (S, 3) array_like
+        The true structure in Å.
+    tilt1_deg : float
+        View 1's tilt in degrees.
+    axis_deg : float
+        Tilt-axis angle in degrees.
+    tolerance_A : float, optional
+        A model atom whose nearest projected true atom is farther than this
+        (Å) is not found.
+
+    Returns
+    -------
+    truth : (N, 3) ndarray
+        The nearest true atom of each model atom, Å.
+    found : (N,) bool ndarray
+        Whether it lies within ``tolerance_A``.
+    """
     from .geometry import project
 
     p1 = project(structure_positions, tilt1_deg, axis_deg)
@@ -163,13 +313,29 @@ def truth_for_model(model3d, model1_positions, structure_positions, tilt1_deg, a
 def noise_limit_3d(synthetic_views, truth_3d, geometries, n_draws=400, seed=0) -> dict:
     """The two-view Cramér–Rao limit of a 3D model at the truth.
 
-    ``synthetic_views`` the two :class:`SyntheticView` s (their true atoms,
-    intensities, probe, background); ``truth_3d`` (N, 3) the true positions
-    of the model's atoms; ``geometries`` each view's true :class:`ViewGeometry`.
     Per view the position covariance is that of all its atoms with the probe
     known (what is left after a rigid alignment); the views are independent.
-    Returns the per-atom (σx, σy, σz) and the expected mean in-plane and
-    out-of-plane deviations (Monte Carlo over the per-atom 3×3 covariances)."""
+
+    Parameters
+    ----------
+    synthetic_views : sequence of SyntheticView
+        The two views (their true atoms, intensities, probe, background).
+    truth_3d : (N, 3) array_like
+        The true positions of the model's atoms in Å.
+    geometries : sequence of ViewGeometry
+        Each view's true geometry.
+    n_draws : int, optional
+        Monte Carlo draws of the deviations.
+    seed : int, optional
+        Seed of the draws.
+
+    Returns
+    -------
+    dict
+        ``sigma_xyz_A``, the per-atom (N, 3) ``(σx, σy, σz)`` in Å, and the
+        expected ``mean_in_plane_A`` and ``mean_out_of_plane_A`` deviations
+        (Monte Carlo over the per-atom 3×3 covariances).
+    """
     from .fit2d import FitSettings
     from .image_model import ImageModel, fisher_uncertainties
 

@@ -38,16 +38,24 @@ _EDGE_BAND_A = 3.0        # the model's rim, whose mean height joins the far fie
 class Embedding:
     """The supercell with the model in it, and the way back.
 
-    Attributes
+    Parameters
     ----------
-    structure : all atoms (model's first, in its order), cell frame, Å.
-    cell_A : ``(Lx, Ly)`` of the periodic cell.
-    n_model : the first ``n_model`` atoms are the model's.
-    rotation : (3, 3) model frame → cell frame (applied after ``centre``).
-    centre : the model's centroid (model frame) that goes to ``offset``.
-    offset : where the centroid sits in the cell frame.
-    scale : in-plane factor taking the model's lattice onto LCBOP's 2.46 Å.
-    info : how the lattice was matched (angle, scale, residual, grains).
+    structure : Structure
+        All atoms (the model's first, in its order), cell frame, Å.
+    cell_A : tuple of float
+        ``(Lx, Ly)`` of the periodic cell (Å).
+    n_model : int
+        The first ``n_model`` atoms are the model's.
+    rotation : (3, 3) ndarray
+        Model frame → cell frame (applied after subtracting ``centre``).
+    centre : (3,) ndarray
+        The model's centroid (model frame, Å) that goes to ``offset``.
+    offset : (3,) ndarray
+        Where the centroid sits in the cell frame (Å).
+    scale : float
+        In-plane factor taking the model's lattice onto LCBOP's 2.46 Å.
+    info : dict, optional
+        How the lattice was matched (angle, scale, residual, grains).
     """
 
     structure: Structure
@@ -60,13 +68,36 @@ class Embedding:
     info: dict = field(default_factory=dict)
 
     def to_cell(self, pos_model):
-        """Model-frame positions (K, 3) → cell frame."""
+        """Take model-frame positions into the cell frame.
+
+        Parameters
+        ----------
+        pos_model : (K, 3) array_like
+            Positions in the model frame (Å).
+
+        Returns
+        -------
+        (K, 3) ndarray
+            The same in the cell frame (Å).
+        """
         p = (np.asarray(pos_model, float) - self.centre) @ self.rotation.T
         p[:, :2] *= self.scale
         return p + self.offset
 
     def to_model(self, pos_cell):
-        """Cell-frame positions (K, 3) → model frame (the inverse of :meth:`to_cell`)."""
+        """Take cell-frame positions back into the model frame (the inverse of
+        :meth:`to_cell`).
+
+        Parameters
+        ----------
+        pos_cell : (K, 3) array_like
+            Positions in the cell frame (Å).
+
+        Returns
+        -------
+        (K, 3) ndarray
+            The same in the model frame (Å).
+        """
         p = np.asarray(pos_cell, float) - self.offset
         p[:, :2] /= self.scale
         return p @ self.rotation + self.centre
@@ -93,15 +124,18 @@ def embed_model(positions, supercell_nm=PAPER_SUPERCELL_NM,
 
     Parameters
     ----------
-    positions : (N, 3) Å, the model (e.g. ``Model3D.positions``).
-    supercell_nm : ``(width, height)`` of the supercell in nm (at least the
-        model's extent plus 2 nm on every side).
-    lattice_A : the sheet's lattice constant (LCBOP's, so it is strain free).
+    positions : (N, 3) array_like
+        The model (Å, e.g. ``Model3D.positions``).
+    supercell_nm : tuple of float, optional
+        ``(width, height)`` of the supercell in nm (at least the model's
+        extent plus 2 nm on every side).
+    lattice_A : float, optional
+        The sheet's lattice constant (Å; LCBOP's, so it is strain free).
 
     Returns
     -------
     Embedding
-        With a model of two grains the far field continues the larger grain's
+        The supercell with the model in it.  With a model of two grains the far field continues the larger grain's
         lattice, so the model's rim on the other grain's side is a second
         boundary (recorded in ``info["warning"]``): compare there with care.
 
@@ -146,11 +180,55 @@ def embed_model(positions, supercell_nm=PAPER_SUPERCELL_NM,
     # sites repeat every (a1 + a2)/3 in "3 × fractional" coordinates, so the
     # mean of 3f (mod 1) fixes the shift up to ninths; the ninth that puts the
     # grain on sites (not on hexagon centres) is the one with the least misfit
+    shift, d = _site_shift(q[grains[0], :2], sites, L, lattice_A)
+    # the model's rim joins the far field at z = 0
+    qxy = q[:, :2] + shift
+    hull = ConvexHull(qxy)
+    rim = _rim_atoms(qxy, hull, _EDGE_BAND_A, qxy)
+    z0 = float(np.mean(q[rim, 2])) if rim.any() else 0.0
+    offset = np.r_[shift, -z0]
+    model_cell = q + offset
+    keep = _sheet_atoms_kept(model_cell, sites, hull, qxy)
+    all_pos = np.r_[model_cell, sites[keep]]
+    info = _info(L, all_pos, pos, keep, angle, scale, grains, d, z0, bond)
+    st = Structure(all_pos, 6, {"cell_A": [float(L[0]), float(L[1])],
+                                "cell_origin_A": [0.0, 0.0], "kind": "embedded model"})
+    return Embedding(st, (float(L[0]), float(L[1])), len(pos), rot, centre, offset,
+                     float(scale), info)
+
+
+def _info(L, all_pos, pos, keep, angle, scale, grains, d, z0, bond):
+    """``Embedding.info``: the supercell, the counts, the match, and what to
+    take care of (a second grain's rim, a model scaled to fit)."""
+    info = {"supercell_nm": [L[0] / 10, L[1] / 10], "n_atoms": int(len(all_pos)),
+            "n_model": int(len(pos)), "n_sheet": int(keep.sum()),
+            "lattice_angle_deg": float(angle), "scale": float(scale),
+            "grain_atoms": int(len(grains[0])), "n_grains": len(grains),
+            "site_misfit_median_A": float(np.median(d)), "rim_height_A": z0}
+    if len(grains) > 1:
+        info["warning"] = ("the model has two grains; the far field continues the larger "
+                           f"one's lattice ({len(grains[0])} atoms), so the model's rim on the "
+                           "other grain's side meets it as a second boundary: compare the "
+                           "interior")
+    if abs(scale - 1) > 0.02:
+        info.setdefault("notes", []).append(
+            f"the model's bonds are {100 * (1 / scale - 1):+.1f} % off LCBOP's {bond:.3f} Å: "
+            "its pixel size may be off; it is scaled into the supercell and back")
+    return info
+
+
+def _site_shift(gq, sites, L, lattice_A):
+    """The in-plane shift that puts a grain's atoms ``gq`` on the sheet's
+    ``sites``, and each atom's distance to its site after it.
+
+    Graphene's sites repeat every (a1 + a2)/3 in "3 × fractional" coordinates,
+    so the mean of 3f (mod 1) fixes the shift up to ninths; the ninth that puts
+    the grain on sites (not on hexagon centres) is the one with the least misfit.
+    """
     mid = L / 2
     a1, a2 = np.array([lattice_A, 0.0]), np.array([lattice_A / 2, lattice_A * math.sqrt(3) / 2])
     B = np.c_[a1, a2]
     site0 = sites[np.argmin(np.linalg.norm(sites[:, :2] - mid, axis=1)), :2]
-    gq = q[grains[0], :2]
     f = np.linalg.solve(B, (gq + mid - site0).T).T
     ang = np.angle(np.exp(2j * np.pi * 3 * f).mean(axis=0)) / (2 * np.pi)   # 3τ mod 1
     tree = cKDTree(sites[:, :2])
@@ -166,41 +244,19 @@ def embed_model(positions, supercell_nm=PAPER_SUPERCELL_NM,
     d, k = tree.query(gq + shift)
     shift = shift + np.median(sites[k, :2] - (gq + shift), axis=0)      # refine
     d, _ = tree.query(gq + shift)
-    # the model's rim joins the far field at z = 0
-    qxy = q[:, :2] + shift
-    hull = ConvexHull(qxy)
-    rim = _rim_atoms(qxy, hull, _EDGE_BAND_A, qxy)
-    z0 = float(np.mean(q[rim, 2])) if rim.any() else 0.0
-    offset = np.r_[shift, -z0]
-    model_cell = q + offset
-    # the sheet's atoms crowding a model atom, or inside the model's footprint,
-    # go; those in the footprint's outer 1.5 Å stay where no model atom is
-    # near, to close the gaps along the model's cut edge
+    return shift, d
+
+
+def _sheet_atoms_kept(model_cell, sites, hull, qxy):
+    """The sheet's atoms that stay: those crowding a model atom, or inside the
+    model's footprint, go; those in the footprint's outer 1.5 Å stay where no
+    model atom is near, to close the gaps along the model's cut edge."""
     near = cKDTree(model_cell[:, :2]).query(sites[:, :2], distance_upper_bound=_CLEAR_A)[0] \
         < _CLEAR_A
     inside = _inside(hull, sites[:, :2])
     deep = inside.copy()
     deep[inside] = ~_rim_atoms(sites[inside, :2], hull, 1.5, qxy)
-    keep = ~(deep | near)
-    all_pos = np.r_[model_cell, sites[keep]]
-    info = {"supercell_nm": [L[0] / 10, L[1] / 10], "n_atoms": int(len(all_pos)),
-            "n_model": int(len(pos)), "n_sheet": int(keep.sum()),
-            "lattice_angle_deg": float(angle), "scale": float(scale),
-            "grain_atoms": int(len(grains[0])), "n_grains": len(grains),
-            "site_misfit_median_A": float(np.median(d)), "rim_height_A": z0}
-    if len(grains) > 1:
-        info["warning"] = ("the model has two grains; the far field continues the larger "
-                           f"one's lattice ({len(grains[0])} atoms), so the model's rim on the "
-                           "other grain's side meets it as a second boundary: compare the "
-                           "interior")
-    if abs(scale - 1) > 0.02:
-        info.setdefault("notes", []).append(
-            f"the model's bonds are {100 * (1 / scale - 1):+.1f} % off LCBOP's {bond:.3f} Å: "
-            "its pixel size may be off; it is scaled into the supercell and back")
-    st = Structure(all_pos, 6, {"cell_A": [float(L[0]), float(L[1])],
-                                "cell_origin_A": [0.0, 0.0], "kind": "embedded model"})
-    return Embedding(st, (float(L[0]), float(L[1])), len(pos), rot, centre, offset,
-                     float(scale), info)
+    return ~(deep | near)
 
 
 def _inside(hull, xy):

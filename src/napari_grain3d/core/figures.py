@@ -37,7 +37,26 @@ def _save(fig, path) -> Path:
 
 
 def fit2d_figure(view, model, path, truth_A=None, crop_A=25.0):
-    """Image with fitted atoms, a zoom, and σ against step coloured by phase."""
+    """Image with fitted atoms, a zoom, and σ against step coloured by phase.
+
+    Parameters
+    ----------
+    view : View
+        The fitted image (shown high-passed).
+    model : Model2D
+        The fit: its positions (Å) and σ trace.
+    path : str or Path
+        Where to write the figure (PNG, or SVG/PDF by the suffix).
+    truth_A : (N, 2) ndarray, optional
+        True positions ``(x, y)`` in Å, drawn as circles.
+    crop_A : float, optional
+        Side of the zoom on the image's centre, Å.
+
+    Returns
+    -------
+    Path
+        ``path``, written atomically.
+    """
     from .prepare import high_pass
 
     P = view.pixel_size
@@ -84,7 +103,20 @@ def fit2d_figure(view, model, path, truth_A=None, crop_A=25.0):
 
 def reconstruction_figure(rec, path):
     """Top view coloured by z with bonds, side view across the boundary, z
-    along the boundary, and the σ traces of both 3D phases."""
+    along the boundary, and the σ traces of both 3D phases.
+
+    Parameters
+    ----------
+    rec : Reconstruction
+        The reconstruction (its 3D model and boundary report).
+    path : str or Path
+        Where to write the figure (PNG, or SVG/PDF by the suffix).
+
+    Returns
+    -------
+    Path
+        ``path``, written atomically.
+    """
     from matplotlib.collections import LineCollection
 
     m, rep = rec.model, rec.report
@@ -141,9 +173,22 @@ def collection_figure(rows, stem) -> list[Path]:
     each with its least-squares line (and the seeds' spread as error bars
     where there is one), as ``STEM.png`` and ``STEM.svg``.
 
-    ``rows`` are dicts with ``theta_deg``, ``kink_angle_deg``, ``sigma_z_A``,
-    ``delta_z_A`` (the ``summary.csv`` rows of ``grain3d batch``); rows without
-    θ (failed, or no boundary) are left out and counted in the title."""
+    Parameters
+    ----------
+    rows : list of dict
+        One per boundary, with ``theta_deg``, ``kink_angle_deg``,
+        ``sigma_z_A``, ``delta_z_A`` and optionally their spreads
+        ``kink_angle_deg_sd``, ``sigma_z_A_sd``, ``delta_z_A_sd`` (the
+        ``summary.csv`` rows of ``grain3d batch``); rows without θ (failed,
+        or no boundary) are left out and counted in the title.
+    stem : str or Path
+        Path of the figure without its suffix.
+
+    Returns
+    -------
+    list of Path
+        The PNG and the SVG written.
+    """
     stem = Path(stem)
     ok = [r for r in rows if r.get("theta_deg") is not None]
     fig = _figure((9.0, 3.0))
@@ -175,7 +220,22 @@ def relax_figure(result, path) -> Path:
     """The paper's comparison of a reconstruction with its LCBOP-relaxed twin:
     top views of both coloured by z (one colour scale), the deviation
     (reconstructed − relaxed) per atom, side views along x and y, and a line
-    profile through the atom furthest from the plane."""
+    profile through the atom furthest from the plane.
+
+    Parameters
+    ----------
+    result : RelaxedModel
+        The reconstruction and its relaxed twin (``reconstructed``,
+        ``relaxed`` and ``deviations``, (N, 3) in Å), from
+        :mod:`napari_grain3d.core.relax_model`.
+    path : str or Path
+        Where to write the figure (PNG, or SVG/PDF by the suffix).
+
+    Returns
+    -------
+    Path
+        ``path``, written atomically.
+    """
     a, b = result.reconstructed, result.relaxed
     z0 = np.median(np.r_[a[:, 2], b[:, 2]])
     lo, hi = np.percentile(np.r_[a[:, 2], b[:, 2]] - z0, [0.5, 99.5])

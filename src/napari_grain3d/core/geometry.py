@@ -18,7 +18,21 @@ __all__ = ["rotation_about_axis", "in_plane", "view_matrix", "project",
 
 
 def rotation_about_axis(tilt_deg: float, axis_deg: float) -> np.ndarray:
-    """3×3 right-handed rotation by ``tilt_deg`` about the in-plane axis at ``axis_deg``."""
+    """3×3 right-handed rotation by ``tilt_deg`` about the in-plane axis at ``axis_deg``.
+
+    Parameters
+    ----------
+    tilt_deg : float
+        Rotation angle β in degrees.
+    axis_deg : float
+        Direction φ of the rotation axis ``u = (cos φ, sin φ, 0)``, degrees
+        from +x toward +y.
+
+    Returns
+    -------
+    (3, 3) ndarray
+        The rotation matrix ``R_u(β)``.
+    """
     b = np.radians(tilt_deg)
     phi = np.radians(axis_deg)
     u = np.array([np.cos(phi), np.sin(phi), 0.0])
@@ -27,20 +41,76 @@ def rotation_about_axis(tilt_deg: float, axis_deg: float) -> np.ndarray:
 
 
 def in_plane(rotation_deg: float = 0.0, scale: float = 1.0) -> np.ndarray:
-    """2×2 ``s·Rot(ψ)``: the in-plane rotation and magnification of a view."""
+    """2×2 ``s·Rot(ψ)``: the in-plane rotation and magnification of a view.
+
+    Parameters
+    ----------
+    rotation_deg : float, optional
+        In-plane rotation ψ in degrees, +x toward +y.
+    scale : float, optional
+        Magnification s.
+
+    Returns
+    -------
+    (2, 2) ndarray
+        ``s·Rot(ψ)``.
+    """
     c, s = np.cos(np.radians(rotation_deg)), np.sin(np.radians(rotation_deg))
     return scale * np.array([[c, -s], [s, c]])
 
 
 def view_matrix(tilt_deg: float, axis_deg: float, rotation_deg: float = 0.0,
                 scale: float = 1.0) -> np.ndarray:
-    """The 2×3 linear part ``A P R_u(β)`` of a view's projection."""
+    """The 2×3 linear part ``A P R_u(β)`` of a view's projection.
+
+    Parameters
+    ----------
+    tilt_deg : float
+        Tilt β in degrees.
+    axis_deg : float
+        Tilt-axis angle φ in degrees, +x toward +y.
+    rotation_deg : float, optional
+        The view's in-plane rotation ψ in degrees.
+    scale : float, optional
+        The view's magnification s.
+
+    Returns
+    -------
+    (2, 3) ndarray
+        ``A P R_u(β)`` with ``A = s·Rot(ψ)``.
+    """
     return in_plane(rotation_deg, scale) @ rotation_about_axis(tilt_deg, axis_deg)[:2]
 
 
 def project(positions, tilt_deg: float = 0.0, axis_deg: float = 0.0, shift=(0.0, 0.0),
             rotation_deg: float = 0.0, scale: float = 1.0):
-    """Project 3D positions (N, 3) in Å onto a view: returns (N, 2) ``(x, y)`` in Å."""
+    """Project 3D positions onto a view: ``p = A P R_u(β) r + t``.
+
+    Parameters
+    ----------
+    positions : (N, 3) array_like
+        ``(x, y, z)`` positions in Å.
+    tilt_deg : float, optional
+        Tilt β in degrees.
+    axis_deg : float, optional
+        Tilt-axis angle φ in degrees, +x toward +y.
+    shift : (2,) array_like, optional
+        The view's shift t in Å.
+    rotation_deg : float, optional
+        The view's in-plane rotation ψ in degrees.
+    scale : float, optional
+        The view's magnification s.
+
+    Returns
+    -------
+    (N, 2) ndarray
+        Projected ``(x, y)`` in Å.
+
+    Raises
+    ------
+    ValueError
+        If ``positions`` is not (N, 3).
+    """
     r = np.asarray(positions, dtype=float)
     if r.ndim != 2 or r.shape[1] != 3:
         raise ValueError(f"positions must have shape (N, 3), got {r.shape}")
@@ -50,7 +120,22 @@ def project(positions, tilt_deg: float = 0.0, axis_deg: float = 0.0, shift=(0.0,
 
 def flat_compression(tilt1_deg: float, tilt2_deg: float, axis_deg: float) -> np.ndarray:
     """2×2 map from view 1 to view 2 (before view 2's rotation/scale) for a flat
-    sheet: across the tilt axis lengths shrink by ``cos β2 / cos β1``."""
+    sheet: across the tilt axis lengths shrink by ``cos β2 / cos β1``.
+
+    Parameters
+    ----------
+    tilt1_deg : float
+        Tilt β1 of view 1 in degrees.
+    tilt2_deg : float
+        Tilt β2 of view 2 in degrees.
+    axis_deg : float
+        Tilt-axis angle φ in degrees, +x toward +y.
+
+    Returns
+    -------
+    (2, 2) ndarray
+        Identity along the tilt axis, ``cos β2 / cos β1`` across it.
+    """
     phi = np.radians(axis_deg)
     u = np.array([np.cos(phi), np.sin(phi)])
     v = np.array([-u[1], u[0]])
@@ -60,12 +145,29 @@ def flat_compression(tilt1_deg: float, tilt2_deg: float, axis_deg: float) -> np.
 
 def mean_slope(positions, axis_deg: float = 0.0) -> dict:
     """Mean slope of a sheet: the least-squares plane ``z = c + gx x + gy y``
-    of 3D positions (N, 3) in Å.
+    of 3D positions.
 
-    Returns the slopes in degrees, ``atan`` of the plane's gradient along x,
-    along y, across the tilt axis (along ``v = (−sin φ, cos φ)``) and along it
-    (``u = (cos φ, sin φ)``), and the steepest slope and its direction
-    (degrees from +x toward +y, uphill).
+    Parameters
+    ----------
+    positions : (N, 3) array_like
+        ``(x, y, z)`` positions in Å, N ≥ 3.
+    axis_deg : float, optional
+        Tilt-axis angle φ in degrees, +x toward +y.
+
+    Returns
+    -------
+    dict
+        The slopes in degrees, ``atan`` of the plane's gradient: along x
+        (``"x_deg"``), along y (``"y_deg"``), across the tilt axis, along
+        ``v = (−sin φ, cos φ)`` (``"across_axis_deg"``), and along it,
+        ``u = (cos φ, sin φ)`` (``"along_axis_deg"``); the steepest slope
+        (``"steepest_deg"``) and its direction (``"steepest_direction_deg"``,
+        degrees from +x toward +y, uphill).
+
+    Raises
+    ------
+    ValueError
+        If ``positions`` is not (N, 3) with N ≥ 3.
     """
     r = np.asarray(positions, dtype=float)
     if r.ndim != 2 or r.shape[1] != 3 or len(r) < 3:

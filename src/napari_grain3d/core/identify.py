@@ -48,24 +48,44 @@ class IdentificationError(ValueError):
 class Identification:
     """Correspondence between the atoms of two 2D models.
 
-    Attributes
+    Parameters
     ----------
-    pairs : (M, 2) int, indices ``(view-1 atom, view-2 atom)``.
-    matrix : (2, 2) linear part of the best affine map view 1 → view 2 (Å → Å).
-    shift_A : (2,) its shift: ``p2 ≈ matrix @ p1 + shift_A``.
-    rotation_deg, scale : the similarity part of that map (after the nominal
-        tilt compression is taken out).
-    matched_fraction : matched atoms / atoms eligible in the overlap of both views.
-    unmatched1, unmatched2 : eligible atoms in the overlap that found no partner.
-    n_anchors : marker atoms (non-hexagonal rings, other than three bonds)
-        matched to marker atoms: what registered the views.
-    anchor_margin : how much worse (atoms unmatched or unlike their partner)
-        the best rival map is, the rival pairing the atoms differently;
-        ``inf`` when no rival was found. Small means ambiguous.
-    ambiguous : the markers did not single out one map (a periodic boundary,
-        a symmetric defect); the smaller rotation was taken.
-    method : how the views were registered (``"marker atoms"`` or ``"guess"``).
-    warnings : what a user should know about this result.
+    pairs : (M, 2) int ndarray
+        Indices ``(view-1 atom, view-2 atom)``.
+    matrix : (2, 2) ndarray
+        Linear part of the best affine map view 1 → view 2 (Å → Å).
+    shift_A : (2,) ndarray
+        Its shift (Å): ``p2 ≈ matrix @ p1 + shift_A``.
+    rotation_deg : float
+        Rotation (degrees) of the similarity part of that map (after the
+        nominal tilt compression is taken out).
+    scale : float
+        Magnification of that similarity part.
+    matched_fraction : float
+        Matched atoms / atoms eligible in the overlap of both views.
+    unmatched1, unmatched2 : int ndarray
+        Indices of the eligible atoms in the overlap (of view 1, of view 2)
+        that found no partner.
+    n_anchors : int
+        Marker atoms (non-hexagonal rings, other than three bonds) matched to
+        marker atoms: what registered the views.
+    anchor_margin : float
+        How much worse (atoms unmatched or unlike their partner) the best
+        rival map is, the rival pairing the atoms differently; ``inf`` when no
+        rival was found. Small means ambiguous.
+    ambiguous : bool
+        The markers did not single out one map (a periodic boundary, a
+        symmetric defect); the smaller rotation was taken.
+    method : str, optional
+        How the views were registered (``"marker atoms"`` or ``"guess"``).
+    n_rejected : int, optional
+        Pairs dropped as wrong partners (bond topology unlike their partner's,
+        or along-axis outliers).
+    warnings : list of str, optional
+        What a user should know about this result.
+    params : dict, optional
+        The parameters used (tilts and axis in degrees, tolerances in Å) and
+        the RMS along-axis misfit of the pairs.
     """
 
     pairs: np.ndarray
@@ -104,7 +124,18 @@ class Identification:
 
 
 def registration_text(idn: Identification) -> str:
-    """One line on how the views were registered and how sure that is."""
+    """One line on how the views were registered and how sure that is.
+
+    Parameters
+    ----------
+    idn : Identification
+        The identification.
+
+    Returns
+    -------
+    str
+        The line, for the terminal and the report.
+    """
     if idn.method == "guess":
         return "views registered by the map given (guess)"
     m = idn.anchor_margin
@@ -127,8 +158,27 @@ EDGE_A = 0.5
 
 
 def eligible_atoms(positions_A, pixel_size, shape, valid=None, edge_A=EDGE_A):
-    """Atoms at least ``edge_A`` inside the image and from every invalid pixel:
-    the ones whose fitted position the image really pins down."""
+    """Atoms whose fitted position the image really pins down.
+
+    Parameters
+    ----------
+    positions_A : (N, 2) array_like
+        The atoms' 2D positions (Å; ``x = col * pixel_size``).
+    pixel_size : float
+        The image's pixel size (Å/pixel).
+    shape : tuple of int
+        The image's ``(rows, cols)``.
+    valid : (rows, cols) ndarray of bool, optional
+        The valid pixels (False where masked); None for all valid.
+    edge_A : float, optional
+        The margin (Å).
+
+    Returns
+    -------
+    (N,) ndarray of bool
+        Atoms at least ``edge_A`` inside the image and from every invalid
+        pixel.
+    """
     p = np.asarray(positions_A, float).reshape(-1, 2) / pixel_size
     e = edge_A / pixel_size
     h, w = shape
@@ -204,13 +254,7 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         If no map between the views is found (no common defects and no
         ``guess``) or the views do not overlap.
     """
-    p1 = np.asarray(positions1, float).reshape(-1, 2)
-    p2 = np.asarray(positions2, float).reshape(-1, 2)
-    for name, p in (("view 1", p1), ("view 2", p2)):
-        if len(p) < 3:
-            raise IdentificationError(f"{name} has {len(p)} atoms: fit atoms first")
-        if not np.all(np.isfinite(p)):
-            raise IdentificationError(f"{name} has NaN positions; drop those atoms")
+    p1, p2 = _checked_positions(positions1, positions2)
     net1 = network1 or bond_network(p1)
     net2 = network2 or bond_network(p2)
     el1 = np.ones(len(p1), bool) if eligible1 is None else np.asarray(eligible1, bool)
@@ -218,7 +262,58 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     C = flat_compression(tilt1_deg, tilt2_deg, axis_deg)
     u = np.array([np.cos(np.radians(axis_deg)), np.sin(np.radians(axis_deg))])
     warnings = []
+    if guess is not None:
+        M0, t0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
+        n_anchor, margin, ambiguous, method = 0, 0, False, "guess"
+    else:
+        M0, t0, n_anchor, margin, ambiguous = _register(
+            p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, fields, warnings)
+        method = "marker atoms"
+    pairs, M, t, n_rej = _pairs_on_map(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u,
+                                       drift_A, (tilt1_deg, tilt2_deg, axis_deg))
+    along_rms = float(np.sqrt(np.mean(_along_axis(p1[pairs[:, 0]], p2[pairs[:, 1]], M, t,
+                                                  u) ** 2)))
+    S, _ = _similarity(p1[pairs[:, 0]] @ C.T, p2[pairs[:, 1]])
+    rot = float(np.degrees(np.arctan2(S[1, 0], S[0, 0])))
+    scale = float(np.sqrt(abs(np.linalg.det(S))))
+    if not scale_range[0] <= scale <= scale_range[1]:
+        raise IdentificationError(
+            f"the best map between the views magnifies view 2 by {scale:.3f}, outside the "
+            f"searched {scale_range[0]}–{scale_range[1]}: the pixel sizes of the two views are "
+            f"probably inconsistent (check --pixel-size2), or the views do not overlap")
+    frac, unmatched1, unmatched2 = _coverage(p1, p2, el1, el2, M, t, pairs)
+    if frac < 0.8:
+        warnings.append(f"only {frac:.0%} of the atoms in the overlap were identified")
+    return Identification(
+        pairs=pairs, matrix=M, shift_A=t, rotation_deg=rot, scale=scale,
+        matched_fraction=frac, unmatched1=unmatched1, unmatched2=unmatched2,
+        n_anchors=n_anchor, anchor_margin=margin,
+        ambiguous=ambiguous, method=method, n_rejected=n_rej, warnings=warnings,
+        params=dict(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg, axis_deg=axis_deg,
+                    tol_A=tol_A, seed=seed, scale_range=list(scale_range), drift_A=drift_A,
+                    along_axis_rms_A=along_rms,
+                    guess=None if guess is None else "given"))
+
+
+def _checked_positions(positions1, positions2):
+    """Both views' positions as (N, 2) float arrays, at least 3 finite atoms each."""
+    p1 = np.asarray(positions1, float).reshape(-1, 2)
+    p2 = np.asarray(positions2, float).reshape(-1, 2)
+    for name, p in (("view 1", p1), ("view 2", p2)):
+        if len(p) < 3:
+            raise IdentificationError(f"{name} has {len(p)} atoms: fit atoms first")
+        if not np.all(np.isfinite(p)):
+            raise IdentificationError(f"{name} has NaN positions; drop those atoms")
+    return p1, p2
+
+
+def _register(p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, fields,
+              warnings):
+    """The map view 1 → view 2 from the marker atoms: (matrix, shift, anchors
+    that agree, the rival's margin, ambiguous); a warning where another map
+    fits as well."""
     m1, m2 = marker_atoms(net1, p1), marker_atoms(net2, p2)
+
     # away from each field's edge (masks aside): markers 3 Å inside, and the
     # registration's atoms 1.5 Å inside (atoms fitted at and beyond a field's
     # edge are placed poorly, and the two fields end at different places)
@@ -230,61 +325,58 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
 
     (in1, in2), (reg1, reg2) = inside(3.0), inside(1.5)
     m1, m2 = m1 & in1, m2 & in2
-    rival = None
-    if guess is not None:
-        M0, t0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
-        n_anchor, margin, ambiguous, method = 0, 0, False, "guess"
-    else:
-        cands = candidate_maps(p1, p2, net1, net2, el1, el2, C, scale_range, m1, m2)
-        if not cands:
-            raise IdentificationError(
-                f"nothing non-periodic to register the views on: no marker atoms (atoms of "
-                f"non-hexagonal rings, or with other than three bonds, away from the field "
-                f"edge) line up between the views ({int(m1.sum())} in view 1, "
-                f"{int(m2.sum())} in view 2). A pristine lattice repeats itself, so the "
-                f"shift between the views is undetermined: pass guess=(matrix, shift), or "
-                f"check that both views show the same area.")
+    cands = candidate_maps(p1, p2, net1, net2, el1, el2, C, scale_range, m1, m2)
+    if not cands:
+        raise IdentificationError(
+            f"nothing non-periodic to register the views on: no marker atoms (atoms of "
+            f"non-hexagonal rings, or with other than three bonds, away from the field "
+            f"edge) line up between the views ({int(m1.sum())} in view 1, "
+            f"{int(m2.sum())} in view 2). A pristine lattice repeats itself, so the "
+            f"shift between the views is undetermined: pass guess=(matrix, shift), or "
+            f"check that both views show the same area.")
 
-        # registration looks at every atom inside the fields, masked or not:
-        # the ones next to a mask (excluded from the model) are what makes
-        # contamination an anchor
-        def grow(M, t):
-            return _grow(p1, p2, net1, net2, reg1, reg2, M, t, tol_A, u, drift_A)
+    # registration looks at every atom inside the fields, masked or not:
+    # the ones next to a mask (excluded from the model) are what makes
+    # contamination an anchor
+    def grow(M, t):
+        return _grow(p1, p2, net1, net2, reg1, reg2, M, t, tol_A, u, drift_A)
 
-        def covered(M, t):
-            inv = np.linalg.inv(M)
-            return (covered_by(p2[reg2], p1 @ M.T + t) & reg1,
-                    covered_by(p1[reg1], (p2 - t) @ inv.T) & reg2)
+    def covered(M, t):
+        inv = np.linalg.inv(M)
+        return (covered_by(p2[reg2], p1 @ M.T + t) & reg1,
+                covered_by(p1[reg1], (p2 - t) @ inv.T) & reg2)
 
-        best, rival, ties = register_views(
-            cands, grow,
-            lambda c, pr: judge(c, pr, p1, p2, reg1, reg2, m1, m2, covered, in1, in2))
-        why = _periodic(best, ties)
-        if why:
-            raise IdentificationError(
-                f"the overlap of the two views looks periodic: {why} (marker atoms — of "
-                f"non-hexagonal rings, or with other than three bonds — {int(m1.sum())} in "
-                f"view 1, {int(m2.sum())} in view 2). A pristine lattice repeats itself, so "
-                f"the shift between the views is undetermined: pass guess=(matrix, shift), "
-                f"or check that both views show the same area.")
-        M0, t0 = best.matrix, best.shift
-        n_anchor = best.n_marker_agree
-        margin = float("inf") if rival is None else rival.score
-        ambiguous = bool(ties)
-        method = "marker atoms"
-        if ambiguous:
-            r = ties[0]
-            warnings.append(
-                f"identification ambiguous: another map (rotation {r.rotation_deg:.1f}°, "
-                f"shift {r.shift[0]:.1f}, {r.shift[1]:.1f} Å) fits as well within the scatter "
-                f"({r.score:+.0f} atoms wrong; a periodic boundary, or a symmetric defect). "
-                f"The smaller rotation and the larger overlap were taken; check the pairs.")
+    best, rival, ties = register_views(
+        cands, grow, lambda c, pr: judge(c, pr, p1, p2, reg1, reg2, m1, m2, covered, in1, in2))
+    why = _periodic(best, ties)
+    if why:
+        raise IdentificationError(
+            f"the overlap of the two views looks periodic: {why} (marker atoms — of "
+            f"non-hexagonal rings, or with other than three bonds — {int(m1.sum())} in "
+            f"view 1, {int(m2.sum())} in view 2). A pristine lattice repeats itself, so "
+            f"the shift between the views is undetermined: pass guess=(matrix, shift), "
+            f"or check that both views show the same area.")
+    margin = float("inf") if rival is None else rival.score
+    if ties:
+        r = ties[0]
+        warnings.append(
+            f"identification ambiguous: another map (rotation {r.rotation_deg:.1f}°, "
+            f"shift {r.shift[0]:.1f}, {r.shift[1]:.1f} Å) fits as well within the scatter "
+            f"({r.score:+.0f} atoms wrong; a periodic boundary, or a symmetric defect). "
+            f"The smaller rotation and the larger overlap were taken; check the pairs.")
+    return best.matrix, best.shift, best.n_marker_agree, margin, bool(ties)
+
+
+def _pairs_on_map(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u, drift_A, nominal):
+    """The pairs grown along bonds from the map, the map refitted to them,
+    islands and holes filled, wrong topology and along-axis outliers dropped:
+    (pairs, matrix, shift, number rejected)."""
     pairs = _grow(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u, drift_A)
     if len(pairs) < 3:
         raise IdentificationError(
             f"only {len(pairs)} atoms could be identified in both views: the views may "
-            f"not overlap, or the nominal tilts ({tilt1_deg}°, {tilt2_deg}°) and axis "
-            f"({axis_deg}°) are far from the truth")
+            f"not overlap, or the nominal tilts ({nominal[0]}°, {nominal[1]}°) and axis "
+            f"({nominal[2]}°) are far from the truth")
     M, t = _affine(p1[pairs[:, 0]], p2[pairs[:, 1]])
     # second pass with the fitted map picks up islands cut off by masks
     pairs = _grow(p1, p2, net1, net2, el1, el2, M, t, tol_A, u, drift_A, pairs)
@@ -302,18 +394,12 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     if len(pairs) < 3:
         raise IdentificationError("no consistent identification between the views")
     M, t = _affine(p1[pairs[:, 0]], p2[pairs[:, 1]])
-    along_rms = float(np.sqrt(np.mean(_along_axis(p1[pairs[:, 0]], p2[pairs[:, 1]], M, t,
-                                                  u) ** 2)))
-    S, _ = _similarity(p1[pairs[:, 0]] @ C.T, p2[pairs[:, 1]])
-    rot = float(np.degrees(np.arctan2(S[1, 0], S[0, 0])))
-    scale = float(np.sqrt(abs(np.linalg.det(S))))
-    if not scale_range[0] <= scale <= scale_range[1]:
-        raise IdentificationError(
-            f"the best map between the views magnifies view 2 by {scale:.3f}, outside the "
-            f"searched {scale_range[0]}–{scale_range[1]}: the pixel sizes of the two views are "
-            f"probably inconsistent (check --pixel-size2), or the views do not overlap")
+    return pairs, M, t, n_rej
 
-    # eligible atoms that should have a partner: mapped into the other's eligible hull
+
+def _coverage(p1, p2, el1, el2, M, t, pairs):
+    """The fraction of the eligible atoms mapped into the other view's eligible
+    hull that are paired, and those unpaired in each view."""
     in2 = covered_by(p2[el2], p1 @ M.T + t) & el1
     inv = np.linalg.inv(M)
     in1 = covered_by(p1[el1], (p2 - t) @ inv.T) & el2
@@ -321,19 +407,8 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     m1[pairs[:, 0]] = True
     m2 = np.zeros(len(p2), bool)
     m2[pairs[:, 1]] = True
-    n_expected = max(int(in2.sum()), 1)
-    frac = float(np.sum(m1 & in2) / n_expected)
-    if frac < 0.8:
-        warnings.append(f"only {frac:.0%} of the atoms in the overlap were identified")
-    return Identification(
-        pairs=pairs, matrix=M, shift_A=t, rotation_deg=rot, scale=scale,
-        matched_fraction=frac, unmatched1=np.nonzero(in2 & ~m1)[0],
-        unmatched2=np.nonzero(in1 & ~m2)[0], n_anchors=n_anchor, anchor_margin=margin,
-        ambiguous=ambiguous, method=method, n_rejected=n_rej, warnings=warnings,
-        params=dict(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg, axis_deg=axis_deg,
-                    tol_A=tol_A, seed=seed, scale_range=list(scale_range), drift_A=drift_A,
-                    along_axis_rms_A=along_rms,
-                    guess=None if guess is None else "given"))
+    frac = float(np.sum(m1 & in2) / max(int(in2.sum()), 1))
+    return frac, np.nonzero(in2 & ~m1)[0], np.nonzero(in1 & ~m2)[0]
 
 
 def _periodic(best, ties, min_agree=4):

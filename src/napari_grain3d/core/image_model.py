@@ -37,15 +37,53 @@ __all__ = ["ImageModel", "global_images", "gauss_newton_weights", "GaussNewtonSy
 N_PROBE = len(PROBE_PARAM_KEYS)
 PCG_RTOL = 1e-2                 # relative residual of each Gauss–Newton step's CG solve
 
-# The conjugate-gradient products use each footprint out to this radius only:
-# beyond it lie 0.1 % of the position derivatives' energy, so the solve's
-# curvature is as good while each product touches a third of the pixels.
-# The gradient, the loss and every accepted step use the whole footprint.
+#: The conjugate-gradient products use each footprint out to this radius (Å) only:
+#: beyond it lie 0.1 % of the position derivatives' energy, so the solve's
+#: curvature is as good while each product touches a third of the pixels.
+#: The gradient, the loss and every accepted step use the whole footprint.
 HESSIAN_RADIUS_A = 1.75
 
 
 class ImageModel:
-    """Data, noise model and the image model for one view, in pixel units."""
+    """Data, noise model and the image model for one view, in pixel units.
+
+    Parameters
+    ----------
+    view : View
+        The image, its pixel size and mask.
+    settings : FitSettings
+        Its ``noise`` (``"poisson"``, ``"gaussian"`` or ``"auto"``),
+        ``high_pass_A``, ``probe`` (whose C30 is held), ``radius_A`` and
+        ``oversample`` are used.
+
+    Attributes
+    ----------
+    view : View
+        The view.
+    s : FitSettings
+        The settings.
+    P : float
+        The pixel size in Å.
+    valid : (rows, cols) bool ndarray
+        The pixels fitted.
+    data : (rows, cols) ndarray
+        The image (high-passed if ``settings.high_pass_A``), 0 at invalid
+        pixels.
+    noise : {"poisson", "gaussian"}
+        The noise model (``"auto"`` resolved from the image).
+    poisson : bool
+        ``noise == "poisson"``: the loss is the Poisson deviance, else the
+        sum of squares.
+    n_valid : int
+        Number of valid pixels.
+    C30 : float
+        The spherical aberration held fixed, Å.
+
+    Raises
+    ------
+    ValueError
+        For Poisson noise on a high-passed image or on negative counts.
+    """
 
     def __init__(self, view: View, settings):
         self.view = view
@@ -75,13 +113,53 @@ class ImageModel:
 
     # probe parameter vector ↔ ProbeParams
     def probe_vector(self, probe: ProbeParams) -> np.ndarray:
+        """The probe's fitted parameters as a vector.
+
+        Parameters
+        ----------
+        probe : ProbeParams
+            The probe.
+
+        Returns
+        -------
+        (8,) ndarray
+            The Cartesian aberrations (Å) and ``source_sigma_A``, in the order
+            of ``PROBE_PARAM_KEYS``.
+        """
         return np.r_[probe.aberrations.to_vector(), probe.source_sigma_A]
 
     def probe_from(self, v) -> ProbeParams:
+        """The probe of a parameter vector (the inverse of :meth:`probe_vector`).
+
+        Parameters
+        ----------
+        v : (8,) array_like
+            Cartesian aberrations (Å) and source size (Å, clipped at 0).
+
+        Returns
+        -------
+        ProbeParams
+            The settings' probe with these aberrations (C30 held) and source
+            size.
+        """
         return replace(self.s.probe, aberrations=Aberrations.from_vector(v[:7], self.C30),
                        source_sigma_A=float(max(v[7], 0.0)))
 
     def table(self, v, derivatives=False) -> FootprintTable:
+        """The footprint table of a probe parameter vector (the last one cached).
+
+        Parameters
+        ----------
+        v : (8,) array_like
+            The probe parameters (:meth:`probe_vector`).
+        derivatives : bool, optional
+            Also the derivatives with respect to the probe parameters.
+
+        Returns
+        -------
+        FootprintTable
+            The table at this view's pixel size.
+        """
         key = (tuple(np.round(v, 12)), derivatives)
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1]
@@ -93,9 +171,43 @@ class ImageModel:
         return t
 
     def model(self, pos, amp, bg, table):
+        """The model image ``bg + Σ amp_j T(r − pos_j)``.
+
+        Parameters
+        ----------
+        pos : (N, 2) ndarray
+            Atom positions ``(col, row)`` in pixels.
+        amp : (N,) ndarray
+            Integrated intensities.
+        bg : float
+            Background.
+        table : FootprintTable
+            The footprint.
+
+        Returns
+        -------
+        (rows, cols) ndarray
+            The model image.
+        """
         return render(self.data.shape, pos, amp, table, bg)
 
     def loss(self, model, grad=False):
+        """The loss of a model image over the valid pixels.
+
+        Parameters
+        ----------
+        model : (rows, cols) ndarray
+            The model image.
+        grad : bool, optional
+            Also return the gradient with respect to the model image.
+
+        Returns
+        -------
+        float or tuple of (float, ndarray)
+            The Poisson deviance ``2 Σ [d log(d/m) − (d − m)]`` or the sum of
+            squares ``Σ (m − d)²``; with ``grad`` also its (rows, cols)
+            gradient per pixel (0 at invalid pixels).
+        """
         d, v = self.data, self.valid
         if self.poisson:
             m = np.maximum(model, 1e-9)
@@ -113,7 +225,24 @@ class ImageModel:
         return (L, 2.0 * r) if grad else L
 
     def inv_var(self, model, pos=None, amp=None):
-        """Inverse noise variance per pixel (0 where masked)."""
+        """Inverse noise variance per pixel (0 where masked).
+
+        Parameters
+        ----------
+        model : (rows, cols) ndarray
+            The model image (the Poisson variance).
+        pos : (N, 2) ndarray, optional
+            The atoms, counted as 3 parameters each in the Gaussian variance's
+            degrees of freedom.
+        amp : (N,) ndarray, optional
+            Not used.
+
+        Returns
+        -------
+        (rows, cols) ndarray
+            ``1 / model`` for Poisson noise, else one over the residual
+            variance (sum of squares over the degrees of freedom).
+        """
         if self.poisson:
             return np.where(self.valid, 1.0 / np.maximum(model, 1e-6), 0.0)
         r = np.where(self.valid, model - self.data, 0.0)
@@ -124,7 +253,31 @@ class ImageModel:
 
 def global_images(prob, pos, amp, table, free_probe, per_atom, Zg):
     """Image derivatives w.r.t. the global parameters: background, the free
-    probe parameters and (without per-atom intensities) the scale."""
+    probe parameters and (without per-atom intensities) the scale.
+
+    Parameters
+    ----------
+    prob : ImageModel
+        The view.
+    pos : (N, 2) ndarray
+        Atom positions ``(col, row)`` in pixels.
+    amp : (N,) ndarray
+        Integrated intensities.
+    table : FootprintTable
+        The footprint, with probe derivatives if any probe parameter is free.
+    free_probe : (8,) bool ndarray or None
+        Which probe parameters (``PROBE_PARAM_KEYS``) are free.
+    per_atom : bool
+        Per-atom intensities (then there is no scale).
+    Zg : (N,) ndarray
+        ``Z**γ`` of each atom, the image of a unit scale.
+
+    Returns
+    -------
+    (ng, rows, cols) ndarray
+        The background's image (the valid pixels), one per free probe
+        parameter, and the scale's.
+    """
     G = [prob.valid.astype(float)]
     if free_probe is not None and free_probe.any():
         dT = table.probe_derivative_tables()
@@ -135,7 +288,20 @@ def global_images(prob, pos, amp, table, free_probe, per_atom, Zg):
 
 
 def gauss_newton_weights(prob, model):
-    """Gauss–Newton (Fisher-scoring) curvature of the per-pixel loss."""
+    """Gauss–Newton (Fisher-scoring) curvature of the per-pixel loss.
+
+    Parameters
+    ----------
+    prob : ImageModel
+        The view (its noise model and valid pixels).
+    model : (rows, cols) ndarray
+        The model image.
+
+    Returns
+    -------
+    (rows, cols) ndarray
+        ``2 / model`` (Poisson) or 2 (least squares) on valid pixels, else 0.
+    """
     if prob.poisson:
         return np.where(prob.valid, 2.0 / np.maximum(model, 1e-6), 0.0)
     return 2.0 * prob.valid
@@ -146,7 +312,35 @@ class GaussNewtonSystem:
     applied matrix-free (render the perturbation, weight it, gather it back),
     so atoms are coupled to each other and to the globals; the products use
     the footprints out to ``hessian_radius_A`` (``None``: all of them, as the
-    Fisher information of the uncertainties needs)."""
+    Fisher information of the uncertainties needs).
+
+    The unknowns are ordered atoms first (``k`` per atom: column, row and,
+    with per-atom intensities, amplitude), then the ``ng`` globals.
+
+    Parameters
+    ----------
+    prob : ImageModel
+        The view.
+    pos : (N, 2) ndarray
+        Atom positions ``(col, row)`` in pixels.
+    amp : (N,) ndarray
+        Integrated intensities.
+    table : FootprintTable
+        The footprint.
+    G : (ng, rows, cols) ndarray
+        The globals' images (:func:`global_images`).
+    w : (rows, cols) ndarray
+        Per-pixel curvature (:func:`gauss_newton_weights`).
+    g : (rows, cols) ndarray
+        The loss's gradient with respect to the model image (zero for the
+        Fisher information).
+    per_atom : bool
+        Per-atom intensities are free (``k = 3``, else 2).
+    floor_scale : float, optional
+        Scale of the curvature floor given to parameters the data barely see.
+    hessian_radius_A : float or None, optional
+        Footprint radius (Å) of the matrix-free products; None for all of it.
+    """
 
     def __init__(self, prob, pos, amp, table, G, w, g, per_atom, floor_scale=1.0,
                  hessian_radius_A=HESSIAN_RADIUS_A):
@@ -195,7 +389,16 @@ class GaussNewtonSystem:
         self._patches = None
 
     def patches(self):
-        """Each atom's footprint and derivatives sampled once for this system."""
+        """Each atom's footprint and derivatives sampled once for this system.
+
+        Returns
+        -------
+        F : (N, 2Rh+2, 2Rh+2, 3) ndarray
+            Per atom ``(−amp ∂T/∂col, −amp ∂T/∂row, T)`` over the pixels
+            within ``hessian_radius_A``.
+        org : (N, 2) int ndarray
+            Each patch's top-left pixel ``(row, col)``.
+        """
         if self._patches is None:
             R = Rh = self.table.radius
             if self.hessian_radius_A is not None:
@@ -207,7 +410,20 @@ class GaussNewtonSystem:
         return self._patches
 
     def matvec(self, v, lam):
-        """``(JᵀWJ + λD + floor) v`` for one vector (n,) or several (m, n)."""
+        """``(JᵀWJ + λD + floor) v`` for one vector (n,) or several (m, n).
+
+        Parameters
+        ----------
+        v : (n,) or (m, n) ndarray
+            The vector(s), ordered (atoms, globals).
+        lam : float
+            The damping λ.
+
+        Returns
+        -------
+        ndarray
+            The product, of the shape of ``v``.
+        """
         V = np.atleast_2d(v)
         m = len(V)
         N, k = self.N, self.k
@@ -228,7 +444,18 @@ class GaussNewtonSystem:
         return out if np.ndim(v) == 2 else out[0]
 
     def preconditioner(self, lam):
-        """Exact inverse of the system with the atom–atom coupling dropped."""
+        """Exact inverse of the system with the atom–atom coupling dropped.
+
+        Parameters
+        ----------
+        lam : float
+            The damping λ.
+
+        Returns
+        -------
+        callable
+            ``apply(r)`` for (n,) or (m, n) vectors (:func:`schur_preconditioner`).
+        """
         N, k = self.N, self.k
         dg = self.diag[:N * k].reshape(N, k)
         fa = self.floor[:N * k].reshape(N, k)
@@ -237,17 +464,50 @@ class GaussNewtonSystem:
         return schur_preconditioner(Haa, self.H_ga, Hgg)
 
     def solve(self, lam, maxiter=30, rtol=None):
-        """The damped GN step by preconditioned conjugate gradients."""
+        """The damped GN step by preconditioned conjugate gradients.
+
+        Parameters
+        ----------
+        lam : float
+            The damping λ.
+        maxiter : int, optional
+            Conjugate-gradient iterations at most.
+        rtol : float, optional
+            Relative residual at which to stop (default ``PCG_RTOL``).
+
+        Returns
+        -------
+        (n,) ndarray
+            The step δ, ordered (atoms, globals).
+        """
         rtol = PCG_RTOL if rtol is None else rtol
         return solve_pcg(lambda v: self.matvec(v, lam), self.preconditioner(lam), -self.grad,
                          maxiter, rtol)
 
     def atom_matvec(self, va):
-        """``H_aa · v`` (atoms only, no damping) for (m, N·k) vectors."""
+        """``H_aa · v`` (atoms only, no damping) for (m, N·k) vectors.
+
+        Parameters
+        ----------
+        va : (m, N·k) ndarray
+            The atoms' part of m vectors.
+
+        Returns
+        -------
+        (m, N·k) ndarray
+            The atom–atom block times ``va`` (with the curvature floor).
+        """
         v = np.concatenate([va, np.zeros((len(va), self.ng))], axis=1)
         return self.matvec(v, 0.0)[:, :self.N * self.k]
 
     def atom_preconditioner(self):
+        """Inverse of the per-atom blocks of ``H_aa`` (atom–atom coupling dropped).
+
+        Returns
+        -------
+        callable
+            ``apply(r)`` for (m, N·k) vectors.
+        """
         k, N = self.k, self.N
         fa = self.floor[:N * k].reshape(N, k)
         eps = 1e-12 * float(self.diag.max()) + 1e-300
@@ -259,8 +519,22 @@ def schur_preconditioner(H_aa, H_ga, H_gg):
     """Inverse of a block system with per-atom blocks ``H_aa`` (N, k, k), dense
     globals ``H_gg`` (g, g) and their coupling ``H_ga`` (N, g, k), the
     atom–atom coupling dropped: joined exactly by the globals' Schur
-    complement.  Returns ``apply(r)`` for (n,) or (m, n) vectors ordered
-    (atoms, globals)."""
+    complement.
+
+    Parameters
+    ----------
+    H_aa : (N, k, k) ndarray
+        The per-atom blocks.
+    H_ga : (N, g, k) ndarray
+        The globals' coupling to each atom.
+    H_gg : (g, g) ndarray
+        The globals' block.
+
+    Returns
+    -------
+    callable
+        ``apply(r)`` for (n,) or (m, n) vectors ordered (atoms, globals).
+    """
     N, k = H_aa.shape[0], H_aa.shape[-1]
     inv_aa = np.linalg.inv(H_aa) if N else np.zeros((0, k, k))
     Y = np.einsum("nij,ngj->nig", inv_aa, H_ga)            # H_aa⁻¹ H_ag, (N, k, g)
@@ -280,7 +554,27 @@ def schur_preconditioner(H_aa, H_ga, H_gg):
 def solve_pcg(matvec, M, b, maxiter, rtol):
     """Preconditioned conjugate gradients for ``A x = b`` (A symmetric
     positive definite); ``b`` may hold several right-hand sides (m, n),
-    solved in lockstep so each operator application serves all of them."""
+    solved in lockstep so each operator application serves all of them.
+
+    Parameters
+    ----------
+    matvec : callable
+        ``A`` applied to (m, n) vectors.
+    M : callable
+        The preconditioner (≈ ``A⁻¹``) applied to (m, n) vectors.
+    b : (n,) or (m, n) ndarray
+        The right-hand side(s).
+    maxiter : int
+        Iterations at most.
+    rtol : float
+        A right-hand side is done when its residual's ``M``-norm falls below
+        ``rtol`` times that of ``b``.
+
+    Returns
+    -------
+    ndarray
+        The solution(s) ``x``, of the shape of ``b``.
+    """
     B = np.atleast_2d(b)
     X = M(B)
     Rr = B - matvec(X)
@@ -310,10 +604,29 @@ COMMON_BORDER_A = 0.5     # the common offset is that of the atoms this far insi
 
 
 def fisher_uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
-    """Cramér–Rao standard deviations: per atom (col, row), of the probe params,
-    and (with the probe free) the 2×2 covariance (Å²) of the common offset of
-    the atoms inside the field (``COMMON_BORDER_A`` in from its edge), which is
-    part of each atom's uncertainty (None with the probe known)."""
+    """Cramér–Rao standard deviations of the atoms, the probe and their common offset.
+
+    Parameters
+    ----------
+    prob : ImageModel
+        The view.
+    pos, amp : ndarray
+        (N, 2) atom positions ``(col, row)`` in pixels, (N,) intensities.
+    bg : float
+        Background.
+    pvec : (8,) ndarray
+        The probe parameters (:meth:`ImageModel.probe_vector`).
+    with_probe : bool
+        The probe parameters and background are unknowns too.
+    r_local_A : float, optional
+        Atoms within this distance (Å) are coupled in the per-atom Fisher blocks.
+
+    Returns
+    -------
+    tuple
+        ``(sigma, probe_sigma, common)``: (N, 2) sd of each atom's (x, y) in Å; the
+        background's and probe parameters' sd (dict, ``{}`` with the probe known);
+        the 2×2 covariance (Å²) of the field's atoms' common offset (None, probe known)."""
     table = prob.table(pvec, derivatives=True)
     pos = np.ascontiguousarray(pos, float)
     amp = np.ascontiguousarray(amp, float)

@@ -97,7 +97,7 @@ def to_angstrom(value, unit) -> float:
 class Calibration:
     """The pixel size an image file (or a napari layer) carries.
 
-    Attributes
+    Parameters
     ----------
     pixel_size_A : float
         Å per pixel.
@@ -116,11 +116,23 @@ class Calibration:
     source: str
 
     def to_dict(self) -> dict:
-        """A JSON-ready dict (the attribute names as keys)."""
+        """The calibration as plain data.
+
+        Returns
+        -------
+        dict
+            JSON-ready, the attribute names as keys.
+        """
         return asdict(self)
 
     def describe(self) -> str:
-        """One line: ``'0.117 Å (0.0117 nm per pixel, rosettasciio axes (hspy))'``."""
+        """The calibration in one line, for messages.
+
+        Returns
+        -------
+        str
+            E.g. ``'0.117 Å (0.0117 nm per pixel, rosettasciio axes (hspy))'``.
+        """
         return (f"{self.pixel_size_A:.6g} Å ({self.value_in_file:.6g} {self.unit_in_file} "
                 f"per pixel, {self.source})")
 
@@ -135,7 +147,7 @@ def calibration_from_axes(axes, source: str = "rosettasciio axes") -> Calibratio
         stores them in ``layer.metadata['axes']``): each with ``'scale'``,
         ``'units'`` and optionally ``'navigate'``, in the order of the data's
         dimensions.
-    source : str
+    source : str, optional
         Recorded in :attr:`Calibration.source`.
 
     Returns
@@ -255,9 +267,11 @@ def read_image_calibrated(path) -> tuple[np.ndarray, Calibration | None]:
 
     Returns
     -------
-    (image, calibration)
-        ``calibration`` is a :class:`Calibration` or None when the file has
-        none (a ``.npy``, a TIFF without length units, axes in pixels).
+    image : ndarray
+        The pixel data as stored.
+    calibration : Calibration or None
+        None when the file has none (a ``.npy``, a TIFF without length
+        units, axes in pixels).
 
     Raises
     ------
@@ -327,12 +341,39 @@ def _quiet_logger(name):
 
 def read_image(path) -> np.ndarray:
     """Read a 2D image from ``.npy``, TIFF, or (with rosettasciio) microscope
-    formats; see :func:`read_image_calibrated` for its pixel size too."""
+    formats; see :func:`read_image_calibrated` for its pixel size too.
+
+    Parameters
+    ----------
+    path : str or Path
+        The image file.
+
+    Returns
+    -------
+    ndarray
+        The pixel data.
+
+    Raises
+    ------
+    FileNotFoundError, ValueError
+        As :func:`read_image_calibrated`.
+    """
     return read_image_calibrated(path)[0]
 
 
 def read_calibration(path) -> Calibration | None:
-    """The pixel size an image file carries (see :func:`read_image_calibrated`)."""
+    """The pixel size an image file carries (see :func:`read_image_calibrated`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The image file.
+
+    Returns
+    -------
+    Calibration or None
+        None when the file carries no length calibration.
+    """
     return read_image_calibrated(path)[1]
 
 
@@ -346,19 +387,22 @@ def resolve_pixel_size(given_A, calibration: Calibration | None, name: str = "im
         The pixel size given (Å), or None.
     calibration : Calibration or None
         The file's (from :func:`read_image_calibrated`).
-    name : str
+    name : str, optional
         The image's name, for messages.
-    option : str
+    option : str, optional
         How the user gives it, for messages (``'--pixel-size'``).
-    tolerance : float
+    tolerance : float, optional
         Relative disagreement above which a warning is given (1 %).
 
     Returns
     -------
-    (pixel_size_A, record, messages)
-        The given one when given (else the file's); ``record`` says which
-        (``from``: ``'given'`` or ``'file'``) with both values and their
-        disagreement; ``messages`` are lines for the user (a disagreement).
+    pixel_size_A : float
+        The given one when given, else the file's.
+    record : dict
+        Which (``from``: ``'given'`` or ``'file'``), with both values and
+        their disagreement.
+    messages : list of str
+        Lines for the user (the file's value used, a disagreement).
 
     Raises
     ------
@@ -393,7 +437,25 @@ def resolve_pixel_size(given_A, calibration: Calibration | None, name: str = "im
 
 
 def read_mask(path, shape) -> np.ndarray:
-    """Read a mask (``.npy`` or TIFF; true/non-zero = excluded) of the given shape."""
+    """Read a mask (``.npy`` or TIFF; true/non-zero = excluded) of the given shape.
+
+    Parameters
+    ----------
+    path : str or Path
+        The mask file.
+    shape : tuple of int
+        ``(rows, cols)`` of the image it masks.
+
+    Returns
+    -------
+    (rows, cols) bool ndarray
+        True for excluded pixels.
+
+    Raises
+    ------
+    ValueError
+        If the mask's shape is not ``shape``.
+    """
     m = read_image(path)
     if m.shape != tuple(shape):
         raise ValueError(f"mask {path} has shape {m.shape}, the image {tuple(shape)}: "
@@ -402,9 +464,21 @@ def read_mask(path, shape) -> np.ndarray:
 
 
 def mask_argument(value, shape):
-    """A mask as the CLI and batch tables give it: ``"auto"`` (suggest one from
-    the image), ``"none"``/empty/None (mask nothing), or a mask file of the
-    image's shape (read, true = excluded)."""
+    """A mask as the CLI and batch tables give it.
+
+    Parameters
+    ----------
+    value : str, Path or None
+        ``"auto"`` (suggest one from the image), ``"none"``/empty/None (mask
+        nothing), or a mask file of the image's shape.
+    shape : tuple of int
+        ``(rows, cols)`` of the image.
+
+    Returns
+    -------
+    str or (rows, cols) bool ndarray
+        ``"auto"``, ``"none"``, or the mask read (true = excluded).
+    """
     if value is None or (isinstance(value, str) and value.strip().lower() in ("", "none")):
         return "none"
     if isinstance(value, str) and value.strip().lower() == "auto":
@@ -414,10 +488,19 @@ def mask_argument(value, shape):
 
 @dataclass
 class ViewFile:
-    """One view read from its file: the :class:`View`, whether its
-    contamination mask is to be suggested (``auto_mask``), where its pixel
-    size came from (:func:`resolve_pixel_size`'s record) and the messages for
-    the user."""
+    """One view read from its file (made by :func:`load_view_file`).
+
+    Parameters
+    ----------
+    view : View
+        The image, pixel size, mask and tilt.
+    auto_mask : bool
+        Whether its contamination mask is to be suggested.
+    pixel_size : dict
+        Where its pixel size came from (:func:`resolve_pixel_size`'s record).
+    messages : list of str
+        The messages for the user.
+    """
 
     view: object
     auto_mask: bool
@@ -432,14 +515,27 @@ def load_view_file(path, pixel_size=None, *, tilt_deg: float = 0.0, mask="auto",
 
     Parameters
     ----------
-    path : image file (.npy, TIFF, or any format rosettasciio reads).
-    pixel_size : Å per pixel, or None to take the file's calibration.
-    tilt_deg : the view's nominal sample tilt (degrees).
-    mask : ``"auto"``, ``"none"`` or a mask file (see :func:`mask_argument`).
-    name : the view's name (messages, the View).
-    option : how the user gives the pixel size, for messages.
-    say : optional callable receiving the messages (a list of lines) as soon
-        as the pixel size is settled, before the mask is read.
+    path : str or Path
+        Image file (.npy, TIFF, or any format rosettasciio reads).
+    pixel_size : float, optional
+        Å per pixel, or None to take the file's calibration.
+    tilt_deg : float, optional
+        The view's nominal sample tilt (degrees).
+    mask : str or Path, optional
+        ``"auto"``, ``"none"`` or a mask file (see :func:`mask_argument`).
+    name : str, optional
+        The view's name (messages, the View); default the file's name.
+    option : str, optional
+        How the user gives the pixel size, for messages.
+    say : callable, optional
+        Receives the messages (a list of lines) as soon as the pixel size is
+        settled, before the mask is read.
+
+    Returns
+    -------
+    ViewFile
+        The view (a mask file applied; ``auto_mask`` set for ``"auto"``),
+        the pixel size's record and the messages.
 
     Raises
     ------
@@ -462,8 +558,22 @@ def load_view_file(path, pixel_size=None, *, tilt_deg: float = 0.0, mask="auto",
 def pixel_size_record(chosen: dict, prep_record: dict | None) -> dict:
     """Where a view's pixel size came from, for ``fit.json`` / ``report.json``:
     the given one, the file's (unit and value), the lattice's, and the one
-    used.  ``chosen`` is :func:`resolve_pixel_size`'s record, ``prep_record``
-    :func:`~napari_grain3d.core.preparation.prepare_view`'s."""
+    used.
+
+    Parameters
+    ----------
+    chosen : dict
+        :func:`resolve_pixel_size`'s record.
+    prep_record : dict or None
+        :func:`~napari_grain3d.core.preparation.prepare_view`'s record.
+
+    Returns
+    -------
+    dict
+        ``used_A`` and where it is ``from`` (``'given'``, ``'file'`` or
+        ``'lattice'``), ``given_A``, ``file``, the nominal one, and the
+        lattice's measurement (Å) if it succeeded.
+    """
     ps = (prep_record or {}).get("pixel_size", {})
     lat = ps.get("lattice") or {}
     used_from = ps.get("from", chosen["from"])
@@ -478,13 +588,29 @@ def pixel_size_record(chosen: dict, prep_record: dict | None) -> dict:
 
 
 def atomic_write_text(path, text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` via a temporary file and an atomic rename."""
+    """Write ``text`` (UTF-8) to ``path`` via a temporary file and an atomic rename.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write.
+    text : str
+        Its content.
+    """
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def atomic_write_bytes(path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temporary file in the same folder and an
-    atomic rename, so readers see the old file or the new one, never a part."""
+    atomic rename, so readers see the old file or the new one, never a part.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write (its folder must exist).
+    data : bytes
+        Its content.
+    """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -503,7 +629,18 @@ def atomic_write_bytes(path, data: bytes) -> None:
 
 def jsonable(obj):
     """``obj`` with numpy arrays, scalars and tuples turned into JSON's lists,
-    numbers and strings (dict keys as strings), recursively."""
+    numbers and strings (dict keys as strings), recursively.
+
+    Parameters
+    ----------
+    obj : object
+        A dict, list, tuple, array, number or anything else (kept as is).
+
+    Returns
+    -------
+    object
+        The converted value; non-finite floats become None.
+    """
     if isinstance(obj, dict):
         return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -560,7 +697,22 @@ def fit_json_dict(model: Model2D) -> dict:
 
 def write_model2d(model: Model2D, outdir, extra: dict | None = None) -> dict:
     """Write ``atoms.csv`` and ``fit.json`` into ``outdir`` (created); each file
-    appears complete or not at all.  Returns the paths."""
+    appears complete or not at all.
+
+    Parameters
+    ----------
+    model : Model2D
+        The 2D fit.
+    outdir : str or Path
+        The output folder.
+    extra : dict, optional
+        Added to ``fit.json``.
+
+    Returns
+    -------
+    dict of str to Path
+        ``{"atoms": ..., "fit": ...}``, the paths written.
+    """
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     info = fit_json_dict(model)
@@ -576,14 +728,39 @@ def write_model2d(model: Model2D, outdir, extra: dict | None = None) -> dict:
 
 
 def read_atoms_csv(path) -> np.ndarray:
-    """(N, 2) ``(x, y)`` Å from an ``atoms.csv`` written by :func:`write_model2d`."""
+    """The atom positions of an ``atoms.csv`` written by :func:`write_model2d`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file.
+
+    Returns
+    -------
+    (N, 2) ndarray
+        ``(x, y)`` in Å.
+    """
     data = np.genfromtxt(path, delimiter=",", names=True)
     return np.c_[np.atleast_1d(data["x_A"]), np.atleast_1d(data["y_A"])]
 
 
 def extxyz_text(model3d, info: dict | None = None) -> str:
-    """The 3D model as extended XYZ (ASE): positions in Å in the sample frame,
-    per-atom ``sigma_xyz`` (Å) and the atom's index in each view's 2D model."""
+    """The 3D model as extended XYZ (ASE).
+
+    Parameters
+    ----------
+    model3d : Model3D
+        The 3D model.
+    info : dict, optional
+        Scalar entries (int, float, str) are added to the header.
+
+    Returns
+    -------
+    str
+        Positions in Å in the sample frame, per-atom ``sigma_xyz`` (Å) and
+        ``index_view<k>``, the atom's index in each view's 2D model; the
+        header holds the views' tilts and axes.
+    """
     from ase import Atoms
     from ase.io import write
 
@@ -608,16 +785,40 @@ def extxyz_text(model3d, info: dict | None = None) -> str:
 def pixel_size_calibration(rec, view_files) -> dict:
     """Per view, where the pixel size of a reconstruction came from
     (:func:`pixel_size_record`), for ``report.json``'s
-    ``pixel_size_calibration``; ``view_files`` are the :class:`ViewFile` s the
-    views were read from."""
+    ``pixel_size_calibration``.
+
+    Parameters
+    ----------
+    rec : Reconstruction
+        The reconstruction (its ``preparation`` records).
+    view_files : sequence of ViewFile
+        The files the views were read from, view 1 first.
+
+    Returns
+    -------
+    dict
+        ``{"view1": record, "view2": record, ...}``.
+    """
     preps = {p.get("view"): p for p in rec.preparation}
     return {f"view{k}": pixel_size_record(vf.pixel_size, preps.get(k))
             for k, vf in enumerate(view_files, 1)}
 
 
 def mask_npy_bytes(mask, shape=None) -> bytes:
-    """A mask (true = excluded) as the bytes of a ``.npy`` file; ``None`` is
-    an all-false mask of ``shape``."""
+    """A mask (true = excluded) as the bytes of a ``.npy`` file.
+
+    Parameters
+    ----------
+    mask : array_like or None
+        The mask; None is an all-false mask of ``shape``.
+    shape : tuple of int, optional
+        ``(rows, cols)`` for a None mask (default an empty one).
+
+    Returns
+    -------
+    bytes
+        The ``.npy`` file's content (bool).
+    """
     buf = _io.BytesIO()
     m = np.zeros(shape if shape is not None else (0, 0), bool) if mask is None else mask
     np.save(buf, np.asarray(m, bool))
@@ -628,8 +829,20 @@ def reconstruction_files(rec, extra: dict | None = None) -> dict:
     """The files of a reconstruction's output folder, formatted and not yet
     written: ``{key: (file name, bytes)}`` for ``model.extxyz``,
     ``atoms_view1.csv``, ``atoms_view2.csv`` (…, one per view), ``report.json``
-    and the masks used (``mask_view1.npy``, ``mask_view2.npy``, …).  ``extra``
-    (a dict) is added to ``report.json``."""
+    and the masks used (``mask_view1.npy``, ``mask_view2.npy``, …).
+
+    Parameters
+    ----------
+    rec : Reconstruction
+        The reconstruction.
+    extra : dict, optional
+        Added to ``report.json``.
+
+    Returns
+    -------
+    dict
+        ``{key: (file name, bytes)}``, ready for :func:`write_files`.
+    """
     from .pipeline import report_dict
 
     m = rec.model
@@ -651,8 +864,20 @@ def reconstruction_files(rec, extra: dict | None = None) -> dict:
 
 
 def write_files(outdir, files: dict) -> dict:
-    """Write ``{key: (file name, bytes)}`` into ``outdir`` (created), each file
-    replaced atomically; returns ``{key: path}``."""
+    """Write files into ``outdir`` (created), each replaced atomically.
+
+    Parameters
+    ----------
+    outdir : str or Path
+        The output folder.
+    files : dict
+        ``{key: (file name, bytes)}`` (e.g. :func:`reconstruction_files`).
+
+    Returns
+    -------
+    dict of str to Path
+        ``{key: path}`` of each file written.
+    """
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {}
@@ -665,13 +890,42 @@ def write_files(outdir, files: dict) -> dict:
 def write_reconstruction(rec, outdir, extra: dict | None = None) -> dict:
     """Write ``model.extxyz``, ``atoms_view1.csv``, ``atoms_view2.csv`` (…, one
     per view), ``report.json`` and the masks used into ``outdir``; everything is
-    formatted first, then each file replaced atomically.  ``extra`` (a dict) is
-    added to ``report.json``.  Returns the paths."""
+    formatted first, then each file replaced atomically.
+
+    Parameters
+    ----------
+    rec : Reconstruction
+        The reconstruction.
+    outdir : str or Path
+        The output folder (created).
+    extra : dict, optional
+        Added to ``report.json``.
+
+    Returns
+    -------
+    dict of str to Path
+        The paths written, by key (see :func:`reconstruction_files`).
+    """
     return write_files(outdir, reconstruction_files(rec, extra))
 
 
 def read_model3d(path):
-    """``(positions (N, 3) Å, sigma (N, 3) Å or None, info dict)`` from an extxyz file."""
+    """Read a 3D model from an extended XYZ file (as :func:`extxyz_text` writes).
+
+    Parameters
+    ----------
+    path : str or Path
+        The extxyz file.
+
+    Returns
+    -------
+    positions : (N, 3) ndarray
+        Atom positions in Å.
+    sigma : (N, 3) ndarray or None
+        ``sigma_xyz`` in Å, None if the file has none.
+    info : dict
+        The header's entries.
+    """
     from ase.io import read
 
     atoms = read(path, format="extxyz")

@@ -24,12 +24,16 @@ __all__ = ["MAX_BOND_A", "Network", "bond_network", "network_from_bonds"]
 class Network:
     """Bonds and rings of an atom model.
 
-    Attributes
+    Parameters
     ----------
-    positions : (N, 2) or (N, 3) Å, the atoms the network was built on.
-    bonds : (M, 2) int, atom index pairs ``i < j``.
-    rings : list of int arrays, each ring's atoms in order around it.
-    params : the rules used.
+    positions : (N, 2) or (N, 3) ndarray
+        The atoms the network was built on, in Å.
+    bonds : (M, 2) int ndarray
+        Atom index pairs ``i < j``.
+    rings : list of int ndarray, optional
+        Each ring's atoms in order around it.
+    params : dict, optional
+        The rules used.
     """
 
     positions: np.ndarray
@@ -39,6 +43,7 @@ class Network:
 
     @property
     def n_atoms(self) -> int:
+        """Number of atoms."""
         return len(self.positions)
 
     @property
@@ -68,12 +73,24 @@ class Network:
         return out
 
     def atom_ring_sizes(self) -> list:
-        """For each atom, the sorted sizes of its rings (a tuple)."""
+        """For each atom, the sorted sizes of its rings.
+
+        Returns
+        -------
+        list of tuple of int
+            One tuple per atom (empty for an atom in no ring).
+        """
         sizes = self.ring_sizes
         return [tuple(sorted(sizes[r])) for r in self.atom_rings]
 
     def non_hexagonal(self) -> np.ndarray:
-        """(N,) bool: the atom belongs to at least one ring that is not a hexagon."""
+        """Atoms that belong to at least one ring that is not a hexagon.
+
+        Returns
+        -------
+        (N,) bool ndarray
+            True for those atoms.
+        """
         bad = np.zeros(self.n_atoms, bool)
         for r in self.rings:
             if len(r) != 6:
@@ -81,7 +98,13 @@ class Network:
         return bad
 
     def neighbours(self) -> list:
-        """Adjacency lists."""
+        """Adjacency lists.
+
+        Returns
+        -------
+        list of list of int
+            For each atom, the indices of its bonded neighbours.
+        """
         adj = [[] for _ in range(self.n_atoms)]
         for i, j in self.bonds:
             adj[i].append(int(j))
@@ -89,8 +112,14 @@ class Network:
         return adj
 
     def to_networkx(self):
-        """An undirected :mod:`networkx` graph; node attributes ``pos`` (Å),
-        ``coordination`` and ``ring_sizes``; edge attribute ``length`` (Å)."""
+        """The network as a :mod:`networkx` graph.
+
+        Returns
+        -------
+        networkx.Graph
+            Undirected; node attributes ``pos`` (Å), ``coordination`` and
+            ``ring_sizes``; edge attribute ``length`` (Å).
+        """
         import networkx as nx
 
         g = nx.Graph()
@@ -105,12 +134,25 @@ class Network:
         return g
 
     def bond_vectors(self) -> np.ndarray:
-        """(M, 2, D) start and end position of each bond (for drawing)."""
+        """Start and end position of each bond (for drawing).
+
+        Returns
+        -------
+        (M, 2, D) ndarray
+            For each bond its two atoms' positions in Å (D = 2 or 3, as
+            :attr:`positions`).
+        """
         return np.stack([self.positions[self.bonds[:, 0]], self.positions[self.bonds[:, 1]]],
                         axis=1)
 
     def ring_size_counts(self) -> dict:
-        """``{ring size: count}``."""
+        """How many rings of each size.
+
+        Returns
+        -------
+        dict of int to int
+            ``{ring size: count}``.
+        """
         u, c = np.unique(self.ring_sizes, return_counts=True)
         return {int(a): int(b) for a, b in zip(u, c)}
 
@@ -130,15 +172,19 @@ def bond_network(positions, max_bond_A: float = MAX_BOND_A, max_neighbours: int 
 
     Parameters
     ----------
-    positions : (N, 2) or (N, 3) array of atom positions in Å.  Bonds and
-        rings are found in projection on (x, y).
-    max_bond_A : atoms closer than this are bond candidates (Å).
-    max_neighbours : at most this many bonds per atom.
-    max_ring : faces with more atoms than this are holes or the outside, not rings.
+    positions : (N, 2) or (N, 3) array_like
+        Atom positions in Å.  Bonds and rings are found in projection on (x, y).
+    max_bond_A : float, optional
+        Atoms closer than this (Å) are bond candidates.
+    max_neighbours : int, optional
+        At most this many bonds per atom.
+    max_ring : int, optional
+        Faces with more atoms than this are holes or the outside, not rings.
 
     Returns
     -------
     Network
+        The kept bonds, the rings and the rules used.
 
     Notes
     -----
@@ -200,9 +246,12 @@ def network_from_bonds(positions, bonds, max_ring: int = 12) -> Network:
 
     Parameters
     ----------
-    positions : (N, 2) or (N, 3) array of atom positions in Å.
-    bonds : (M, 2) int atom index pairs (e.g. a 3D model's, from view 1's network).
-    max_ring : faces with more atoms than this are holes or the outside, not rings.
+    positions : (N, 2) or (N, 3) array_like
+        Atom positions in Å.
+    bonds : (M, 2) int array_like
+        Atom index pairs (e.g. a 3D model's, from view 1's network).
+    max_ring : int, optional
+        Faces with more atoms than this are holes or the outside, not rings.
 
     Returns
     -------

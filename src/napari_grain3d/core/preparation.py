@@ -3,6 +3,22 @@
 said and recorded.
 
 Above the 2D fit (it starts from :class:`FitSettings`), below the pipeline.
+
+The anisotropy correction (``prepare_view(..., anisotropy="auto")``): when the
+lattice, beyond the tilt's foreshortening, is anisotropic by more than
+``ANISOTROPY_THRESHOLD`` and by more than 3 standard errors (scan distortion, a
+wrong tilt), the image (and mask) is resampled onto the grid where it is not,
+and everything after (pixel size, fit, outputs) is in that corrected frame,
+recorded in ``record["anisotropy"]`` (map back with
+:func:`napari_grain3d.core.prepare.to_original_pixels`).
+
+Why the anisotropy correction is off by default: on the 6 nm
+AICrystallographer image (5.8 % anisotropy) the correction does not raise the
+atoms found within 0.5 Å of AtomNet's (93.4 % uncorrected; 93.7 % against
+93.6 % when the resampled field was cropped to the given shape, 88.9 % with
+this whole-field grid), and on the 4 nm image (5.0 %) it gave 99.0 % against
+99.2 %.  A corrugated sheet also shows as anisotropy, which resampling would
+wrongly flatten.
 """
 
 from __future__ import annotations
@@ -53,13 +69,16 @@ def _raw_counts(image, valid) -> tuple[bool, str]:
 class Preparation:
     """A view made ready for its fit, and why it looks the way it does.
 
-    Attributes
+    Parameters
     ----------
-    view : the :class:`View` to fit (pixel size used, mask used).
-    settings : the :class:`FitSettings` to fit it with (``high_pass_A`` and
-        ``noise`` decided).
-    record : the decisions as plain JSON (``fit.json``'s ``"preparation"``).
-    messages : one line per decision, for the terminal.
+    view : View
+        The view to fit (pixel size used, mask used).
+    settings : FitSettings
+        The settings to fit it with (``high_pass_A`` and ``noise`` decided).
+    record : dict
+        The decisions as plain JSON (``fit.json``'s ``"preparation"``).
+    messages : list of str
+        One line per decision, for the terminal.
     """
 
     view: View
@@ -69,6 +88,7 @@ class Preparation:
 
     @property
     def mask(self):
+        """The mask used, ``view.mask``."""
         return self.view.mask
 
 
@@ -79,54 +99,79 @@ def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
 
     Parameters
     ----------
-    view : :class:`View` with the *nominal* pixel size, its tilt, and any
-        mask the user gave (kept).
-    settings : :class:`FitSettings` to start from (default: the defaults).
-    axis_deg : tilt axis of this view (degrees, +x toward +y), so that the
-        lattice measurement can undo the tilt's foreshortening.
-    pixel_size_from : ``"lattice"`` (default) uses the pixel size measured on
-        graphene's reciprocal lattice where the given one is more than 2 % off;
-        ``"given"`` keeps the given one (the lattice is still measured and
-        reported).
-    mask : ``"auto"`` (default) adds the suggested contamination mask to the
-        view's own mask; ``"none"`` uses only the view's own mask; a boolean
-        array replaces it (true = excluded).
-    anisotropy : ``"auto"``: when the lattice, beyond the tilt's
-        foreshortening, is anisotropic by more than ``ANISOTROPY_THRESHOLD``
-        and by more than 3 standard errors (scan distortion, a wrong tilt),
-        the image (and mask) is resampled onto the grid where it is not, and
-        everything after (pixel size, fit, outputs) is in that corrected frame,
-        recorded in ``record["anisotropy"]`` (map back with
-        :func:`to_original_pixels`).  ``"off"`` (default): measure, record and
-        warn only.  Off by default: on the 6 nm AICrystallographer image (5.8 %
-        anisotropy) the correction does not raise the atoms found within 0.5 Å
-        of AtomNet's (93.4 % uncorrected; 93.7 % against 93.6 % when the
-        resampled field was cropped to the given shape, 88.9 % with this
-        whole-field grid), and on the 4 nm image (5.0 %) it gave 99.0 %
-        against 99.2 %.  A corrugated sheet also shows as anisotropy, which
-        resampling would wrongly flatten.
-    background : ``"auto"`` (default): counts with no slow background are
-        fitted raw (Poisson); anything else (non-count intensities, offsets,
-        or a slow background) is fitted high-pass filtered at
-        ``AUTO_HIGH_PASS_A`` with the Gaussian noise model.  ``"none"`` fits
-        the raw image; a number is the high-pass width in Å.  An explicit
-        ``settings.high_pass_A`` wins over ``"auto"``.
+    view : View
+        With the *nominal* pixel size, its tilt, and any mask the user gave.
+    settings : FitSettings, optional
+        The settings to start from (default: the defaults).
+    axis_deg : float, optional
+        This view's tilt axis (degrees, +x toward +y), so that the lattice
+        measurement can undo the tilt's foreshortening.
+    pixel_size_from : {"lattice", "given"}, optional
+        ``"lattice"`` (default) uses the pixel size measured on graphene's
+        reciprocal lattice where the given one is more than 2 % off;
+        ``"given"`` keeps the given one (the lattice still measured).
+    mask : {"auto", "none"} or ndarray of bool, optional
+        ``"auto"`` (default) adds the suggested contamination mask to the
+        view's own; ``"none"`` uses only the view's own; a boolean array
+        replaces it (true = excluded).
+    background : {"auto", "none"} or float, optional
+        ``"auto"`` (default): counts with no slow background are fitted raw
+        (Poisson); anything else (non-count intensities, offsets, or a slow
+        background) high-pass filtered at ``AUTO_HIGH_PASS_A`` with the
+        Gaussian noise model.  ``"none"`` fits the raw image; a number is the
+        high-pass width in Å.  An explicit ``settings.high_pass_A`` wins.
+    anisotropy : {"off", "auto"}, optional
+        ``"off"`` (default) measures, records and warns only; ``"auto"``
+        resamples an anisotropic image (see the module's notes).
 
     Returns
     -------
     Preparation
+        The view and settings to fit, and the decisions taken.
     """
-
     if anisotropy not in ("auto", "off"):
         raise ValueError(f"anisotropy must be 'auto' or 'off', got {anisotropy!r}")
     if not isinstance(view, View):
         raise TypeError("prepare_view needs a View (image, nominal pixel size, tilt)")
     s = settings or FitSettings()
     msgs, rec = [], {}
-    name = view.name
-    P0 = view.pixel_size
+    name, P0 = view.name, view.pixel_size
     check_resolvable(view.shape, P0)
     # 1. contamination (with the nominal pixel size: a few % do not matter here)
+    used = _mask_decision(view, mask, rec, msgs)
+    # 2. pixel size from graphene's lattice, the tilt's foreshortening undone
+    cal = _lattice(view.image, P0, view.tilt_deg, axis_deg, used)
+    P, why = choose_pixel_size(cal, pixel_size_from)
+    rec["pixel_size"] = {"given_A": P0, "used_A": P, "from": why.split(" ")[0],
+                         "requested": pixel_size_from, "reason": why,
+                         "lattice": cal.to_dict()}
+    msgs += [f"{name}: pixel size {P:.5f} Å used, {P0:.5f} Å given: {why}",
+             f"{name}: {cal.message}"]
+    image, used0, rec["anisotropy"] = view.image, used, {"corrected": False,
+                                                          "requested": anisotropy}
+    if cal.ok and np.isfinite(cal.measured_compression):
+        image, used, P = _anisotropy(view, cal, used, P, axis_deg, anisotropy,
+                                     pixel_size_from, rec, msgs)
+    # 3. background and noise model
+    # counts or not: a property of the image as given (interpolation makes non-integers)
+    counts, why_not = _raw_counts(view.image, np.isfinite(view.image) & (
+        True if used0 is None else ~used0))
+    slow = slow_background(image, P, mask=used)
+    hp, why_bg = _background_decision(s, background, slow, counts, why_not)
+    noise = _noise_model(s.noise, hp, counts, name)
+    rec["background"] = {"high_pass_A": hp, "reason": why_bg, "counts": counts,
+                         "slow_background": slow, "requested": background}
+    rec["noise_model"] = noise
+    msgs.append(f"{name}: " + (f"high-pass {hp:g} Å" if hp else "no background filter")
+                + f" ({why_bg}); noise model {noise}")
+    out_view = View(image, P, mask=used, tilt_deg=view.tilt_deg, name=view.name)
+    return Preparation(out_view, replace(s, high_pass_A=hp, noise=noise), rec, msgs)
+
+
+def _mask_decision(view, mask, rec, msgs):
+    """The mask used: the view's own, with the suggested contamination added
+    (``"auto"``), alone (``"none"``), or one given; recorded and said."""
+    name, P0 = view.name, view.pixel_size
     user_mask = view.mask
     if isinstance(mask, str):
         if mask not in ("auto", "none"):
@@ -157,120 +202,112 @@ def prepare_view(view: View, settings=None, *, axis_deg: float = 0.0,
                    "n_user_masked_pixels": int(user_mask.sum()) if user_mask is not None else 0}
     msgs.append(f"{name}: mask {source}: {100 * frac:.1f} % of the image masked"
                 + (f" ({n_auto} px suggested as contamination)" if source == "auto" else ""))
-    # 2. pixel size from graphene's lattice, the tilt's foreshortening undone
-    try:
-        cal = measure_lattice(view.image, P0, view.tilt_deg, axis_deg, mask=used)
-    except ValueError as exc:
+    return used
 
-        cal = LatticeCalibration(given_pixel_size_A=P0, message=f"no lattice measured: {exc}")
-    P, why = choose_pixel_size(cal, pixel_size_from)
-    rec["pixel_size"] = {"given_A": P0, "used_A": P, "from": why.split(" ")[0],
-                         "requested": pixel_size_from, "reason": why,
-                         "lattice": cal.to_dict()}
-    msgs.append(f"{name}: pixel size {P:.5f} Å used, {P0:.5f} Å given: {why}")
-    msgs.append(f"{name}: {cal.message}")
-    image, used0 = view.image, used
-    rec["anisotropy"] = {"corrected": False, "requested": anisotropy}
-    if cal.ok and np.isfinite(cal.measured_compression):
-        expect = float(np.cos(np.radians(view.tilt_deg)))
-        rec["pixel_size"]["expected_compression"] = expect
-        T = anisotropy_transform(cal.metric_px, view.tilt_deg, axis_deg)
-        tl = np.linalg.eigvalsh(T)
-        aniso = float(1 - tl[0] / tl[1])
-        sig = float(cal.compression_uncertainty)
-        big = aniso > ANISOTROPY_THRESHOLD and not aniso <= 3 * sig
-        txt = (f"the lattice looks compressed to {cal.measured_compression:.3f} "
-               f"across {(cal.measured_compression_axis_deg + 90) % 180:.0f}° where a "
-               f"{view.tilt_deg:g}° tilt gives {expect:.3f} (anisotropy {100 * aniso:.1f} ± "
-               f"{100 * sig:.1f} % beyond the tilt): scan distortion or a tilt other than "
-               f"the nominal one")
+
+def _lattice(image, P0, tilt_deg, axis_deg, mask):
+    """:func:`measure_lattice`, its refusal turned into a calibration that says why."""
+    try:
+        return measure_lattice(image, P0, tilt_deg, axis_deg, mask=mask)
+    except ValueError as exc:
+        return LatticeCalibration(given_pixel_size_A=P0, message=f"no lattice measured: {exc}")
+
+
+def _anisotropy(view, cal, used, P, axis_deg, anisotropy, pixel_size_from, rec, msgs):
+    """The lattice's anisotropy beyond the tilt's foreshortening: recorded,
+    warned, or (``"auto"``) corrected by resampling; returns (image, mask,
+    pixel size) to fit."""
+    name, P0 = view.name, view.pixel_size
+    image = view.image
+    expect = float(np.cos(np.radians(view.tilt_deg)))
+    rec["pixel_size"]["expected_compression"] = expect
+    T = anisotropy_transform(cal.metric_px, view.tilt_deg, axis_deg)
+    tl = np.linalg.eigvalsh(T)
+    aniso = float(1 - tl[0] / tl[1])
+    sig = float(cal.compression_uncertainty)
+    big = aniso > ANISOTROPY_THRESHOLD and not aniso <= 3 * sig
+    txt = (f"the lattice looks compressed to {cal.measured_compression:.3f} "
+           f"across {(cal.measured_compression_axis_deg + 90) % 180:.0f}° where a "
+           f"{view.tilt_deg:g}° tilt gives {expect:.3f} (anisotropy {100 * aniso:.1f} ± "
+           f"{100 * sig:.1f} % beyond the tilt): scan distortion or a tilt other than "
+           f"the nominal one")
+    rec["anisotropy"].update(
+        measured_compression=cal.measured_compression,
+        compression_axis_deg=cal.measured_compression_axis_deg,
+        expected_compression=expect, anisotropy=aniso, uncertainty=sig,
+        threshold=ANISOTROPY_THRESHOLD)
+    if big and anisotropy == "auto":
+        image, used, c, c2 = resample_affine(view.image, used, T)
+        cal2 = _lattice(image, P0, view.tilt_deg, axis_deg, used)
+        P, why = choose_pixel_size(cal2, pixel_size_from)
         rec["anisotropy"].update(
-            measured_compression=cal.measured_compression,
-            compression_axis_deg=cal.measured_compression_axis_deg,
-            expected_compression=expect, anisotropy=aniso, uncertainty=sig,
-            threshold=ANISOTROPY_THRESHOLD)
-        if big and anisotropy == "auto":
-            image, used, c, c2 = resample_affine(view.image, used, T)
-            try:
-                cal2 = measure_lattice(image, P0, view.tilt_deg, axis_deg, mask=used)
-            except ValueError as exc:
-        
-                cal2 = LatticeCalibration(given_pixel_size_A=P0,
-                                          message=f"no lattice measured: {exc}")
-            P, why = choose_pixel_size(cal2, pixel_size_from)
-            rec["anisotropy"].update(
-                corrected=True, matrix_xy=T.tolist(), centre_px=c.tolist(),
-                corrected_centre_px=c2.tolist(), original_shape=list(view.shape),
-                corrected_shape=list(image.shape),
-                frame=("the fit's image is the given one resampled (cubic spline) onto "
-                       "p' = T (p − c) + c', pixels (col, row), c = centre_px of the given "
-                       "field, c' = corrected_centre_px of the corrected_shape field; every "
-                       "output (atoms.csv x_A = col'·P, y_A = row'·P, the image shape, "
-                       "mask.npy) is in that corrected frame; a position maps to the image "
-                       "as given at p = T⁻¹ (p' − c') + c (to_original_pixels)"),
-                after=cal2.to_dict())
-            rec["pixel_size"].update(used_A=P, **{"from": why.split(" ")[0]}, reason=why)
-            rec["mask"]["n_masked_pixels"] = int(used.sum()) if used is not None else 0
-            msgs.append(f"{name}: {txt}: corrected, the image resampled onto an isotropic "
-                        f"grid of {image.shape[0]}×{image.shape[1]} px (T = [[{T[0, 0]:.4f}, "
-                        f"{T[0, 1]:.4f}], [{T[1, 0]:.4f}, {T[1, 1]:.4f}]] about the centre, "
-                        f"(x, y) pixels); positions, mask and image shape are reported in "
-                        f"that corrected frame (fit.json preparation.anisotropy maps back)")
-            msgs.append(f"{name}: after the correction: {cal2.message}; pixel size "
-                        f"{P:.5f} Å used: {why}")
-            cal = cal2
-        elif big:
-            w = f"{name}: {txt} (not corrected: anisotropy {anisotropy!r})"
-            rec["pixel_size"]["warning"] = w
-            rec["anisotropy"]["reason"] = "not corrected on request"
-            msgs.append("warning: " + w)
-        else:
-            rec["anisotropy"]["reason"] = (
-                f"below {100 * ANISOTROPY_THRESHOLD:g} % or 3 standard errors")
-    # 3. background and noise model
-    # counts or not: a property of the image as given (interpolation makes non-integers)
-    vfin = np.isfinite(view.image)
-    counts, why_not = _raw_counts(view.image, vfin if used0 is None else vfin & ~used0)
-    slow = slow_background(image, P, mask=used)
-    if s.high_pass_A:
-        hp, why_bg = float(s.high_pass_A), "high-pass as requested"
-    elif background == "none":
-        hp, why_bg = None, "raw image as requested"
-    elif background == "auto":
-        # only a slow background needs the filter: other intensities than counts
-        # change the noise model, not the image (filtering them cost the
-        # authors' simulated pair 0.01 in height correlation)
-        if slow["ratio"] < SLOW_BACKGROUND_RATIO:
-            hp, why_bg = None, ("raw counts" if counts else
-                                f"intensities are not raw counts ({why_not})") + (
-                f", no slow background (slow range {100 * slow['ratio']:.0f} % of the "
-                f"atomic contrast)")
-        else:
-            hp = AUTO_HIGH_PASS_A
-            why_bg = (f"a slow background (slow range {100 * slow['ratio']:.0f} % of the "
-                      f"atomic contrast)" + ("" if counts else
-                                              f"; intensities are not raw counts: {why_not}"))
+            corrected=True, matrix_xy=T.tolist(), centre_px=c.tolist(),
+            corrected_centre_px=c2.tolist(), original_shape=list(view.shape),
+            corrected_shape=list(image.shape),
+            frame=("the fit's image is the given one resampled (cubic spline) onto "
+                   "p' = T (p − c) + c', pixels (col, row), c = centre_px of the given "
+                   "field, c' = corrected_centre_px of the corrected_shape field; every "
+                   "output (atoms.csv x_A = col'·P, y_A = row'·P, the image shape, "
+                   "mask.npy) is in that corrected frame; a position maps to the image "
+                   "as given at p = T⁻¹ (p' − c') + c (to_original_pixels)"),
+            after=cal2.to_dict())
+        rec["pixel_size"].update(used_A=P, **{"from": why.split(" ")[0]}, reason=why)
+        rec["mask"]["n_masked_pixels"] = int(used.sum()) if used is not None else 0
+        msgs.append(f"{name}: {txt}: corrected, the image resampled onto an isotropic "
+                    f"grid of {image.shape[0]}×{image.shape[1]} px (T = [[{T[0, 0]:.4f}, "
+                    f"{T[0, 1]:.4f}], [{T[1, 0]:.4f}, {T[1, 1]:.4f}]] about the centre, "
+                    f"(x, y) pixels); positions, mask and image shape are reported in "
+                    f"that corrected frame (fit.json preparation.anisotropy maps back)")
+        msgs.append(f"{name}: after the correction: {cal2.message}; pixel size "
+                    f"{P:.5f} Å used: {why}")
+    elif big:
+        w = f"{name}: {txt} (not corrected: anisotropy {anisotropy!r})"
+        rec["pixel_size"]["warning"] = w
+        rec["anisotropy"]["reason"] = "not corrected on request"
+        msgs.append("warning: " + w)
     else:
-        try:
-            hp = float(background)
-        except (TypeError, ValueError):
-            raise ValueError(f"background must be 'auto', 'none' or a high-pass width in Å, "
-                             f"got {background!r}")
-        why_bg = "high-pass as requested"
-        if not hp > 0:
-            hp, why_bg = None, "raw image as requested"
-    noise = s.noise
+        rec["anisotropy"]["reason"] = (
+            f"below {100 * ANISOTROPY_THRESHOLD:g} % or 3 standard errors")
+    return image, used, P
+
+
+def _noise_model(noise, hp, counts, name):
+    """Poisson for raw counts, Gaussian otherwise and for a filtered image."""
     if hp:
         if noise == "poisson":
             raise ValueError(f"{name}: a high-pass filtered image has no counting statistics: "
                              f"use noise 'auto' or 'gaussian', or background 'none'")
-        noise = "gaussian"
-    elif noise == "auto":
-        noise = "poisson" if counts else "gaussian"
-    rec["background"] = {"high_pass_A": hp, "reason": why_bg, "counts": counts,
-                         "slow_background": slow, "requested": background}
-    rec["noise_model"] = noise
-    msgs.append(f"{name}: " + (f"high-pass {hp:g} Å" if hp else "no background filter")
-                + f" ({why_bg}); noise model {noise}")
-    out_view = View(image, P, mask=used, tilt_deg=view.tilt_deg, name=view.name)
-    return Preparation(out_view, replace(s, high_pass_A=hp, noise=noise), rec, msgs)
+        return "gaussian"
+    if noise == "auto":
+        return "poisson" if counts else "gaussian"
+    return noise
+
+
+def _background_decision(s, background, slow, counts, why_not):
+    """The high-pass width (or None) and why: as requested, or (``"auto"``)
+    only where a slow background needs the filter."""
+    if s.high_pass_A:
+        return float(s.high_pass_A), "high-pass as requested"
+    if background == "none":
+        return None, "raw image as requested"
+    if background == "auto":
+        # only a slow background needs the filter: other intensities than counts
+        # change the noise model, not the image (filtering them cost the
+        # authors' simulated pair 0.01 in height correlation)
+        if slow["ratio"] < SLOW_BACKGROUND_RATIO:
+            return None, ("raw counts" if counts else
+                          f"intensities are not raw counts ({why_not})") + (
+                f", no slow background (slow range {100 * slow['ratio']:.0f} % of the "
+                f"atomic contrast)")
+        return AUTO_HIGH_PASS_A, (f"a slow background (slow range {100 * slow['ratio']:.0f} "
+                                  f"% of the atomic contrast)" + (
+                                      "" if counts else
+                                      f"; intensities are not raw counts: {why_not}"))
+    try:
+        hp = float(background)
+    except (TypeError, ValueError):
+        raise ValueError(f"background must be 'auto', 'none' or a high-pass width in Å, "
+                         f"got {background!r}")
+    if not hp > 0:
+        return None, "raw image as requested"
+    return hp, "high-pass as requested"

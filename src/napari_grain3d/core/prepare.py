@@ -24,7 +24,21 @@ __all__ = [
 ]
 
 def check_resolvable(shape, pixel_size: float) -> None:
-    """Refuse images in which graphene's atoms cannot be told apart."""
+    """Refuse images in which graphene's atoms cannot be told apart.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        ``(rows, cols)`` of the image.
+    pixel_size : float
+        Pixel size in Å.
+
+    Raises
+    ------
+    ValueError
+        If the pixel size is coarser than half the C–C bond, or the image is
+        smaller than 16 pixels or 5 Å per side.
+    """
     if pixel_size > CC_BOND_A / 2:
         raise ValueError(
             f"pixel size {pixel_size:.3g} Å is too coarse to resolve carbon atoms "
@@ -51,6 +65,22 @@ def high_pass(image, pixel_size: float, sigma_A: float = 8.0, mask=None) -> np.n
     Subtracts a Gaussian-smoothed copy computed only from valid pixels (NaN
     and masked pixels are ignored and come back as NaN), so contamination
     edges do not bleed into the result.
+
+    Parameters
+    ----------
+    image : (rows, cols) array_like
+        The image (NaN = invalid).
+    pixel_size : float
+        Pixel size in Å.
+    sigma_A : float, optional
+        Standard deviation of the smoothing in Å.
+    mask : (rows, cols) bool array_like, optional
+        True for excluded pixels.
+
+    Returns
+    -------
+    (rows, cols) ndarray
+        The high-passed image, NaN at invalid pixels.
     """
     img = validate_image(image)
     p = validate_pixel_size(pixel_size)
@@ -63,7 +93,21 @@ def high_pass(image, pixel_size: float, sigma_A: float = 8.0, mask=None) -> np.n
 
 
 def normalize(image, mask=None) -> np.ndarray:
-    """Scale valid pixels to zero median and unit robust spread (for display)."""
+    """Scale valid pixels to zero median and unit robust spread (for display).
+
+    Parameters
+    ----------
+    image : (rows, cols) array_like
+        The image (NaN = invalid).
+    mask : (rows, cols) bool array_like, optional
+        True for excluded pixels.
+
+    Returns
+    -------
+    (rows, cols) ndarray
+        ``(image − median) / (1–99 % range)`` of the valid pixels, NaN at
+        invalid ones.
+    """
     img = validate_image(image)
     valid = np.isfinite(img)
     if mask is not None:
@@ -77,7 +121,21 @@ def normalize(image, mask=None) -> np.ndarray:
 
 
 def estimate_noise_model(image, valid) -> str:
-    """``"poisson"`` for non-negative integer counts, else ``"gaussian"``."""
+    """The noise model the valid pixels suggest.
+
+    Parameters
+    ----------
+    image : (rows, cols) ndarray
+        The image.
+    valid : (rows, cols) bool ndarray
+        The pixels to look at.
+
+    Returns
+    -------
+    {"poisson", "gaussian"}
+        ``"poisson"`` for non-negative integer counts (below 10⁶), else
+        ``"gaussian"``.
+    """
     v = image[valid]
     if v.min() >= 0 and np.allclose(v, np.round(v)) and v.max() < 1e6:
         return "poisson"
@@ -93,6 +151,28 @@ def contamination_mask(image, pixel_size: float, sigma_A: float = 3.0, n_mad: fl
     specks smaller than ``min_area_A2`` (Å²) are dropped, holes filled, and
     the rest grown by ``grow_A``.  A starting point for the hand-drawn masks
     of the paper, not a replacement: look at it before fitting.
+
+    Parameters
+    ----------
+    image : (rows, cols) array_like
+        The image (NaN = invalid).
+    pixel_size : float
+        Pixel size in Å.
+    sigma_A : float, optional
+        Standard deviation of the smoothing in Å.
+    n_mad : float, optional
+        Threshold in robust spreads (1.4826 MAD) above the median.
+    grow_A : float, optional
+        Dilation of the mask in Å.
+    mask : (rows, cols) bool array_like, optional
+        Pixels already excluded (True), ignored in the statistics.
+    min_area_A2 : float, optional
+        Bright specks smaller than this (Å²) are dropped.
+
+    Returns
+    -------
+    (rows, cols) bool ndarray
+        True on the suggested contamination.
     """
     img = validate_image(image)
     p = validate_pixel_size(pixel_size)
@@ -121,9 +201,23 @@ def contamination_mask(image, pixel_size: float, sigma_A: float = 3.0, n_mad: fl
 def slow_background(image, pixel_size: float, mask=None, sigma_A: float = 5.0) -> dict:
     """How much the image varies over lengths much longer than the lattice.
 
-    Returns the 2–98 % range of the image smoothed over ``sigma_A`` (Å, the
-    lattice averages out) and of the lightly smoothed image (the atomic
-    contrast), and their ratio.
+    Parameters
+    ----------
+    image : (rows, cols) array_like
+        The image (NaN = invalid).
+    pixel_size : float
+        Pixel size in Å.
+    mask : (rows, cols) bool array_like, optional
+        True for excluded pixels.
+    sigma_A : float, optional
+        Smoothing over which the lattice averages out, Å.
+
+    Returns
+    -------
+    dict
+        ``slow_range``, the 2–98 % range of the image smoothed over
+        ``sigma_A``; ``atomic_contrast``, that of the lightly (0.3 Å)
+        smoothed image; their ``ratio``; and ``sigma_A``.
     """
     img = validate_image(image)
     p = validate_pixel_size(pixel_size)
@@ -161,7 +255,22 @@ def anisotropy_transform(metric_px, tilt_deg: float = 0.0, axis_deg: float = 0.0
     an image whose lattice has metric ``metric_px`` (see
     :class:`~napari_grain3d.core.calibrate.LatticeCalibration`) to a grid on
     which the lattice shows only the tilt's foreshortening (isotropic at no
-    tilt): ``p' = T p``.  Solves ``T G Tᵀ ∝ M Mᵀ`` (``M`` the foreshortening)."""
+    tilt): ``p' = T p``.  Solves ``T G Tᵀ ∝ M Mᵀ`` (``M`` the foreshortening).
+
+    Parameters
+    ----------
+    metric_px : (2, 2) array_like
+        The lattice's metric ``G`` in pixels, (x, y) order.
+    tilt_deg : float, optional
+        The view's tilt in degrees.
+    axis_deg : float, optional
+        Tilt-axis angle in degrees, +x toward +y.
+
+    Returns
+    -------
+    (2, 2) ndarray
+        The symmetric ``T`` with determinant 1.
+    """
     from .calibrate import _foreshortening
 
     G = np.asarray(metric_px, float)
@@ -195,7 +304,30 @@ def resample_affine(image, mask, T, order: int = 3, shape=None):
     outside the field or into NaN pixels come back NaN; those reaching into
     masked pixels come back masked, and the mask covers the NaN pixels too.
     A non-negative image stays non-negative (the spline's undershoot is clipped).
-    Returns ``(image, mask, c, c')``."""
+
+    Parameters
+    ----------
+    image : (rows, cols) array_like
+        The image, NaN at invalid pixels.
+    mask : (rows, cols) bool array_like or None
+        True for excluded pixels.
+    T : (2, 2) array_like
+        The map in pixels, (x, y) order.
+    order : int, optional
+        Spline order of the image's interpolation.
+    shape : tuple of int, optional
+        ``(rows, cols)`` of the new grid.
+
+    Returns
+    -------
+    image : ndarray
+        The resampled image (NaN where invalid).
+    mask : bool ndarray
+        The resampled mask, covering the NaN pixels too.
+    c, c2 : (2,) ndarray
+        ``c`` and ``c'``, the ``(col, row)`` centres of the given and the new
+        grid.
+    """
     img = np.asarray(image, float)
     shape = tuple(shape) if shape is not None else _resampled_shape(img.shape, T)
     c, c2 = _centre(img.shape), _centre(shape)
@@ -227,10 +359,25 @@ def resample_affine(image, mask, T, order: int = 3, shape=None):
 
 
 def to_original_pixels(positions_A, pixel_size: float, record: dict) -> np.ndarray:
-    """(N, 2) ``(x, y)`` Å of a fit of a prepared view (``atoms.csv``) → ``(col,
-    row)`` pixels of the image as given, undoing the anisotropy correction
-    recorded in ``record`` (``Preparation.record`` or ``fit.json["preparation"]``);
-    without a correction this is ``positions_A / pixel_size``."""
+    """Positions of a fit of a prepared view → pixels of the image as given.
+
+    Undoes the anisotropy correction recorded in ``record``; without a
+    correction this is ``positions_A / pixel_size``.
+
+    Parameters
+    ----------
+    positions_A : (N, 2) array_like
+        ``(x, y)`` in Å of the fit (``atoms.csv``).
+    pixel_size : float
+        The prepared view's pixel size in Å.
+    record : dict or None
+        ``Preparation.record`` or ``fit.json["preparation"]``.
+
+    Returns
+    -------
+    (N, 2) ndarray
+        ``(col, row)`` pixels of the image as given.
+    """
     px = np.asarray(positions_A, float).reshape(-1, 2) / float(pixel_size)
     a = (record or {}).get("anisotropy") or {}
     if not a.get("corrected"):

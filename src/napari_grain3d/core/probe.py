@@ -43,7 +43,23 @@ PROBE_PARAM_KEYS = ABERRATION_KEYS + ("source_sigma_A",)
 
 
 def wavelength_A(voltage_kv: float) -> float:
-    """Relativistic electron wavelength in Å for an acceleration voltage in kV."""
+    """Relativistic electron wavelength for an acceleration voltage.
+
+    Parameters
+    ----------
+    voltage_kv : float
+        Acceleration voltage in kV (> 0).
+
+    Returns
+    -------
+    float
+        The wavelength λ in Å.
+
+    Raises
+    ------
+    ValueError
+        If ``voltage_kv`` is not positive.
+    """
     if not voltage_kv > 0:
         raise ValueError(f"voltage must be > 0 kV, got {voltage_kv!r}")
     # h c = 12.3984 keV·Å, m c² = 510.999 keV
@@ -71,7 +87,20 @@ def _basis(kx, ky, lam):
 
 
 def chi(kx, ky, probe: ProbeParams):
-    """Aberration phase χ (radians) at spatial frequencies ``kx, ky`` (1/Å)."""
+    """Aberration phase χ at spatial frequencies ``kx, ky``.
+
+    Parameters
+    ----------
+    kx, ky : array_like
+        Spatial frequencies in 1/Å (broadcast against each other).
+    probe : ProbeParams
+        Voltage and aberrations of the probe.
+
+    Returns
+    -------
+    ndarray
+        χ in radians, of the broadcast shape of ``kx`` and ``ky``.
+    """
     lam = wavelength_A(probe.voltage_kv)
     basis, c30 = _basis(np.asarray(kx, float), np.asarray(ky, float), lam)
     v = probe.aberrations.to_vector()
@@ -114,7 +143,22 @@ def _probe_grid(probe: ProbeParams, pixel_size: float, min_extent_A: float):
 
 
 def probe_wave(probe: ProbeParams, spacing_A: float, n: int) -> np.ndarray:
-    """Probe wavefunction on an ``n × n`` grid (centred at index 0, FFT order)."""
+    """Probe wavefunction on an ``n × n`` grid (centred at index 0, FFT order).
+
+    Parameters
+    ----------
+    probe : ProbeParams
+        Voltage, aperture semi-angle and aberrations.
+    spacing_A : float
+        Grid spacing in Å.
+    n : int
+        Grid size (points per side).
+
+    Returns
+    -------
+    (n, n) complex ndarray
+        ``ψ(r) = F⁻¹[A(k) exp(−i χ(k))]`` indexed ``[row, col]``, unnormalised.
+    """
     lam = wavelength_A(probe.voltage_kv)
     k = sfft.fftfreq(n, spacing_A)
     kx, ky = np.meshgrid(k, k)  # [row=ky, col=kx]
@@ -130,7 +174,30 @@ class FootprintTable:
     pixels from the atom (``ty`` along rows, ``tx`` along columns); ``Tx``/``Ty``
     its exact derivatives with respect to the offset (per pixel).  With
     ``derivatives=True`` it also carries what is needed for derivatives with
-    respect to :data:`PROBE_PARAM_KEYS`.
+    respect to ``PROBE_PARAM_KEYS`` (the Cartesian aberrations, then
+    ``source_sigma_A``).  Built by :func:`footprint_table`.
+
+    Parameters
+    ----------
+    T : (nt, nt) ndarray
+        The footprint, ``nt = (2 radius + 2) oversample + 1``.
+    Tx, Ty : (nt, nt) ndarray
+        Its derivatives with respect to the column and row offset (per pixel).
+    oversample : int
+        Table points per image pixel.
+    radius : int
+        Footprint radius in image pixels.
+    pixel_size : float
+        Image pixel size in Å.
+    probe : ProbeParams
+        The probe the table was built for.
+
+    Other Parameters
+    ----------------
+    _E, _dspec, _window : ndarray or None, optional
+        Internal pieces of the probe-parameter derivatives (the Fourier
+        evaluation matrix, the derivative spectra and the taper), set by
+        :func:`footprint_table` with ``derivatives=True``.
     """
 
     T: np.ndarray
@@ -147,14 +214,28 @@ class FootprintTable:
 
     @property
     def peak(self) -> float:
+        """Maximum of the footprint ``T``."""
         return float(self.T.max())
 
     @property
     def has_derivatives(self) -> bool:
+        """Whether the table was built with the probe-parameter derivatives."""
         return self._dspec is not None
 
     def probe_derivative_tables(self) -> np.ndarray:
-        """``∂T/∂p`` for each of :data:`PROBE_PARAM_KEYS`, shape (P, nt, nt)."""
+        """``∂T/∂p`` for each probe parameter ``p`` of ``PROBE_PARAM_KEYS``.
+
+        Returns
+        -------
+        (P, nt, nt) ndarray
+            One table per parameter, in the order of ``PROBE_PARAM_KEYS``
+            (the Cartesian aberrations, then ``source_sigma_A``).
+
+        Raises
+        ------
+        RuntimeError
+            If the table was built without derivatives.
+        """
         if self._dspec is None:
             raise RuntimeError("table built without probe derivatives")
         E = self._E
@@ -167,13 +248,23 @@ def footprint_table(probe: ProbeParams, pixel_size: float, radius_A: float = 2.5
 
     Parameters
     ----------
-    probe : :class:`ProbeParams`.
-    pixel_size : image pixel size in Å.
-    radius_A : footprint radius in Å; intensity beyond it (the far Airy tails)
-        is left to the fitted background.
-    oversample : table points per image pixel.
-    derivatives : also return derivatives with respect to the probe parameters
-        (needed for gradients and uncertainties of the aberrations).
+    probe : ProbeParams
+        Voltage, aperture, aberrations and source size.
+    pixel_size : float
+        Image pixel size in Å.
+    radius_A : float, optional
+        Footprint radius in Å (at least 2 pixels); intensity beyond it (the
+        far Airy tails) is left to the fitted background.
+    oversample : int, optional
+        Table points per image pixel.
+    derivatives : bool, optional
+        Also keep derivatives with respect to the probe parameters (needed
+        for gradients and uncertainties of the aberrations).
+
+    Returns
+    -------
+    FootprintTable
+        The footprint and its position derivatives.
     """
     radius = max(2, int(math.ceil(radius_A / pixel_size)))
     extent = max(40.0, 4 * (radius + 1) * pixel_size)

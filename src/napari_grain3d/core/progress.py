@@ -16,17 +16,26 @@ __all__ = ["Progress", "relay", "drive"]
 class Progress:
     """What a running fit reports at each yield.
 
-    Attributes
+    Parameters
     ----------
-    phase : what is running (``"structure"``, ``"positions"``, ``"fit2d view 1"``, ...).
-    step : the step count of that phase.
-    sigma : its current residual (NaN where there is none).
-    n_atoms : atoms in the current model.
-    fraction : rough fraction of the whole work done, 0 … 1.
-    message : a human-readable line (may be empty).
-    inner_phase, inner_fraction : when a pipeline relays a stage under its own
-        name (``phase="fit2d view 1"``), the stage's own phase (``"structure"``)
-        and its fraction of that stage alone; empty / NaN otherwise.
+    phase : str
+        What is running (``"structure"``, ``"positions"``, ``"fit2d view 1"``, ...).
+    step : int
+        The step count of that phase.
+    sigma : float
+        Its current residual (NaN where there is none).
+    n_atoms : int
+        Atoms in the current model.
+    fraction : float, optional
+        Rough fraction of the whole work done, 0 … 1 (NaN if unknown).
+    message : str, optional
+        A human-readable line (may be empty).
+    inner_phase : str, optional
+        When a pipeline relays a stage under its own name
+        (``phase="fit2d view 1"``), the stage's own phase (``"structure"``);
+        empty otherwise.
+    inner_fraction : float, optional
+        The fraction done of that relayed stage alone; NaN otherwise.
     """
 
     phase: str
@@ -42,7 +51,25 @@ class Progress:
 def relay(gen, report):
     """Run the generator ``gen`` inside another: yield ``report(v)`` for each of
     its values and return its return value (``x = yield from relay(g, f)``).
-    Closing the outer generator (a Cancel) closes ``gen`` at once."""
+    Closing the outer generator (a Cancel) closes ``gen`` at once.
+
+    Parameters
+    ----------
+    gen : generator
+        The inner generator.
+    report : callable
+        Maps each value ``gen`` yields to the value yielded outside.
+
+    Yields
+    ------
+    object
+        ``report(v)`` for each value ``v`` of ``gen``.
+
+    Returns
+    -------
+    object
+        The return value of ``gen``.
+    """
     try:
         while True:
             try:
@@ -56,7 +83,20 @@ def relay(gen, report):
 
 def drive(gen, progress=None):
     """Run the generator ``gen`` to the end, passing each value it yields to
-    ``progress`` (if given); return its return value."""
+    ``progress`` (if given).
+
+    Parameters
+    ----------
+    gen : generator
+        The generator to run, e.g. one yielding :class:`Progress`.
+    progress : callable, optional
+        Called with each yielded value.
+
+    Returns
+    -------
+    object
+        The return value of ``gen``.
+    """
     while True:
         try:
             p = next(gen)

@@ -49,7 +49,37 @@ __all__ = ["Registration", "interior_atoms", "marker_atoms", "covered_by", "latt
 
 @dataclass
 class Registration:
-    """One candidate map view 1 → view 2 (``p2 ≈ matrix @ p1 + shift``) with its score."""
+    """One candidate map view 1 → view 2 (``p2 ≈ matrix @ p1 + shift``) with its score.
+
+    Parameters
+    ----------
+    matrix : (2, 2) ndarray
+        The map's linear part.
+    shift : (2,) ndarray
+        Its shift (Å).
+    rotation_deg : float
+        Its in-plane rotation (degrees, +x toward +y).
+    votes : int, optional
+        Marker-atom pairs that voted for its shift.
+    pairs : (M, 2) ndarray of int or None, optional
+        The pairs ``(view-1 index, view-2 index)`` grown from it; None until
+        grown.
+    penalty : float, optional
+        The atoms it gets wrong (both views' bad atoms).
+    score : float, optional
+        For a rival: how many more atoms it gets wrong than the best map.
+    n_marker_agree : int, optional
+        Pairs whose two atoms are both markers.
+    n_expected : int, optional
+        View 1's atoms the map expects to have a partner.
+    bad, expected : tuple of (ndarray of bool) or None, optional
+        Per view, the bad atoms and the atoms expected to have a partner.
+    tied : bool, optional
+        Whether it ties with the best map.
+    centre : (2,) ndarray or None, optional
+        Mean view-1 position (Å) of the markers that voted for it, where
+        the refinement starts.
+    """
 
     matrix: np.ndarray
     shift: np.ndarray
@@ -67,8 +97,20 @@ class Registration:
 
 
 def interior_atoms(positions, border_A: float = 3.0) -> np.ndarray:
-    """(N,) bool: atoms farther than ``border_A`` from the convex hull of all
-    atoms, i.e. away from the field's edge."""
+    """Atoms away from the field's edge.
+
+    Parameters
+    ----------
+    positions : (N, 2) or (N, 3) array_like
+        Positions (Å); only x, y are used.
+    border_A : float, optional
+        The edge's width (Å).
+
+    Returns
+    -------
+    (N,) ndarray of bool
+        Atoms farther than ``border_A`` from the convex hull of all atoms.
+    """
     p = np.asarray(positions, float)[:, :2]
     if len(p) < 4:
         return np.zeros(len(p), bool)
@@ -82,9 +124,22 @@ def interior_atoms(positions, border_A: float = 3.0) -> np.ndarray:
 def marker_atoms(net: Network, positions, border_A: float = 3.0) -> np.ndarray:
     """(N,) bool: atoms that mark non-periodic content.
 
-    Atoms of a non-hexagonal ring, with a coordination other than three, or on
-    a face too large to be a ring (a hole), away from the field's edge (which is not a feature of the sample; see
-    :func:`interior_atoms`).
+    Parameters
+    ----------
+    net : Network
+        The view's bond network.
+    positions : (N, 2) or (N, 3) array_like
+        Its positions (Å).
+    border_A : float, optional
+        As for :func:`interior_atoms`.
+
+    Returns
+    -------
+    (N,) ndarray of bool
+        Atoms of a non-hexagonal ring, with a coordination other than three,
+        or on a face too large to be a ring (a hole), away from the field's
+        edge (which is not a feature of the sample; see
+        :func:`interior_atoms`).
     """
     # an atom on fewer rings than bonds borders a face too large to be a ring:
     # inside the field that is a hole in the network (an open boundary core,
@@ -113,10 +168,25 @@ def lattice_rotation(net1: Network, p1, keep1, net2: Network, p2, keep2, C,
     lattice of view 1 with one of view 2 (a grain boundary has two lattices,
     so the true rotation and, weaker, the rotations swapping the grains).
 
+    Parameters
+    ----------
+    net1, net2 : Network
+        The two views' bond networks.
+    p1, p2 : (N1, 2), (N2, 2) ndarray
+        Their positions (Å).
+    keep1, keep2 : (N1,), (N2,) ndarray of bool
+        The atoms whose bonds count (both ends kept).
+    C : (2, 2) ndarray
+        The tilt's compression of view 1 (see the module docstring).
+    n_peaks : int, optional
+        At most this many rotations.
+
     Returns
     -------
-    rotations_deg : list of float in (−30, 30], strongest first.
-    scale : median bond length of view 2 over that of compressed view 1.
+    rotations_deg : list of float
+        Rotations in (−30, 30] (degrees), strongest first.
+    scale : float
+        Median bond length of view 2 over that of compressed view 1.
     """
     a1, l1 = _bond_angles_lengths(net1, p1, keep1, C)
     a2, l2 = _bond_angles_lengths(net2, p2, keep2)
@@ -259,9 +329,25 @@ def candidate_maps(p1, p2, net1, net2, el1, el2, C, scale_range=(0.9, 1.1),
 
 
 def covered_by(ref, pts, r_A=2.0, min_near=3):
-    """Points that land well inside the area covered by ``ref`` atoms: with at
-    least ``min_near`` of them within ``r_A`` (an atom site has its partner and
-    three neighbours; a point beyond a field's last row has one or two)."""
+    """Points that land well inside the area covered by ``ref`` atoms.
+
+    Parameters
+    ----------
+    ref : (N, 2) array_like
+        The atoms covering the area (Å).
+    pts : (K, 2) array_like
+        The points (Å).
+    r_A : float, optional
+        The radius (Å) within which ``ref`` atoms are counted.
+    min_near : int, optional
+        The count needed (an atom site has its partner and three neighbours;
+        a point beyond a field's last row has one or two).
+
+    Returns
+    -------
+    (K,) ndarray of bool
+        The points with at least ``min_near`` ``ref`` atoms within ``r_A``.
+    """
     if len(ref) == 0:
         return np.zeros(len(pts), bool)
     n = cKDTree(ref).query_ball_point(pts, r_A, return_length=True)
@@ -319,15 +405,37 @@ def compare(a: Registration, b: Registration):
 
 
 def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: float = 0.05):
-    """Grow and judge every candidate; return ``(best, rival, ties)``.
+    """Grow and judge every candidate; choose the best.
 
-    ``grow(M, t)`` → pairs; ``judge_one(candidate, pairs)`` fills in its bad
-    atoms.  Candidates are compared two at a time on the atoms both expect
+    Candidates are compared two at a time on the atoms both expect
     (:func:`compare`); one wins when it gets ``margin`` fewer atoms wrong.
     Ties go to the smaller in-plane rotation, then to the larger overlap (the
     microscopist re-found the same area; a periodic boundary ties along its
-    period).  ``rival`` is the strongest other candidate pairing the atoms
-    differently and ``ties`` those of them that tie with the best.
+    period).
+
+    Parameters
+    ----------
+    cands : list of Registration
+        The candidate maps (:func:`candidate_maps`).
+    grow : callable
+        ``grow(M, t)`` → the pairs that map grows to.
+    judge_one : callable
+        ``judge_one(candidate, pairs)`` fills in its bad atoms and returns it.
+    margin : float, optional
+        Atoms fewer wrong for one candidate to beat another (beyond the
+        count's scatter).
+    overlap_cost : float, optional
+        The cost of each expected atom a candidate's overlap lacks against
+        the other's.
+
+    Returns
+    -------
+    best : Registration or None
+        The best map (None where no candidate grows to 3 pairs).
+    rival : Registration or None
+        The strongest other candidate pairing the atoms differently.
+    ties : list of Registration
+        Those of the others that tie with the best.
     """
     judged = [judge_one(c, grow(c.matrix, c.shift)) for c in cands]
     judged = [c for c in judged if c.pairs is not None and len(c.pairs) >= 3]

@@ -9,6 +9,24 @@ optional ``relax`` extra (``pip install 'napari-grain3d[relax]'``, i.e. the
 the MPI library that the wheel links against is located and preloaded here.
 
 Units are LAMMPS ``metal``: Å, eV, ps, K, bar.
+
+:func:`relax_lcbop` in detail:
+
+* ``cell=(Lx, Ly)`` makes the cell periodic in x and y (the atoms wrapped into
+  ``[0, Lx) × [0, Ly)`` shifted to the structure's own origin); ``None`` is a
+  finite flake in vacuum.  z is never periodic.  ``relax_cell`` also relaxes
+  the periodic lengths until the in-plane stress is below ``stress_tol_N_m``,
+  so that the borders are strain free.
+* ``anneal_ps > 0`` first runs that many ps of MD at ``temperature_K``
+  (Nosé–Hoover on the free atoms), then cools linearly to 300 K over
+  ``cool_ps`` (default ``anneal_ps / 2``), then minimises.  During the MD the
+  atoms are kept between reflecting walls at ``z0 ± slab_half_A`` (z0 = mean
+  height), so the hot sheet cannot crumple; 0 keeps every atom at its height
+  (a planar anneal), ``None`` sets no walls.  The minimisation is always
+  unconstrained in z.
+* The result's ``info`` has ``cell_A`` (the relaxed ``[Lx, Ly]``, absent for
+  a flake) and ``relax`` = dict(potential, energy_eV, fmax_eV_A, stress_N_m,
+  converged, anneal_ps, temperature_K, steps, wall_s, …).
 """
 
 from __future__ import annotations
@@ -80,7 +98,13 @@ def _lammps_module():
 
 
 def lammps_available() -> bool:
-    """True when a LAMMPS with ``pair_style lcbop`` can be started here."""
+    """Whether a LAMMPS with ``pair_style lcbop`` can be started here.
+
+    Returns
+    -------
+    bool
+        True when it can.
+    """
     try:
         lmp = _new_lammps()
     except Exception:
@@ -102,8 +126,19 @@ def _new_lammps(screen: bool = False):
 
 
 def lcbop_potential_file() -> str:
-    """Path of ``C.lcbop``: the one shipped in the ``lammps`` wheel, else in
-    ``$LAMMPS_POTENTIALS``."""
+    """Where the LCBOP potential file ``C.lcbop`` is.
+
+    Returns
+    -------
+    str
+        Its path: the one shipped in the ``lammps`` wheel, else in
+        ``$LAMMPS_POTENTIALS``.
+
+    Raises
+    ------
+    FileNotFoundError
+        If it is in neither.
+    """
     lammps = _lammps_module()
     places = [Path(lammps.__file__).parent / "share" / "lammps" / "potentials"]
     if os.environ.get("LAMMPS_POTENTIALS"):
@@ -139,50 +174,78 @@ def relax_lcbop(structure: Structure, cell=None, *, fixed=None, fixed_z=None,
 
     Parameters
     ----------
-    structure : carbon atoms (Å).  Other elements are refused.
-    cell : ``(Lx, Ly)`` in Å for a cell periodic in x and y (the atoms are
-        wrapped into ``[0, Lx) × [0, Ly)`` shifted to the structure's own
-        origin), or ``None`` for a finite flake in vacuum.  z is never periodic.
-    fixed : indices or (N,) bool mask of atoms held in place (x, y and z).
-    fixed_z : atoms whose z is held while x, y relax.
-    relax_cell : ``"none"``, ``"xy"``, ``"x"`` or ``"y"``: also relax the
-        periodic cell lengths until the in-plane stress is below
-        ``stress_tol_N_m`` (needs ``cell``), so that the borders are strain free.
-    anneal_ps : if > 0, first run this many ps of MD at ``temperature_K``
-        (Nosé–Hoover on the free atoms), then cool linearly to 300 K over
-        ``cool_ps`` (default ``anneal_ps / 2``), then minimise.
-    slab_half_A : during the MD the atoms are kept between reflecting walls at
-        ``z0 ± slab_half_A`` (z0 = mean height), so the hot sheet cannot crumple;
-        0 keeps every atom at its height (a planar anneal), ``None`` sets no
-        walls.  The minimisation is always unconstrained in z.
-    timestep_fs : MD time step.
-    fmax_eV_A : target of the largest force on a free atom (eV/Å).
-    stress_tol_N_m : target of the in-plane 2D stress when relaxing the cell.
-    max_steps : cap on minimiser iterations per round (a round is reported
-        through ``progress``).
-    max_rounds : cap on rounds (the cell is relaxed anew each round).
-    seed : velocity seed of the MD.
-    thermo_every : if > 0, LAMMPS prints ``step energy fmax press`` to stdout every
-        this many steps (a child process reports these as progress).
-    progress : optional callable ``progress(message: str)``.
+    structure : Structure
+        Carbon atoms (Å); other elements are refused.  The options in detail:
+        see the module docstring.
+    cell : tuple of float or None, optional
+        ``(Lx, Ly)`` (Å) of a cell periodic in x and y; None for a flake.
+    fixed, fixed_z : array_like of int or (N,) ndarray of bool, optional
+        Atoms held in place (x, y and z); atoms whose z only is held.
+    relax_cell : {"none", "xy", "x", "y"}, optional
+        The periodic lengths also relaxed (needs ``cell``).
+    anneal_ps, temperature_K, cool_ps : float, optional
+        MD before the minimisation (ps) at this temperature (K), then cooled
+        to 300 K over ``cool_ps`` (ps; None: ``anneal_ps / 2``).
+    slab_half_A : float or None, optional
+        Half-height (Å) of the MD's reflecting walls about the mean height.
+    timestep_fs : float, optional
+        MD time step (fs).
+    fmax_eV_A, stress_tol_N_m : float, optional
+        Targets: the largest force on a free atom (eV/Å); the in-plane 2D
+        stress when relaxing the cell (N/m).
+    max_steps, max_rounds : int, optional
+        Caps on minimiser iterations per round (a round is reported through
+        ``progress``) and on rounds (the cell is relaxed anew each round).
+    seed : int, optional
+        Velocity seed of the MD.
+    thermo_every : int, optional
+        If > 0, LAMMPS prints ``step energy fmax press`` to stdout every this
+        many steps (a child process reports these as progress).
+    progress : callable, optional
+        ``progress(message: str)``.
 
     Returns
     -------
     Structure
-        The relaxed atoms, continuous with the input (not wrapped), and in
-        ``info``: ``cell_A`` (relaxed ``[Lx, Ly]`` or absent for a flake),
-        ``relax`` = dict(potential, energy_eV, fmax_eV_A, stress_N_m,
-        converged, anneal_ps, temperature_K, steps, wall_s).
+        The relaxed atoms, continuous with the input (not wrapped), with
+        ``info["cell_A"]`` and ``info["relax"]``.
 
     Raises
     ------
     ImportError
         When LAMMPS's Python module is not installed (names the extra).
     """
-    t0 = time.perf_counter()
-    say = progress or (lambda msg: None)
+    t0, say = time.perf_counter(), progress or (lambda msg: None)
     pos0 = np.asarray(structure.positions, float)
     n = len(pos0)
+    _check_relax_arguments(structure, n, relax_cell, cell)
+    hold = _mask(n, fixed, "fixed")
+    hold_z = _mask(n, fixed_z, "fixed_z") & ~hold
+    potfile, lmp = lcbop_potential_file(), _new_lammps(screen=thermo_every > 0)
+    try:
+        box = _Box(pos0, cell)
+        _set_up(lmp, box, n, hold, hold_z, thermo_every, potfile)
+        if anneal_ps > 0:
+            _anneal(lmp, n, hold, hold_z, anneal_ps, cool_ps, temperature_K, timestep_fs,
+                    slab_half_A, float(pos0[:, 2].mean()), seed, say)
+        fmax, stress, pxy = _minimise(lmp, n, hold, hold_z, box, relax_cell, fmax_eV_A,
+                                      stress_tol_N_m, max_steps, max_rounds, say, t0)
+        energy, steps = float(lmp.get_thermo("pe")), int(lmp.get_thermo("step"))
+        x, (boxlo, boxhi) = _gather(lmp, "x", n), lmp.extract_box()[:2]
+    finally:
+        lmp.close()
+    out, Lnew = box.unwrapped(x, pos0, boxlo, boxhi)
+    info = dict(structure.info, **({} if cell is None else {"cell_A": [float(v) for v in Lnew]}))
+    info["relax"] = dict(potential="LCBOP (Los & Fasolino 2003), LAMMPS", energy_eV=energy,
+                         fmax_eV_A=fmax, stress_N_m=pxy and [float(p) for p in pxy],
+                         converged=bool(fmax <= fmax_eV_A and stress <= stress_tol_N_m),
+                         anneal_ps=float(anneal_ps), relax_cell=relax_cell,
+                         temperature_K=float(temperature_K) if anneal_ps > 0 else None,
+                         n_fixed=int(hold.sum()), steps=steps, wall_s=time.perf_counter() - t0)
+    return Structure(out, structure.Z.copy(), info)
+
+
+def _check_relax_arguments(structure, n, relax_cell, cell):
     if n == 0:
         raise ValueError("structure has no atoms to relax")
     if np.any(structure.Z != 6):
@@ -192,151 +255,153 @@ def relax_lcbop(structure: Structure, cell=None, *, fixed=None, fixed_z=None,
         raise ValueError(f"relax_cell must be 'none', 'xy', 'x' or 'y', got {relax_cell!r}")
     if relax_cell != "none" and cell is None:
         raise ValueError("relax_cell needs a periodic cell: pass cell=(Lx, Ly)")
-    hold = _mask(n, fixed, "fixed")
-    hold_z = _mask(n, fixed_z, "fixed_z") & ~hold
-    potfile = lcbop_potential_file()
-    lmp = _new_lammps(screen=thermo_every > 0)
-    try:
-        zc = float(pos0[:, 2].mean())
-        zlo, zhi = pos0[:, 2].min() - 30.0, pos0[:, 2].max() + 30.0
+
+
+class _Box:
+    """LAMMPS's box for the atoms: periodic in x and y with ``cell`` (atoms
+    wrapped in, shifted to the structure's own origin), else a finite flake in
+    30 Å of vacuum; z never periodic."""
+
+    def __init__(self, pos0, cell):
+        self.cell = cell
+        self.zlo, self.zhi = pos0[:, 2].min() - 30.0, pos0[:, 2].max() + 30.0
         if cell is not None:
-            Lx, Ly = (float(c) for c in cell)
-            lo = np.array([pos0[:, 0].min(), pos0[:, 1].min()])
-            lo -= 0.01           # no atom exactly on the low face
-            hi = lo + [Lx, Ly]
-            start = pos0.copy()
-            start[:, :2] = lo + np.mod(pos0[:, :2] - lo, [Lx, Ly])
-            boundary = "p p f"
+            self.L = np.array([float(c) for c in cell])
+            self.lo = np.array([pos0[:, 0].min(), pos0[:, 1].min()]) - 0.01   # none on the face
+            self.hi = self.lo + self.L
+            self.start = pos0.copy()
+            self.start[:, :2] = self.lo + np.mod(pos0[:, :2] - self.lo, self.L)
+            self.boundary = "p p f"
         else:
-            lo = pos0[:, :2].min(axis=0) - 30.0
-            hi = pos0[:, :2].max(axis=0) + 30.0
-            start = pos0.copy()
-            boundary = "f f f"
-        cmds = [
-            "units metal", "atom_style atomic", "atom_modify map array sort 0 0.0",
-            f"boundary {boundary}",
-            f"region box block {lo[0]} {hi[0]} {lo[1]} {hi[1]} {zlo} {zhi}",
-            "create_box 1 box", f"mass 1 {_MASS_C}",
-        ]
-        for c in cmds:
-            lmp.command(c)
-        lmp.create_atoms(n, list(range(1, n + 1)), [1] * n, start.ravel().tolist())
-        lmp.commands_list([
-            "pair_style lcbop", f"pair_coeff * * {potfile} C",
-            "neighbor 1.0 bin", "neigh_modify delay 0 every 1 check yes",
-        ] + ([f"thermo {int(thermo_every)}", "thermo_style custom step pe fmax press",
-              "thermo_modify flush yes norm no"] if thermo_every > 0 else ["thermo 0"]))
-        _group(lmp, "held", hold)
-        _group(lmp, "heldz", hold_z)
-        free_mask = ~hold
-        _group(lmp, "free", free_mask)
-        if hold.any():
-            lmp.command("fix hold held setforce 0.0 0.0 0.0")
-        if hold_z.any():
-            lmp.command("fix holdz heldz setforce NULL NULL 0.0")
-        if anneal_ps > 0:
-            dt = timestep_fs / 1000.0
-            cool = anneal_ps / 2 if cool_ps is None else cool_ps
-            n_hot, n_cool = int(round(anneal_ps / dt)), int(round(cool / dt))
-            lmp.command(f"timestep {dt}")
-            lmp.command(f"velocity free create {temperature_K} {seed} mom yes rot no dist gaussian")
-            if hold.any():
-                lmp.command("velocity held set 0.0 0.0 0.0")
-            if hold_z.any():
-                lmp.command("velocity heldz set NULL NULL 0.0")
-            if slab_half_A == 0:
-                # a planar anneal: the bonds rearrange in the plane, and the
-                # minimiser does not have to iron out thermal ripples afterwards
-                lmp.command("velocity all set NULL NULL 0.0")
-                lmp.command("fix slab all setforce NULL NULL 0.0")
-            elif slab_half_A is not None:
-                lmp.command(f"fix slab all wall/reflect zlo {zc - slab_half_A} "
-                            f"zhi {zc + slab_half_A}")
-            tdamp = 100 * dt
-            say(f"annealing {n} atoms at {temperature_K:g} K for {anneal_ps:g} ps")
-            planar = slab_half_A == 0
-            if planar:
-                lmp.command("compute txy free temp/partial 1 1 0")   # in-plane degrees only
-            lmp.command(f"fix md free nvt temp {temperature_K} {temperature_K} {tdamp}")
-            if planar:
-                lmp.command("fix_modify md temp txy")
-            lmp.command(f"run {n_hot}")
-            lmp.command("unfix md")
-            if n_cool > 0:
-                say(f"cooling to 300 K over {cool:g} ps")
-                lmp.command(f"fix md free nvt temp {temperature_K} 300.0 {tdamp}")
-                if planar:
-                    lmp.command("fix_modify md temp txy")
-                lmp.command(f"run {n_cool}")
-                lmp.command("unfix md")
-            if slab_half_A is not None:
-                lmp.command("unfix slab")
-            lmp.command("velocity all set 0.0 0.0 0.0")
-        lmp.command("min_modify norm max")
-        lmp.command("timestep 0.001")        # FIRE's initial step; it grows to 10×
-        Lz = zhi - zlo
-        fmax = stress = math.inf
-        for rnd in range(max_rounds):
-            # CG converges the soft out-of-plane modes of a sheet in far fewer
-            # steps than FIRE; FIRE finishes where CG's line search stalls
-            # the cell moves only while the stress is off: with box/relax on, CG's
-            # line searches stall short of tight force targets
-            box = relax_cell != "none" and stress > stress_tol_N_m
-            if box:
-                dims = {"xy": "x 0.0 y 0.0 couple none", "x": "x 0.0", "y": "y 0.0"}[relax_cell]
-                lmp.command(f"fix br all box/relax {dims} vmax 0.001 nreset 50")
-            lmp.command("min_style cg")
-            step0 = int(lmp.get_thermo("step"))
-            lmp.command(f"minimize 0.0 {fmax_eV_A} {max_steps} {10 * max_steps}")
-            capped = int(lmp.get_thermo("step")) - step0 >= max_steps
-            if box:
-                lmp.command("unfix br")
-            if not capped and _fmax(lmp, n, hold, hold_z) > fmax_eV_A:
-                lmp.command("min_style fire")
-                lmp.command(f"minimize 0.0 {fmax_eV_A} {max_steps} {10 * max_steps}")
-            fmax = _fmax(lmp, n, hold, hold_z)
-            lmp.command("run 0")
-            if cell is not None:
-                pxx, pyy = lmp.get_thermo("pxx"), lmp.get_thermo("pyy")
-                active = {"xy": (pxx, pyy), "x": (pxx,), "y": (pyy,), "none": ()}[relax_cell]
-                stress = max([abs(p) * Lz * _BAR_A_TO_N_PER_M for p in active], default=0.0)
-                pxy = (pxx * Lz * _BAR_A_TO_N_PER_M, pyy * Lz * _BAR_A_TO_N_PER_M)
-            else:
-                stress, pxy = 0.0, None
-            shown = max((abs(v) for v in pxy), default=0.0) if pxy else stress
-            say(f"round {rnd + 1}: max force {fmax:.2e} eV/Å, stress {shown:.3g} N/m, "
-                f"step {int(lmp.get_thermo('step'))}, {time.perf_counter() - t0:.0f} s")
-            if fmax <= fmax_eV_A and stress <= stress_tol_N_m:
-                break
-        energy = float(lmp.get_thermo("pe"))
-        steps = int(lmp.get_thermo("step"))
-        x = _gather(lmp, "x", n)
-        boxlo, boxhi = lmp.extract_box()[:2]
-    finally:
-        lmp.close()
-    if cell is not None:
-        L = np.array([Lx, Ly])
+            self.lo = pos0[:, :2].min(axis=0) - 30.0
+            self.hi = pos0[:, :2].max(axis=0) + 30.0
+            self.start = pos0.copy()
+            self.boundary = "f f f"
+
+    def unwrapped(self, x, pos0, boxlo, boxhi):
+        """The relaxed atoms continuous with the input, and the new cell lengths."""
+        if self.cell is None:
+            return x, None
+        L = self.L
         Lnew = np.array([boxhi[0] - boxlo[0], boxhi[1] - boxlo[1]])
         # the cell's dilation moves each atom affinely about the low corner; the
         # rest is a small move, taken as its minimum image
-        expect = np.asarray(boxlo[:2]) + (start[:, :2] - lo) * (Lnew / L)
+        expect = np.asarray(boxlo[:2]) + (self.start[:, :2] - self.lo) * (Lnew / L)
         d = x[:, :2] - expect
         d -= Lnew * np.round(d / Lnew)
         out = x.copy()
-        out[:, :2] = np.asarray(boxlo[:2]) + (pos0[:, :2] - lo) * (Lnew / L) + d
-    else:
-        out = x
-    info = dict(structure.info)
-    if cell is not None:
-        info["cell_A"] = [float(Lnew[0]), float(Lnew[1])]
-    info["relax"] = dict(potential="LCBOP (Los & Fasolino 2003), LAMMPS", energy_eV=energy,
-                         fmax_eV_A=fmax, stress_N_m=pxy and [float(p) for p in pxy],
-                         converged=bool(fmax <= fmax_eV_A and stress <= stress_tol_N_m),
-                         anneal_ps=float(anneal_ps),
-                         temperature_K=float(temperature_K) if anneal_ps > 0 else None,
-                         relax_cell=relax_cell, n_fixed=int(hold.sum()),
-                         steps=int(steps), wall_s=time.perf_counter() - t0)
-    return Structure(out, structure.Z.copy(), info)
+        out[:, :2] = np.asarray(boxlo[:2]) + (pos0[:, :2] - self.lo) * (Lnew / L) + d
+        return out, Lnew
+
+
+def _set_up(lmp, box, n, hold, hold_z, thermo_every, potfile):
+    """The box, the atoms, LCBOP, the output and the held atoms."""
+    lo, hi = box.lo, box.hi
+    for c in ["units metal", "atom_style atomic", "atom_modify map array sort 0 0.0",
+              f"boundary {box.boundary}",
+              f"region box block {lo[0]} {hi[0]} {lo[1]} {hi[1]} {box.zlo} {box.zhi}",
+              "create_box 1 box", f"mass 1 {_MASS_C}"]:
+        lmp.command(c)
+    lmp.create_atoms(n, list(range(1, n + 1)), [1] * n, box.start.ravel().tolist())
+    lmp.commands_list([
+        "pair_style lcbop", f"pair_coeff * * {potfile} C",
+        "neighbor 1.0 bin", "neigh_modify delay 0 every 1 check yes",
+    ] + ([f"thermo {int(thermo_every)}", "thermo_style custom step pe fmax press",
+          "thermo_modify flush yes norm no"] if thermo_every > 0 else ["thermo 0"]))
+    _group(lmp, "held", hold)
+    _group(lmp, "heldz", hold_z)
+    _group(lmp, "free", ~hold)
+    if hold.any():
+        lmp.command("fix hold held setforce 0.0 0.0 0.0")
+    if hold_z.any():
+        lmp.command("fix holdz heldz setforce NULL NULL 0.0")
+
+
+def _anneal(lmp, n, hold, hold_z, anneal_ps, cool_ps, temperature_K, timestep_fs,
+            slab_half_A, zc, seed, say):
+    """MD at ``temperature_K`` (Nosé–Hoover on the free atoms), then a linear
+    cool to 300 K, between reflecting walls at ``zc ± slab_half_A``."""
+    dt = timestep_fs / 1000.0
+    cool = anneal_ps / 2 if cool_ps is None else cool_ps
+    n_hot, n_cool = int(round(anneal_ps / dt)), int(round(cool / dt))
+    lmp.command(f"timestep {dt}")
+    lmp.command(f"velocity free create {temperature_K} {seed} mom yes rot no dist gaussian")
+    if hold.any():
+        lmp.command("velocity held set 0.0 0.0 0.0")
+    if hold_z.any():
+        lmp.command("velocity heldz set NULL NULL 0.0")
+    if slab_half_A == 0:
+        # a planar anneal: the bonds rearrange in the plane, and the
+        # minimiser does not have to iron out thermal ripples afterwards
+        lmp.command("velocity all set NULL NULL 0.0")
+        lmp.command("fix slab all setforce NULL NULL 0.0")
+    elif slab_half_A is not None:
+        lmp.command(f"fix slab all wall/reflect zlo {zc - slab_half_A} "
+                    f"zhi {zc + slab_half_A}")
+    tdamp = 100 * dt
+    say(f"annealing {n} atoms at {temperature_K:g} K for {anneal_ps:g} ps")
+    planar = slab_half_A == 0
+    if planar:
+        lmp.command("compute txy free temp/partial 1 1 0")   # in-plane degrees only
+    lmp.command(f"fix md free nvt temp {temperature_K} {temperature_K} {tdamp}")
+    if planar:
+        lmp.command("fix_modify md temp txy")
+    lmp.command(f"run {n_hot}")
+    lmp.command("unfix md")
+    if n_cool > 0:
+        say(f"cooling to 300 K over {cool:g} ps")
+        lmp.command(f"fix md free nvt temp {temperature_K} 300.0 {tdamp}")
+        if planar:
+            lmp.command("fix_modify md temp txy")
+        lmp.command(f"run {n_cool}")
+        lmp.command("unfix md")
+    if slab_half_A is not None:
+        lmp.command("unfix slab")
+    lmp.command("velocity all set 0.0 0.0 0.0")
+
+
+def _minimise(lmp, n, hold, hold_z, box, relax_cell, fmax_eV_A, stress_tol_N_m, max_steps,
+              max_rounds, say, t0):
+    """Rounds of CG (then FIRE where CG's line search stalls), the cell relaxed
+    while the stress is off; returns (largest force, stress, (σxx, σyy) or None)."""
+    lmp.command("min_modify norm max")
+    lmp.command("timestep 0.001")        # FIRE's initial step; it grows to 10×
+    Lz = box.zhi - box.zlo
+    fmax = stress = math.inf
+    pxy = None
+    for rnd in range(max_rounds):
+        # CG converges the soft out-of-plane modes of a sheet in far fewer
+        # steps than FIRE; FIRE finishes where CG's line search stalls
+        # the cell moves only while the stress is off: with box/relax on, CG's
+        # line searches stall short of tight force targets
+        boxrelax = relax_cell != "none" and stress > stress_tol_N_m
+        if boxrelax:
+            dims = {"xy": "x 0.0 y 0.0 couple none", "x": "x 0.0", "y": "y 0.0"}[relax_cell]
+            lmp.command(f"fix br all box/relax {dims} vmax 0.001 nreset 50")
+        lmp.command("min_style cg")
+        step0 = int(lmp.get_thermo("step"))
+        lmp.command(f"minimize 0.0 {fmax_eV_A} {max_steps} {10 * max_steps}")
+        capped = int(lmp.get_thermo("step")) - step0 >= max_steps
+        if boxrelax:
+            lmp.command("unfix br")
+        if not capped and _fmax(lmp, n, hold, hold_z) > fmax_eV_A:
+            lmp.command("min_style fire")
+            lmp.command(f"minimize 0.0 {fmax_eV_A} {max_steps} {10 * max_steps}")
+        fmax = _fmax(lmp, n, hold, hold_z)
+        lmp.command("run 0")
+        if box.cell is not None:
+            pxx, pyy = lmp.get_thermo("pxx"), lmp.get_thermo("pyy")
+            active = {"xy": (pxx, pyy), "x": (pxx,), "y": (pyy,), "none": ()}[relax_cell]
+            stress = max([abs(p) * Lz * _BAR_A_TO_N_PER_M for p in active], default=0.0)
+            pxy = (pxx * Lz * _BAR_A_TO_N_PER_M, pyy * Lz * _BAR_A_TO_N_PER_M)
+        else:
+            stress, pxy = 0.0, None
+        shown = max((abs(v) for v in pxy), default=0.0) if pxy else stress
+        say(f"round {rnd + 1}: max force {fmax:.2e} eV/Å, stress {shown:.3g} N/m, "
+            f"step {int(lmp.get_thermo('step'))}, {time.perf_counter() - t0:.0f} s")
+        if fmax <= fmax_eV_A and stress <= stress_tol_N_m:
+            break
+    return fmax, stress, pxy
 
 
 def _group(lmp, name, mask):
@@ -363,8 +428,15 @@ def _gather(lmp, name, n):
 
 
 def mpiexec_path() -> str | None:
-    """The ``mpiexec`` of the MPICH that the ``lammps`` wheel links against
-    (next to this Python, as the ``mpich`` wheel installs it), else on PATH."""
+    """The ``mpiexec`` to run LAMMPS on several ranks.
+
+    Returns
+    -------
+    str or None
+        The ``mpiexec`` of the MPICH that the ``lammps`` wheel links against
+        (next to this Python, as the ``mpich`` wheel installs it), else the
+        one on PATH; None if there is none.
+    """
     here = Path(sys.executable).with_name("mpiexec")
     if here.is_file():
         return str(here)
@@ -389,11 +461,31 @@ def _rank() -> int:
 def iter_relax_lcbop_mpi(structure: Structure, cell=None, *, n_ranks: int = 1, **kwargs):
     """:func:`relax_lcbop` in a child process, on ``n_ranks`` MPI ranks.
 
-    A generator: yields the minimiser's progress lines (str) and returns the
-    relaxed :class:`Structure`.  With ``n_ranks > 1`` the child runs under the
-    wheel's ``mpiexec`` (LAMMPS splits the cell over the ranks); with 1 it is a
-    plain child process.  Closing the generator (a cancelled run) kills the
-    child.  ``kwargs`` are :func:`relax_lcbop`'s.
+    With ``n_ranks > 1`` the child runs under the wheel's ``mpiexec`` (LAMMPS
+    splits the cell over the ranks); with 1 it is a plain child process.
+    Closing the generator (a cancelled run) kills the child.
+
+    Parameters
+    ----------
+    structure : Structure
+        Carbon atoms (Å).
+    cell : tuple of float or None, optional
+        As for :func:`relax_lcbop`.
+    n_ranks : int, optional
+        MPI ranks (the cores to use).
+    **kwargs
+        :func:`relax_lcbop`'s keyword arguments (JSON-serialisable; no
+        ``progress``).
+
+    Yields
+    ------
+    str
+        The minimiser's progress lines.
+
+    Returns
+    -------
+    Structure
+        The relaxed atoms, as :func:`relax_lcbop` returns them.
 
     Raises
     ------

@@ -7,7 +7,8 @@ the periodic cell relaxed so the borders are strain free, forces below
 ``fmax_eV_A``), takes the model's atoms back into the model's frame and order,
 aligns them rigidly onto the reconstruction (the sheet's overall position and
 tilt are free in the relaxation) and measures the per-atom deviations
-(reconstructed − relaxed) and θ, α, Δz, σz of both.
+(reconstructed − relaxed) and θ, α, Δz, σz of both.  Needs the ``relax``
+extra (LAMMPS).
 """
 
 from __future__ import annotations
@@ -108,16 +109,23 @@ def _relax_stage(emb, n_ranks, fmax_eV_A, max_steps, max_rounds, span, label):
 class RelaxedModel:
     """A reconstruction and its LCBOP-relaxed twin, atom for atom.
 
-    Attributes
+    Parameters
     ----------
-    reconstructed, relaxed : (N, 3) Å in the model's frame and order (the
-        relaxed atoms rigidly aligned onto the reconstructed ones).
-    deviations : (N, 3) Å, reconstructed − relaxed.
-    uncertainties : (N, 3) Å, the reconstruction's σx, σy, σz (or None).
-    report_reconstructed, report_relaxed : θ, α, Δz, σz of each.
-    summary : the numbers of ``relax.json`` (mean / max deviations, …).
-    relax_info, embedding_info, alignment : how it was done.
-    supercell : the whole relaxed supercell (cell frame), or None.
+    reconstructed, relaxed : (N, 3) ndarray
+        Positions (Å) in the model's frame and order (the relaxed atoms
+        rigidly aligned onto the reconstructed ones).
+    deviations : (N, 3) ndarray
+        Reconstructed − relaxed (Å).
+    uncertainties : (N, 3) ndarray or None
+        The reconstruction's σx, σy, σz (Å).
+    report_reconstructed, report_relaxed : BoundaryReport
+        θ, α, Δz, σz of each.
+    summary : dict, optional
+        The numbers of ``relax.json`` (mean / max deviations, …).
+    relax_info, embedding_info, alignment : dict, optional
+        How it was done.
+    supercell : Structure or None, optional
+        The whole relaxed supercell (cell frame), where kept.
     """
 
     reconstructed: np.ndarray
@@ -133,6 +141,14 @@ class RelaxedModel:
     supercell: object = None
 
     def to_dict(self) -> dict:
+        """The record of ``relax.json``.
+
+        Returns
+        -------
+        dict
+            ``summary``, both boundary reports, ``relax``, ``embedding`` and
+            ``alignment``.
+        """
         return {"summary": self.summary,
                 "reconstructed": self.report_reconstructed.to_dict(),
                 "relaxed": self.report_relaxed.to_dict(),
@@ -141,7 +157,18 @@ class RelaxedModel:
 
 
 def parse_supercell_nm(text) -> tuple[float, float]:
-    """``"72x62"`` (nm, width × height) → ``(72.0, 62.0)``."""
+    """Read a supercell's size.
+
+    Parameters
+    ----------
+    text : str
+        Width × height in nm, e.g. ``"72x62"``.
+
+    Returns
+    -------
+    tuple of float
+        ``(width, height)`` in nm, e.g. ``(72.0, 62.0)``.
+    """
     parts = re.split(r"[x×X*, ]+", str(text).strip())
     try:
         w, h = (float(p) for p in parts if p)
@@ -188,18 +215,31 @@ def iter_relax_model(positions, uncertainties=None, *, supercell_nm=PAPER_SUPERC
 
     Parameters
     ----------
-    positions : (N, 3) Å, the model (``Model3D.positions`` or a model.extxyz).
-    uncertainties : (N, 3) Å σ of each atom (the reconstruction's), optional;
-        used to say how much of the deviation its noise explains.
-    supercell_nm : ``(width, height)`` in nm; the paper's 72 × 62 nm by default.
-    n_ranks : MPI ranks for LAMMPS (the cores to use).
-    fmax_eV_A : the minimiser's force target (the paper's 1e-3 eV/Å).
-    keep_supercell : keep the whole relaxed supercell in the result.
-    max_steps_per_round, max_rounds : caps of the minimiser (it reports every
-        100 steps).
+    positions : (N, 3) array_like
+        The model (Å; ``Model3D.positions`` or a model.extxyz's).
+    uncertainties : (N, 3) array_like, optional
+        Each atom's σ (Å, the reconstruction's), to say how much of the
+        deviation its noise explains.
+    supercell_nm : tuple of float, optional
+        ``(width, height)`` in nm; the paper's 72 × 62 nm by default.
+    n_ranks : int, optional
+        MPI ranks for LAMMPS (the cores to use).
+    fmax_eV_A : float, optional
+        The minimiser's force target (eV/Å; the paper's 1e-3).
+    keep_supercell : bool, optional
+        Keep the whole relaxed supercell in the result.
+    max_steps_per_round, max_rounds : int, optional
+        Caps of the minimiser (it reports every 100 steps).
 
-    Yields :class:`Progress` (phases ``embed``, ``relax``, ``compare``) and
-    returns a :class:`RelaxedModel`.  Needs the ``relax`` extra (LAMMPS).
+    Yields
+    ------
+    Progress
+        Phases ``embed``, ``relax``, ``compare``.
+
+    Returns
+    -------
+    RelaxedModel
+        The relaxed model and the comparison.
     """
     pos = np.asarray(positions, float)
     sig = None if uncertainties is None else np.asarray(uncertainties, float)
@@ -238,7 +278,23 @@ def iter_relax_model(positions, uncertainties=None, *, supercell_nm=PAPER_SUPERC
         out = emb.to_model(out)
     info_stages = [e.info for e in frames]
     emb_info = dict(frames[-1].info, stages=info_stages)
-    rel = out
+    rel, d, rep_a, rep_b, summary, t, angle = _compare(pos, out, sig)
+    info = dict(runs[-1], stages=runs, wall_s_total=float(sum(r.get("wall_s", 0.0)
+                                                              for r in runs)))
+    yield Progress("compare", 0, float("nan"), len(pos), 1.0,
+                   f"mean |Δz| {summary['mean_abs_dz_A']:.3f} Å, in-plane "
+                   f"{summary['mean_in_plane_A']:.3f} Å (reconstructed − relaxed)")
+    return RelaxedModel(pos, rel, d, sig, rep_a, rep_b, summary, info, emb_info,
+                        {"rotation_deg": angle, "translation_A": t.tolist(),
+                         "what": "relaxed atoms rigidly aligned onto the reconstructed ones"},
+                        relaxed_cell if keep_supercell else None)
+
+
+def _compare(pos, relaxed, sig):
+    """The relaxed model rigidly aligned onto the reconstructed one, and their
+    differences: (aligned, deviations, both boundary reports, the summary,
+    the alignment's translation and rotation angle)."""
+    rel = relaxed
     R, t = _kabsch(rel, pos)
     rel = rel @ R.T + t
     angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R) - 1) / 2))))
@@ -271,28 +327,46 @@ def iter_relax_model(positions, uncertainties=None, *, supercell_nm=PAPER_SUPERC
         summary["warning"] = (f"the relaxation changed the bonds of {len(changed)} atoms "
                               f"(first: {changed[:8]}): there the reconstruction is not near an "
                               "LCBOP minimum, or its bonds were misassigned")
-    info = dict(runs[-1], stages=runs, wall_s_total=float(sum(r.get("wall_s", 0.0)
-                                                              for r in runs)))
-    yield Progress("compare", 0, float("nan"), len(pos), 1.0,
-                   f"mean |Δz| {summary['mean_abs_dz_A']:.3f} Å, in-plane "
-                   f"{summary['mean_in_plane_A']:.3f} Å (reconstructed − relaxed)")
-    return RelaxedModel(pos, rel, d, sig, rep_a, rep_b, summary, info, emb_info,
-                        {"rotation_deg": angle, "translation_A": t.tolist(),
-                         "what": "relaxed atoms rigidly aligned onto the reconstructed ones"},
-                        relaxed_cell if keep_supercell else None)
+    return rel, d, rep_a, rep_b, summary, t, angle
 
 
 def relax_model(positions, uncertainties=None, *, progress=None, **kwargs) -> RelaxedModel:
-    """:func:`iter_relax_model` run to the end (``progress`` receives each
-    :class:`Progress`)."""
+    """:func:`iter_relax_model` run to the end.
+
+    Parameters
+    ----------
+    positions, uncertainties : array_like
+        As for :func:`iter_relax_model` (``uncertainties`` optional).
+    progress : callable, optional
+        Receives each :class:`Progress`.
+    **kwargs
+        Passed to :func:`iter_relax_model` (``supercell_nm``, ``n_ranks``, …).
+
+    Returns
+    -------
+    RelaxedModel
+        The relaxed model and the comparison.
+    """
     return drive(iter_relax_model(positions, uncertainties, **kwargs), progress)
 
 
 def relax_files(result: RelaxedModel, extra: dict | None = None) -> dict:
-    """The files of ``grain3d relax``'s output folder, formatted, not yet
-    written: ``{key: (name, bytes)}`` for ``relaxed.extxyz`` (the relaxed
-    atoms, the model's frame and order), ``deviations.csv`` and
-    ``relax.json`` (and ``supercell_relaxed.extxyz`` if kept)."""
+    """The files of ``grain3d relax``'s output folder, formatted, not yet written.
+
+    Parameters
+    ----------
+    result : RelaxedModel
+        The relaxation.
+    extra : dict, optional
+        More entries for ``relax.json``.
+
+    Returns
+    -------
+    dict
+        ``{key: (name, bytes)}`` for ``relaxed.extxyz`` (the relaxed atoms,
+        the model's frame and order), ``deviations.csv`` and ``relax.json``
+        (and ``supercell_relaxed.extxyz`` if kept).
+    """
     from ase import Atoms
     from ase.io import write
 

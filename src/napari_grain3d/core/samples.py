@@ -28,7 +28,7 @@ from .types import Aberrations, ProbeParams
 
 __all__ = ["SAMPLE_PROBE", "SamplePair", "sample_grain_boundary", "sample_pair", "sample_views"]
 
-# Residual aberrations of a well-tuned corrected probe (Å, degrees).
+#: Residual aberrations of a well-tuned corrected probe (Å, degrees), 60 kV, 30 mrad.
 SAMPLE_PROBE = ProbeParams(
     voltage_kv=60.0, semiangle_mrad=30.0, source_sigma_A=0.35,
     aberrations=Aberrations(C10=-10.0, C12=8.0, phi12=30.0, C21=150.0, phi21=-40.0,
@@ -108,7 +108,36 @@ def sample_grain_boundary(peak_counts: float = 15.0, background: float = 3.0,
                           seed: int = 2018) -> SyntheticView:
     """A 512×512, 8 nm image of a flat θ = 21.8° tilt grain boundary (LCBOP
     relaxed) with counting noise; another ``theta_deg`` builds an unrelaxed
-    boundary with a merged seam."""
+    boundary with a merged seam.
+
+    Parameters
+    ----------
+    peak_counts : float, optional
+        The dose: a carbon atom's footprint peaks that many counts above the
+        background.
+    background : float, optional
+        Background counts per pixel.
+    theta_deg : float, optional
+        Misorientation in degrees (21.8 is the shipped relaxed boundary).
+    size_px : int, optional
+        Image side in pixels.
+    fov_A : float, optional
+        Field of view in Å.
+    tilt_deg : float, optional
+        Sample tilt in degrees (about the x axis).
+    seed : int, optional
+        Seed of the noise.
+
+    Returns
+    -------
+    SyntheticView
+        The image, imaged with :data:`SAMPLE_PROBE`, and its ground truth.
+
+    Raises
+    ------
+    ValueError
+        If the field is too large for the shipped relaxed cell.
+    """
     margin = 3.0
     if _is_shipped_theta(theta_deg):
         st = _relaxed_field("sample_gb_flat.npz", fov_A, margin)
@@ -123,7 +152,19 @@ def sample_grain_boundary(peak_counts: float = 15.0, background: float = 3.0,
 
 @dataclass
 class SamplePair:
-    """Two synthetic views of one known 3D structure, with their geometry."""
+    """Two synthetic views of one known 3D structure, with their geometry.
+
+    Parameters
+    ----------
+    view1, view2 : SyntheticView
+        The two views.
+    structure : Structure
+        The 3D ground truth (Å).
+    tilt1_deg, tilt2_deg : float
+        The views' tilts in degrees.
+    axis_deg : float
+        The tilt axis in degrees, +x toward +y.
+    """
 
     view1: SyntheticView
     view2: SyntheticView
@@ -147,6 +188,33 @@ def sample_pair(peak_counts: float = 15.0, background: float = 3.0, theta_deg: f
     and for another kink, the relaxed flat boundary is folded isometrically
     (the Stone–Wales defect then unrelaxed); another θ builds an unrelaxed
     merged-seam boundary.
+
+    Parameters
+    ----------
+    peak_counts : float, optional
+        The dose: a carbon atom's footprint peaks that many counts above the
+        background.
+    background : float, optional
+        Background counts per pixel.
+    theta_deg : float, optional
+        Misorientation in degrees (21.8 is the shipped relaxed boundary).
+    kink_deg : float, optional
+        Kink at the boundary in degrees.
+    size_px : int, optional
+        Image side in pixels.
+    fov_A : float, optional
+        Field of view in Å.
+    tilt2_deg : float, optional
+        Tilt of view 2 in degrees (view 1 is at 0°).
+    axis_deg : float, optional
+        Tilt-axis angle in degrees, +x toward +y.
+    seed : int, optional
+        Seed of view 1's noise (view 2 uses ``seed + 1``).
+
+    Returns
+    -------
+    SamplePair
+        The two views and the structure.
     """
     st = _sample_structure(theta_deg, kink_deg, fov_A)
     P = fov_A / size_px
@@ -197,8 +265,40 @@ def sample_views(tilts_deg=(0.0, 20.0, -15.0, 10.0), axes_deg=(80.0, 80.0, 60.0)
     ``tilts_deg`` holds every view's tilt (view 1 first, untilted by default),
     ``axes_deg`` the tilt axis of each view after the first.  Views 1 and 2 at
     0° and 20° about 80° are the very images of :func:`sample_pair`; each later
-    view is re-found slightly rotated, magnified and shifted.  Returns the
-    list of :class:`SyntheticView` s (their ``.structure`` is the truth).
+    view is re-found slightly rotated, magnified and shifted.
+
+    Parameters
+    ----------
+    tilts_deg : sequence of float, optional
+        Every view's tilt in degrees, at most six views.
+    axes_deg : float or sequence of float, optional
+        The tilt axis (degrees) of each view after the first, broadcast to
+        ``len(tilts_deg) - 1``; view 1 shares view 2's.
+    peak_counts : float, optional
+        The dose: a carbon atom's footprint peaks that many counts above the
+        background.
+    background : float, optional
+        Background counts per pixel.
+    theta_deg : float, optional
+        Misorientation in degrees (21.8 is the shipped relaxed boundary).
+    kink_deg : float, optional
+        Kink at the boundary in degrees.
+    size_px : int, optional
+        Image side in pixels.
+    fov_A : float, optional
+        Field of view in Å.
+    seed : int, optional
+        Seed of view 1's noise (view k uses ``seed + k - 1``).
+
+    Returns
+    -------
+    list of SyntheticView
+        One per tilt; their ``.structure`` is the truth.
+
+    Raises
+    ------
+    ValueError
+        If more than six views are asked for.
     """
     tilts = [float(t) for t in tilts_deg]
     axes = [float(a) for a in np.broadcast_to(np.atleast_1d(axes_deg), (len(tilts) - 1,))]

@@ -28,11 +28,31 @@ RENDER_SPLIT_ABOVE = 200   # atoms above which a render is split over the thread
 
 
 def render(shape, positions_px, amplitudes, table: FootprintTable, background=0.0, T=None):
-    """Model image of atoms at ``positions_px`` ((N, 2) ``(col, row)``) with
-    integrated intensities ``amplitudes`` on a constant ``background``.
-    ``T`` renders another function tabulated on the table's grid instead of
-    the footprint (a derivative table, say); a stack of K such tables gives
-    K images (K, *shape)."""
+    """Model image of atoms with integrated intensities ``amplitudes`` on a
+    constant ``background``.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        ``(rows, cols)`` of the image.
+    positions_px : (N, 2) array_like
+        Atom positions ``(col, row)`` in pixels.
+    amplitudes : float or (N,) array_like
+        Integrated intensity of each atom (broadcast to N).
+    table : FootprintTable
+        The tabulated atom footprint (its grid, oversampling and radius).
+    background : float, optional
+        Constant added to every pixel.
+    T : (nt, nt) or (K, nt, nt) array_like, optional
+        Render this function, tabulated on the table's grid, instead of the
+        footprint (a derivative table, say); a stack of K such tables gives
+        K images.
+
+    Returns
+    -------
+    ndarray
+        The image, of shape ``shape`` or ``(K, rows, cols)`` for a stack ``T``.
+    """
     T = table.T if T is None else np.asarray(T, float)
     img = np.full(T.shape[:-2] + tuple(shape), float(background))
     pos = np.ascontiguousarray(positions_px, dtype=np.float64).reshape(-1, 2)
@@ -51,7 +71,36 @@ def render(shape, positions_px, amplitudes, table: FootprintTable, background=0.
 def simulate_image(positions_A, shape, pixel_size, probe: ProbeParams | None = None,
                    Z=6, scale=1.0, gamma=GAMMA_DEFAULT, background=0.0,
                    radius_A=FOOTPRINT_RADIUS_A, table=None):
-    """Noise-free image of atoms at ``positions_A`` ((N, 2) ``(x, y)`` Å)."""
+    """Noise-free image of atoms at ``positions_A``.
+
+    Parameters
+    ----------
+    positions_A : (N, 2) array_like
+        Atom positions ``(x, y)`` in Å.
+    shape : tuple of int
+        ``(rows, cols)`` of the image.
+    pixel_size : float
+        Pixel size in Å.
+    probe : ProbeParams, optional
+        The probe (default ``ProbeParams()``); unused if ``table`` is given.
+    Z : int or (N,) array_like, optional
+        Atomic numbers.
+    scale : float, optional
+        Intensity of an atom is ``scale · Z**gamma``.
+    gamma : float, optional
+        Contrast exponent γ.
+    background : float, optional
+        Constant added to every pixel.
+    radius_A : float, optional
+        Footprint radius in Å; unused if ``table`` is given.
+    table : FootprintTable, optional
+        A footprint table built already for this probe and pixel size.
+
+    Returns
+    -------
+    ndarray
+        The image, of shape ``shape``.
+    """
     probe = probe or ProbeParams()
     table = table or footprint_table(probe, pixel_size, radius_A)
     pos = np.asarray(positions_A, float).reshape(-1, 2) / pixel_size
@@ -61,7 +110,30 @@ def simulate_image(positions_A, shape, pixel_size, probe: ProbeParams | None = N
 
 @dataclass
 class SyntheticView:
-    """A noisy synthetic image with its ground truth."""
+    """A noisy synthetic image with its ground truth (see :func:`synthetic_view`).
+
+    Parameters
+    ----------
+    view : View
+        The noisy image with its pixel size and tilt.
+    truth_px : (N, 2) ndarray
+        ``(col, row)`` in pixels of every atom that images (within a
+        footprint of the field).
+    truth_A : (N, 2) ndarray
+        The same in Å, ``(x, y)``.
+    amplitudes : (N,) ndarray
+        Integrated counts of each atom.
+    expected : ndarray
+        The noise-free image.
+    probe : ProbeParams
+        The probe imaged with.
+    background : float
+        Background counts per pixel.
+    structure : Structure
+        The imaged structure.
+    params : dict
+        The simulation's settings (shape, pixel size, tilt, dose, seed, probe ...).
+    """
 
     view: View
     truth_px: np.ndarray        # (N, 2) (col, row) of every atom that images
@@ -82,11 +154,49 @@ def synthetic_view(structure: Structure, shape=(512, 512), pixel_size=80.0 / 512
                    name=None) -> SyntheticView:
     """Image ``structure`` at a sample tilt with counting noise.
 
-    The geometry is that of :mod:`geometry`: ``rotation_deg`` and ``scale`` are
-    the view's in-plane rotation and magnification, ``shift_A`` its shift.
-    ``peak_counts`` sets the dose: a carbon atom's footprint peaks that many
-    counts above ``background`` (counts per pixel).  Atoms anywhere within a
-    footprint of the field contribute, so the edges are realistic.
+    The geometry is that of :mod:`napari_grain3d.core.geometry`.  Atoms
+    anywhere within a footprint of the field contribute, so the edges are
+    realistic.
+
+    Parameters
+    ----------
+    structure : Structure
+        The atoms to image (positions in Å).
+    shape : tuple of int, optional
+        ``(rows, cols)`` of the image.
+    pixel_size : float, optional
+        Pixel size in Å.
+    probe : ProbeParams, optional
+        The probe (default ``ProbeParams()``).
+    tilt_deg, axis_deg : float, optional
+        Sample tilt and tilt-axis angle (+x toward +y) in degrees.
+    shift_A : (2,) array_like, optional
+        The view's shift in Å.
+    rotation_deg, scale : float, optional
+        The view's in-plane rotation (degrees) and magnification.
+    peak_counts : float, optional
+        The dose: a carbon atom's footprint peaks that many counts above
+        ``background``.
+    background : float, optional
+        Background counts per pixel.
+    gamma, radius_A : float, optional
+        Contrast exponent γ (intensity ∝ ``Z**gamma``) and footprint radius (Å).
+    seed : int, optional
+        Seed of the noise.
+    noise : {"poisson", "none"}, optional
+        Poisson counting noise, or the noise-free image.
+    name : str, optional
+        The view's name (default ``"tilt <tilt>°"``).
+
+    Returns
+    -------
+    SyntheticView
+        The image as a :class:`View` with its ground truth.
+
+    Raises
+    ------
+    ValueError
+        If ``noise`` is neither ``"poisson"`` nor ``"none"``.
     """
     probe = probe or ProbeParams()
     table = footprint_table(probe, pixel_size, radius_A)

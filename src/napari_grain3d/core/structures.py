@@ -23,7 +23,17 @@ CC_BOND = HONEYCOMB_BOND_A
 
 @dataclass
 class Structure:
-    """Atoms in 3D: ``positions`` (N, 3) in Å and atomic numbers ``Z`` (N,)."""
+    """Atoms in 3D.
+
+    Parameters
+    ----------
+    positions : (N, 3) array_like
+        ``(x, y, z)`` in Å (reshaped to (N, 3)).
+    Z : int or (N,) array_like
+        Atomic numbers (a scalar is broadcast to every atom).
+    info : dict, optional
+        How the structure was built (``"kind"``, angles, cell ...).
+    """
 
     positions: np.ndarray
     Z: np.ndarray
@@ -37,12 +47,30 @@ class Structure:
         return len(self.positions)
 
     def crop(self, xmin, xmax, ymin, ymax) -> "Structure":
+        """The atoms with ``xmin <= x < xmax`` and ``ymin <= y < ymax``.
+
+        Parameters
+        ----------
+        xmin, xmax, ymin, ymax : float
+            The rectangle in Å.
+
+        Returns
+        -------
+        Structure
+            A new structure with a copy of :attr:`info`.
+        """
         x, y = self.positions[:, 0], self.positions[:, 1]
         keep = (x >= xmin) & (x < xmax) & (y >= ymin) & (y < ymax)
         return Structure(self.positions[keep], self.Z[keep], dict(self.info))
 
     def to_ase(self):
-        """As an :class:`ase.Atoms` (requires ASE)."""
+        """The structure as ASE atoms (requires ASE).
+
+        Returns
+        -------
+        ase.Atoms
+            Atoms with these atomic numbers and positions (Å), no cell.
+        """
         from ase import Atoms
 
         return Atoms(numbers=self.Z, positions=self.positions)
@@ -68,14 +96,40 @@ def _lattice(angle_deg, xmin, xmax, ymin, ymax, origin=(0.0, 0.0)):
 
 
 def graphene(size=(80.0, 80.0), angle_deg: float = 0.0, origin=(0.0, 0.0)) -> Structure:
-    """Flat pristine graphene filling ``size = (width_x, height_y)`` Å from the origin."""
+    """Flat pristine graphene filling a rectangle from the origin.
+
+    Parameters
+    ----------
+    size : tuple of float, optional
+        ``(width_x, height_y)`` of the rectangle in Å.
+    angle_deg : float, optional
+        Lattice rotation in degrees, +x toward +y.
+    origin : tuple of float, optional
+        Shift of the lattice in Å.
+
+    Returns
+    -------
+    Structure
+        Carbon atoms at z = 0, ``info["kind"] = "graphene"``.
+    """
     pts = _lattice(angle_deg, 0.0, size[0], 0.0, size[1], origin)
     return Structure(np.c_[pts, np.zeros(len(pts))], 6, {"kind": "graphene"})
 
 
 def misorientation_of(n: int, m: int) -> float:
-    """Misorientation (deg, folded into [0, 30]) of the symmetric tilt boundary
-    whose boundary vector is ``n a1 + m a2`` in one grain and ``m a1 + n a2`` in the other."""
+    """Misorientation of the symmetric tilt boundary whose boundary vector is
+    ``n a1 + m a2`` in one grain and ``m a1 + n a2`` in the other.
+
+    Parameters
+    ----------
+    n, m : int
+        The boundary vector's lattice coordinates.
+
+    Returns
+    -------
+    float
+        The misorientation θ in degrees, folded into [0, 30].
+    """
     ang = math.degrees(math.atan2(m * math.sqrt(3) / 2, n + m / 2))
     theta = abs(2 * (30.0 - ang)) % 60.0
     return min(theta, 60.0 - theta)
@@ -110,6 +164,33 @@ def grain_boundary(theta_deg: float | None = None, lattice_vector=None,
     ``m a1 + n a2`` in the right one, see :func:`misorientation_of`).  The left
     grain is rotated by ``+θ/2``, the right one by ``−θ/2``; atoms closer than
     ``merge_below_A`` across the seam are merged.
+
+    Parameters
+    ----------
+    theta_deg : float, optional
+        Misorientation θ in degrees, in [0, 60].
+    lattice_vector : tuple of int, optional
+        ``(n, m)``, instead of ``theta_deg``.
+    size : tuple of float, optional
+        ``(width_x, height_y)`` in Å.
+    boundary_x : float, optional
+        x of the boundary in Å (default the middle of the width).
+    merge_below_A : float, optional
+        Atoms closer than this (Å) are replaced by their midpoint.
+    shift_along_A : float, optional
+        Rigid shift of the right grain along y in Å.
+
+    Returns
+    -------
+    Structure
+        Flat (z = 0) carbon atoms; ``info`` holds ``theta_deg``,
+        ``boundary_x`` and the two grains' angles.
+
+    Raises
+    ------
+    ValueError
+        Unless exactly one of ``theta_deg`` and ``lattice_vector`` is given,
+        or if θ is outside [0, 60].
     """
     if (theta_deg is None) == (lattice_vector is None):
         raise ValueError("give exactly one of theta_deg or lattice_vector")
@@ -129,7 +210,24 @@ def grain_boundary(theta_deg: float | None = None, lattice_vector=None,
 
 def add_kink(structure: Structure, kink_deg: float, line_x: float | None = None) -> Structure:
     """Fold the sheet along the line ``x = line_x`` so that the two halves meet
-    at ``kink_deg`` (a roof, raised at the line); bond lengths are preserved."""
+    at ``kink_deg`` (a roof, raised at the line); bond lengths are preserved.
+
+    Parameters
+    ----------
+    structure : Structure
+        The sheet (not modified).
+    kink_deg : float
+        The kink angle in degrees.
+    line_x : float, optional
+        x of the fold line in Å (default ``info["boundary_x"]``, else the
+        atoms' mean x).
+
+    Returns
+    -------
+    Structure
+        The folded copy, mean height 0, with ``kink_deg`` and ``kink_line_x``
+        in ``info``.
+    """
     s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
     xb = s.info.get("boundary_x", s.positions[:, 0].mean()) if line_x is None else line_x
     half = math.radians(kink_deg) / 2
@@ -142,7 +240,24 @@ def add_kink(structure: Structure, kink_deg: float, line_x: float | None = None)
 
 
 def add_bump(structure: Structure, height_A: float, width_A: float, centre=None) -> Structure:
-    """Add a Gaussian bump ``z += h exp(−r²/2w²)`` centred at ``centre`` (x, y)."""
+    """Add a Gaussian bump ``z += h exp(−r²/2w²)`` centred at ``centre``.
+
+    Parameters
+    ----------
+    structure : Structure
+        The sheet (not modified).
+    height_A : float
+        The bump's height h in Å.
+    width_A : float
+        Its standard deviation w in Å.
+    centre : (2,) array_like, optional
+        ``(x, y)`` of the centre in Å (default the atoms' mean).
+
+    Returns
+    -------
+    Structure
+        The bumped copy.
+    """
     s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
     c = s.positions[:, :2].mean(axis=0) if centre is None else np.asarray(centre, float)
     r2 = np.sum((s.positions[:, :2] - c) ** 2, axis=1)
@@ -152,8 +267,27 @@ def add_bump(structure: Structure, height_A: float, width_A: float, centre=None)
 
 
 def add_stone_wales(structure: Structure, centre=None) -> Structure:
-    """Rotate the C–C bond nearest ``centre`` (x, y) by 90° in-plane about its
-    midpoint: the 55-77 Stone–Wales defect (two pentagons, two heptagons)."""
+    """Rotate the C–C bond nearest ``centre`` by 90° in-plane about its
+    midpoint: the 55-77 Stone–Wales defect (two pentagons, two heptagons).
+
+    Parameters
+    ----------
+    structure : Structure
+        The sheet (not modified).
+    centre : (2,) array_like, optional
+        ``(x, y)`` in Å (default the atoms' mean).
+
+    Returns
+    -------
+    Structure
+        The copy with the bond rotated; the bond's midpoint is appended to
+        ``info["stone_wales"]``.
+
+    Raises
+    ------
+    ValueError
+        If the structure has no C–C bond.
+    """
     s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
     xy = s.positions[:, :2]
     c = xy.mean(axis=0) if centre is None else np.asarray(centre, float)
@@ -179,9 +313,22 @@ def periodic_images(structure: Structure, margin_A: float, cell=None) -> Structu
     """The atoms of a cell periodic in x and y plus their images within
     ``margin_A`` outside it (so that rings across the cell's faces close).
 
-    ``cell`` defaults to ``structure.info["cell_A"]`` (``[Lx, Ly]``, from the
-    cell's low corner ``info["cell_origin_A"]``, default the atoms' minimum).
-    ``info["image_of"]`` gives, for every atom, the index of its original.
+    Parameters
+    ----------
+    structure : Structure
+        The atoms of one periodic cell.
+    margin_A : float
+        How far outside the cell images are kept, in Å.
+    cell : (2,) array_like, optional
+        ``[Lx, Ly]`` in Å, from the cell's low corner
+        ``info["cell_origin_A"]`` (default the atoms' minimum); defaults to
+        ``structure.info["cell_A"]``.
+
+    Returns
+    -------
+    Structure
+        The atoms and their images; ``info["image_of"]`` gives, for every
+        atom, the index of its original.
     """
     L = np.asarray(structure.info["cell_A"] if cell is None else cell, float)
     pos = structure.positions
@@ -213,9 +360,28 @@ def _wrapped_unique(pts, L, origin, d_min):
 
 def graphene_cell(min_size=(48.0, 48.0), angle_deg: float = 0.0,
                   lattice_A: float = A_GRAPHENE) -> Structure:
-    """Flat graphene in a rectangular cell periodic in x and y (zigzag along x),
-    at least ``min_size`` Å, lattice constant ``lattice_A``; ``info["cell_A"]``
-    is the cell."""
+    """Flat graphene in a rectangular cell periodic in x and y (zigzag along x).
+
+    Parameters
+    ----------
+    min_size : tuple of float, optional
+        The cell is at least this large, ``(Lx, Ly)`` in Å.
+    angle_deg : float, optional
+        Only 0 is supported.
+    lattice_A : float, optional
+        Lattice constant in Å.
+
+    Returns
+    -------
+    Structure
+        Carbon atoms at z = 0; ``info["cell_A"]`` is the cell, from
+        ``info["cell_origin_A"] = [0, 0]``.
+
+    Raises
+    ------
+    NotImplementedError
+        If ``angle_deg`` is not 0.
+    """
     if angle_deg != 0.0:
         raise NotImplementedError("only angle_deg=0 gives a rectangular periodic cell")
     a, h = lattice_A, lattice_A * math.sqrt(3)
@@ -241,15 +407,31 @@ def tilt_bicrystal(lattice_vector=(2, 1), width_A: float = 80.0, min_length_A: f
 
     Parameters
     ----------
-    lattice_vector : ``(n, m)``: the boundary runs along ``n a1 + m a2`` of the
-        left grain and ``m a1 + n a2`` of the right one; both have the length
+    lattice_vector : tuple of int, optional
+        ``(n, m)``: the boundary runs along ``n a1 + m a2`` of the left grain
+        and ``m a1 + n a2`` of the right one; both have the length
         ``|v| = a √(n² + nm + m²)``, the period along y; θ is
         :func:`misorientation_of`.
-    width_A : W, the cell's length across the boundaries.
-    min_length_A : the cell's length along y is the smallest multiple of ``|v|``
-        that is at least this.
-    shift_along_A : rigid shift of the right grain along y (another seam).
-    remove_below_A : of two atoms closer than this across a seam, one is removed.
+    width_A : float, optional
+        W, the cell's length across the boundaries, in Å.
+    min_length_A : float, optional
+        The cell's length along y is the smallest multiple of ``|v|`` that is
+        at least this (Å).
+    shift_along_A : float, optional
+        Rigid shift of the right grain along y in Å (another seam).
+    remove_below_A : float, optional
+        Of two atoms closer than this (Å) across a seam, one is removed.
+
+    Returns
+    -------
+    Structure
+        Flat carbon atoms; ``info`` holds ``theta_deg``, ``cell_A``,
+        ``boundary_x``, ``boundaries_x`` and ``removed_atoms`` among others.
+
+    Raises
+    ------
+    ValueError
+        If ``(n, m)`` are not two different non-negative integers.
     """
     n, m = (int(v) for v in lattice_vector)
     if n < 0 or m < 0 or n + m == 0 or n == m:
@@ -280,7 +462,22 @@ def fold_periodic(structure: Structure, kink_deg: float) -> Structure:
     """Fold a periodic bicrystal into a triangular wave along x, a roof at the
     central boundary (``info["boundary_x"]``) and a valley at its partner half a
     cell away, so each boundary is kinked by ``kink_deg``; isometric.  The
-    cell shrinks along x by cos(α/2)."""
+    cell shrinks along x by cos(α/2).
+
+    Parameters
+    ----------
+    structure : Structure
+        A periodic bicrystal with ``info["cell_A"]`` and ``info["boundary_x"]``
+        (as :func:`tilt_bicrystal` makes); not modified.
+    kink_deg : float
+        The kink angle α in degrees.
+
+    Returns
+    -------
+    Structure
+        The folded copy, mean height 0; ``info``'s cell, boundaries and
+        defect positions follow the fold.
+    """
     s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
     W, Ly = s.info["cell_A"]
     xb = s.info["boundary_x"]
@@ -327,7 +524,28 @@ def add_dimer(structure: Structure, centre=None, seed: int = 0) -> Structure:
     bonded to each other and to the two ends of two opposite bonds, which are
     opened; the hexagon becomes two pentagons sharing the dimer, the two
     hexagons beyond the opened bonds heptagons.  The start is slightly raised
-    (it buckles out of plane when relaxed)."""
+    (it buckles out of plane when relaxed).
+
+    Parameters
+    ----------
+    structure : Structure
+        Pristine graphene around ``centre`` (not modified).
+    centre : (2,) array_like, optional
+        ``(x, y)`` in Å (default the atoms' mean).
+    seed : int, optional
+        Seed of the small random heights.
+
+    Returns
+    -------
+    Structure
+        The copy with two more atoms; ``info["defect_centre"]`` is the
+        hexagon's centre.
+
+    Raises
+    ------
+    ValueError
+        If there is no pristine hexagon at ``centre``.
+    """
     s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
     xy = s.positions[:, :2]
     c = _hexagon_centre_near(xy, xy.mean(axis=0) if centre is None else np.asarray(centre))
@@ -358,7 +576,23 @@ def add_dimer(structure: Structure, centre=None, seed: int = 0) -> Structure:
 
 def add_vacancy(structure: Structure, centre=None, seed: int = 0) -> Structure:
     """Remove the atom nearest ``centre``; small random heights break the
-    mirror symmetry so the relaxation can find the 5–9 reconstruction."""
+    mirror symmetry so the relaxation can find the 5–9 reconstruction.
+
+    Parameters
+    ----------
+    structure : Structure
+        The sheet (not modified).
+    centre : (2,) array_like, optional
+        ``(x, y)`` in Å (default the atoms' mean).
+    seed : int, optional
+        Seed of the small random displacements.
+
+    Returns
+    -------
+    Structure
+        The copy with one atom fewer; ``info["defect_centre"]`` is the
+        removed atom's site.
+    """
     s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
     xy = s.positions[:, :2]
     c = xy.mean(axis=0) if centre is None else np.asarray(centre, float)
@@ -378,7 +612,25 @@ def add_vacancy(structure: Structure, centre=None, seed: int = 0) -> Structure:
 def add_flower(structure: Structure, centre=None) -> Structure:
     """Rotate the 24 atoms of the coronene unit around the hexagon nearest
     ``centre`` by 30° (the flower defect of Cockayne et al. 2011: a central
-    hexagon ringed by six pentagon–heptagon pairs once relaxed)."""
+    hexagon ringed by six pentagon–heptagon pairs once relaxed).
+
+    Parameters
+    ----------
+    structure : Structure
+        Pristine graphene around ``centre`` (not modified).
+    centre : (2,) array_like, optional
+        ``(x, y)`` in Å (default the atoms' mean).
+
+    Returns
+    -------
+    Structure
+        The rotated copy; ``info["defect_centre"]`` is the hexagon's centre.
+
+    Raises
+    ------
+    ValueError
+        If there is no pristine coronene unit at ``centre``.
+    """
     s = Structure(structure.positions.copy(), structure.Z.copy(), dict(structure.info))
     xy = s.positions[:, :2]
     c = _hexagon_centre_near(xy, xy.mean(axis=0) if centre is None else np.asarray(centre))
@@ -402,6 +654,24 @@ def add_ripple_and_slope(structure: Structure, slope_deg: float, ripple_rms_A: f
     phases) scaled to ``ripple_rms_A`` rms in z, then rotates the whole sheet
     by ``slope_deg`` about the in-plane axis at ``slope_axis_deg`` (degrees
     from +x toward +y), so that bond lengths are kept; mean height 0.
+
+    Parameters
+    ----------
+    structure : Structure
+        The sheet (not modified).
+    slope_deg : float
+        Rotation of the whole sheet in degrees.
+    ripple_rms_A : float
+        rms height of the ripples in Å (0 for none).
+    slope_axis_deg : float, optional
+        Direction of the rotation axis in degrees, +x toward +y.
+    seed : int, optional
+        Seed of the ripples' directions, wavelengths and phases.
+
+    Returns
+    -------
+    Structure
+        The rippled, sloped copy.
     """
     from .geometry import rotation_about_axis
 

@@ -62,8 +62,14 @@ def blas_one_thread():
 
 
 def threadsafe_kernels() -> bool:
-    """Can two threads run numba's parallel kernels at once?  The OpenMP and
-    TBB layers can; the fallback ``workqueue`` layer cannot."""
+    """Can two threads run numba's parallel kernels at once?
+
+    Returns
+    -------
+    bool
+        True for the OpenMP and TBB threading layers (the one loaded, or
+        the one numba will load); False for the fallback ``workqueue`` layer.
+    """
     import numba
 
     try:
@@ -85,9 +91,50 @@ def threadsafe_kernels() -> bool:
     return layer in ("omp", "tbb")
 
 
+_END = object()      # a side_by_side generator's last box entry
+
+
+def _in_turn(gens):
+    """:func:`side_by_side` without threads: each generator after the other."""
+    results = []
+    for i, g in enumerate(gens):
+        while True:
+            try:
+                v = next(g)
+            except StopIteration as stop:
+                results.append(stop.value)
+                break
+            yield i, v
+    return results
+
+
+def _run_into(g, share, stop, box, results, errors, i):
+    """A :func:`side_by_side` thread: run ``g`` on ``share`` kernel threads,
+    its values into ``box``, its return value into ``results[i]``, an
+    exception into ``errors[i]`` (and ``stop`` set for all)."""
+    import numba
+
+    numba.set_num_threads(share)          # thread-local: this fit's share
+    try:
+        while True:
+            if stop.is_set():
+                g.close()
+                return
+            try:
+                v = next(g)
+            except StopIteration as st:
+                results[i] = st.value
+                return
+            box.put(v)
+    except BaseException as e:            # noqa: BLE001 -- raised in the caller
+        errors[i] = e
+        stop.set()
+    finally:
+        box.put(_END)
+
+
 def side_by_side(gens):
-    """Run the generators ``gens`` at once, each in its own thread; yield
-    ``(i, value)`` for their values and return the list of their return values.
+    """Run generators at once, each in its own thread.
 
     The values come out in the order a sequential run would give them: all of
     generator 0's first (live), then generator 1's (those made meanwhile at
@@ -97,6 +144,21 @@ def side_by_side(gens):
     Where the kernels are not thread-safe, or the calling thread has one
     kernel thread (``numba.set_num_threads(1)``), the generators simply run
     one after the other.
+
+    Parameters
+    ----------
+    gens : iterable of generator
+        The generators, each with its share of numba's threads.
+
+    Yields
+    ------
+    tuple
+        ``(i, value)``: a value of generator ``i``.
+
+    Returns
+    -------
+    list
+        The generators' return values, in order.
     """
     import numba
 
@@ -104,44 +166,14 @@ def side_by_side(gens):
     # with one kernel thread there is no share to give: in turn (a batch
     # worker holds each task to its one core this way)
     if len(gens) < 2 or not threadsafe_kernels() or numba.get_num_threads() < 2:
-        results = []
-        for i, g in enumerate(gens):
-            while True:
-                try:
-                    v = next(g)
-                except StopIteration as stop:
-                    results.append(stop.value)
-                    break
-                yield i, v
-        return results
-
+        return (yield from _in_turn(gens))
     n = len(gens)
     share = max(1, numba.get_num_threads() // n)
     stop = threading.Event()
     boxes = [queue.Queue() for _ in gens]
     results, errors = [None] * n, [None] * n
-    _END = object()
-
-    def work(i, g):
-        numba.set_num_threads(share)          # thread-local: this fit's share
-        try:
-            while True:
-                if stop.is_set():
-                    g.close()
-                    return
-                try:
-                    v = next(g)
-                except StopIteration as st:
-                    results[i] = st.value
-                    return
-                boxes[i].put(v)
-        except BaseException as e:            # noqa: BLE001 -- raised in the caller
-            errors[i] = e
-            stop.set()
-        finally:
-            boxes[i].put(_END)
-
-    threads = [threading.Thread(target=work, args=(i, g), daemon=True,
+    threads = [threading.Thread(target=_run_into, args=(g, share, stop, boxes[i], results,
+                                                        errors, i), daemon=True,
                                 name=f"napari-grain3d side_by_side {i}")
                for i, g in enumerate(gens)]
     # the BLAS limit is set and lifted here, in the calling thread: OpenBLAS

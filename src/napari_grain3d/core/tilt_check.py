@@ -29,9 +29,9 @@ from .network import Network
 __all__ = ["SLOPE_WARN_DEG", "COMPRESSION_TOL", "LatticeCompression", "lattice_compression",
            "TiltCheck", "check_tilts"]
 
-# a flat film is rarely sloped beyond this across the tilt axis (degrees)
+#: a flat film is rarely sloped beyond this across the tilt axis (degrees)
 SLOPE_WARN_DEG = 5.0
-# how far a view's compression may miss its prediction (2 % is 3° of tilt at 20°)
+#: how far a view's compression may miss its prediction (2 % is 3° of tilt at 20°)
 COMPRESSION_TOL = 0.02
 MIN_HEXAGONS = 20     # fewer give no useful compression
 
@@ -40,15 +40,19 @@ MIN_HEXAGONS = 20     # fewer give no useful compression
 class LatticeCompression:
     """How much one view's lattice is foreshortened.
 
-    Attributes
+    Parameters
     ----------
-    tensor : 2×2 mean ``(a − c)(a − c)ᵀ`` of the hexagons' atoms about their
-        centres (Å², the view's frame); empty when too few.
-    compression : ``sqrt(λ_min / λ_max)`` of that tensor: ``cos β`` for a flat
-        sheet at tilt β, 1 untilted; NaN when too few hexagons.
-    direction_deg : the compressed direction, degrees from +x toward +y
-        (mod 180); across the tilt axis for a tilted flat sheet.
-    n_hexagons : the hexagons measured.
+    tensor : list
+        2×2 (nested lists) mean ``(a − c)(a − c)ᵀ`` of the hexagons' atoms
+        about their centres (Å², the view's frame); empty when too few.
+    compression : float
+        ``sqrt(λ_min / λ_max)`` of that tensor: ``cos β`` for a flat sheet at
+        tilt β, 1 untilted; NaN when too few hexagons.
+    direction_deg : float
+        The compressed direction, degrees from +x toward +y (mod 180); across
+        the tilt axis for a tilted flat sheet; NaN when too few hexagons.
+    n_hexagons : int
+        The hexagons measured.
     """
 
     tensor: list
@@ -75,12 +79,13 @@ def lattice_compression(network: Network, uncertainties=None,
     uncertainties : (N, 2) array, optional
         The atoms' position standard deviations (Å): hexagons with an atom
         less sure than ``max_sigma_A`` (at edges and masks) are left out.
-    max_sigma_A : float
-        See ``uncertainties``.
+    max_sigma_A : float, optional
+        See ``uncertainties`` (Å).
 
     Returns
     -------
     LatticeCompression
+        The compression (NaN with fewer than 20 usable hexagons).
 
     Notes
     -----
@@ -110,26 +115,38 @@ def lattice_compression(network: Network, uncertainties=None,
 class TiltCheck:
     """The stated tilts against the lattices and the measured slope.
 
-    Attributes
+    Parameters
     ----------
-    tilts_deg, axes_deg : the stated tilts (view 1 first) and axes (one per
-        view after the first).
-    compressions : each view's :class:`LatticeCompression`.
-    predicted_compression : per view after the first, the compression that
-        view 1's lattice, foreshortened as the stated tilts foreshorten a flat
-        sheet, would show (view 1's own anisotropy, a ripple or strain, is
-        carried along, so only the tilts are tested).
-    consistent : every view within ``COMPRESSION_TOL`` of its prediction
-        (None when a view has too few hexagonal bonds).
-    lattice_tilts_deg : per view after the first, the tilt that would match
-        its lattice, view 1 held at its stated tilt (the 'mislabelled tilt'
+    tilts_deg : list of float
+        The stated tilts in degrees, view 1 first.
+    axes_deg : list of float
+        The stated tilt axes in degrees, one per view after the first.
+    compressions : list of LatticeCompression
+        Each view's lattice compression.
+    predicted_compression : list of float
+        Per view after the first, the compression that view 1's lattice,
+        foreshortened as the stated tilts foreshorten a flat sheet, would
+        show (view 1's own anisotropy, a ripple or strain, is carried along,
+        so only the tilts are tested).
+    consistent : bool or None
+        Every view within ``COMPRESSION_TOL`` of its prediction (None when a
+        view has too few hexagons).  Where it is False but one slope of at most
+        ``SLOPE_WARN_DEG`` explains every view (a gently sloped sample), no
+        warning is given.
+    lattice_tilts_deg : list of float
+        Per view after the first, the tilt (degrees) that would match its
+        lattice, view 1 held at its stated tilt (the 'mislabelled tilt'
         reading; of the two signs, the one nearer the stated tilt).
-    lattice_slope_deg : the one slope across the tilt axis at which the
-        stated tilts match every lattice best (the 'sloped sample' reading),
-        and ``lattice_slope_miss`` its worst miss.
-    slope_across_axis_deg, slope_across_axis_sd_deg : the reconstruction's
-        measured slope (None when the gauge assumes it is zero).
-    warnings : what a user should be told, naming both readings.
+    lattice_slope_deg : float or None
+        The one slope (degrees) across the tilt axis at which the stated
+        tilts match every lattice best (the 'sloped sample' reading).
+    lattice_slope_miss : float or None
+        The worst miss of a compression at that slope.
+    slope_across_axis_deg, slope_across_axis_sd_deg : float or None
+        The reconstruction's measured slope across the tilt axis and its
+        standard deviation, degrees (None when the gauge assumes it is zero).
+    warnings : list of str
+        What a user should be told, naming both readings.
     """
 
     tilts_deg: list
@@ -145,6 +162,13 @@ class TiltCheck:
     warnings: list
 
     def to_dict(self) -> dict:
+        """The check as plain data.
+
+        Returns
+        -------
+        dict
+            Every field, the compressions as dicts too.
+        """
         d = asdict(self)
         d["compressions"] = [asdict(c) for c in self.compressions]
         return d
@@ -191,14 +215,15 @@ def check_tilts(compressions, tilts_deg, axes_deg, slope_across_deg=None, slope_
     slope_across_deg, slope_sd_deg : float, optional
         The reconstruction's mean slope across the tilt axis and its standard
         deviation (degrees); None where the gauge assumes no slope.
-    tol : float
+    tol : float, optional
         How far a compression may miss its prediction.
-    slope_warn_deg : float
-        A measured slope beyond this (and 3 sd) is worth a warning.
+    slope_warn_deg : float, optional
+        A measured slope beyond this (degrees, and 3 sd) is worth a warning.
 
     Returns
     -------
     TiltCheck
+        The readings and the warnings.
     """
     tilts = [float(t) for t in tilts_deg]
     axes = [float(a) for a in axes_deg]
@@ -225,7 +250,9 @@ def check_tilts(compressions, tilts_deg, axes_deg, slope_across_deg=None, slope_
         near = np.flatnonzero(worst <= worst.min() + 0.1 * tol)    # cos is even: the least slope
         i = int(near[np.argmin(np.abs(_SCAN[near]))])
         slope, slope_miss = float(_SCAN[i]), float(worst[i])
-        if not ok:
+        # a lattice that a gentle slope explains is a sloped sample, not a wrong tilt
+        gentle = slope_miss <= tol and abs(slope) <= slope_warn_deg
+        if not ok and not gentle:
             warnings.append(_lattice_warning(c, pred, tilts, lat_tilts, slope, slope_miss, tol))
     if slope_across_deg is not None and np.isfinite(slope_across_deg):
         sd = slope_sd_deg if slope_sd_deg is not None and np.isfinite(slope_sd_deg) else 0.0

@@ -15,10 +15,12 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .results import Residuals, Timings
+
 __all__ = ["Aberrations", "ProbeParams", "View", "FitTrace", "Model2D", "ViewGeometry",
            "Model3D", "validate_image", "validate_mask", "validate_pixel_size"]
 
-# Order of the Cartesian aberration vector used inside the optimiser.
+#: Order of the Cartesian aberration vector used inside the optimiser.
 ABERRATION_KEYS = ("C10", "C12a", "C12b", "C21a", "C21b", "C23a", "C23b")
 
 
@@ -31,6 +33,25 @@ class Aberrations:
     default: with it fixed, the sign of the even aberrations (C10, C12) is
     defined; with ``C30 = 0`` the probe *intensity* is invariant under
     ``(C10, C12) -> -(C10, C12)`` and that sign cannot be measured.
+
+    Parameters
+    ----------
+    C10 : float, optional
+        Defocus, Å (negative is underfocus).
+    C12 : float, optional
+        Two-fold astigmatism, Å.
+    phi12 : float, optional
+        Its angle, degrees.
+    C21 : float, optional
+        Axial coma, Å.
+    phi21 : float, optional
+        Its angle, degrees.
+    C23 : float, optional
+        Three-fold astigmatism, Å.
+    phi23 : float, optional
+        Its angle, degrees.
+    C30 : float, optional
+        Spherical aberration, Å.
     """
 
     C10: float = 0.0
@@ -43,7 +64,14 @@ class Aberrations:
     C30: float = 0.0
 
     def to_vector(self) -> np.ndarray:
-        """Cartesian components ``(C10, C12a, C12b, C21a, C21b, C23a, C23b)`` in Å."""
+        """The Cartesian components (``ABERRATION_KEYS``), C30 left out.
+
+        Returns
+        -------
+        (7,) ndarray
+            ``(C10, C12a, C12b, C21a, C21b, C23a, C23b)`` in Å, with
+            ``Cnma + i Cnmb = Cnm exp(i m φnm)``.
+        """
         def ab(c, phi, m):
             p = math.radians(phi) * m
             return c * math.cos(p), c * math.sin(p)
@@ -56,6 +84,20 @@ class Aberrations:
 
     @classmethod
     def from_vector(cls, v, C30: float = 0.0) -> "Aberrations":
+        """The aberrations of a Cartesian vector (the inverse of :meth:`to_vector`).
+
+        Parameters
+        ----------
+        v : (7,) array_like
+            ``(C10, C12a, C12b, C21a, C21b, C23a, C23b)`` in Å.
+        C30 : float, optional
+            Spherical aberration, Å.
+
+        Returns
+        -------
+        Aberrations
+            Magnitudes in Å and angles in degrees (0 for a zero magnitude).
+        """
         v = np.asarray(v, dtype=float)
 
         def polar(a, b, m):
@@ -69,6 +111,13 @@ class Aberrations:
         return cls(float(v[0]), c12, p12, c21, p21, c23, p23, float(C30))
 
     def to_dict(self) -> dict:
+        """The aberrations as plain data.
+
+        Returns
+        -------
+        dict
+            The field names as keys (Å and degrees).
+        """
         return asdict(self)
 
 
@@ -78,11 +127,21 @@ class ProbeParams:
 
     Parameters
     ----------
-    voltage_kv : acceleration voltage in kV (wavelength is relativistic).
-    semiangle_mrad : convergence semi-angle of the probe-forming aperture.
-    aberrations : :class:`Aberrations`.
-    source_sigma_A : standard deviation (Å) of the Gaussian source-size blur
-        applied to the probe intensity.
+    voltage_kv : float, optional
+        Acceleration voltage in kV (wavelength is relativistic).
+    semiangle_mrad : float, optional
+        Convergence semi-angle of the probe-forming aperture, mrad.
+    aberrations : Aberrations or dict, optional
+        The aberrations (a dict is turned into :class:`Aberrations`).
+    source_sigma_A : float, optional
+        Standard deviation (Å) of the Gaussian source-size blur applied to
+        the probe intensity.
+
+    Raises
+    ------
+    ValueError
+        If the voltage or semi-angle is not positive, or the source size is
+        negative.
     """
 
     voltage_kv: float = 60.0
@@ -102,12 +161,36 @@ class ProbeParams:
                 f"source_sigma_A must be >= 0 Å, got {self.source_sigma_A!r}.")
 
     def to_dict(self) -> dict:
+        """The probe as plain data.
+
+        Returns
+        -------
+        dict
+            The field names as keys, the aberrations as a dict.
+        """
         d = asdict(self)
         d["aberrations"] = self.aberrations.to_dict()
         return d
 
 
 def validate_pixel_size(pixel_size) -> float:
+    """Check a pixel size.
+
+    Parameters
+    ----------
+    pixel_size : float
+        Å per pixel.
+
+    Returns
+    -------
+    float
+        The pixel size.
+
+    Raises
+    ------
+    ValueError
+        If it is missing, not a number, not finite or not positive.
+    """
     if pixel_size is None:
         raise ValueError(
             "pixel size is missing: pass the pixel size in Å per pixel "
@@ -123,7 +206,24 @@ def validate_pixel_size(pixel_size) -> float:
 
 
 def validate_image(image) -> np.ndarray:
-    """Return ``image`` as a float64 2D array or raise a ``ValueError`` saying why not."""
+    """Return ``image`` as a float64 2D array or raise a ``ValueError`` saying why not.
+
+    Parameters
+    ----------
+    image : array_like
+        A numeric 2D image ``[row, col]``.
+
+    Returns
+    -------
+    (rows, cols) ndarray
+        A float64 copy, non-finite pixels set to NaN.
+
+    Raises
+    ------
+    ValueError
+        If the image is not numeric or not 2D, has no finite pixel, or is
+        constant.
+    """
     arr = np.asarray(image)
     if arr.dtype.kind not in "biuf":
         raise ValueError(f"image must be numeric, got dtype {arr.dtype}.")
@@ -158,7 +258,25 @@ def validate_image(image) -> np.ndarray:
 
 
 def validate_mask(mask, image: np.ndarray) -> np.ndarray | None:
-    """Return a boolean mask (True = excluded) of ``image``'s shape, or None."""
+    """Return a boolean mask (True = excluded) of ``image``'s shape, or None.
+
+    Parameters
+    ----------
+    mask : array_like or None
+        The mask, true (non-zero) = excluded.
+    image : ndarray
+        The image it masks (NaN pixels count as excluded).
+
+    Returns
+    -------
+    bool ndarray or None
+        The mask, None for no mask.
+
+    Raises
+    ------
+    ValueError
+        If the shapes differ or nothing is left to fit.
+    """
     if mask is None:
         return None
     m = np.asarray(mask)
@@ -180,17 +298,28 @@ def validate_mask(mask, image: np.ndarray) -> np.ndarray | None:
 class View:
     """One STEM image with what is needed to interpret it.
 
-    Parameters
-    ----------
-    image : 2D array of raw intensities (counts where available).  NaN pixels
-        are treated as masked.
-    pixel_size : Å per pixel (square pixels).
-    mask : optional boolean array, same shape, ``True`` = excluded from every fit.
-    tilt_deg : nominal sample tilt of this view (degrees).
-    name : free label.
-
     The validated image is kept as float64; ``valid`` is the boolean map of
     pixels that count (not masked, finite).
+
+    Parameters
+    ----------
+    image : (rows, cols) array_like
+        Raw intensities (counts where available).  NaN pixels are treated as
+        masked.
+    pixel_size : float
+        Å per pixel (square pixels).
+    mask : (rows, cols) bool array_like, optional
+        ``True`` = excluded from every fit.
+    tilt_deg : float, optional
+        Nominal sample tilt of this view (degrees).
+    name : str, optional
+        Free label.
+
+    Raises
+    ------
+    ValueError
+        If the image, mask or pixel size is unusable (:func:`validate_image`,
+        :func:`validate_mask`, :func:`validate_pixel_size`).
     """
 
     image: np.ndarray
@@ -206,10 +335,12 @@ class View:
 
     @property
     def shape(self) -> tuple[int, int]:
+        """``(rows, cols)`` of the image."""
         return self.image.shape
 
     @property
     def valid(self) -> np.ndarray:
+        """(rows, cols) bool: the pixels that count (finite and not masked)."""
         ok = np.isfinite(self.image)
         if self.mask is not None:
             ok &= ~self.mask
@@ -228,6 +359,19 @@ class FitTrace:
     Phases: ``"init"``, ``"structure"`` (stochastic add/move/remove),
     ``"aberration"`` (stochastic aberration moves), ``"refine"`` (joint
     gradient refinement).
+
+    Parameters
+    ----------
+    step : list of int, optional
+        The step of each record.
+    sigma : list of float, optional
+        The error σ after it.
+    phase : list of str, optional
+        The phase that made it.
+    n_atoms : list of int, optional
+        Atoms in the model then.
+    time_s : list of float, optional
+        Time since the start, seconds.
     """
 
     step: list = field(default_factory=list)
@@ -237,6 +381,21 @@ class FitTrace:
     time_s: list = field(default_factory=list)
 
     def record(self, step, sigma, phase, n_atoms, time_s):
+        """Append one record.
+
+        Parameters
+        ----------
+        step : int
+            The step.
+        sigma : float
+            The error σ.
+        phase : str
+            The phase.
+        n_atoms : int
+            Atoms in the model.
+        time_s : float
+            Time since the start, seconds.
+        """
         self.step.append(int(step))
         self.sigma.append(float(sigma))
         self.phase.append(str(phase))
@@ -244,6 +403,13 @@ class FitTrace:
         self.time_s.append(float(time_s))
 
     def to_dict(self) -> dict:
+        """The trace as plain data.
+
+        Returns
+        -------
+        dict
+            The five lists by field name.
+        """
         return asdict(self)
 
 
@@ -251,21 +417,38 @@ class FitTrace:
 class Model2D:
     """The 2D atom model fitted to one view.
 
-    Attributes
+    Parameters
     ----------
-    positions : (N, 2) float, ``(x, y)`` in Å.
-    intensities : (N,) integrated counts scattered by each atom (the image of
-        an atom integrates to its intensity).
-    uncertainties : (N, 2) Cramér–Rao standard deviations of ``(x, y)`` in Å.
-    Z : (N,) atomic numbers.
-    probe : the fitted :class:`ProbeParams`.
-    background : fitted constant background (counts per pixel).
-    scale : median intensity per atom divided by ``Z**gamma``.
-    aberration_uncertainty : standard deviation of each Cartesian aberration
-        component (keys of ``ABERRATION_KEYS`` and ``source_sigma_A``), Å.
-    sigma : final error (noise-model deviance or sum of squares).
-    trace : :class:`FitTrace`.
-    params : every parameter used, for the record.
+    positions : (N, 2) ndarray
+        ``(x, y)`` in Å.
+    intensities : (N,) ndarray
+        Integrated counts scattered by each atom (the image of an atom
+        integrates to its intensity).
+    uncertainties : (N, 2) ndarray
+        Cramér–Rao standard deviations of ``(x, y)`` in Å.
+    Z : (N,) int ndarray
+        Atomic numbers.
+    probe : ProbeParams
+        The fitted probe.
+    background : float
+        Fitted constant background (counts per pixel).
+    scale : float
+        Median intensity per atom divided by ``Z**gamma``.
+    pixel_size : float
+        The view's pixel size, Å.
+    image_shape : tuple of int
+        ``(rows, cols)`` of the view's image.
+    aberration_uncertainty : dict, optional
+        Standard deviation of each Cartesian aberration component (keys of
+        ``ABERRATION_KEYS`` and ``source_sigma_A``), Å.
+    sigma : float, optional
+        Final error (noise-model deviance or sum of squares).
+    trace : FitTrace, optional
+        The error after each recorded step.
+    params : dict, optional
+        Every parameter used, for the record.
+    runtime_s : float, optional
+        Wall time of the fit, seconds.
     """
 
     positions: np.ndarray
@@ -285,6 +468,7 @@ class Model2D:
 
     @property
     def n_atoms(self) -> int:
+        """Number of atoms."""
         return int(len(self.positions))
 
     @property
@@ -296,7 +480,21 @@ class Model2D:
 @dataclass
 class ViewGeometry:
     """How one view sees the sample: ``p = s·Rot(ψ)·P(R_u(β) r) + t``
-    (see :mod:`napari_grain3d.core.geometry`).  Degrees and Å."""
+    (see :mod:`napari_grain3d.core.geometry`).  Degrees and Å.
+
+    Parameters
+    ----------
+    tilt_deg : float
+        The tilt β, degrees.
+    axis_deg : float
+        The tilt-axis angle φ, degrees from +x toward +y.
+    rotation_deg : float, optional
+        The in-plane rotation ψ, degrees.
+    scale : float, optional
+        The magnification s.
+    shift_A : tuple of float, optional
+        The shift t, Å.
+    """
 
     tilt_deg: float
     axis_deg: float
@@ -305,16 +503,40 @@ class ViewGeometry:
     shift_A: tuple = (0.0, 0.0)
 
     def matrix(self) -> np.ndarray:
-        """The 2×3 linear part of the projection."""
+        """The 2×3 linear part of the projection.
+
+        Returns
+        -------
+        (2, 3) ndarray
+            ``s·Rot(ψ)·P R_u(β)`` (:func:`~napari_grain3d.core.geometry.view_matrix`).
+        """
         from .geometry import view_matrix
 
         return view_matrix(self.tilt_deg, self.axis_deg, self.rotation_deg, self.scale)
 
     def project(self, positions) -> np.ndarray:
-        """(N, 3) Å in the sample frame → (N, 2) ``(x, y)`` Å in this view."""
+        """Project positions in the sample frame into this view.
+
+        Parameters
+        ----------
+        positions : (N, 3) array_like
+            ``(x, y, z)`` in Å.
+
+        Returns
+        -------
+        (N, 2) ndarray
+            ``(x, y)`` in Å in this view.
+        """
         return np.asarray(positions, float) @ self.matrix().T + np.asarray(self.shift_A, float)
 
     def to_dict(self) -> dict:
+        """The geometry as plain data.
+
+        Returns
+        -------
+        dict
+            The field names as keys, ``shift_A`` a list.
+        """
         d = asdict(self)
         d["shift_A"] = [float(v) for v in self.shift_A]
         return d
@@ -324,69 +546,131 @@ class ViewGeometry:
 class Model3D:
     """The 3D atom model reconstructed from two or more views.
 
-    Attributes
+    Parameters
     ----------
-    positions : (N, 3) ``(x, y, z)`` Å in the sample frame at zero tilt, x/y
-        aligned with view 1 (with β1 = 0 an atom's x, y are where it sits in
-        view 1); the mean height is 0, and in the ``"level"`` gauge also the
-        heights' least-squares plane (see :mod:`napari_grain3d.core.reconstruct`).
-    uncertainties : (N, 3) standard deviations of ``(x, y, z)`` in Å (the
-        two-view Cramér–Rao limit from both 2D fits).
-    Z : (N,) atomic numbers.
-    index1, index2 : (N,) the atom's index in the view-1 and view-2 2D models
-        (−1 for an atom added in 3D that this view's 2D model lacks).
-    bonds : (M, 2) bonds between model atoms: view 1's network, at atoms view 1
-        lacks the other views' (each through its own index), and the added
-        atoms' nearest neighbours; only those shorter than 2 Å in 3D
+    positions : (N, 3) ndarray
+        ``(x, y, z)`` Å in the sample frame at zero tilt, x/y aligned with
+        view 1 (with β1 = 0 an atom's x, y are where it sits in view 1); the
+        mean height is 0, and in the ``"level"`` gauge also the heights'
+        least-squares plane (see :mod:`napari_grain3d.core.reconstruct`).
+    uncertainties : (N, 3) ndarray
+        Standard deviations of ``(x, y, z)`` in Å (the two-view Cramér–Rao
+        limit from both 2D fits).
+    Z : (N,) int ndarray
+        Atomic numbers.
+    indices : (N, K) int array_like
+        The atom's index in each view's 2D model (−1 where that view does not
+        have it, e.g. an atom added in 3D); ``index1`` and ``index2``
+        (read-only) are its first two columns.
+    bonds : (M, 2) int ndarray
+        Bonds between model atoms: view 1's network, at atoms view 1 lacks
+        the other views' (each through its own index), and the added atoms'
+        nearest neighbours; only those shorter than 2 Å in 3D
         (``params["n_bonds_dropped_over_max_A"]`` counts the rest).
-    geometry1, geometry2 : refined :class:`ViewGeometry` of views 1 and 2.
-    indices : (N, K) the atom's index in each view's 2D model (−1 where that
-        view does not have it); columns 0 and 1 are ``index1``, ``index2``.
-    geometries : the refined :class:`ViewGeometry` of every view.
-    probes, backgrounds, scales : per view, after the image phase.
-    trace1 : σ trace of phase 1 (χ² of projected against 2D positions).
-    trace2 : σ trace of phase 2 (summed image error of both views).
-    residuals : per view, final position and image residuals.
-    params : every parameter used; ``warnings`` what a user should know.
+    geometries : list of ViewGeometry
+        The refined geometry of every view (K ≥ 2); ``geometry1`` and
+        ``geometry2`` (read-only) are the first two.
+    probes : list of ProbeParams, optional
+        Per view, the probe after the image phase.
+    backgrounds : list of float, optional
+        Per view, the background after the image phase.
+    scales : list of float, optional
+        Per view, the intensity scale after the image phase.
+    trace1 : FitTrace, optional
+        σ trace of phase 1 (χ² of projected against 2D positions).
+    trace2 : FitTrace, optional
+        σ trace of phase 2 (summed image error of the views).
+    residuals : Residuals, optional
+        Per view, final position and image residuals (:mod:`.results`).
+    timings_s : Timings, optional
+        Wall time of each step, seconds (:mod:`.results`).
+    params : dict, optional
+        Every parameter used.
+    warnings : list of str, optional
+        What a user should know.
+    runtime_s : float, optional
+        Wall time of the reconstruction, seconds.
+
+    Raises
+    ------
+    ValueError
+        Unless ``indices`` has one column per geometry and there are at
+        least two.
     """
 
     positions: np.ndarray
     uncertainties: np.ndarray
     Z: np.ndarray
-    index1: np.ndarray
-    index2: np.ndarray
+    indices: np.ndarray
     bonds: np.ndarray
-    geometry1: ViewGeometry
-    geometry2: ViewGeometry
+    geometries: list
     probes: list = field(default_factory=list)
     backgrounds: list = field(default_factory=list)
     scales: list = field(default_factory=list)
     trace1: FitTrace = field(default_factory=FitTrace)
     trace2: FitTrace = field(default_factory=FitTrace)
-    residuals: dict = field(default_factory=dict)
-    timings_s: dict = field(default_factory=dict)
+    residuals: Residuals = field(default_factory=Residuals)
+    timings_s: Timings = field(default_factory=Timings)
     params: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
     runtime_s: float = 0.0
-    indices: np.ndarray | None = None
-    geometries: list = field(default_factory=list)
 
     def __post_init__(self):
-        if self.indices is None:
-            self.indices = np.c_[np.asarray(self.index1, int), np.asarray(self.index2, int)]
-        if not self.geometries:
-            self.geometries = [self.geometry1, self.geometry2]
+        self.indices = np.asarray(self.indices, int).reshape(-1, max(len(self.geometries), 1))
+        if self.indices.shape[1] != len(self.geometries) or len(self.geometries) < 2:
+            raise ValueError(f"a Model3D needs an index column and a geometry per view (at "
+                             f"least two): got {self.indices.shape[1]} columns and "
+                             f"{len(self.geometries)} geometries")
+
+    # the pair form, read-only: views 1 and 2
+    @property
+    def index1(self) -> np.ndarray:
+        """(N,) the atom's index in view 1's 2D model (−1: not there)."""
+        return self.indices[:, 0]
+
+    @property
+    def index2(self) -> np.ndarray:
+        """(N,) the atom's index in view 2's 2D model (−1: not there)."""
+        return self.indices[:, 1]
+
+    @property
+    def geometry1(self) -> ViewGeometry:
+        """View 1's refined geometry."""
+        return self.geometries[0]
+
+    @property
+    def geometry2(self) -> ViewGeometry:
+        """View 2's refined geometry."""
+        return self.geometries[1]
 
     @property
     def n_atoms(self) -> int:
+        """Number of atoms."""
         return int(len(self.positions))
 
     @property
     def n_views(self) -> int:
+        """Number of views K."""
         return len(self.geometries)
 
     def projected(self, view: int) -> np.ndarray:
-        """(N, 2) positions in view ``view`` (1, 2, …; Å) under the refined geometry."""
+        """The atoms projected into one view under its refined geometry.
+
+        Parameters
+        ----------
+        view : int
+            The view, 1 … K.
+
+        Returns
+        -------
+        (N, 2) ndarray
+            ``(x, y)`` in Å in that view.
+
+        Raises
+        ------
+        ValueError
+            If there is no such view.
+        """
         if not 1 <= view <= self.n_views:
             raise ValueError(f"view must be 1 … {self.n_views}, got {view}")
         return self.geometries[view - 1].project(self.positions)

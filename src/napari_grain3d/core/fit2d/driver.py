@@ -29,9 +29,81 @@ def _settings(settings, kwargs):
 
 
 def iter_fit_atoms_2d(view: View, settings: FitSettings | None = None, **kwargs):
-    """Generator form of :func:`fit_atoms_2d`: yields :class:`Progress`, returns the model."""
+    """Generator form of :func:`fit_atoms_2d`: yields :class:`Progress`, returns the model.
+
+    Parameters
+    ----------
+    view : View
+        The image, its pixel size in Å and an optional mask.
+    settings : FitSettings, optional
+        The fit's settings; ``FitSettings()`` if None.
+    **kwargs
+        :class:`FitSettings` fields that override those of `settings`.
+
+    Yields
+    ------
+    Progress
+        A report after each phase and refinement step.
+
+    Returns
+    -------
+    Model2D
+        The fitted model, as :func:`fit_atoms_2d` returns it.
+    """
     with blas_one_thread():
         return (yield from _iter_fit(view, settings, **kwargs))
+
+
+class _Fit:
+    """The state of one 2D fit that its phases share: the image model, the
+    settings, the atoms (pixels), background and probe vector, the trace."""
+
+    def __init__(self, prob, s, pos, amp, bg, pvec, trace, t0):
+        self.prob, self.s = prob, s
+        self.pos, self.amp, self.bg, self.pvec = pos, amp, bg, pvec
+        self.trace, self.t0, self.step = trace, t0, 0
+        self.with_probe = s.fit_aberrations or s.fit_source_size
+        self.free = np.r_[np.full(7, s.fit_aberrations), s.fit_source_size].astype(bool)
+
+    def zg(self, n):
+        return np.full(n, 6.0 ** self.s.gamma)
+
+    def record(self, sigma, phase, n_atoms=None):
+        self.trace.record(self.step, sigma, phase, len(self.pos) if n_atoms is None
+                          else n_atoms, time.perf_counter() - self.t0)
+
+    def iter_refine(self, probe_too, maxiter, fraction):
+        """Joint refinement from the current state; yields progress, returns the loss."""
+        gen = _iter_refine(self.prob, self.pos, self.amp, self.bg, self.pvec,
+                           with_probe=probe_too, per_atom=self.s.per_atom_intensity,
+                           Zg=self.zg(len(self.pos)), maxiter=maxiter, free_probe=self.free)
+        while True:
+            try:
+                L = next(gen)
+            except StopIteration as stop:
+                self.pos, self.amp, self.bg, self.pvec, L, _ = stop.value
+                return L
+            self.step += 1
+            self.record(L, "refine")
+            yield Progress("refine", self.step, L, len(self.pos), fraction)
+
+
+def _start(prob, s, table):
+    """The starting atoms (pixels), intensities and background of ``s.init``."""
+    if isinstance(s.init, str) and s.init == "peaks":
+        return _peak_start(prob, table)
+    if isinstance(s.init, str) and s.init == "empty":
+        return np.zeros((0, 2)), np.zeros(0), _background_guess(prob)
+    if isinstance(s.init, str):
+        raise ValueError(f"init must be 'peaks', 'empty' or an (N, 2) array, got {s.init!r}")
+    pos = np.asarray(s.init, float).reshape(-1, 2) / prob.P
+    bg = _background_guess(prob)
+    sm = ndi.gaussian_filter(prob.data - bg, 0.3 / prob.P)
+    H, W = prob.data.shape
+    ri = np.clip(np.round(pos[:, 1]).astype(int), 0, H - 1)
+    ci = np.clip(np.round(pos[:, 0]).astype(int), 0, W - 1)
+    amp = np.maximum(0.7 * sm[ri, ci] / table.peak, 1e-3)
+    return pos, amp, bg
 
 
 def _iter_fit(view, settings, **kwargs):
@@ -42,152 +114,136 @@ def _iter_fit(view, settings, **kwargs):
     t0 = time.perf_counter()
     rng = np.random.default_rng(s.seed)
     prob = ImageModel(view, s)
-    trace = FitTrace()
-    moves = {}                 # accepted structure moves, summed over the rounds
-    step = 0
     pvec = prob.probe_vector(s.probe)
     table = prob.table(pvec)
-    Zval = 6.0
-
-    def zg(n):
-        return np.full(n, Zval ** s.gamma)
-
-    # 1. start
-    if isinstance(s.init, str) and s.init == "peaks":
-        pos, amp, bg = _peak_start(prob, table)
-    elif isinstance(s.init, str) and s.init == "empty":
-        pos, amp, bg = np.zeros((0, 2)), np.zeros(0), _background_guess(prob)
-    elif isinstance(s.init, str):
-        raise ValueError(f"init must be 'peaks', 'empty' or an (N, 2) array, got {s.init!r}")
-    else:
-        pos = np.asarray(s.init, float).reshape(-1, 2) / prob.P
-        bg = _background_guess(prob)
-        sm = ndi.gaussian_filter(prob.data - bg, 0.3 / prob.P)
-        H, W = prob.data.shape
-        ri = np.clip(np.round(pos[:, 1]).astype(int), 0, H - 1)
-        ci = np.clip(np.round(pos[:, 0]).astype(int), 0, W - 1)
-        amp = np.maximum(0.7 * sm[ri, ci] / table.peak, 1e-3)
+    pos, amp, bg = _start(prob, s, table)
+    f = _Fit(prob, s, pos, amp, bg, pvec, FitTrace(), t0)
     default_amp = (np.percentile(prob.data[prob.valid], 99.5) - bg) / table.peak * 0.7
     sigma = prob.loss(prob.model(pos, amp, bg, table))
-    trace.record(step, sigma, "init", len(pos), time.perf_counter() - t0)
-    yield Progress("init", step, sigma, len(pos), 0.0, f"{len(pos)} starting atoms")
-
-    with_probe = s.fit_aberrations or s.fit_source_size
-    free = np.r_[np.full(7, s.fit_aberrations), s.fit_source_size].astype(bool)
-
-    def refine(probe_too, maxiter, fraction):
-        nonlocal pos, amp, bg, pvec, step
-        gen = _iter_refine(prob, pos, amp, bg, pvec, with_probe=probe_too,
-                           per_atom=s.per_atom_intensity, Zg=zg(len(pos)), maxiter=maxiter,
-                           free_probe=free)
-        while True:
-            try:
-                L = next(gen)
-            except StopIteration as stop:
-                pos, amp, bg, pvec, L, _ = stop.value
-                return L
-            step += 1
-            trace.record(step, L, "refine", len(pos), time.perf_counter() - t0)
-            yield Progress("refine", step, L, len(pos), fraction)
-
-    if len(pos):
-        yield from refine(False, 4, 0.05)
-
+    f.record(sigma, "init")
+    yield Progress("init", 0, sigma, len(pos), 0.0, f"{len(pos)} starting atoms")
+    if len(f.pos):
+        yield from f.iter_refine(False, 4, 0.05)
+    moves = {}                 # accepted structure moves, summed over the rounds
     for rnd in range(s.max_rounds):
-        # 2. stochastic structure
-        table = prob.table(pvec)
-        gen = _structure_round(prob, table, pos, amp, bg, rng, s.uniform_trials, default_amp)
-        while True:
-            try:
-                st = next(gen)
-            except StopIteration as stop:
-                st = stop.value
-                break
-            step += 1
-            trace.record(step, st.sigma, "structure", len(st.pos), time.perf_counter() - t0)
-            yield Progress("structure", step, st.sigma, len(st.pos), (rnd + 0.3) / s.max_rounds)
-        n_changed = st.changed_in_field
-        for k_, n_ in st.accepted.items():
-            moves[k_] = moves.get(k_, 0) + n_
-        pos, amp = st.arrays()
-        pos, amp = _drop_outside(prob, pos, amp)
-        if len(pos) == 0:
+        n_changed = yield from _iter_structure(f, rng, default_amp, rnd, moves)
+        if len(f.pos) == 0:
             break
-        # 3. stochastic aberrations, once, on a structure refined for the current probe
-        if with_probe and rnd == 0 and s.aberration_trials:
-            yield from refine(False, 3, 0.3 / s.max_rounds)
-            gen = _aberration_round(prob, pos, amp, bg, pvec, rng, s.aberration_trials,
-                                    s.fit_source_size, s.fit_aberrations)
-            while True:
-                try:
-                    sig_ab = next(gen)
-                except StopIteration as stop:
-                    pvec, amp, bg, sigma, _ = stop.value
-                    break
-                step += 10
-                trace.record(step, sig_ab, "aberration", len(pos), time.perf_counter() - t0)
-                yield Progress("aberration", step, sig_ab, len(pos), (rnd + 0.5) / s.max_rounds)
-        # 4. joint refinement
-        sigma = yield from refine(with_probe, s.refine_maxiter, (rnd + 0.8) / s.max_rounds)
-        pos, amp = _drop_outside(prob, pos, amp)
-        yield Progress("refine", step, sigma, len(pos), (rnd + 1) / s.max_rounds,
+        # stochastic aberrations, once, on a structure refined for the current probe
+        if f.with_probe and rnd == 0 and s.aberration_trials:
+            yield from f.iter_refine(False, 3, 0.3 / s.max_rounds)
+            yield from _iter_aberrations(f, rng, rnd)
+        # joint refinement
+        sigma = yield from f.iter_refine(f.with_probe, s.refine_maxiter,
+                                         (rnd + 0.8) / s.max_rounds)
+        f.pos, f.amp = _drop_outside(prob, f.pos, f.amp)
+        yield Progress("refine", f.step, sigma, len(f.pos), (rnd + 1) / s.max_rounds,
                        f"round {rnd + 1}: {n_changed} atoms added/removed/merged in the field")
-        if rnd >= 1 and n_changed <= max(2, 0.002 * len(pos)):
+        if rnd >= 1 and n_changed <= max(2, 0.002 * len(f.pos)):
             break
-
-    # 5. the mirrored branch of the even aberrations (C10, C12 → −C10, −C12)
-    # images almost alike; refine it too and say how well the data decide
     branch = {}
-    if with_probe and s.fit_aberrations and len(pos):
-        # both branches get the same refinement (the same number of steps: the
-        # edge atoms' sweeps gain tens of units over steps that are converged
-        # for the rest), so only the branch differs -- unless the mirrored one,
-        # refined, is still far worse than this one as it stands
-        kw = dict(with_probe=True, per_atom=s.per_atom_intensity, Zg=zg(len(pos)),
-                  maxiter=BRANCH_REFINE_STEPS, free_probe=free, stop_early=False)
-        alt = _refine(prob, pos, amp, bg, _mirror_branch(pvec, s.probe), **kw)
-        L_now = prob.loss(prob.model(pos, amp, bg, prob.table(pvec)))
-        if alt[4] - L_now > BRANCH_CLEAR_DEVIANCE:
-            here = (pos, amp, bg, pvec, L_now, 0)
-        else:
-            here = _refine(prob, pos, amp, bg, pvec, **kw)
-        step += here[5] + alt[5]
-        L_here = here[4]
-        best, other = (alt, here) if alt[4] < here[4] else (here, alt)
-        pos, amp, bg, pvec = best[:4]
-        delta = abs(alt[4] - L_here)
-        # a binary choice between two modes: with equal prior odds the data
-        # favour the better one by exp(Δ/2); only Δ > BRANCH_DECISIVE_DEVIANCE
-        # (odds ~150:1) counts as determined, as fits differing only in the
-        # poorly seen atoms at the field edge already move Δ by ~5
-        branch = {"even_aberration_sign_delta_deviance": float(delta),
-                  "even_aberration_sign_determined": bool(delta > BRANCH_DECISIVE_DEVIANCE),
-                  "even_aberration_other_branch_A": dict(zip(("C10", "C12a", "C12b"),
-                                                             map(float, other[3][:3]))),
-                  "even_aberration_other_branch_probe": dict(zip(PROBE_PARAM_KEYS,
-                                                                 map(float, other[3])))}
-        trace.record(step, min(alt[4], L_here), "refine", len(pos), time.perf_counter() - t0)
-        yield Progress("refine", step, min(alt[4], L_here), len(pos), 0.98,
-                       f"mirrored even-aberration branch: Δdeviance {delta:.1f}")
-    model = _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode="default")
+    if f.with_probe and s.fit_aberrations and len(f.pos):
+        branch = yield from _iter_mirror_branch(f)
+    model = _finish(prob, s, f.pos, f.amp, f.bg, f.pvec, f.with_probe, f.trace, t0,
+                    mode="default")
     model.params.update(branch)
     model.params["structure_moves"] = moves
     if branch and not branch["even_aberration_sign_determined"] and model.aberration_uncertainty:
-        # two modes the data cannot tell apart: the uncertainty of every probe
-        # parameter spans both (within-branch sd and half the distance, in
-        # quadrature) -- in the mirrored branch the fixed C30 is compensated
-        # only approximately, so the source size and the odd aberrations shift too
-        unc = model.aberration_uncertainty
-        model.params["even_aberration_sd_within_branch_A"] = {
-            k: unc[k] for k in PROBE_PARAM_KEYS if k in unc}
-        for k, other in branch["even_aberration_other_branch_probe"].items():
-            if k not in unc:
-                continue
-            i = PROBE_PARAM_KEYS.index(k)
-            half = 0.5 * abs(float(pvec[i]) - other)
-            unc[k] = float(np.hypot(unc[k], half))
-    yield Progress("done", step, model.sigma, model.n_atoms, 1.0)
+        _span_both_branches(model, branch, f.pvec)
+    yield Progress("done", f.step, model.sigma, model.n_atoms, 1.0)
     return model
+
+
+def _iter_structure(f, rng, default_amp, rnd, moves):
+    """One round's stochastic structure moves; returns how many atoms changed
+    in the field (``moves`` counts the accepted moves)."""
+    s, prob = f.s, f.prob
+    table = prob.table(f.pvec)
+    gen = _structure_round(prob, table, f.pos, f.amp, f.bg, rng, s.uniform_trials, default_amp)
+    while True:
+        try:
+            st = next(gen)
+        except StopIteration as stop:
+            st = stop.value
+            break
+        f.step += 1
+        f.record(st.sigma, "structure", len(st.pos))
+        yield Progress("structure", f.step, st.sigma, len(st.pos), (rnd + 0.3) / s.max_rounds)
+    for k_, n_ in st.accepted.items():
+        moves[k_] = moves.get(k_, 0) + n_
+    pos, amp = st.arrays()
+    f.pos, f.amp = _drop_outside(prob, pos, amp)
+    return st.changed_in_field
+
+
+def _iter_aberrations(f, rng, rnd):
+    """The stochastic aberration trials."""
+    s = f.s
+    gen = _aberration_round(f.prob, f.pos, f.amp, f.bg, f.pvec, rng, s.aberration_trials,
+                            s.fit_source_size, s.fit_aberrations)
+    while True:
+        try:
+            sig_ab = next(gen)
+        except StopIteration as stop:
+            f.pvec, f.amp, f.bg, _, _ = stop.value
+            return
+        f.step += 10
+        f.record(sig_ab, "aberration")
+        yield Progress("aberration", f.step, sig_ab, len(f.pos), (rnd + 0.5) / s.max_rounds)
+
+
+def _iter_mirror_branch(f):
+    """The mirrored branch of the even aberrations (C10, C12 → −C10, −C12)
+    images almost alike: refine it too, keep the better, and say how well the
+    data decide.  Both branches get the same refinement (the same number of
+    steps: the edge atoms' sweeps gain tens of units over steps that are
+    converged for the rest), so only the branch differs -- unless the mirrored
+    one, refined, is still far worse than this one as it stands."""
+    s, prob = f.s, f.prob
+    pos, amp, bg, pvec = f.pos, f.amp, f.bg, f.pvec
+    kw = dict(with_probe=True, per_atom=s.per_atom_intensity, Zg=f.zg(len(pos)),
+              maxiter=BRANCH_REFINE_STEPS, free_probe=f.free, stop_early=False)
+    alt = _refine(prob, pos, amp, bg, _mirror_branch(pvec, s.probe), **kw)
+    L_now = prob.loss(prob.model(pos, amp, bg, prob.table(pvec)))
+    if alt[4] - L_now > BRANCH_CLEAR_DEVIANCE:
+        here = (pos, amp, bg, pvec, L_now, 0)
+    else:
+        here = _refine(prob, pos, amp, bg, pvec, **kw)
+    f.step += here[5] + alt[5]
+    L_here = here[4]
+    best, other = (alt, here) if alt[4] < here[4] else (here, alt)
+    f.pos, f.amp, f.bg, f.pvec = best[:4]
+    delta = abs(alt[4] - L_here)
+    # a binary choice between two modes: with equal prior odds the data favour
+    # the better one by exp(Δ/2); only Δ > BRANCH_DECISIVE_DEVIANCE (odds
+    # ~150:1) counts as determined, as fits differing only in the poorly seen
+    # atoms at the field edge already move Δ by ~5
+    branch = {"even_aberration_sign_delta_deviance": float(delta),
+              "even_aberration_sign_determined": bool(delta > BRANCH_DECISIVE_DEVIANCE),
+              "even_aberration_other_branch_A": dict(zip(("C10", "C12a", "C12b"),
+                                                         map(float, other[3][:3]))),
+              "even_aberration_other_branch_probe": dict(zip(PROBE_PARAM_KEYS,
+                                                             map(float, other[3])))}
+    f.record(min(alt[4], L_here), "refine")
+    yield Progress("refine", f.step, min(alt[4], L_here), len(f.pos), 0.98,
+                   f"mirrored even-aberration branch: Δdeviance {delta:.1f}")
+    return branch
+
+
+def _span_both_branches(model, branch, pvec):
+    """Two modes the data cannot tell apart: the uncertainty of every probe
+    parameter spans both (within-branch sd and half the distance, in
+    quadrature) -- in the mirrored branch the fixed C30 is compensated only
+    approximately, so the source size and the odd aberrations shift too."""
+    unc = model.aberration_uncertainty
+    model.params["even_aberration_sd_within_branch_A"] = {
+        k: unc[k] for k in PROBE_PARAM_KEYS if k in unc}
+    for k, other in branch["even_aberration_other_branch_probe"].items():
+        if k not in unc:
+            continue
+        i = PROBE_PARAM_KEYS.index(k)
+        half = 0.5 * abs(float(pvec[i]) - other)
+        unc[k] = float(np.hypot(unc[k], half))
 
 
 def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
@@ -230,9 +286,14 @@ def fit_atoms_2d(view: View, settings: FitSettings | None = None, progress=None,
 
     Parameters
     ----------
-    view : :class:`View` (image, pixel size in Å, optional mask).
-    settings : :class:`FitSettings`; keyword arguments override its fields.
-    progress : optional callable receiving each :class:`Progress`.
+    view : View
+        The image, its pixel size in Å and an optional mask.
+    settings : FitSettings, optional
+        The fit's settings; ``FitSettings()`` if None.
+    progress : callable, optional
+        Called with each :class:`Progress` as the fit runs.
+    **kwargs
+        :class:`FitSettings` fields that override those of `settings`.
 
     Returns
     -------

@@ -58,6 +58,35 @@ def _refine(*args, **kwargs):
     return drive(_iter_refine(*args, **kwargs))
 
 
+def _stepped(delta, N, k, pos, amp, bg, pvec, scale, per_atom, free_probe, Zg):
+    """The parameters after a Gauss–Newton step ``delta``: (positions,
+    intensities, background, probe vector, scale — None with per-atom
+    intensities)."""
+    da = delta[:N * k].reshape(N, k)
+    dg = delta[N * k:]
+    # a GN step of more than a pixel is not to be trusted: clip it
+    p_new = np.ascontiguousarray(pos + np.clip(da[:, :2], -1.0, 1.0))
+    # intensities change by at most a factor of two per step: a Gauss–Newton
+    # step from a poor start can overshoot to zero, where the positions lose
+    # their gradient for good
+    a_new = np.ascontiguousarray(np.clip(amp + da[:, 2], 0.5 * amp, 2.0 * amp)
+                                 if per_atom else amp)
+    b_new = bg + dg[0]
+    i = 1
+    pv_new = pvec
+    if free_probe is not None:
+        pv_new = pvec.copy()
+        nf = int(free_probe.sum())
+        pv_new[free_probe] += dg[i:i + nf]
+        pv_new[7] = max(pv_new[7], 0.0)
+        i += nf
+    s_new = None
+    if not per_atom:
+        s_new = float(np.clip(scale + dg[i], 0.5 * scale, 2.0 * scale))
+        a_new = np.ascontiguousarray(s_new * Zg)
+    return p_new, a_new, b_new, pv_new, s_new
+
+
 def _iter_refine(prob: ImageModel, pos, amp, bg, pvec, *, with_probe, per_atom, Zg, maxiter,
                  free_probe=None, stop_early=True):
     """Joint Gauss–Newton / Levenberg–Marquardt refinement of every atom's
@@ -103,27 +132,8 @@ def _iter_refine(prob: ImageModel, pos, amp, bg, pvec, *, with_probe, per_atom, 
             if not np.all(np.isfinite(delta)):      # a singular system at very low dose
                 lam *= 8
                 continue
-            da = delta[:N * k].reshape(N, k)
-            dg = delta[N * k:]
-            # a GN step of more than a pixel is not to be trusted: clip it
-            p_new = np.ascontiguousarray(pos + np.clip(da[:, :2], -1.0, 1.0))
-            # intensities change by at most a factor of two per step: a
-            # Gauss–Newton step from a poor start can overshoot to zero, where
-            # the positions lose their gradient for good
-            a_new = np.ascontiguousarray(np.clip(amp + da[:, 2], 0.5 * amp, 2.0 * amp)
-                                         if per_atom else amp)
-            b_new = bg + dg[0]
-            i = 1
-            pv_new = pvec
-            if derivs:
-                pv_new = pvec.copy()
-                nf = int(free_probe.sum())
-                pv_new[free_probe] += dg[i:i + nf]
-                pv_new[7] = max(pv_new[7], 0.0)
-                i += nf
-            if not per_atom:
-                s_new = float(np.clip(scale + dg[i], 0.5 * scale, 2.0 * scale))
-                a_new = np.ascontiguousarray(s_new * Zg)
+            p_new, a_new, b_new, pv_new, s_new = _stepped(delta, N, k, pos, amp, bg, pvec,
+                                                          scale, per_atom, free_probe, Zg)
             t_new = prob.table(pv_new, derivatives=derivs)
             m_new = prob.model(p_new, a_new, b_new, t_new)
             L_new = prob.loss(m_new)

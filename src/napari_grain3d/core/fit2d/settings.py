@@ -38,42 +38,70 @@ def start_probe() -> ProbeParams:
 class FitSettings:
     """Parameters of the 2D fit (lengths in Å).
 
-    Attributes
+    Parameters
     ----------
-    probe : starting :class:`ProbeParams` (voltage, aperture, aberrations,
-        source size); by default :func:`start_probe` (C30 = 1 µm).  ``C30``
-        stays fixed.
-    init : ``"peaks"`` (matched-filter peaks), ``"empty"`` (no atoms, as in
-        the paper) or an (N, 2) array of ``(x, y)`` positions in Å.
-    noise : ``"auto"``, ``"poisson"`` (raw counts) or ``"gaussian"``.
-    r_cut_A, r_nbr_A : the paper's move radius and merge radius.
-    close_pairs : ``"evidence"`` (default) or ``"merge"``.  The paper's merge
-        rule is the default move either way; with ``"evidence"`` an atom pair
-        closer than ``r_nbr_A`` (or than the push distance of the hole move)
-        also survives where the image needs both: a split into a pair closer
-        than a bond, or a neighbour added next to an atom, polished with its
+    probe : ProbeParams or dict, optional
+        Starting probe (voltage, aperture, aberrations, source size), a dict
+        of its fields accepted; by default :func:`start_probe` (C30 = 1 µm).
+        ``C30`` stays fixed.
+    init : str or (N, 2) ndarray, optional
+        ``"peaks"`` (matched-filter peaks), ``"empty"`` (no atoms, as in the
+        paper) or an (N, 2) array of ``(x, y)`` positions in Å.
+    noise : str, optional
+        ``"auto"``, ``"poisson"`` (raw counts) or ``"gaussian"``.
+    r_cut_A : float, optional
+        The paper's move radius (Å), in (0, 0.5].
+    r_nbr_A : float, optional
+        The paper's merge radius (Å), in (0, 1].
+    close_pairs : str, optional
+        ``"evidence"`` (default) or ``"merge"``.  The paper's merge rule is
+        the default move either way; with ``"evidence"`` an atom pair closer
+        than ``r_nbr_A`` (or than the push distance of the hole move) also
+        survives where the image needs both: a split into a pair closer than
+        a bond, or a neighbour added next to an atom, polished with its
         neighbours, is kept if it lowers the loss by more than
         ``pair_significance``.  ``"merge"`` is the rule alone (the earlier
         behaviour, bit for bit).
-    pair_significance : the loss drop a pair must gain over one atom, in units
-        of the expected χ² change of 3 extra parameters (3 deviance units for
+    pair_significance : float, optional
+        The loss drop (≥ 0) a pair must gain over one atom, in units of the
+        expected χ² change of 3 extra parameters (3 deviance units for
         counts, 3 σ² for least squares).  The default, 11 (Δχ² ≥ 33), is a
         5σ test for 3 parameters, so noise alone does not split an atom.
-    fit_aberrations, fit_source_size : refine the probe.
-    per_atom_intensity : refine one intensity per atom; by default one scale
-        times ``Z**gamma`` (for an all-carbon sheet the extra freedom only lets
-        an atom swallow a neighbour at low dose).
-    gamma : exponent of the ``Z**gamma`` contrast.
-    radius_A, oversample : footprint radius and table oversampling.
-    max_rounds : structure/refinement rounds at most.
-    uniform_trials : uniformly placed trials per round (the paper's proposals).
-    aberration_trials : stochastic aberration trials per round.
-    refine_maxiter : Gauss–Newton iterations per refinement.
-    seed : random seed; the same seed gives the same result.
-    high_pass_A : if set, fit the high-pass filtered image (Gaussian of this
-        width in Å subtracted, as the paper does for experimental images with
-        long-range intensity variations); the noise model is then Gaussian.
-        Leave unset for raw counts, whose statistics the filter would destroy.
+    fit_aberrations : bool, optional
+        Refine the probe's aberrations.
+    fit_source_size : bool, optional
+        Refine the probe's source size.
+    per_atom_intensity : bool, optional
+        Refine one intensity per atom; by default one scale times
+        ``Z**gamma`` (for an all-carbon sheet the extra freedom only lets an
+        atom swallow a neighbour at low dose).
+    gamma : float, optional
+        Exponent of the ``Z**gamma`` contrast.
+    radius_A : float, optional
+        Footprint radius (Å).
+    oversample : int, optional
+        Oversampling of the footprint table.
+    max_rounds : int, optional
+        Structure/refinement rounds at most.
+    uniform_trials : int, optional
+        Uniformly placed trials per round (the paper's proposals).
+    aberration_trials : int, optional
+        Stochastic aberration trials per round.
+    refine_maxiter : int, optional
+        Gauss–Newton iterations per refinement.
+    seed : int, optional
+        Random seed; the same seed gives the same result.
+    high_pass_A : float or None, optional
+        If set, fit the high-pass filtered image (Gaussian of this width in Å
+        subtracted, as the paper does for experimental images with long-range
+        intensity variations); the noise model is then Gaussian.  Leave unset
+        for raw counts, whose statistics the filter would destroy.
+
+    Raises
+    ------
+    ValueError
+        If `noise`, `r_cut_A`, `r_nbr_A`, `close_pairs` or
+        `pair_significance` is out of range.
     """
 
     probe: ProbeParams = field(default_factory=start_probe)
@@ -110,6 +138,30 @@ class FitSettings:
         if not self.pair_significance >= 0:
             raise ValueError("pair_significance must be ≥ 0 (units of the χ² change of 3 "
                              f"parameters), got {self.pair_significance}")
+
+    @classmethod
+    def of_model(cls, model) -> "FitSettings":
+        """The settings of the image model a :class:`Model2D` was fitted with
+        (its ``params``): the probe it ended with, the noise model it used, its
+        footprint and contrast; these settings' defaults where a model made by
+        hand has none.  A high-pass filtered fit has Gaussian noise.
+
+        Parameters
+        ----------
+        model : Model2D
+            A fitted 2D model (its ``probe`` and ``params``).
+
+        Returns
+        -------
+        FitSettings
+            Default settings but for ``probe``, ``noise``, ``gamma``,
+            ``radius_A``, ``oversample`` and ``high_pass_A``.
+        """
+        p, d = model.params, cls()
+        hp = p.get("high_pass_A")
+        return cls(probe=model.probe, noise="gaussian" if hp else p.get("noise_model", d.noise),
+                   gamma=p.get("gamma", d.gamma), radius_A=p.get("radius_A", d.radius_A),
+                   oversample=p.get("oversample", d.oversample), high_pass_A=hp)
 
     def to_dict(self) -> dict:
         d = asdict(self)

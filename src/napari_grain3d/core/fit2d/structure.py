@@ -338,72 +338,18 @@ class _Structure:
 def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
     """One stochastic structure round; yields progress; returns new (pos, amp, changed)."""
     st = _Structure(prob, table, pos, amp, bg, rng)
-    H, W = prob.data.shape
     a0 = st.typical_amp() or default_amp
+    half_seps = [h / prob.P for h in (SPLIT_HALF_SEPS_A if st.evidence else (0.5 * BOND_A,))]
     # 1. atoms the data do not support (from the end, so indices stay valid)
     for j in range(len(st.pos) - 1, -1, -1):
         st.try_remove(j)
     yield st
-    # 1b. atoms brighter than one: try two atoms a bond apart in their place,
-    # where a split of that atom alone would lower the loss at all (priced for
-    # all atoms at once; a split that gains nothing is never kept)
-    amps = np.asarray(st.amp)
-    half_seps = [h / prob.P for h in (SPLIT_HALF_SEPS_A if st.evidence else (0.5 * BOND_A,))]
-    bright = []
-    if len(amps):
-        pos_now, _ = st.arrays()
-        gains = kernels.split_deltas(st.model, prob.data, prob.valid, pos_now, amps, a0,
-                                      np.asarray(half_seps), SPLIT_DIRECTIONS, table.T,
-                                      table.oversample, table.radius, prob.poisson)
-        bright = np.nonzero((amps > SPLIT_ABOVE * np.median(amps))
-                            & (gains.min(axis=1) < 0))[0]
-    tree = st._tree()
-    for j in sorted(bright, reverse=True):
-        if st.try_split(int(j), a0, half_seps, tree=tree):
-            tree = st._tree()
-    # 2. residual-guided trials: where the data exceed the model by an atom
-    rows, cols, vals = _find_peaks(prob, prob.data - st.model, min_sep_A=0.7)
-    tree = st._tree()
-    bond_px = BOND_A / prob.P
-    for rr, cc in zip(rows[vals > 0.3 * a0 * table.peak], cols[vals > 0.3 * a0 * table.peak]):
-        # an atom next to one already there: first as a pair the image may need
-        if st.try_pair((cc, rr), a0, tree) or st.trial_at((cc, rr), a0, tree, push_to=bond_px):
-            tree = st._tree()
+    _split_bright(st, prob, table, a0, half_seps)
+    _residual_trials(st, prob, table, a0)
     yield st
-    # 2b. three atoms closer than 1.9 Å to each other (a three-membered ring,
-    # which sp² carbon does not form) usually surround a missing atom whose
-    # neighbours drifted into its hole: try it at their centroid
-    pos_now, _ = st.arrays()
-    if len(pos_now) >= 3:
-        tri_tree = cKDTree(pos_now)
-        pairs = tri_tree.query_pairs(1.9 / prob.P)
-        nb = {}
-        for a_, b_ in pairs:
-            nb.setdefault(a_, set()).add(b_)
-            nb.setdefault(b_, set()).add(a_)
-        triangles = {tuple(sorted((a_, b_, c_))) for a_, b_ in pairs
-                     for c_ in nb[a_] & nb[b_]}
-        cents = [pos_now[list(t)].mean(axis=0) for t in triangles]
-        tree = st._tree()
-        for c in cents:
-            if st.trial_at(tuple(c), a0, tree, push_to=bond_px):
-                tree = st._tree()
+    _triangle_trials(st, prob, a0)
     yield st
-    # 3. the paper's uniform trials over the field and, with a density that
-    # finds the atoms just outside it (they image into the edge pixels), over
-    # a band one footprint radius wide around it
-    R = table.radius
-    band_area = 2 * R * (H + W + 2 * R)
-    n_band = int(n_uniform * band_area / (H * W)) * 20
-    xs = np.r_[rng.uniform(-0.5, W - 0.5, n_uniform), rng.uniform(-R, W - 1 + R, n_band)]
-    ys = np.r_[rng.uniform(-0.5, H - 0.5, n_uniform), rng.uniform(-R, H - 1 + R, n_band)]
-    in_band = np.r_[np.zeros(n_uniform, bool), np.ones(n_band, bool)]
-    outside = (xs < -0.5) | (xs > W - 0.5) | (ys < -0.5) | (ys > H - 0.5)
-    keep = ~in_band | outside
-    tree = st._tree()
-    for x_, y_, band in zip(xs[keep], ys[keep], in_band[keep]):
-        if st.trial_at((x_, y_), a0, tree, push_to=None if band else bond_px):
-            tree = st._tree()
+    _uniform_trials(st, prob, table, rng, n_uniform, a0)
     yield st
     # 4. weighing the evidence, once the other moves have settled (earlier, an
     # unexplained atom's worth of intensity marks atoms still missing): atoms
@@ -420,6 +366,77 @@ def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
                 tree = st._tree()
         yield st
     return st
+
+
+def _split_bright(st, prob, table, a0, half_seps):
+    """1b. Atoms brighter than one: two atoms a bond apart tried in their
+    place, where a split of that atom alone would lower the loss at all
+    (priced for all atoms at once; a split that gains nothing is never kept)."""
+    amps = np.asarray(st.amp)
+    bright = []
+    if len(amps):
+        pos_now, _ = st.arrays()
+        gains = kernels.split_deltas(st.model, prob.data, prob.valid, pos_now, amps, a0,
+                                     np.asarray(half_seps), SPLIT_DIRECTIONS, table.T,
+                                     table.oversample, table.radius, prob.poisson)
+        bright = np.nonzero((amps > SPLIT_ABOVE * np.median(amps))
+                            & (gains.min(axis=1) < 0))[0]
+    tree = st._tree()
+    for j in sorted(bright, reverse=True):
+        if st.try_split(int(j), a0, half_seps, tree=tree):
+            tree = st._tree()
+
+
+def _residual_trials(st, prob, table, a0):
+    """2. Residual-guided trials where the data exceed the model by an atom;
+    next to an atom already there, first as a pair the image may need."""
+    rows, cols, vals = _find_peaks(prob, prob.data - st.model, min_sep_A=0.7)
+    tree = st._tree()
+    bond_px = BOND_A / prob.P
+    for rr, cc in zip(rows[vals > 0.3 * a0 * table.peak], cols[vals > 0.3 * a0 * table.peak]):
+        if st.try_pair((cc, rr), a0, tree) or st.trial_at((cc, rr), a0, tree, push_to=bond_px):
+            tree = st._tree()
+
+
+def _triangle_trials(st, prob, a0):
+    """2b. Three atoms closer than 1.9 Å to each other (a three-membered ring,
+    which sp² carbon does not form) usually surround a missing atom whose
+    neighbours drifted into its hole: an atom tried at their centroid."""
+    pos_now, _ = st.arrays()
+    if len(pos_now) < 3:
+        return
+    pairs = cKDTree(pos_now).query_pairs(1.9 / prob.P)
+    nb = {}
+    for a_, b_ in pairs:
+        nb.setdefault(a_, set()).add(b_)
+        nb.setdefault(b_, set()).add(a_)
+    triangles = {tuple(sorted((a_, b_, c_))) for a_, b_ in pairs for c_ in nb[a_] & nb[b_]}
+    cents = [pos_now[list(t)].mean(axis=0) for t in triangles]
+    tree = st._tree()
+    bond_px = BOND_A / prob.P
+    for c in cents:
+        if st.trial_at(tuple(c), a0, tree, push_to=bond_px):
+            tree = st._tree()
+
+
+def _uniform_trials(st, prob, table, rng, n_uniform, a0):
+    """3. The paper's uniform trials over the field and, with a density that
+    finds the atoms just outside it (they image into the edge pixels), over a
+    band one footprint radius wide around it."""
+    H, W = prob.data.shape
+    R = table.radius
+    band_area = 2 * R * (H + W + 2 * R)
+    n_band = int(n_uniform * band_area / (H * W)) * 20
+    xs = np.r_[rng.uniform(-0.5, W - 0.5, n_uniform), rng.uniform(-R, W - 1 + R, n_band)]
+    ys = np.r_[rng.uniform(-0.5, H - 0.5, n_uniform), rng.uniform(-R, H - 1 + R, n_band)]
+    in_band = np.r_[np.zeros(n_uniform, bool), np.ones(n_band, bool)]
+    outside = (xs < -0.5) | (xs > W - 0.5) | (ys < -0.5) | (ys > H - 0.5)
+    keep = ~in_band | outside
+    tree = st._tree()
+    bond_px = BOND_A / prob.P
+    for x_, y_, band in zip(xs[keep], ys[keep], in_band[keep]):
+        if st.trial_at((x_, y_), a0, tree, push_to=None if band else bond_px):
+            tree = st._tree()
 
 
 def _drop_outside(prob, pos, amp):

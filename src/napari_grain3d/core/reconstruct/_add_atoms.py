@@ -21,6 +21,8 @@ intensity costs far more than it gains.
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
@@ -127,61 +129,68 @@ def propose_atoms(views, geom, th, r, models, indices, networks, valid_views, ed
         tree_free_j = cKDTree(mj.positions[free_j]) if len(free_j) else None
         # background rows: model k's atoms not in the model, in order
         nbrs = _neighbours(networks[k], mk.n_atoms)
-        for c in cand:
-            zs = [r[where_k[b], 2] for b in nbrs[c] if where_k[b] >= 0]
-            if not zs:
-                near = tree_k.query_ball_point(mk.positions[c], 3.0)
-                zs = [r[i, 2] for i in near]
-            if not zs:
-                continue
-            z = float(np.mean(zs))
-            M, t = Ms[k], ts[k]
-            xy = np.linalg.solve(M[:, :2], mk.positions[c] - t - M[:, 2] * z)
-            r_c = np.r_[xy, z]
-            pj = Ms[j] @ r_c + ts[j]
-            if not eligible_atoms(pj[None], vj.pixel_size, vj.shape, vj.valid, edge_A)[0]:
-                continue
-            partner = -1
-            if tree_free_j is not None:
-                d, i = tree_free_j.query(pj)
-                if d < PAIR_RADIUS_A:
-                    partner = int(free_j[i])
-            if partner >= 0 and k == 1:
-                continue            # a pair is proposed once, from view 1
-            # what the status quo has: the atom as view k's background; the partner as j's
-            removes = [[], []]
-            removes[k] = [mk.positions_px[c]]
-            if partner >= 0:
-                removes[j] = [mj.positions_px[partner]]
-            P = [views[0].P, views[1].P]
-            wins = [loc[v].window(np.vstack([(Ms[v] @ r_c + ts[v]) / P[v]] + removes[v]),
-                                  1.0 / P[v]) for v in (0, 1)]
-            L0 = [loc[v].loss(wins[v]) / units[v] for v in (0, 1)]
-
-            def loss(x, removes=removes, wins=wins, r_c=r_c):
-                # the windows hold a footprint moved up to 1 Å in projection
-                if np.linalg.norm(x - r_c) > 1.0:
-                    return [1e12, 1e12]
-                return [loc[v].loss(wins[v], [(Ms[v] @ x + ts[v]) / P[v]], removes[v])
-                        / units[v] for v in (0, 1)]
-
-            res = minimize(lambda x: sum(loss(x)), r_c, method="Nelder-Mead",
-                           options=dict(initial_simplex=r_c + np.vstack([np.zeros(3),
-                                                                         0.25 * np.eye(3)]),
-                                        xatol=0.005, fatol=0.05, maxfev=150))
-            L1 = loss(res.x)
-            gain = [L0[v] - L1[v] for v in (0, 1)]
-            dup = float(np.min(np.linalg.norm(r - res.x, axis=1))) < MIN_SEPARATION_A
-            if partner >= 0:        # seen twice: the 3D atom must not contradict either view
-                accepted = min(gain) >= -VIEW_COST_MAX
-            else:
-                accepted = gain[j] >= min_gain and gain[k] >= -VIEW_COST_MAX
-            out.append(dict(view=k + 1, index=int(c), partner=partner,
-                            position_A=[float(v) for v in res.x],
-                            start_A=[float(v) for v in r_c],
-                            gain_view1=float(gain[0]), gain_view2=float(gain[1]),
-                            accepted=bool(accepted and not dup), duplicate=bool(dup)))
+        ctx = SimpleNamespace(k=k, j=j, mk=mk, mj=mj, r=r, Ms=Ms, ts=ts, views=views, loc=loc,
+                              units=units, where_k=where_k, nbrs=nbrs, tree_k=tree_k,
+                              free_j=free_j, tree_free_j=tree_free_j, vj=vj, edge_A=edge_A,
+                              min_gain=min_gain)
+        out += [p for p in (_propose_one(int(c), ctx) for c in cand) if p is not None]
     return _resolve(out)
+
+
+def _propose_one(c, x):
+    """View ``x.k``'s atom ``c`` as a 3D atom: at its neighbours' mean height,
+    refined against both images' local windows; None where it cannot be
+    tested (no height to start from, outside view j, a pair seen from view 2)."""
+    k, j, mk, mj, r, Ms, ts, views, loc = x.k, x.j, x.mk, x.mj, x.r, x.Ms, x.ts, x.views, x.loc
+    zs = [r[x.where_k[b], 2] for b in x.nbrs[c] if x.where_k[b] >= 0]
+    if not zs:
+        zs = [r[i, 2] for i in x.tree_k.query_ball_point(mk.positions[c], 3.0)]
+    if not zs:
+        return None
+    z = float(np.mean(zs))
+    M, t = Ms[k], ts[k]
+    r_c = np.r_[np.linalg.solve(M[:, :2], mk.positions[c] - t - M[:, 2] * z), z]
+    pj = Ms[j] @ r_c + ts[j]
+    if not eligible_atoms(pj[None], x.vj.pixel_size, x.vj.shape, x.vj.valid, x.edge_A)[0]:
+        return None
+    partner = -1
+    if x.tree_free_j is not None:
+        d, i = x.tree_free_j.query(pj)
+        if d < PAIR_RADIUS_A:
+            partner = int(x.free_j[i])
+    if partner >= 0 and k == 1:
+        return None             # a pair is proposed once, from view 1
+    # what the status quo has: the atom as view k's background; the partner as j's
+    removes = [[], []]
+    removes[k] = [mk.positions_px[c]]
+    if partner >= 0:
+        removes[j] = [mj.positions_px[partner]]
+    P = [views[0].P, views[1].P]
+    wins = [loc[v].window(np.vstack([(Ms[v] @ r_c + ts[v]) / P[v]] + removes[v]), 1.0 / P[v])
+            for v in (0, 1)]
+    L0 = [loc[v].loss(wins[v]) / x.units[v] for v in (0, 1)]
+
+    def loss(q):
+        # the windows hold a footprint moved up to 1 Å in projection
+        if np.linalg.norm(q - r_c) > 1.0:
+            return [1e12, 1e12]
+        return [loc[v].loss(wins[v], [(Ms[v] @ q + ts[v]) / P[v]], removes[v]) / x.units[v]
+                for v in (0, 1)]
+
+    res = minimize(lambda q: sum(loss(q)), r_c, method="Nelder-Mead",
+                   options=dict(initial_simplex=r_c + np.vstack([np.zeros(3), 0.25 * np.eye(3)]),
+                                xatol=0.005, fatol=0.05, maxfev=150))
+    L1 = loss(res.x)
+    gain = [L0[v] - L1[v] for v in (0, 1)]
+    dup = float(np.min(np.linalg.norm(r - res.x, axis=1))) < MIN_SEPARATION_A
+    if partner >= 0:        # seen twice: the 3D atom must not contradict either view
+        accepted = min(gain) >= -VIEW_COST_MAX
+    else:
+        accepted = gain[j] >= x.min_gain and gain[k] >= -VIEW_COST_MAX
+    return dict(view=k + 1, index=int(c), partner=partner, position_A=[float(v) for v in res.x],
+                start_A=[float(v) for v in r_c], gain_view1=float(gain[0]),
+                gain_view2=float(gain[1]), accepted=bool(accepted and not dup),
+                duplicate=bool(dup))
 
 
 def _neighbours(net, n):

@@ -9,6 +9,7 @@ from ..progress import Progress, drive
 from ..threads import blas_one_thread
 from ..types import Model2D, Model3D, View
 from . import _steps as steps
+from ._identify import check_views
 from ._settings import ReconstructSettings
 
 
@@ -16,7 +17,33 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
                         settings: ReconstructSettings | None = None,
                         identification: Identification | None = None, **kwargs):
     """Generator form of :func:`reconstruct_3d`: yields :class:`Progress`,
-    returns the :class:`Model3D`."""
+    returns the :class:`Model3D`.
+
+    Parameters
+    ----------
+    view1, view2 : View
+        The two views (images, pixel sizes in Å, masks).
+    model1, model2 : Model2D
+        Their 2D models from :func:`fit_atoms_2d`.
+    settings : ReconstructSettings, optional
+        Nominal tilts and axis, …; ``ReconstructSettings()`` if None.
+    identification : Identification, optional
+        A ready identification of view 1 with view 2; found if None.
+    **kwargs
+        :class:`ReconstructSettings` keywords (its fields, or ``tilt1_deg``,
+        ``tilt2_deg``, ``axis_deg``) that override those of `settings`.
+
+    Yields
+    ------
+    Progress
+        After the identification, during the position and image phases and
+        the adding of atoms, and at the end.
+
+    Returns
+    -------
+    Model3D
+        The model, as :func:`reconstruct_3d` returns it.
+    """
     idns = None if identification is None else [identification]
     return (yield from iter_reconstruct_3d_views([view1, view2], [model1, model2], settings,
                                               idns, **kwargs))
@@ -25,7 +52,35 @@ def iter_reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model
 def iter_reconstruct_3d_views(views, models, settings: ReconstructSettings | None = None,
                            identifications=None, **kwargs):
     """Generator form of :func:`reconstruct_3d_views`: yields :class:`Progress`,
-    returns the :class:`Model3D`."""
+    returns the :class:`Model3D`.
+
+    Parameters
+    ----------
+    views : sequence of View
+        The views, view 1 first (it defines the frame).
+    models : sequence of Model2D
+        Their 2D models, in the same order.
+    settings : ReconstructSettings, optional
+        ``ReconstructSettings()`` if None (the tilts are then the views'
+        ``tilt_deg``).
+    identifications : list of Identification or None, optional
+        Ready identifications of view 1 with each other view; ``None``
+        (or a ``None`` entry) to find them.
+    **kwargs
+        :class:`ReconstructSettings` keywords (its fields, or ``tilt1_deg``,
+        ``tilt2_deg``, ``axis_deg``) that override those of `settings`.
+
+    Yields
+    ------
+    Progress
+        After the identification, during the position and image phases and
+        the adding of atoms, and at the end.
+
+    Returns
+    -------
+    Model3D
+        The model, as :func:`reconstruct_3d_views` returns it.
+    """
     with blas_one_thread():
         return (yield from _iter_reconstruct(list(views), list(models), settings,
                                              identifications, **kwargs))
@@ -36,7 +91,8 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
     s = settings or ReconstructSettings()
     if kwargs:
         s = replace(s, **kwargs)
-    run = steps.Run(list(views), list(models), s)
+    check_views(views, models)
+    run = steps.Run(list(views), list(models), s.resolved(views))
     steps.identify(run, identifications)        # it checks the views and models first
     match_min = min(idn.matched_fraction for idn in run.ident.identifications)
     yield Progress("identify", 0, float("nan"), len(run.index), 0.05,
@@ -63,17 +119,27 @@ def reconstruct_3d(view1: View, model1: Model2D, view2: View, model2: Model2D,
 
     Parameters
     ----------
-    view1, view2 : the two :class:`View` s (images, pixel sizes, masks).
-    model1, model2 : their :class:`Model2D` from :func:`fit_atoms_2d`.
-    settings : :class:`ReconstructSettings` (nominal tilts and axis, …);
-        keyword arguments override its fields.
-    identification : a ready :class:`Identification` (e.g. corrected by hand);
-        found by :func:`identify_atoms` if not given.
-    progress : optional callable receiving each :class:`Progress`.
+    view1, view2 : View
+        The two views (images, pixel sizes in Å, masks).
+    model1, model2 : Model2D
+        Their 2D models from :func:`fit_atoms_2d`.
+    settings : ReconstructSettings, optional
+        Nominal tilts (degrees) and axis, …; ``ReconstructSettings()`` if
+        None (the tilts are then the views' ``tilt_deg``).
+    identification : Identification, optional
+        A ready identification (e.g. corrected by hand); found by
+        :func:`identify_atoms` if None.
+    progress : callable, optional
+        Called with each :class:`Progress` as the reconstruction runs.
+    **kwargs
+        :class:`ReconstructSettings` keywords (its fields, or ``tilt1_deg``,
+        ``tilt2_deg``, ``axis_deg``) that override those of `settings`.
 
     Returns
     -------
     Model3D
+        The 3D positions (Å) with their uncertainties, the refined geometry
+        of both views and every parameter used.
 
     Examples
     --------
@@ -90,14 +156,22 @@ def reconstruct_3d_views(views, models, settings: ReconstructSettings | None = N
 
     Parameters
     ----------
-    views : the :class:`View` s, view 1 first (it defines the frame).
-    models : their :class:`Model2D` s, in the same order.
-    settings : :class:`ReconstructSettings`; with more than two views set
-        ``tilts_deg`` (one per view) and ``axes_deg`` (one per view after the
-        first, or one for all).  Keyword arguments override its fields.
-    identifications : optional ready :class:`Identification` of view 1 with
-        each other view (found by :func:`identify_atoms` if not given).
-    progress : optional callable receiving each :class:`Progress`.
+    views : sequence of View
+        The views, view 1 first (it defines the frame).
+    models : sequence of Model2D
+        Their 2D models, in the same order.
+    settings : ReconstructSettings, optional
+        With more than two views set ``tilts_deg`` (one per view) and
+        ``axes_deg`` (one per view after the first, or one for all), or give
+        each View its ``tilt_deg``; ``ReconstructSettings()`` if None.
+    identifications : list of Identification or None, optional
+        Ready identifications of view 1 with each other view; ``None`` (or a
+        ``None`` entry) to find them with :func:`identify_atoms`.
+    progress : callable, optional
+        Called with each :class:`Progress` as the reconstruction runs.
+    **kwargs
+        :class:`ReconstructSettings` keywords (its fields, or ``tilt1_deg``,
+        ``tilt2_deg``, ``axis_deg``) that override those of `settings`.
 
     Returns
     -------

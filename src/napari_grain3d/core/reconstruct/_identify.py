@@ -13,7 +13,7 @@ from ..types import Model2D, View
 from ._settings import ReconstructionError, ReconstructSettings
 
 
-def _check_views(views, models):
+def check_views(views, models):
     if len(views) != len(models):
         raise TypeError(f"{len(views)} views but {len(models)} 2D models: give one model "
                         f"per view")
@@ -36,15 +36,21 @@ def _check_views(views, models):
 class ViewsIdentified:
     """View 1 identified with every other view.
 
-    Attributes
+    Parameters
     ----------
-    identifications : list of Identification, view 1 with view k for k = 2 … K.
-    eligible : list of (N_k,) bool per view, atoms that may be in the model
-        (far enough inside the field and from masked pixels).
-    networks : list of Network per view.
-    tolerance_A : how far a mapped bond was allowed to miss its partner (Å).
-    edge_A : the margin to a field's edge or a masked pixel (Å).
-    warnings : the identifications' warnings (prefixed by the view for K > 2).
+    identifications : list of Identification
+        View 1 with view k, for k = 2 … K.
+    eligible : list of (N_k,) bool ndarray
+        Per view, the atoms that may be in the model (far enough inside the
+        field and from masked pixels).
+    networks : list of Network
+        The bond network of each view's atoms.
+    tolerance_A : float
+        How far a mapped bond was allowed to miss its partner (Å).
+    edge_A : float
+        The margin to a field's edge or a masked pixel (Å).
+    warnings : list of str, optional
+        The identifications' warnings (prefixed by the view for K > 2).
     """
 
     identifications: list
@@ -69,7 +75,7 @@ def identify_views(views, models, settings: ReconstructSettings | None = None,
     views : sequence of View, view 1 first.
     models : sequence of Model2D, one per view.
     settings : ReconstructSettings (tilts, axes, tolerances); default settings
-        if not given.
+        if not given (the tilts are then the views' ``tilt_deg``).
     identifications : optional list of K − 1 Identification (view 1 with view
         k) to use as they are; ``None`` entries are found.
 
@@ -82,9 +88,9 @@ def identify_views(views, models, settings: ReconstructSettings | None = None,
     IdentificationError
         If a pair of views cannot be registered (see :func:`identify_atoms`).
     """
-    s = settings or ReconstructSettings()
     views, models = list(views), list(models)
-    _check_views(views, models)
+    check_views(views, models)
+    s = (settings or ReconstructSettings()).resolved(views)
     K = len(views)
     tilts, axes = s.view_tilts(K), s.view_axes(K)
     # a mapped bond's end moves by the noise of four coordinates

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 
 import numpy as np
 from scipy import sparse
 
-from ..constants import FOOTPRINT_RADIUS_A, GAMMA_Z
 from ..fit2d import FitSettings
 from ..image_model import (GaussNewtonSystem, ImageModel, gauss_newton_weights, global_images,
                            schur_preconditioner, solve_pcg)
@@ -25,12 +23,7 @@ class _ImageView:
     row."""
 
     def __init__(self, view: View, model: Model2D, index, fit_probe: bool, rows=None):
-        p = model.params
-        s = FitSettings(probe=model.probe, noise=p.get("noise_model", "auto"),
-                        gamma=p.get("gamma", GAMMA_Z), radius_A=p.get("radius_A", FOOTPRINT_RADIUS_A),
-                        oversample=p.get("oversample", 8), high_pass_A=p.get("high_pass_A"))
-        if s.high_pass_A:
-            s = replace(s, noise="gaussian")
+        s = FitSettings.of_model(model)
         self.prob = ImageModel(view, s)
         self.P = view.pixel_size
         self.index = np.asarray(index)

@@ -18,6 +18,7 @@ from ..constants import MAX_BOND_A
 from ..geometry import mean_slope
 from ..identify import IdentificationError, identify_atoms
 from ..progress import Progress, relay
+from ..results import Residuals, Timings, ViewResiduals
 from ..tilt_check import check_tilts, lattice_compression
 from ..types import FitTrace, Model3D
 from ._add_atoms import propose_atoms
@@ -43,7 +44,7 @@ class Run:
     models: list
     s: ReconstructSettings
     t0: float = field(default_factory=time.perf_counter)
-    timings: dict = field(default_factory=dict)
+    timings: Timings = field(default_factory=Timings)
     warnings: list = field(default_factory=list)
     ident: ViewsIdentified | None = None
     changes: list = field(default_factory=list)
@@ -74,7 +75,7 @@ class Run:
     obs_all: list | None = None
     w_all: list | None = None
     cov: np.ndarray | None = None
-    residuals: dict = field(default_factory=dict)
+    residuals: Residuals | None = None
     tilt_check: object = None
     params: dict = field(default_factory=dict)
 
@@ -123,7 +124,7 @@ def identify(run: Run, identifications=None) -> None:
             f"needed): do the views show the same area, and are the nominal tilts and axis "
             f"right?")
     run.index = index
-    run.timings["identify"] = time.perf_counter() - run.t0
+    run.timings.identify = time.perf_counter() - run.t0
 
 
 def _without_changed_atoms(run, pairs_k):
@@ -185,7 +186,7 @@ def iter_positions(run: Run):
         run.F = _gauge_rows(run.obs[0], s.tilt_gauge == "level")
         th0 = th
     run.th, run.r = th, r
-    run.timings["phase1_positions"] = time.perf_counter() - t1
+    run.timings.phase1_positions = time.perf_counter() - t1
     _consistency(run)
 
 
@@ -242,7 +243,7 @@ def iter_images(run: Run):
                      s.max_iter_images, run.trace2, run.t0),
         lambda L: Progress("images", len(run.trace2.step), L, len(run.index), 0.5,
                            f"phase 2: image error {L:.6g}"))
-    run.timings["phase2_images"] = time.perf_counter() - t2
+    run.timings.phase2_images = time.perf_counter() - t2
 
 
 def iter_add_atoms(run: Run):
@@ -288,7 +289,7 @@ def iter_add_atoms(run: Run):
                      n_added_from_view2=sum(p["view"] == 2 for p in acc),
                      n_added_seen_in_both=sum(p["partner"] >= 0 for p in acc),
                      n_proposed=len(props), min_gain=s.add_atoms_min_gain, proposals=props)
-    run.timings["add_atoms"] = time.perf_counter() - t3
+    run.timings.add_atoms = time.perf_counter() - t3
 
 
 def settle_changes(run: Run) -> None:
@@ -304,26 +305,22 @@ def uncertainties_and_residuals(run: Run) -> None:
     _, H = _solve_atoms(run.geom, run.th, run.obs_all, run.w_all, run.F)
     run.cov = np.linalg.inv(H)
     index, r, n_pairs, K = run.index, run.r, run.n_pairs, run.K
-    residuals = {}
+    views = []
     for k, (g, o, wk, m) in enumerate(zip(run.geom.views(run.th), run.obs, run.w,
                                           run.models), 1):
         has = index[:n_pairs, k - 1] >= 0
         d = g.project(r[:n_pairs][has]) - o[has]
-        res = dict(position_rms_A=float(np.sqrt(np.mean(d**2))),
-                   position_chi2_per_coord=float(np.mean(d**2 * wk[has])))
-        if K > 2:
-            res["n_atoms"] = int(has.sum())
+        res = ViewResiduals(position_rms_A=float(np.sqrt(np.mean(d**2))),
+                            position_chi2_per_coord=float(np.mean(d**2 * wk[has])),
+                            n_atoms=int(has.sum()) if K > 2 else None)
         if run.ivs is not None:
             v = run.ivs[k - 1]
-            res["image_sigma"] = float(v.loss(g.matrix(), np.asarray(g.shift_A), r))
-            res["image_sigma_2d_fit"] = float(m.sigma)
-            res["n_valid_pixels"] = int(v.prob.n_valid)
-            res["noise_model"] = v.prob.noise
-        residuals[f"view{k}"] = res
-    residuals["phase1_chi2"] = run.chi2_1
-    residuals["phase1_reduced_chi2"] = run.reduced_chi2
-    residuals["n_outliers"] = run.n_outliers
-    run.residuals = residuals
+            res.image_sigma = float(v.loss(g.matrix(), np.asarray(g.shift_A), r))
+            res.image_sigma_2d_fit = float(m.sigma)
+            res.n_valid_pixels = int(v.prob.n_valid)
+            res.noise_model = v.prob.noise
+        views.append(res)
+    run.residuals = Residuals(views, run.chi2_1, run.reduced_chi2, run.n_outliers)
 
 
 def check_geometry(run: Run) -> dict:
@@ -416,7 +413,7 @@ def collect_params(run: Run, slope: dict) -> None:
 
 def model_3d(run: Run) -> Model3D:
     """The Model3D: only bonds shorter than the bond rule in 3D are kept."""
-    run.timings["total"] = time.perf_counter() - run.t0
+    run.timings.total = time.perf_counter() - run.t0
     index, K, models = run.index, run.K, run.models
     bonds, n_long = _bonds_in_3d(run.bonds, run.r)
     run.params["n_bonds_dropped_over_max_A"] = n_long
@@ -429,13 +426,12 @@ def model_3d(run: Run) -> Model3D:
     probes = [v.prob.probe_from(v.pvec) for v in ivs] if ivs else [m.probe for m in models]
     return Model3D(
         positions=run.r, uncertainties=np.sqrt(np.einsum("nii->ni", run.cov)),
-        index1=index[:, 0], index2=index[:, 1], indices=index, Z=Zs, bonds=bonds,
-        geometry1=gs[0], geometry2=gs[1], geometries=gs, probes=probes,
+        indices=index, Z=Zs, bonds=bonds, geometries=gs, probes=probes,
         backgrounds=[v.bg for v in ivs] if ivs else [m.background for m in models],
         scales=[v.scale for v in ivs] if ivs else [m.scale for m in models],
         trace1=run.trace1, trace2=run.trace2, residuals=run.residuals,
         timings_s=run.timings, params=run.params, warnings=run.warnings,
-        runtime_s=run.timings["total"])
+        runtime_s=run.timings.total)
 
 
 # --------------------------------------------------------------------------
