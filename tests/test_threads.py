@@ -87,3 +87,19 @@ def test_blas_is_held_to_one_thread_while_the_fits_run_and_freed_after():
     assert seen and all(all(n == 1 for n in s) for s in seen), (seen, threads._blas_users)
     if threads._blas_users == 0:          # no fit left suspended by an earlier test
         assert blas_threads() == before
+
+
+def test_kernel_threads_gives_back_the_count_it_found():
+    """A batch task holds the kernels to its share and leaves no global behind
+    (an in-process run_pair once left the caller on one kernel thread, so the
+    views' fits ran in turn from then on)."""
+    import numba
+
+    from napari_grain3d.core.threads import kernel_threads
+
+    before = numba.get_num_threads()
+    with kernel_threads(1):
+        assert numba.get_num_threads() == 1
+    assert numba.get_num_threads() == before
+    with kernel_threads(None):
+        assert numba.get_num_threads() == before

@@ -49,8 +49,10 @@ from pathlib import Path
 import numpy as np
 
 from .io import jsonable, atomic_write_text
+from .threads import kernel_threads
 
-__all__ = ["PairSpec", "PairResult", "read_pair_table", "run_pair", "seed_score", "pair_folder_complete",
+__all__ = ["PairSpec", "PairResult", "read_pair_table", "run_pair", "seed_score",
+           "pair_folder_complete",
            "write_pair_folder", "summary_row", "summary_csv_text", "iter_batch", "run_batch",
            "batch_client", "REQUIRED_COLUMNS", "OPTIONAL_COLUMNS", "SUMMARY_COLUMNS"]
 
@@ -316,36 +318,34 @@ def run_pair(spec: PairSpec, seed: int = 0, fit_settings=None, settings=None,
     if spec.problem:
         return PairResult(spec.name, seed, False, error=spec.problem)
     _roomy_malloc()
-    if n_threads is not None:
-        import numba
-
-        numba.set_num_threads(max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS)))
     try:
-        files = []
-        for k, (img, mask, ps, opt) in enumerate((
-                (spec.view1, spec.mask1, spec.pixel_size, "pixel_size"),
-                (spec.view2, spec.mask2, spec.pixel_size if spec.pixel_size2 is None
-                 else spec.pixel_size2, "pixel_size2")), 1):
-            files.append(load_view_file(img, ps, tilt_deg=spec.tilt1 if k == 1 else spec.tilt2,
-                                        mask=mask, name=f"view {k}",
-                                        option=f"the table's '{opt}' column"))
-        rs = replace(settings or ReconstructSettings(), tilts_deg=(spec.tilt1, spec.tilt2),
-                     axes_deg=(spec.tilt_axis,), seed=seed)
-        rec = reconstruct_pair(*(vf.view for vf in files), settings=rs, seed=seed,
-                               fit_settings=fit_settings, pixel_size_from=pixel_size_from,
-                               auto_mask=tuple(vf.auto_mask for vf in files),
-                               background=background)
-        out = reconstruction_files(rec, extra={
-            "pixel_size_calibration": pixel_size_calibration(rec, files),
-            "batch": {"name": spec.name, "seed": seed}})
-        r, m = rec.report, rec.model
-        numbers = {"theta_deg": r.theta_deg, "kink_angle_deg": r.kink_angle_deg,
-                   "delta_z_A": r.delta_z_A, "sigma_z_A": r.sigma_z_A, "n_atoms": m.n_atoms,
-                   "matched_fraction": m.params.get("identification", {}).get("matched_fraction")}
-        score = seed_score(rec)
-        msgs = [msg for vf in files for msg in vf.messages] + list(m.warnings)
-        return PairResult(spec.name, seed, True, numbers, score, out,
-                          runtime_s=time.perf_counter() - t0, messages=msgs)
+        with kernel_threads(n_threads):     # restored after: a task leaves no global behind
+            files = []
+            for k, (img, mask, ps, opt) in enumerate((
+                    (spec.view1, spec.mask1, spec.pixel_size, "pixel_size"),
+                    (spec.view2, spec.mask2, spec.pixel_size if spec.pixel_size2 is None
+                     else spec.pixel_size2, "pixel_size2")), 1):
+                files.append(load_view_file(
+                    img, ps, tilt_deg=spec.tilt1 if k == 1 else spec.tilt2, mask=mask,
+                    name=f"view {k}", option=f"the table's '{opt}' column"))
+            rs = replace(settings or ReconstructSettings(), tilts_deg=(spec.tilt1, spec.tilt2),
+                         axes_deg=(spec.tilt_axis,), seed=seed)
+            rec = reconstruct_pair(*(vf.view for vf in files), settings=rs, seed=seed,
+                                   fit_settings=fit_settings, pixel_size_from=pixel_size_from,
+                                   auto_mask=tuple(vf.auto_mask for vf in files),
+                                   background=background)
+            out = reconstruction_files(rec, extra={
+                "pixel_size_calibration": pixel_size_calibration(rec, files),
+                "batch": {"name": spec.name, "seed": seed}})
+            r, m = rec.report, rec.model
+            numbers = {"theta_deg": r.theta_deg, "kink_angle_deg": r.kink_angle_deg,
+                       "delta_z_A": r.delta_z_A, "sigma_z_A": r.sigma_z_A, "n_atoms": m.n_atoms,
+                       "matched_fraction": m.params.get("identification", {}).get(
+                           "matched_fraction")}
+            score = seed_score(rec)
+            msgs = [msg for vf in files for msg in vf.messages] + list(m.warnings)
+            return PairResult(spec.name, seed, True, numbers, score, out,
+                              runtime_s=time.perf_counter() - t0, messages=msgs)
     except Exception as exc:      # noqa: BLE001 - a failed pair stops nothing else
         return PairResult(spec.name, seed, False, error=f"{type(exc).__name__}: {exc}"
                           if not isinstance(exc, ValueError) else str(exc),

@@ -133,6 +133,31 @@ def _run_into(g, share, stop, box, results, errors, i):
         box.put(_END)
 
 
+@contextmanager
+def kernel_threads(n):
+    """Hold this thread's compiled kernels to ``n`` threads inside the block.
+
+    Parameters
+    ----------
+    n : int or None
+        Kernel threads (at least 1, at most numba's pool); None changes nothing.
+
+    Yields
+    ------
+    None
+        The block runs with ``n`` threads; the count it had is given back after.
+    """
+    import numba
+
+    before = numba.get_num_threads()
+    if n is not None:
+        numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
+
+
 def side_by_side(gens):
     """Run generators at once, each in its own thread.
 
