@@ -40,10 +40,20 @@ def test_identifies_every_common_atom_correctly(kinked):
 
 
 def test_large_unknown_rotation_and_shift(kinked):
+    # a view turned on purpose: searched when the user says so
     p1, p2, i1, i2 = two_views(kinked, rot=-65.0, shift=(25.0, 40.0), scale=0.97)
-    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0, max_rotation_deg=90.0)
     assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
     assert abs(idn.rotation_deg + 65.0) < 0.3
+    # by default only what a goniometer does (a few degrees): no 65° map, and
+    # the message says how to allow one
+    try:
+        idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+    except IdentificationError as exc:
+        assert "max_rotation_deg" in str(exc)
+    else:
+        assert idn.matched_fraction < 0.8
+        assert any("max_rotation_deg" in w for w in idn.warnings)
 
 
 def test_pristine_lattice_needs_a_guess():
@@ -113,14 +123,19 @@ def test_boundaries_of_any_angle_register(theta):
 
 
 def test_symmetric_defect_takes_the_small_rotation():
-    # a Stone–Wales defect looks the same turned by 180°: both maps fit, the
-    # microscope's small rotation is taken and the tie is reported
+    # a Stone–Wales defect looks the same turned by 180°: where the search
+    # allows that turn both maps fit equally (a true tie, reported), and the
+    # microscope's small rotation is taken; by default 180° is not searched,
+    # so nothing is ambiguous
     st = add_stone_wales(graphene((60.0, 60.0)), centre=(30.0, 30.0))
     p1, p2, i1, i2 = two_views(st, rot=2.0)
-    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0, max_rotation_deg=180.0)
     assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
     assert abs(idn.rotation_deg - 2.0) < 0.3
-    assert idn.ambiguous and idn.warnings
+    assert idn.ambiguous and "pairs as many atoms" in idn.warnings[0]
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+    assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
+    assert not idn.ambiguous and not idn.warnings
 
 
 def test_periodic_message_names_the_problem():
@@ -169,3 +184,44 @@ def test_relaxed_structures_register(name):
     assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
     assert idn.n_pairs >= 0.99 * len(np.intersect1d(i1, i2))
     assert abs(idn.rotation_deg - 1.5) < 0.5
+
+
+def _masked_boundary_views(seed, shift=(2.3, -1.6), P=0.16, side_A=34.0,
+                           patch_A=(4.0, 14.0, 20.0, 32.0)):
+    """The sharp 13.2° boundary (period ≈ 10 Å along it) seen in two 34 Å
+    fields, view 2 at 20° about 15° with a patch masked (its pixels invalid,
+    its atoms unfitted): view-1 positions, view-2 positions, their true atom
+    indices, the field shape and view 2's valid pixels."""
+    import ase.io
+
+    r = ase.io.read(DATA / "gb_13.2_sharp_crop.extxyz").get_positions()
+    rng = np.random.default_rng(seed)
+    q1 = project(r, 0.0, 15.0) + rng.normal(0, 0.04, (len(r), 2)) - 3.0
+    q2 = project(r, 20.0, 15.0, shift, 1.5, 1.006) + rng.normal(0, 0.04, (len(r), 2)) - 3.0
+    shape = (int(side_A / P), int(side_A / P))
+    valid2 = np.ones(shape, bool)
+    x0, x1, y0, y1 = patch_A
+    valid2[int(y0 / P):int(y1 / P), int(x0 / P):int(x1 / P)] = False
+
+    def inside(p):
+        return np.all((p > 0.3) & (p < side_A - 0.3), axis=1)
+
+    px = np.clip(np.rint(q2 / P).astype(int), 0, shape[0] - 1)
+    i1 = np.nonzero(inside(q1))[0]
+    i2 = np.nonzero(inside(q2) & valid2[px[:, 1], px[:, 0]])[0]
+    return q1[i1], q2[i2], i1, i2, shape, valid2
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_masked_patch_does_not_shift_a_periodic_boundary_by_a_period(seed):
+    # issue 21: the patch's edge in view 2 is no feature of the sample; taken
+    # for one it chose the map a boundary period (≈ 10 Å) off, 75 % of the
+    # overlap paired and no word of doubt. The right map pairs more atoms
+    P = 0.16
+    p1, p2, i1, i2, shape, valid2 = _masked_boundary_views(seed)
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 15.0, fields=[(shape, P, None),
+                                                          (shape, P, valid2)])
+    assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
+    assert idn.n_pairs >= 0.98 * len(np.intersect1d(i1, i2))
+    assert np.linalg.norm(idn.shift_A - [2.3, -1.6]) < 0.5
+    assert not idn.ambiguous

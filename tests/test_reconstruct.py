@@ -199,3 +199,31 @@ def test_prior_gauge_pulls_a_wrong_nominal_tilt_no_further_than_the_data_allow(k
     assert abs(m3.geometry2.tilt_deg - 21.0) < 0.05
     with pytest.raises(ValueError, match="tilt_accuracy_deg"):
         ReconstructSettings(tilt_accuracy_deg=0.0)
+
+
+def test_atoms_the_bond_growth_missed_are_paired_where_their_heights_put_them():
+    # issue 21: on a strongly corrugated field the pairs grown along bonds
+    # through one affine map leave out atoms (a real fit breaks bonds; the
+    # parallax of a kink leaves them beyond the map's tolerance). Here the
+    # identification is handed over with the low side of a 14° kink and a
+    # 3 Å bump cut out; pairing again at the places phase 1's heights predict
+    # puts every atom back, each with its own partner
+    from napari_grain3d.core.identify import identify_atoms
+
+    st = add_bump(add_kink(grain_boundary(13.2, size=(60.0, 60.0)), 14.0), 3.0, 6.0,
+                  centre=(18.0, 30.0))
+    truth, m1, m2 = pair(level(st.positions), noise=0.02, axis=15.0, rot=1.5, seed=3)
+    idn = identify_atoms(m1.positions, m2.positions, 0.0, 20.0, 15.0)
+    assert (idn.pairs[:, 0] == idn.pairs[:, 1]).all()        # same order in both models
+    low = truth[idn.pairs[:, 0], 2] < np.percentile(truth[:, 2], 35)
+    idn.pairs = idn.pairs[~low]
+    without = run(m1, m2, tilt2_deg=20.0, axis_deg=15.0, pair_by_heights=False,
+                  identification=idn)
+    model = run(m1, m2, tilt2_deg=20.0, axis_deg=15.0, identification=idn)
+    assert len(without.positions) <= 0.7 * len(truth)
+    assert (model.index1 == model.index2).all()               # every pair right
+    assert len(model.positions) >= 0.99 * len(truth)
+    assert model.params["pairing"]["matched_fraction"][0] >= 0.99
+    assert model.params["changed_atoms"] == []
+    dev = deviation_3d(model.positions, truth[model.index1])
+    assert dev["mean_out_of_plane_A"] < 0.1

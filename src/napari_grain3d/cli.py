@@ -194,7 +194,8 @@ def _reconstruct_settings(args, **geometry):
 
     return ReconstructSettings(image_phase=not args.no_image_phase, prior=args.prior,
                                tilt_gauge=args.tilt_gauge, tilt_accuracy_deg=args.tilt_accuracy,
-                               add_atoms=not args.no_add_atoms, **geometry)
+                               add_atoms=not args.no_add_atoms,
+                               max_rotation_deg=args.max_rotation, **geometry)
 
 
 def _number_list(text, flag):
@@ -555,6 +556,10 @@ def _add_reconstruct_options(p):
     p.add_argument("--no-add-atoms", action="store_true",
                    help="do not add atoms that one view's 2D fit missed where both images "
                         "need them")
+    p.add_argument("--max-rotation", type=float, default=_REC.max_rotation_deg, metavar="DEG",
+                   help="largest in-plane rotation between the views that the registration "
+                        "searches, ° (%(default)g: a re-found area is turned by a few "
+                        "degrees; up to 180 for views rotated on purpose)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -96,9 +96,10 @@ class ChangedAtoms:
         """The number of flagged atoms (records)."""
         return len(self.records)
 
-    def confirmed(self, in_model1=(), in_model_k=()) -> "ChangedAtoms":
+    def confirmed(self, in_model1=(), in_model_k=(), unmoved1=()) -> "ChangedAtoms":
         """Without the gone and added atoms (and their neighbours) that the 3D
-        model took in after all.
+        model took in after all, and the moved atoms (and the bonds judged
+        changed around them) that both images explain as one atom.
 
         Parameters
         ----------
@@ -106,6 +107,9 @@ class ChangedAtoms:
             2D indices of view 1's atoms that the images needed.
         in_model_k : sequence of int, optional
             2D indices of the other view's atoms that the images needed.
+        unmoved1 : sequence of int, optional
+            2D indices (view 1) of "moved" atoms that one 3D atom explains in
+            both images: a misplaced 2D fit, not a change.
 
         Returns
         -------
@@ -113,7 +117,10 @@ class ChangedAtoms:
             The confirmed changes.
         """
         kept = {(1, int(i)) for i in in_model1} | {(self.view, int(i)) for i in in_model_k}
-        recs = [r for r in self.records if r["origin"] is None or tuple(r["origin"]) not in kept]
+        unmoved = {int(i) for i in unmoved1}
+        recs = [r for r in self.records
+                if (r["origin"] is None or tuple(r["origin"]) not in kept)
+                and r.get("moved_atom") not in unmoved]
         return ChangedAtoms(self.view, len(self.flagged1), len(self.flagged_k), recs)
 
 
@@ -143,7 +150,7 @@ def _flag_neighbours(kind, kinds, other_kinds, neighbours, judged, partner, orig
 
 def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, shift_A,
                   fields, valid=(None, None), view=2,
-                  margin_A: float = CHANGE_MARGIN_A) -> ChangedAtoms:
+                  margin_A: float = CHANGE_MARGIN_A, places=None) -> ChangedAtoms:
     """Atoms whose neighbourhood differs between view 1 and view ``view``.
 
     Parameters
@@ -164,6 +171,10 @@ def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, s
         The other view's number, for the records.
     margin_A : float, optional
         Only atoms this far inside both fields (and from masks) are judged (Å).
+    places : tuple of two (N, 2) array_like, optional
+        Where each view-1 atom is expected in view k and each view-k atom in
+        view 1 (Å; from the 3D model's heights, the parallax an affine map
+        misses); by default the affine map's.  NaN: never judged.
 
     Returns
     -------
@@ -173,8 +184,7 @@ def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, s
     p1 = np.asarray(positions1, float).reshape(-1, 2)
     pk = np.asarray(positions_k, float).reshape(-1, 2)
     M, t = np.asarray(matrix, float), np.asarray(shift_A, float)
-    q1 = p1 @ M.T + t                               # view-1 atoms in view k
-    qk = (pk - t) @ np.linalg.inv(M).T              # view-k atoms in view 1
+    q1, qk = _places(p1, pk, M, t, places)
     (sh1, P1), (shk, Pk) = fields
     judged1 = (eligible_atoms(p1, P1, sh1, valid[0], margin_A)
                & eligible_atoms(q1, Pk, shk, valid[1], margin_A))
@@ -201,16 +211,7 @@ def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, s
     for c in added:
         kindk.setdefault(int(c), "added")
 
-    # judged next to the atoms that moved: bonded to one in either view
-    near = set()
-    for g, kind in kind1.items():
-        if kind == "moved":
-            near |= nb1[g] | {partk[m] for m in nbk[part1[g]] if partk[m] >= 0}
-    for a in sorted(near):
-        if (judged1[a] and part1[a] >= 0 and int(a) not in kind1
-                and _bonds_differ(a, p1, pk, part1, partk, nb1, nbk)):
-            kind1[int(a)] = "bonds changed"
-            kindk.setdefault(int(part1[a]), "bonds changed")
+    moved_of = _bonds_changed_near_moved(kind1, kindk, judged1, p1, pk, part1, partk, nb1, nbk)
     # a gone or added atom's bonded neighbours lost or gained a bond (candidates:
     # the images decide whether the atom is there, see the module notes)
     origin = {}
@@ -218,7 +219,39 @@ def changed_atoms(positions1, positions_k, network1, network_k, pairs, matrix, s
     _flag_neighbours("added", kindk, kind1, nbk, judgedk, partk, origin, int(view))
 
     records = _records(kind1, kindk, part1, origin, int(view))
+    for rec in records:         # which moved atom a changed bond was judged for
+        a = rec["view1_index"]
+        rec["moved_atom"] = (a if rec["kind"] == "moved" else moved_of.get(a)
+                             if a is not None else None)
     return ChangedAtoms(view, len(p1), len(pk), records)
+
+
+def _places(p1, pk, M, t, places):
+    """View 1's atoms in view k and view k's in view 1: ``places`` or the
+    affine map's; an atom without a prediction far away (never judged)."""
+    if places is None:
+        q1, qk = p1 @ M.T + t, (pk - t) @ np.linalg.inv(M).T
+    else:
+        q1, qk = (np.asarray(q, float).reshape(-1, 2) for q in places)
+    return np.where(np.isfinite(q1), q1, -1e6), np.where(np.isfinite(qk), qk, -1e6)
+
+
+def _bonds_changed_near_moved(kind1, kindk, judged1, p1, pk, part1, partk, nb1, nbk):
+    """Flag the atoms bonded to a moved atom in either view whose bonds differ
+    (kinds set in place); returns each flagged view-1 atom's moved atom."""
+    near = {}
+    for g, kind in kind1.items():
+        if kind == "moved":
+            for a in nb1[g] | {partk[m] for m in nbk[part1[g]] if partk[m] >= 0}:
+                near.setdefault(int(a), int(g))
+    moved_of = {}
+    for a in sorted(near):
+        if (judged1[a] and part1[a] >= 0 and int(a) not in kind1
+                and _bonds_differ(a, p1, pk, part1, partk, nb1, nbk)):
+            kind1[int(a)] = "bonds changed"
+            kindk.setdefault(int(part1[a]), "bonds changed")
+            moved_of[int(a)] = near[a]
+    return moved_of
 
 
 def _pair_moved(gone, added, q1, pk, part1, partk, nb1, nbk, kind1, kindk):

@@ -6,8 +6,9 @@ Two steps, as robust as the lattice allows:
    predicts it up to view 2's rotation, magnification and shift; the lattice
    fixes the rotation modulo 60° and the magnification; whatever does not
    repeat (atoms of any non-hexagonal ring, atoms with other than three bonds:
-   defects, boundaries, vacancies, mask edges), seen in either view, votes for
-   the shift.  Each candidate is grown along the bonds (step 2) and judged by
+   defects, boundaries, vacancies; never a field's or a mask's edge), seen in
+   either view, votes for the shift; rotations are searched within a few
+   degrees of the nominal map (``max_rotation_deg``).  Each candidate is grown along the bonds (step 2) and judged by
    the atoms it leaves unmatched or unlike their partner.
 2. **Atoms by their place in the network.**  From seed atoms that the map puts
    on atoms, matches spread along bonds: a neighbour of a matched atom can only
@@ -37,7 +38,12 @@ from .register import (candidate_maps, covered_by, interior_atoms, judge, marker
                        register_views)
 
 __all__ = ["Identification", "IdentificationError", "identify_atoms", "eligible_atoms",
-           "EDGE_A", "registration_text"]
+           "EDGE_A", "MAX_ROTATION_DEG", "registration_text"]
+
+# A goniometer re-finds the area turned by a few degrees (1.5–3° in the
+# held-out and bundled pairs); 10° leaves room and excludes every lattice
+# symmetry (60°) and a symmetric defect's 180°.
+MAX_ROTATION_DEG = 10.0
 
 
 class IdentificationError(ValueError):
@@ -146,7 +152,7 @@ def registration_text(idn: Identification) -> str:
             f"within the scatter of the count" if m < 0 else
             "the best map pairing the atoms differently gets as many atoms wrong")
     return (f"views registered on {idn.n_anchors} marker atoms (defects, boundary, "
-            f"vacancies, mask edges) lined up in both; {sure}"
+            f"vacancies) lined up in both; {sure}"
             + ("; ambiguous, see the warning" if idn.ambiguous else ""))
 
 
@@ -220,7 +226,7 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
                    network2: Network | None = None, eligible1=None, eligible2=None,
                    guess=None, tol_A: float = 0.45, seed: int = 0,
                    scale_range=(0.9, 1.1), drift_A: float = 1.0,
-                   fields=None) -> Identification:
+                   fields=None, max_rotation_deg: float = MAX_ROTATION_DEG) -> Identification:
     """Find the same atoms in two 2D models of one sample seen at two tilts.
 
     Parameters
@@ -239,10 +245,13 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     drift_A : largest difference (Å) of an atom's along-axis coordinate in the
         two views (under the current map) that a match may have.
     fields : optional ``((shape1, pixel_size1), (shape2, pixel_size2))``, the
-        images' fields: markers are then taken only 3 Å or more inside each
-        image (atoms fitted at and beyond a field's edge are irregular there,
-        and the two fields end at different places on the sample).  Without
-        it, 3 Å inside the convex hull of each view's atoms.
+        images' fields, each optionally with its valid pixels (False where
+        masked) as a third item: markers are then taken 3 Å or more inside
+        each image and from masks (a field's or a mask's edge is no feature of
+        the sample); without it, 3 Å inside each view's convex hull.
+    max_rotation_deg : in-plane rotation (degrees) of view 2 searched, at
+        most (a goniometer turns by a few degrees, never by a lattice's 60°);
+        up to 180 for views rotated on purpose.
 
     Returns
     -------
@@ -255,6 +264,7 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         ``guess``) or the views do not overlap.
     """
     p1, p2 = _checked_positions(positions1, positions2)
+    max_rotation_deg = 180.0 if max_rotation_deg is None else float(max_rotation_deg)
     net1 = network1 or bond_network(p1)
     net2 = network2 or bond_network(p2)
     el1 = np.ones(len(p1), bool) if eligible1 is None else np.asarray(eligible1, bool)
@@ -267,23 +277,18 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         n_anchor, margin, ambiguous, method = 0, 0, False, "guess"
     else:
         M0, t0, n_anchor, margin, ambiguous = _register(
-            p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, fields, warnings)
+            p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, fields, warnings,
+            max_rotation_deg)
         method = "marker atoms"
     pairs, M, t, n_rej = _pairs_on_map(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u,
                                        drift_A, (tilt1_deg, tilt2_deg, axis_deg))
     along_rms = float(np.sqrt(np.mean(_along_axis(p1[pairs[:, 0]], p2[pairs[:, 1]], M, t,
                                                   u) ** 2)))
-    S, _ = _similarity(p1[pairs[:, 0]] @ C.T, p2[pairs[:, 1]])
-    rot = float(np.degrees(np.arctan2(S[1, 0], S[0, 0])))
-    scale = float(np.sqrt(abs(np.linalg.det(S))))
-    if not scale_range[0] <= scale <= scale_range[1]:
-        raise IdentificationError(
-            f"the best map between the views magnifies view 2 by {scale:.3f}, outside the "
-            f"searched {scale_range[0]}–{scale_range[1]}: the pixel sizes of the two views are "
-            f"probably inconsistent (check --pixel-size2), or the views do not overlap")
+    rot, scale = _rotation_and_scale(p1[pairs[:, 0]] @ C.T, p2[pairs[:, 1]], scale_range)
     frac, unmatched1, unmatched2 = _coverage(p1, p2, el1, el2, M, t, pairs)
     if frac < 0.8:
-        warnings.append(f"only {frac:.0%} of the atoms in the overlap were identified")
+        warnings.append(_few_identified_text(frac, guess is None and max_rotation_deg < 180,
+                                             max_rotation_deg))
     return Identification(
         pairs=pairs, matrix=M, shift_A=t, rotation_deg=rot, scale=scale,
         matched_fraction=frac, unmatched1=unmatched1, unmatched2=unmatched2,
@@ -291,8 +296,28 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         ambiguous=ambiguous, method=method, n_rejected=n_rej, warnings=warnings,
         params=dict(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg, axis_deg=axis_deg,
                     tol_A=tol_A, seed=seed, scale_range=list(scale_range), drift_A=drift_A,
-                    along_axis_rms_A=along_rms,
+                    max_rotation_deg=max_rotation_deg, along_axis_rms_A=along_rms,
                     guess=None if guess is None else "given"))
+
+
+def _rotation_and_scale(src, dst, scale_range):
+    """The rotation (degrees) and magnification of the similarity ``dst ≈ S
+    src``; an error where the magnification is beyond ``scale_range``."""
+    S, _ = _similarity(src, dst)
+    rot = float(np.degrees(np.arctan2(S[1, 0], S[0, 0])))
+    scale = float(np.sqrt(abs(np.linalg.det(S))))
+    if not scale_range[0] <= scale <= scale_range[1]:
+        raise IdentificationError(
+            f"the best map between the views magnifies view 2 by {scale:.3f}, outside the "
+            f"searched {scale_range[0]}–{scale_range[1]}: the pixel sizes of the two views are "
+            f"probably inconsistent (check --pixel-size2), or the views do not overlap")
+    return rot, scale
+
+
+def _few_identified_text(frac, searched, max_rotation_deg):
+    return (f"only {frac:.0%} of the atoms in the overlap were identified"
+            + (f" (rotations searched within ±{max_rotation_deg:g}°: for a view turned "
+               f"further raise max_rotation_deg, --max-rotation)" if searched else ""))
 
 
 def _checked_positions(positions1, positions2):
@@ -308,36 +333,37 @@ def _checked_positions(positions1, positions2):
 
 
 def _register(p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, fields,
-              warnings):
+              warnings, max_rotation_deg=None):
     """The map view 1 → view 2 from the marker atoms: (matrix, shift, anchors
     that agree, the rival's margin, ambiguous); a warning where another map
     fits as well."""
     m1, m2 = marker_atoms(net1, p1), marker_atoms(net2, p2)
 
-    # away from each field's edge (masks aside): markers 3 Å inside, and the
-    # registration's atoms 1.5 Å inside (atoms fitted at and beyond a field's
-    # edge are placed poorly, and the two fields end at different places)
-    def inside(b):
+    # markers 3 Å inside the field and away from masks, the registration's
+    # atoms 1.5 Å inside the field (atoms fitted at and beyond a field's edge
+    # are placed poorly, and the two fields end at different places)
+    def inside(b, masks):
         if fields is None:
             return [interior_atoms(p, b) for p in (p1, p2)]
-        return [eligible_atoms(p, P, shape, None, edge_A=b)
-                for p, (shape, P) in zip((p1, p2), fields)]
+        return [eligible_atoms(p, f[1], f[0], f[2] if masks and len(f) > 2 else None, edge_A=b)
+                for p, f in zip((p1, p2), fields)]
 
-    (in1, in2), (reg1, reg2) = inside(3.0), inside(1.5)
+    (in1, in2), (reg1, reg2) = inside(3.0, True), inside(1.5, False)
     m1, m2 = m1 & in1, m2 & in2
-    cands = candidate_maps(p1, p2, net1, net2, el1, el2, C, scale_range, m1, m2)
+    cands = candidate_maps(p1, p2, net1, net2, el1, el2, C, scale_range, m1, m2,
+                           max_rotation_deg=max_rotation_deg)
     if not cands:
         raise IdentificationError(
             f"nothing non-periodic to register the views on: no marker atoms (atoms of "
             f"non-hexagonal rings, or with other than three bonds, away from the field "
-            f"edge) line up between the views ({int(m1.sum())} in view 1, "
-            f"{int(m2.sum())} in view 2). A pristine lattice repeats itself, so the "
-            f"shift between the views is undetermined: pass guess=(matrix, shift), or "
-            f"check that both views show the same area.")
+            f"edge and masks) line up between the views ({int(m1.sum())} in view 1, "
+            f"{int(m2.sum())} in view 2; rotations searched within ±{max_rotation_deg:g}° "
+            f"of the nominal map: raise max_rotation_deg for views turned on purpose). A "
+            f"pristine lattice repeats itself, so the shift between the views is "
+            f"undetermined: pass guess=(matrix, shift), or check that both views show the "
+            f"same area.")
 
-    # registration looks at every atom inside the fields, masked or not:
-    # the ones next to a mask (excluded from the model) are what makes
-    # contamination an anchor
+    # registration grows over every atom inside the fields, masked or not
     def grow(M, t):
         return _grow(p1, p2, net1, net2, reg1, reg2, M, t, tol_A, u, drift_A)
 
@@ -361,9 +387,10 @@ def _register(p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, f
         r = ties[0]
         warnings.append(
             f"identification ambiguous: another map (rotation {r.rotation_deg:.1f}°, "
-            f"shift {r.shift[0]:.1f}, {r.shift[1]:.1f} Å) fits as well within the scatter "
-            f"({r.score:+.0f} atoms wrong; a periodic boundary, or a symmetric defect). "
-            f"The smaller rotation and the larger overlap were taken; check the pairs.")
+            f"shift {r.shift[0]:.1f}, {r.shift[1]:.1f} Å) pairs as many atoms "
+            f"({len(r.pairs)} against {len(best.pairs)}) and gets as many wrong "
+            f"({r.score:+.0f}; a symmetric defect, or a periodic field). "
+            f"The smaller rotation was taken; check the pairs.")
     return best.matrix, best.shift, best.n_marker_agree, margin, bool(ties)
 
 

@@ -11,8 +11,10 @@ repeat, seen in *either* view:
 * **marker atoms**: atoms of any non-hexagonal ring (closed or not, a face
   too large to be a ring included), atoms with fewer or more than three bonds
   inside the field (vacancies, boundaries,
-  dangling bonds at defects, atoms next to masked contamination).  Field edges
-  are not markers: the two fields end at different places on the sample.
+  dangling bonds at defects).  Field edges and mask edges are not markers:
+  the two fields end at different places on the sample, and contamination
+  moves with parallax, grows between exposures and is often masked in one
+  view only.
 
 Registration therefore goes:
 
@@ -27,8 +29,10 @@ Registration therefore goes:
    not in the other.  A lattice vector off lines up the hexagons but not the
    markers, so it pays for every marker.
 
-The best map wins; a rival with a penalty within ``margin`` of it (and pairing
-the atoms differently) makes the result ambiguous.  Among tied maps the
+The best map wins; a rival with a penalty within ``margin`` of it that also
+pairs as many atoms (and pairs them differently) makes the result ambiguous.
+Of two maps a period apart along a periodic boundary, the one that pairs more
+of the overlap wins.  Among tied maps the
 smallest in-plane rotation wins, as a microscope's re-found view is rotated by
 a few degrees at most.  With no markers agreeing under any map the overlap is
 periodic and the shift cannot be known: that, and only that, is refused.
@@ -291,11 +295,13 @@ def _similarity_2d(src, dst):
 
 
 def candidate_maps(p1, p2, net1, net2, el1, el2, C, scale_range=(0.9, 1.1),
-                   marker1=None, marker2=None, max_candidates=24):
+                   marker1=None, marker2=None, max_candidates=24, max_rotation_deg=None):
     """Candidate maps view 1 → view 2, from the lattice and the marker atoms.
 
     Returns a list of :class:`Registration` (not yet grown), smallest in-plane
-    rotation first among those with equal votes.
+    rotation first among those with equal votes; with ``max_rotation_deg``
+    only rotations within it of none (the lattice's rotation peak is found
+    to a fraction of a degree, so 1° is allowed beyond it).
     """
     m1 = marker_atoms(net1, p1) if marker1 is None else marker1
     m2 = marker_atoms(net2, p2) if marker2 is None else marker2
@@ -307,6 +313,8 @@ def candidate_maps(p1, p2, net1, net2, el1, el2, C, scale_range=(0.9, 1.1),
     for psi0 in rots:
         for k in range(6):
             psi = (psi0 + 60.0 * k + 180.0) % 360.0 - 180.0
+            if max_rotation_deg is not None and abs(psi) > max_rotation_deg + 1.0:
+                continue
             M = scale * _rot(psi) @ C
             for t, votes, centre in _vote_shifts(q1 @ M.T, q2, p1=q1):
                 c = Registration(M, t, psi, votes)
@@ -404,7 +412,8 @@ def compare(a: Registration, b: Registration):
     return d, n
 
 
-def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: float = 0.05):
+def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: float = 0.05,
+                   pair_slack: float = 0.02):
     """Grow and judge every candidate; choose the best.
 
     Candidates are compared two at a time on the atoms both expect
@@ -427,6 +436,9 @@ def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: fl
     overlap_cost : float, optional
         The cost of each expected atom a candidate's overlap lacks against
         the other's.
+    pair_slack : float, optional
+        A rival ties only when it also pairs as many atoms, to this fraction
+        (or 3 atoms).
 
     Returns
     -------
@@ -435,7 +447,8 @@ def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: fl
     rival : Registration or None
         The strongest other candidate pairing the atoms differently.
     ties : list of Registration
-        Those of the others that tie with the best.
+        Those of the others that tie with the best: no fewer atoms wrong and
+        as many atoms paired.
     """
     judged = [judge_one(c, grow(c.matrix, c.shift)) for c in cands]
     judged = [c for c in judged if c.pairs is not None and len(c.pairs) >= 3]
@@ -466,7 +479,11 @@ def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: fl
         common = sum(tuple(q) in best_set for q in c.pairs.tolist())
         if common < 0.5 * len(c.pairs):
             c.score = compare(c, best)[0]
-            c.tied = not beats(best, c)
+            # a tie is a map as good on every count: as few atoms wrong and as
+            # many paired (a map a period off along a periodic boundary pairs
+            # a period's strip fewer: the overlap says which is right)
+            c.tied = not beats(best, c) and len(c.pairs) >= len(best.pairs) - max(
+                3.0, pair_slack * len(best.pairs))
             others.append(c)
     others.sort(key=lambda c: c.score)
     rival = others[0] if others else None

@@ -147,6 +147,9 @@ class Timings:
         Phase 2, the fit to the images.
     add_atoms : float or None, optional
         Adding in 3D the atoms a view's 2D model missed.
+    pairing : float or None, optional
+        Pairing again at the places the heights predict, with the phase-1
+        refits it needed.
     total : float or None, optional
         The whole reconstruction.
     """
@@ -155,6 +158,7 @@ class Timings:
     phase1_positions: float | None = None
     phase2_images: float | None = None
     add_atoms: float | None = None
+    pairing: float | None = None
     total: float | None = None
 
     def to_dict(self) -> dict:

@@ -165,32 +165,100 @@ def _propose_one(c, x):
     removes[k] = [mk.positions_px[c]]
     if partner >= 0:
         removes[j] = [mj.positions_px[partner]]
-    P = [views[0].P, views[1].P]
-    wins = [loc[v].window(np.vstack([(Ms[v] @ r_c + ts[v]) / P[v]] + removes[v]), 1.0 / P[v])
-            for v in (0, 1)]
-    L0 = [loc[v].loss(wins[v]) / x.units[v] for v in (0, 1)]
+    x_best, gain = _refined_against_images(loc, Ms, ts, [views[0].P, views[1].P], x.units,
+                                           r_c, removes)
+    dup = float(np.min(np.linalg.norm(r - x_best, axis=1))) < MIN_SEPARATION_A
+    if partner >= 0:        # seen twice: the 3D atom must not contradict either view
+        accepted = min(gain) >= -VIEW_COST_MAX
+    else:
+        accepted = gain[j] >= x.min_gain and gain[k] >= -VIEW_COST_MAX
+    return dict(view=k + 1, index=int(c), partner=partner, position_A=[float(v) for v in x_best],
+                start_A=[float(v) for v in r_c], gain_view1=float(gain[0]),
+                gain_view2=float(gain[1]), accepted=bool(accepted and not dup),
+                duplicate=bool(dup))
+
+
+def _refined_against_images(loc, Ms, ts, P, units, r_c, removes):
+    """One 3D atom from ``r_c`` refined against both images' local windows
+    (it replaces the 2D atoms ``removes[v]``, pixel positions per view, of
+    each view's background): its position and each view's loss drop, in
+    noise units (negative: the images prefer the 2D atoms)."""
+    wins = [loc[v].window(np.vstack([(Ms[v] @ r_c + ts[v]) / P[v]] + list(removes[v])),
+                          1.0 / P[v]) for v in (0, 1)]
+    L0 = [loc[v].loss(wins[v]) / units[v] for v in (0, 1)]
 
     def loss(q):
         # the windows hold a footprint moved up to 1 Å in projection
         if np.linalg.norm(q - r_c) > 1.0:
             return [1e12, 1e12]
-        return [loc[v].loss(wins[v], [(Ms[v] @ q + ts[v]) / P[v]], removes[v]) / x.units[v]
+        return [loc[v].loss(wins[v], [(Ms[v] @ q + ts[v]) / P[v]], removes[v]) / units[v]
                 for v in (0, 1)]
 
     res = minimize(lambda q: sum(loss(q)), r_c, method="Nelder-Mead",
                    options=dict(initial_simplex=r_c + np.vstack([np.zeros(3), 0.25 * np.eye(3)]),
                                 xatol=0.005, fatol=0.05, maxfev=150))
     L1 = loss(res.x)
-    gain = [L0[v] - L1[v] for v in (0, 1)]
-    dup = float(np.min(np.linalg.norm(r - res.x, axis=1))) < MIN_SEPARATION_A
-    if partner >= 0:        # seen twice: the 3D atom must not contradict either view
-        accepted = min(gain) >= -VIEW_COST_MAX
-    else:
-        accepted = gain[j] >= x.min_gain and gain[k] >= -VIEW_COST_MAX
-    return dict(view=k + 1, index=int(c), partner=partner, position_A=[float(v) for v in res.x],
-                start_A=[float(v) for v in r_c], gain_view1=float(gain[0]),
-                gain_view2=float(gain[1]), accepted=bool(accepted and not dup),
-                duplicate=bool(dup))
+    return res.x, [L0[v] - L1[v] for v in (0, 1)]
+
+
+def triangulate(geom, th, models, pairs):
+    """3D positions of paired 2D atoms, least squares through both views'
+    projections (Å); (M, 3)."""
+    Ms, ts = geom.matrices(th), geom.shifts(th)
+    A = np.vstack([Ms[0], Ms[1]])
+    pairs = np.asarray(pairs, int).reshape(-1, 2)
+    obs = np.c_[models[0].positions[pairs[:, 0]] - ts[0],
+                models[1].positions[pairs[:, 1]] - ts[1]]
+    return np.linalg.lstsq(A, obs.T, rcond=None)[0].T.reshape(-1, 3)
+
+
+def judge_moved_pairs(views, geom, th, r, models, pairs):
+    """Atoms flagged as moved between the exposures, judged by both images.
+
+    Each pair ``(view-1 atom, view-2 atom)`` is taken as one 3D atom
+    (triangulated from the two 2D positions, then refined against both
+    images' local windows, the two 2D atoms removed from the backgrounds).
+    Where neither image is worse by more than 3σ (``VIEW_COST_MAX``) than
+    with its own 2D atom, and the atom sits at a bond's length (1.2–1.75 Å)
+    from at least two model atoms in 3D, one atom explains both: a 2D fit
+    misplaced it, it did not move.  A real move (a bond rotated by the beam)
+    displaces the atom by ≈ 1 Å: along the tilt axis no height explains it,
+    across it only a height that breaks its bonds.
+
+    Parameters
+    ----------
+    views : list of _ImageView
+        The two phase-2 image views.
+    geom, th : _Geometry, ndarray
+        The geometry and its parameters.
+    r : (N, 3) ndarray
+        The model atoms.
+    models : list of Model2D
+        The two 2D models.
+    pairs : (M, 2) array_like of int
+        The moved pairs.
+
+    Returns
+    -------
+    list of dict
+        Per pair: ``view`` (1), ``index``, ``partner``, ``position_A``,
+        ``gain_view1``, ``gain_view2`` and ``accepted``.
+    """
+    Ms, ts = geom.matrices(th), geom.shifts(th)
+    loc = [_Local(v, M, t, r) for v, M, t in zip(views, Ms, ts)]
+    units = [_units(v, v.prob.loss(lc.base)) for v, lc in zip(views, loc)]
+    pairs = np.asarray(pairs, int).reshape(-1, 2)
+    out = []
+    for (a, b), r_c in zip(pairs, triangulate(geom, th, models, pairs)):
+        removes = [[models[0].positions_px[a]], [models[1].positions_px[b]]]
+        x, gain = _refined_against_images(loc, Ms, ts, [views[0].P, views[1].P], units, r_c,
+                                          removes)
+        d = np.linalg.norm(r - x, axis=1)
+        bonded = int(np.sum((d > 1.2) & (d < 1.75))) >= 2 and d.min() > MIN_SEPARATION_A
+        out.append(dict(view=1, index=int(a), partner=int(b), position_A=[float(v) for v in x],
+                        gain_view1=float(gain[0]), gain_view2=float(gain[1]),
+                        accepted=bool(min(gain) >= -VIEW_COST_MAX and bonded), moved=True))
+    return out
 
 
 def _neighbours(net, n):

@@ -99,6 +99,7 @@ def _iter_reconstruct(views, models, settings, identifications, **kwargs):
                    f"{len(run.index)} atoms identified ({match_min:.1%} of the overlap)")
     steps.start_geometry(run)
     yield from steps.iter_positions(run)
+    yield from steps.iter_pair_by_heights(run)
     yield from steps.iter_images(run)
     yield from steps.iter_add_atoms(run)
     steps.settle_changes(run)

@@ -117,7 +117,8 @@ def identify_views(views, models, settings: ReconstructSettings | None = None,
                 models[0].positions, models[k - 1].positions, tilts[0], tilts[k - 1],
                 axes[k - 2], nets[0], nets[k - 1], els[0], els[k - 1], tol_A=tol,
                 seed=s.seed, drift_A=max(1.0, 5 * np.sqrt(2) * sig),
-                fields=[(v.shape, v.pixel_size) for v in (views[0], views[k - 1])])
+                fields=[(v.shape, v.pixel_size, v.valid) for v in (views[0], views[k - 1])],
+                max_rotation_deg=s.max_rotation_deg)
     warnings = []
     for k, idn in enumerate(idns, 2):
         warnings += idn.warnings if K == 2 else [f"view {k}: {w}" for w in idn.warnings]

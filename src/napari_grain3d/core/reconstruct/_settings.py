@@ -6,6 +6,8 @@ from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
+from ..identify import MAX_ROTATION_DEG
+
 N_GEOM = 6      # per view after the first: β, φ, ψ, ln s, tx, ty
 
 
@@ -82,7 +84,10 @@ class ReconstructSettings:
         Fewer identified atoms than this is an error.
     min_matched_fraction : float
         Identifying fewer of the atoms in the overlap than this is a failed
-        identification (an error, not a flat model).
+        identification (an error, not a flat model).  Two views of one sample
+        pair ≥ 90 % even at a tenth of the paper's dose; two different
+        structures can still line up one grain's lattice (≈ 64 % for a 21.8°
+        against a 13.2° boundary).
     outlier_chi2 : float
         An atom whose four projected coordinates miss their 2D positions by
         more than this χ² is a wrong partner (left out).
@@ -118,6 +123,16 @@ class ReconstructSettings:
     identify_tol_A : float or None
         How far a mapped bond may miss its partner (Å); by default (None) from
         the 2D models' uncertainties (0.45 Å at low noise, up to 1 Å).
+    max_rotation_deg : float
+        The largest in-plane rotation (degrees) between view 1 and another
+        view that the registration searches (``identify.MAX_ROTATION_DEG``,
+        10°: a re-found area is turned by a few degrees); up to 180 for
+        views rotated on purpose.
+    pair_by_heights : bool
+        After phase 1, pair atoms again at the places the current heights
+        predict in each view (parallax beyond the affine map), and judge the
+        changes between the views there; repeated with phase 1 until the
+        pairs stop changing.
     seed : int
         Seed of the identification's RANSAC.
 
@@ -136,7 +151,7 @@ class ReconstructSettings:
     fit_aberrations: bool = True
     edge_A: float | None = None
     min_pairs: int = 20
-    min_matched_fraction: float = 0.5
+    min_matched_fraction: float = 0.75
     outlier_chi2: float = 25.0
     max_reduced_chi2: float = 4.0
     max_iter_positions: int = 50
@@ -144,6 +159,8 @@ class ReconstructSettings:
     prior: str | None = None
     prior_sigma_A: float = 0.1
     identify_tol_A: float | None = None
+    max_rotation_deg: float = MAX_ROTATION_DEG
+    pair_by_heights: bool = True
     tilt_gauge: str = "prior"
     add_atoms: bool = True
     add_atoms_min_gain: float = 25.0

@@ -17,12 +17,14 @@ from ..changes import changed_atoms
 from ..constants import MAX_BOND_A
 from ..geometry import mean_slope
 from ..identify import IdentificationError, identify_atoms
+from ..register import covered_by
 from ..progress import Progress, relay
 from ..results import Residuals, Timings, ViewResiduals
 from ..tilt_check import check_tilts, lattice_compression
 from ..types import FitTrace, Model3D
-from ._add_atoms import propose_atoms
+from ._add_atoms import judge_moved_pairs, propose_atoms, triangulate
 from ._identify import ViewsIdentified, identify_views
+from ._parallax import pair_by_heights
 from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_residual,
                       _solve_atoms, bond_check, geometry_covariance)
 from ._phase2 import _ImageView, _iter_phase2, _laplacian
@@ -62,6 +64,10 @@ class Run:
     trace2: FitTrace = field(default_factory=FitTrace)
     r: np.ndarray | None = None
     n_outliers: int = 0
+    rejected_rows: list = field(default_factory=list)
+    n_pairing_rounds: int = 0
+    pairing: dict | None = None
+    unmoved1: set = field(default_factory=set)
     chi2_1: float = float("nan")
     reduced_chi2: float = float("nan")
     cov_geom: np.ndarray | None = None
@@ -127,16 +133,20 @@ def identify(run: Run, identifications=None) -> None:
     run.timings.identify = time.perf_counter() - run.t0
 
 
-def _without_changed_atoms(run, pairs_k):
+def _without_changed_atoms(run, pairs_k, places=None):
     """Flag the atoms whose neighbourhood differs between view 1 and each view
-    (``run.changes``, ``run.excluded``) and drop their pairs."""
+    (``run.changes``, ``run.excluded``) and drop their pairs; ``places`` are
+    the atoms' predicted places per view (:func:`pair_by_heights`), else
+    the identifications' affine maps."""
     views, models = run.views, run.models
     nets = run.ident.networks
     for k, idn in enumerate(run.ident.identifications, 2):
         ch = changed_atoms(models[0].positions, models[k - 1].positions, nets[0],
-                           nets[k - 1], idn.pairs, idn.matrix, idn.shift_A,
+                           nets[k - 1], idn.pairs if places is None else pairs_k[k - 2],
+                           idn.matrix, idn.shift_A,
                            [(v.shape, v.pixel_size) for v in (views[0], views[k - 1])],
-                           (views[0].valid, views[k - 1].valid), view=k)
+                           (views[0].valid, views[k - 1].valid), view=k,
+                           places=None if places is None else places[k - 2])
         run.changes.append(ch)
         run.excluded[0] |= ch.exclude1
         run.excluded[k - 1] |= ch.exclude_k
@@ -162,9 +172,11 @@ def start_geometry(run: Run) -> None:
         run.terms = GaugeTerms(tilts[1:], axes, s.tilt_accuracy_deg, s.axis_accuracy_deg)
 
 
-def iter_positions(run: Run):
+def iter_positions(run: Run, new_rows=None):
     """Phase 1 against the 2D positions; atoms whose views disagree (a wrong
-    partner) go to the background and phase 1 runs again without them.  Then
+    partner) go to the background and phase 1 runs again without them (with
+    ``new_rows``, a boolean per row, only those may go: a refit after pairing
+    again must not whittle a model down to whatever is consistent).  Then
     the geometry's covariance and the consistency test."""
     s, K = run.s, run.K
     t1 = time.perf_counter()
@@ -178,15 +190,20 @@ def iter_positions(run: Run):
                                   f"{2 * int((run.index >= 0).sum())} coordinates"))
         per_atom = _phase1_residual(run.geom, th, run.obs, run.w, run.F)[0].reshape(K, -1, 2)
         bad = np.sum(per_atom**2, axis=(0, 2)) > s.outlier_chi2
+        if new_rows is not None:
+            bad &= new_rows
         if attempt or not bad.any() or bad.mean() > 0.2:
             break
-        run.n_outliers = int(bad.sum())
+        run.n_outliers += int(bad.sum())
+        run.rejected_rows += [tuple(row) for row in run.index[bad].tolist()]
         run.index = run.index[~bad]
+        new_rows = None if new_rows is None else new_rows[~bad]
         run.obs, run.w = _observations(run.models, run.index, run.ident.identifications)
         run.F = _gauge_rows(run.obs[0], s.tilt_gauge == "level")
         th0 = th
     run.th, run.r = th, r
-    run.timings.phase1_positions = time.perf_counter() - t1
+    run.timings.phase1_positions = (run.timings.phase1_positions or 0.0) + (
+        time.perf_counter() - t1)
     _consistency(run)
 
 
@@ -211,10 +228,74 @@ def _consistency(run):
             f"by {np.sqrt(red):.2g}× their noise). The identification is probably wrong (views "
             f"that do not overlap, a periodic boundary, inconsistent pixel sizes) or the tilt "
             f"axis is off; check --tilt-axis, --pixel-size2 and the identified pairs.")
-    if run.n_outliers:
-        run.warnings.append(f"{run.n_outliers} identified atoms disagreed between the views "
-                            f"by more than {np.sqrt(s.outlier_chi2):.0f}σ and were left out "
-                            f"of the model")
+
+
+def iter_pair_by_heights(run: Run, max_rounds: int = 3):
+    """Pair again where the current heights put each atom in every view
+    (:mod:`._parallax`), judge the changes between the views there, and
+    refit phase 1 until the pairs stop changing."""
+    s = run.s
+    if not s.pair_by_heights:
+        return
+    t0 = time.perf_counter()
+    ident, models, views = run.ident, run.models, run.views
+    els = ident.eligible
+    kept = [idn.pairs[els[0][idn.pairs[:, 0]] & els[k][idn.pairs[:, 1]]]
+            for k, idn in enumerate(ident.identifications, 1)]
+    n_before = len(run.index)
+    places = None
+    for _ in range(max_rounds):
+        rejected = [{(row[0], row[k]) for row in run.rejected_rows}
+                    for k in range(1, run.K)]
+        pairs_k, places = pair_by_heights(run.geom, run.th, run.r, run.index, models, els,
+                                          kept, ident.tolerance_A, rejected)
+        pairs_k = [p[[(a, b) not in rj for a, b in p.tolist()]] for p, rj in
+                   zip(pairs_k, rejected)]
+        if s.detect_changes:
+            run.changes, run.excluded = [], [np.zeros(m.n_atoms, bool) for m in models]
+            pairs_k = _without_changed_atoms(run, pairs_k, places)
+        index = _with_rows_beyond_view1(_combine(pairs_k, run.K), run.index)
+        run.n_pairing_rounds += 1
+        if set(map(tuple, index.tolist())) == set(map(tuple, run.index.tolist())):
+            break
+        before = set(map(tuple, run.index.tolist()))
+        run.index = index
+        run.obs, run.w = _observations(models, index, ident.identifications)
+        run.F = _gauge_rows(run.obs[0], s.tilt_gauge == "level")
+        yield Progress("positions", len(run.trace1.step), run.chi2_1, len(index), 0.15,
+                       f"{len(index)} atoms paired where their heights put them; phase 1 again")
+        yield from iter_positions(run, np.array([tuple(r) not in before
+                                                 for r in index.tolist()], bool))
+    run.timings.pairing = time.perf_counter() - t0
+    run.pairing = dict(rounds=run.n_pairing_rounds, n_model_atoms_before=n_before,
+                       n_model_atoms_after=len(run.index), tolerance_A=ident.tolerance_A,
+                       matched_fraction=[_paired_fraction(run.index, k, places[k - 1][0],
+                                                         models, els, ident.identifications)
+                                         for k in range(1, run.K)])
+
+
+def _paired_fraction(index, k, q1, models, els, idns):
+    """Of view 1's eligible atoms that the heights (else the affine map) put
+    inside view k's eligible atoms, the fraction in the model with view k."""
+    idn = idns[k - 1]
+    affine = np.asarray(models[0].positions) @ idn.matrix.T + idn.shift_A
+    q1 = np.where(np.isfinite(q1), q1, affine)
+    expected = els[0] & covered_by(np.asarray(models[k].positions)[els[k]], q1)
+    paired = np.zeros(len(q1), bool)
+    has = (index[:, 0] >= 0) & (index[:, k] >= 0)
+    paired[index[has, 0]] = True
+    return float(np.sum(paired & expected) / max(int(expected.sum()), 1))
+
+
+def _with_rows_beyond_view1(index, old):
+    """``index`` plus the rows of ``old`` without view 1 (atoms two later
+    views pair) whose atoms ``index`` does not use."""
+    extra = old[old[:, 0] < 0]
+    if not len(extra):
+        return index
+    used = [set(index[:, k][index[:, k] >= 0].tolist()) for k in range(index.shape[1])]
+    keep = [all(c < 0 or c not in used[k] for k, c in enumerate(row)) for row in extra.tolist()]
+    return np.vstack([index, extra[keep]]).astype(int)
 
 
 def iter_images(run: Run):
@@ -255,10 +336,11 @@ def iter_add_atoms(run: Run):
         return
     t3 = time.perf_counter()
     index, n_pairs = run.index, run.n_pairs
+    unmoved = _unmoved_atoms(run)
     props = propose_atoms(run.ivs, run.geom, run.th, run.r, run.models,
                           (index[:, 0], index[:, 1]), run.ident.networks, run.views,
                           run.ident.edge_A, s.add_atoms_min_gain, exclude=run.excluded)
-    acc = [p for p in props if p["accepted"]]
+    acc = unmoved + [p for p in props if p["accepted"]]
     if acc:
         run.r = np.vstack([run.r, [p["position_A"] for p in acc]])
         a1 = [p["index"] if p["view"] == 1 else p["partner"] for p in acc]
@@ -285,6 +367,7 @@ def iter_add_atoms(run: Run):
             run.geom, run.th, run.r, run.obs, run.w, run.models, (index[:, 0], index[:, 1]),
             n_pairs)
     run.added = dict(n_added=len(acc), model_indices=list(range(n_pairs, len(run.r))),
+                     n_unmoved=len(unmoved),
                      n_added_from_view1=sum(p["view"] == 1 and p["partner"] < 0 for p in acc),
                      n_added_from_view2=sum(p["view"] == 2 for p in acc),
                      n_added_seen_in_both=sum(p["partner"] >= 0 for p in acc),
@@ -292,11 +375,34 @@ def iter_add_atoms(run: Run):
     run.timings.add_atoms = time.perf_counter() - t3
 
 
+def _unmoved_atoms(run: Run) -> list:
+    """The atoms flagged as moved that one 3D atom explains in both images
+    (:func:`judge_moved_pairs`), with the pairs whose bonds were judged
+    changed because of them: rows to add to the model, as dicts of
+    :func:`propose_atoms`' form; ``run.unmoved1`` their view-1 atoms."""
+    recs = [r for ch in run.changes for r in ch.records]
+    moved = [(r["view1_index"], r["view_index"]) for r in recs if r["kind"] == "moved"]
+    if not moved:
+        return []
+    judged = judge_moved_pairs(run.ivs, run.geom, run.th, run.r, run.models, moved)
+    run.unmoved1 = {p["index"] for p in judged if p["accepted"]}
+    out = [p for p in judged if p["accepted"]]
+    around = np.array([(r["view1_index"], r["view_index"]) for r in recs
+                       if r["kind"] == "bonds changed" and r.get("moved_atom") in run.unmoved1
+                       and r["view_index"] is not None], int).reshape(-1, 2)
+    for (a, b), x in zip(around, triangulate(run.geom, run.th, run.models, around)):
+        out.append(dict(view=1, index=int(a), partner=int(b), position_A=[float(v) for v in x],
+                        gain_view1=float("nan"), gain_view2=float("nan"), accepted=True,
+                        moved=False))
+    return out
+
+
 def settle_changes(run: Run) -> None:
-    """Gone or added atoms that both images needed after all were fit misses."""
+    """Gone or added atoms that both images needed after all were fit misses,
+    and moved atoms that one 3D atom explains were misplaced by a 2D fit."""
     index = run.index
     run.changes = [ch.confirmed(index[:, 0][index[:, 0] >= 0], index[:, ch.view - 1][
-        index[:, ch.view - 1] >= 0]) for ch in run.changes]
+        index[:, ch.view - 1] >= 0], run.unmoved1) for ch in run.changes]
 
 
 def uncertainties_and_residuals(run: Run) -> None:
@@ -324,9 +430,13 @@ def uncertainties_and_residuals(run: Run) -> None:
 
 
 def check_geometry(run: Run) -> dict:
-    """Warnings on the refined geometry, the sample's slope and the stated
-    tilts (against the views' lattices); returns the measured slope."""
+    """Warnings on the outliers, the refined geometry, the sample's slope and
+    the stated tilts (against the views' lattices); returns the measured slope."""
     s, K, tilts, axes = run.s, run.K, run.tilts, run.axes
+    if run.n_outliers:
+        run.warnings.append(f"{run.n_outliers} identified atoms disagreed between the views "
+                            f"by more than {np.sqrt(s.outlier_chi2):.0f}σ and were left out "
+                            f"of the model")
     gs = run.geom.views(run.th)
     for k in range(2, K + 1):
         run.warnings += _geometry_checks(gs[k - 1], k, s, tilts[k - 1], axes[k - 2], run.views)
@@ -388,7 +498,7 @@ def collect_params(run: Run, slope: dict) -> None:
                   axis_sd_deg=float(sd[1]) if np.isfinite(sd[1]) else None,
                   bonds_3d=bond_check(r[:n_pairs], run.cov[:n_pairs],
                                       run.bonds[(run.bonds < n_pairs).all(1)], run.obs[0]),
-                  added_atoms=run.added,
+                  added_atoms=run.added, pairing=run.pairing,
                   changed_atoms=_changed_records(run.changes, index),
                   **{f"pixel_size{k}_A": v.pixel_size for k, v in enumerate(run.views, 1)})
     if K > 2:
