@@ -19,6 +19,7 @@ from napari_grain3d.core.types import Aberrations, ProbeParams
 KEYS = ("C10", "C12a", "C12b", "C21a", "C21b", "C23a", "C23b", "source_sigma_A")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("peak,min_rp", [(15.0, 0.995), (5.0, 0.99)])
 def test_grain_boundary_512(peak, min_rp):
     sv = sample_grain_boundary(peak_counts=peak)

@@ -124,6 +124,7 @@ def assert_within_1_3_of_the_limit(m3, models, st, sv, label, min_found):
     assert dev["mean_out_of_plane_A"] <= 1.3 * lim["mean_out_of_plane_A"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["kink", "bump"])
 def test_three_times_worse_noise_within_1_3_of_the_limit(kind):
     """A ninth of the dose (peak ≈ 1.1, background 0.33 counts), so every
@@ -145,6 +146,7 @@ def test_three_times_worse_noise_within_1_3_of_the_limit(kind):
     assert_within_1_3_of_the_limit(m3, models, st, sv, f"3× noise, {kind}", min_found=0.95)
 
 
+@pytest.mark.slow
 def test_three_times_worse_noise_bump_detection_given():
     """The bump at a ninth of the dose with its 2D fits started from the true
     atoms and the probe known and held (only positions refined): the two-view
@@ -170,6 +172,7 @@ def sloped_rippled_kink(slope_deg=5.0, ripple_rms_A=0.35, seed=4):
                                 AXIS + 30.0, seed)
 
 
+@pytest.mark.slow
 def test_sloped_rippled_boundary_within_1_15_of_the_limit_with_the_default_gauge():
     """A field of view sloped by 5° and rippled (0.35 Å rms): the default gauge
     ('prior': the goniometer's tilt within ±0.5°) measures the slope and stays

@@ -124,6 +124,7 @@ def loopback_scheduler():
                 p.kill()
 
 
+@pytest.mark.slow
 def test_batch_on_a_separate_scheduler_writes_folders_summary_and_figure(
         loopback_scheduler, tmp_path, capsys):
     from napari_grain3d.core.samples import sample_pair

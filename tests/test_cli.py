@@ -82,6 +82,7 @@ def test_console_script_is_installed():
     assert r.returncode == 0 and "fit2d" in r.stdout
 
 
+@pytest.mark.slow
 def test_demo_runs_the_whole_pipeline_and_scores_itself(tmp_path):
     rc = main(["demo", "-o", str(tmp_path), "-q"])
     assert rc == 0
@@ -205,6 +206,7 @@ def test_fit2d_prepares_by_itself_and_says_so(image_files, capsys):
     assert mask.shape == sv.view.shape and not mask.any()
 
 
+@pytest.mark.slow
 def test_api_and_cli_defaults_give_the_same_model(tmp_path):
     """Issue 25: ``reconstruct_pair`` with its defaults is ``grain3d reconstruct``
     with its defaults (the defaults live in the settings' dataclasses)."""

@@ -68,6 +68,7 @@ def test_same_seed_same_result():
     assert np.array_equal(a.positions, b.positions)
 
 
+@pytest.mark.slow
 def test_masked_pixels_never_count():
     sv = small_view(n_px=96, seed=6)
     mask = np.zeros(sv.view.shape, bool)
@@ -86,6 +87,7 @@ def test_masked_pixels_never_count():
     assert not deep.any()
 
 
+@pytest.mark.slow
 def test_works_from_an_empty_model_as_in_the_paper():
     sv = small_view(n_px=80, seed=8)
     m = fit_atoms_2d(sv.view, FitSettings(probe=START, init="empty", seed=3,

@@ -209,7 +209,13 @@ def _masked_boundary_views(seed, shift=(2.3, -1.6), P=0.16, side_A=34.0,
     px = np.clip(np.rint(q2 / P).astype(int), 0, shape[0] - 1)
     i1 = np.nonzero(inside(q1))[0]
     i2 = np.nonzero(inside(q2) & valid2[px[:, 1], px[:, 0]])[0]
-    return q1[i1], q2[i2], i1, i2, shape, valid2
+    # a 2D fit leaves atoms under a mask (the contamination's texture): no
+    # true partner, never to be expected to have one
+    junk = rng.uniform([x0, y0], [x1, y1], (60, 2))
+    junk = junk[np.linalg.norm(junk[:, None] - junk[None], axis=-1).min(
+        axis=1, initial=9.0, where=~np.eye(60, dtype=bool)) > 1.2]
+    p2 = np.vstack([q2[i2], junk])
+    return q1[i1], p2, i1, np.r_[i2, -np.ones(len(junk), int)], shape, valid2
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -218,10 +224,14 @@ def test_a_masked_patch_does_not_shift_a_periodic_boundary_by_a_period(seed):
     # for one it chose the map a boundary period (≈ 10 Å) off, 75 % of the
     # overlap paired and no word of doubt. The right map pairs more atoms
     P = 0.16
+    from napari_grain3d.core.identify import eligible_atoms
+
     p1, p2, i1, i2, shape, valid2 = _masked_boundary_views(seed)
-    idn = identify_atoms(p1, p2, 0.0, 20.0, 15.0, fields=[(shape, P, None),
-                                                          (shape, P, valid2)])
+    # as the reconstruction calls it: atoms at or under the mask not eligible
+    el2 = eligible_atoms(p2, P, shape, valid2)
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 15.0, eligible2=el2,
+                         fields=[(shape, P, None), (shape, P, valid2)])
     assert (i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]).all()
-    assert idn.n_pairs >= 0.98 * len(np.intersect1d(i1, i2))
+    assert idn.n_pairs >= 0.98 * len(np.intersect1d(i1, i2[el2 & (i2 >= 0)]))
     assert np.linalg.norm(idn.shift_A - [2.3, -1.6]) < 0.5
     assert not idn.ambiguous

@@ -71,6 +71,7 @@ def test_pristine_cell_relaxes_to_lcbop_graphene():
     assert np.allclose(d, a / np.sqrt(3), atol=2e-3)
 
 
+@pytest.mark.slow
 @needs_lammps
 def test_stone_wales_keeps_its_rings_and_bond_lengths():
     g = graphene_cell((20.0, 20.0))

@@ -86,6 +86,7 @@ def test_lcbop_lattice_constant_is_the_one_the_sheet_is_built_at():
     assert np.allclose(L / L0, 1.0, atol=2e-5)
 
 
+@pytest.mark.slow
 @needs_lammps
 def test_relax_recovers_the_relaxed_ad_dimer_from_a_noisy_model(tmp_path):
     """A noisy copy of an LCBOP-relaxed ad-dimer (σ known), relaxed in a

@@ -51,6 +51,7 @@ def scored(m3, svs, models):
     return dev, lim, ok
 
 
+@pytest.mark.slow
 def test_three_views_are_as_accurate_as_their_limit_and_beat_two(three):
     svs, models = three
     n = 3
@@ -279,6 +280,7 @@ def sw_change(three):
     return st, rotated, (v1, v2s, v2c), (models[0], models[1], fit_atoms_2d(v2c.view, START))
 
 
+@pytest.mark.slow
 def test_stone_wales_between_exposures_flags_its_four_atoms(sw_change):
     from scipy.spatial import cKDTree
 

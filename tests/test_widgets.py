@@ -82,6 +82,7 @@ def test_sample_pair_opens_with_pixel_size_and_tilts(make_napari_viewer):
     assert tilts == [0.0, 20.0] and vw.axis.value == 80.0
 
 
+@pytest.mark.slow
 def test_pipeline_through_the_widgets(make_napari_viewer, qtbot, small_pair, tmp_path):
     viewer = make_napari_viewer()
     w = dock_all(viewer)

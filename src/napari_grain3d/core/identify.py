@@ -349,6 +349,7 @@ def _register(p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, f
                 for p, f in zip((p1, p2), fields)]
 
     (in1, in2), (reg1, reg2) = inside(3.0, True), inside(1.5, False)
+    exp1, exp2 = inside(1.5, True)
     m1, m2 = m1 & in1, m2 & in2
     cands = candidate_maps(p1, p2, net1, net2, el1, el2, C, scale_range, m1, m2,
                            max_rotation_deg=max_rotation_deg)
@@ -363,14 +364,24 @@ def _register(p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, f
             f"undetermined: pass guess=(matrix, shift), or check that both views show the "
             f"same area.")
 
-    # registration grows over every atom inside the fields, masked or not
+    # registration grows over every atom inside the fields, masked or not;
+    # a candidate's map, refined near where its markers voted, can be off far
+    # from there: grown once, refitted to its pairs, grown on (as the final
+    # pairing does), so that the right map is not judged on a partial growth
     def grow(M, t):
-        return _grow(p1, p2, net1, net2, reg1, reg2, M, t, tol_A, u, drift_A)
+        pairs = _grow(p1, p2, net1, net2, reg1, reg2, M, t, tol_A, u, drift_A)
+        if len(pairs) < 6:
+            return pairs
+        M2, t2 = _affine(p1[pairs[:, 0]], p2[pairs[:, 1]])
+        return _grow(p1, p2, net1, net2, reg1, reg2, M2, t2, tol_A, u, drift_A, pairs)
 
+    # an atom is expected to have a partner where the other view has atoms
+    # away from its field's edge and its masks (a 2D fit leaves atoms under a
+    # mask, which no map should have to pair)
     def covered(M, t):
         inv = np.linalg.inv(M)
-        return (covered_by(p2[reg2], p1 @ M.T + t) & reg1,
-                covered_by(p1[reg1], (p2 - t) @ inv.T) & reg2)
+        return (covered_by(p2[exp2], p1 @ M.T + t) & exp1,
+                covered_by(p1[exp1], (p2 - t) @ inv.T) & exp2)
 
     best, rival, ties = register_views(
         cands, grow, lambda c, pr: judge(c, pr, p1, p2, reg1, reg2, m1, m2, covered, in1, in2))
