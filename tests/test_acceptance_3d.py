@@ -264,6 +264,36 @@ def test_an_interior_atom_one_view_missed_is_added_in_3d(given_kink, missed_in):
     assert d[j] < 3 * np.linalg.norm(m3.uncertainties[j])
 
 
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 21, open: the extra atom goes in with the fused "
+                   "atom's neighbour refined, but the fused atom itself is flagged 'moved' "
+                   "(0.7 Å off its partner) and left out, with one neighbour")
+def test_two_atoms_one_fit_fused_are_both_in_the_model(given_kink):
+    # issue 21: a 2D fit may take two neighbours for one atom between them
+    # (0.7 Å off each). The other view shows both: its extra atom, proposed in
+    # 3D, is refined together with the fused atom's model row, and both go in
+    # (before, the images rejected the extra atom beside the misplaced one and
+    # it and three neighbours were reported as changed)
+    from dataclasses import replace
+
+    st, sv, models = given_kink
+    m1 = models[0]
+    i = int(np.argmin(np.linalg.norm(m1.positions - [20.0, 20.0], axis=1)))
+    j = int(np.argsort(np.linalg.norm(m1.positions - m1.positions[i], axis=1))[1])
+    pos = m1.positions.copy()
+    pos[i] = 0.5 * (m1.positions[i] + m1.positions[j])     # fused, halfway
+    keep = np.ones(m1.n_atoms, bool)
+    keep[j] = False
+    fused = _edit(replace(m1, positions=pos), keep=keep)
+    m3 = reconstruct_3d(sv[0].view, fused, sv[1].view, models[1], tilt1_deg=0.0,
+                        tilt2_deg=TILT2, axis_deg=AXIS, seed=1, fit_aberrations=False)
+    add = m3.params["added_atoms"]
+    assert add["n_added"] >= 1
+    assert m3.params["changed_atoms"] == []
+    truth, ok = truth_for_model(m3, fused.positions, st.positions, 0.0, AXIS)
+    assert ok.mean() > 0.99
+
+
 def test_a_spurious_atom_in_one_view_is_not_added(given_kink):
     st, sv, models = given_kink
     # a noise "atom" at the emptiest point near the centre of view 1: a hexagon's centre

@@ -227,3 +227,45 @@ def test_atoms_the_bond_growth_missed_are_paired_where_their_heights_put_them():
     assert model.params["changed_atoms"] == []
     dev = deviation_3d(model.positions, truth[model.index1])
     assert dev["mean_out_of_plane_A"] < 0.1
+
+
+def test_a_large_corrugated_field_is_paired_whole_and_nothing_changes():
+    # issue 21, tests/data/corrugated_512_fits.npz: the 2D fits (positions and
+    # their σ) of an abTEM pair of an LCBOP-relaxed 13.2° boundary kinked by
+    # 14° with a 2 Å bump, 512² px at 0.16 Å (82 Å), view 2 at 20° about 15°,
+    # and the true atom of each fitted atom (−1: none within 0.5 Å). The
+    # affine map's tolerance is beyond the parallax here (1 Å); before, 8 % of
+    # the atoms both fits found stayed unpaired and 203 were flagged as changed
+    import pathlib
+
+    z = np.load(pathlib.Path(__file__).parent / "data" / "corrugated_512_fits.npz")
+    shape, P_ = tuple(int(v) for v in z["shape"]), float(z["pixel_size"])
+    models = [Model2D(positions=z[f"positions{k}"].astype(float),
+                      intensities=np.ones(len(z[f"positions{k}"])),
+                      uncertainties=z[f"sigma{k}"].astype(float),
+                      Z=np.full(len(z[f"positions{k}"]), 6), probe=ProbeParams(),
+                      background=0.0, scale=1.0, pixel_size=P_, image_shape=shape)
+              for k in (1, 2)]
+    views = [View(np.random.default_rng(k).random(shape), P_) for k in (1, 2)]
+    m3 = reconstruct_3d(views[0], models[0], views[1], models[1], tilt1_deg=0.0,
+                        tilt2_deg=20.0, axis_deg=15.0, image_phase=False)
+    t1, t2 = z["true_index1"][m3.index1], z["true_index2"][m3.index2]
+    known = (t1 >= 0) & (t2 >= 0)
+    assert np.all(t1[known] == t2[known])                     # no pair wrong
+    # view 1's fit fused two atoms into one 0.7 Å off either (no true atom):
+    # paired with one of them, as it should be
+    assert np.sum(~known) <= 1
+    idn = m3.params["identification"]
+    assert np.linalg.norm(np.subtract(idn["shift_A"], z["true_shift_A"])) < 0.5
+    assert idn["matched_fraction"] >= 0.995 and not idn["ambiguous"]
+    # the truth's atoms that both fits found, well inside both: all in the model
+    from napari_grain3d.core.identify import eligible_atoms
+
+    inside = [z[f"true_index{k}"][(z[f"true_index{k}"] >= 0) & eligible_atoms(
+        models[k - 1].positions, P_, shape, edge_A=1.5)] for k in (1, 2)]
+    both = np.intersect1d(*inside)
+    assert len(np.setdiff1d(both, t1)) <= 0.01 * len(both)
+    # nothing moved; without the images, at most the one atom view 1's fit
+    # missed (and its neighbours) stays a candidate for the images to decide
+    kinds = [c["kind"] for c in m3.params["changed_atoms"]]
+    assert "moved" not in kinds and kinds.count("gone") + kinds.count("added") <= 1

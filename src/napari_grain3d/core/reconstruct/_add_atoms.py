@@ -172,10 +172,53 @@ def _propose_one(c, x):
         accepted = min(gain) >= -VIEW_COST_MAX
     else:
         accepted = gain[j] >= x.min_gain and gain[k] >= -VIEW_COST_MAX
+    moved = None
+    if partner < 0 and not accepted:
+        x_best, gain, moved, accepted = _with_neighbour_refined(c, r_c, removes, x, gain)
+        dup = False
     return dict(view=k + 1, index=int(c), partner=partner, position_A=[float(v) for v in x_best],
                 start_A=[float(v) for v in r_c], gain_view1=float(gain[0]),
                 gain_view2=float(gain[1]), accepted=bool(accepted and not dup),
-                duplicate=bool(dup))
+                duplicate=bool(dup), neighbour_moved=moved)
+
+
+def _with_neighbour_refined(c, r_c, removes, x, gain, reach_A=1.6):
+    """A one-view atom the images rejected next to a model atom: a 2D fit may
+    have fused the two into one atom between them (in the view that lacks
+    it), so the model atom sits off its own place.  Both refined together
+    against both images' windows; accepted on the same terms.  Returns the
+    atom's position, the gains, ``(model row, its new position)`` or None,
+    and whether accepted."""
+    k, j, r, Ms, ts, loc, units = x.k, x.j, x.r, x.Ms, x.ts, x.loc, x.units
+    d = np.linalg.norm(r - r_c, axis=1)
+    n = int(np.argmin(d))
+    if d[n] > reach_A:
+        return r_c, gain, None, False
+    P = [x.views[0].P, x.views[1].P]
+    rem = [list(removes[v]) + [(Ms[v] @ r[n] + ts[v]) / P[v]] for v in (0, 1)]
+    start = np.r_[r_c, r[n]]
+    wins = [loc[v].window(np.vstack([(Ms[v] @ r_c + ts[v]) / P[v]] + rem[v]), 1.0 / P[v])
+            for v in (0, 1)]
+    L0 = [loc[v].loss(wins[v]) / units[v] for v in (0, 1)]
+
+    def loss(q):
+        a, b = q[:3], q[3:]
+        if np.linalg.norm(a - r_c) > 1.0 or np.linalg.norm(b - r[n]) > 1.0:
+            return [1e12, 1e12]
+        return [loc[v].loss(wins[v], [(Ms[v] @ a + ts[v]) / P[v], (Ms[v] @ b + ts[v]) / P[v]],
+                            rem[v]) / units[v] for v in (0, 1)]
+
+    res = minimize(lambda q: sum(loss(q)), start, method="Nelder-Mead",
+                   options=dict(initial_simplex=start + np.vstack([np.zeros(6),
+                                                                   0.25 * np.eye(6)]),
+                                xatol=0.005, fatol=0.05, maxfev=400))
+    L1 = loss(res.x)
+    g = [L0[v] - L1[v] for v in (0, 1)]
+    ok = (g[j] >= x.min_gain and g[k] >= -VIEW_COST_MAX
+          and np.linalg.norm(res.x[:3] - res.x[3:]) > 1.2)
+    if not ok:
+        return r_c, gain, None, False
+    return res.x[:3], g, (n, [float(v) for v in res.x[3:]]), True
 
 
 def _refined_against_images(loc, Ms, ts, P, units, r_c, removes):

@@ -12,12 +12,12 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..changes import changed_atoms
 from ..constants import MAX_BOND_A
 from ..geometry import mean_slope
 from ..identify import IdentificationError, identify_atoms
-from ..register import covered_by
 from ..progress import Progress, relay
 from ..results import Residuals, Timings, ViewResiduals
 from ..tilt_check import check_tilts, lattice_compression
@@ -274,13 +274,16 @@ def iter_pair_by_heights(run: Run, max_rounds: int = 3):
                                          for k in range(1, run.K)])
 
 
-def _paired_fraction(index, k, q1, models, els, idns):
-    """Of view 1's eligible atoms that the heights (else the affine map) put
-    inside view k's eligible atoms, the fraction in the model with view k."""
+def _paired_fraction(index, k, q1, models, els, idns, found_A=0.7):
+    """Of the atoms both 2D fits found (view 1's eligible atoms with an
+    eligible view-k atom within ``found_A`` of where the heights, else the
+    affine map, put them), the fraction in the model with view k."""
     idn = idns[k - 1]
     affine = np.asarray(models[0].positions) @ idn.matrix.T + idn.shift_A
     q1 = np.where(np.isfinite(q1), q1, affine)
-    expected = els[0] & covered_by(np.asarray(models[k].positions)[els[k]], q1)
+    pk = np.asarray(models[k].positions)[els[k]]
+    d = cKDTree(pk).query(q1)[0] if len(pk) else np.full(len(q1), np.inf)
+    expected = els[0] & (d < found_A)
     paired = np.zeros(len(q1), bool)
     has = (index[:, 0] >= 0) & (index[:, k] >= 0)
     paired[index[has, 0]] = True
@@ -341,6 +344,10 @@ def iter_add_atoms(run: Run):
                           (index[:, 0], index[:, 1]), run.ident.networks, run.views,
                           run.ident.edge_A, s.add_atoms_min_gain, exclude=run.excluded)
     acc = unmoved + [p for p in props if p["accepted"]]
+    for p in acc:       # a model atom a 2D fit had fused with the one added
+        if p.get("neighbour_moved"):
+            row, pos = p["neighbour_moved"]
+            run.r[row] = pos
     if acc:
         run.r = np.vstack([run.r, [p["position_A"] for p in acc]])
         a1 = [p["index"] if p["view"] == 1 else p["partner"] for p in acc]
@@ -486,6 +493,12 @@ def collect_params(run: Run, slope: dict) -> None:
     idn_summary = idns[0].summary() if K == 2 else dict(
         matched_fraction=match_min, n_model_atoms_identified=int(n_pairs),
         views=[dict(view=k, **idn.summary()) for k, idn in enumerate(idns, 2)])
+    if run.pairing is not None:     # the model's pairs, not the affine map's
+        fr = run.pairing["matched_fraction"]
+        idn_summary["matched_fraction_by_map"] = idn_summary["matched_fraction"]
+        idn_summary["matched_fraction"] = min(fr)
+        for v, f in zip(idn_summary.get("views", []), fr):
+            v["matched_fraction_by_map"], v["matched_fraction"] = v["matched_fraction"], f
     if K > 2:
         idn_summary["n_model_atoms_without_view1"] = run.n_without_view1
     params.update(identification=idn_summary, n_model_atoms=int(len(r)),
@@ -706,8 +719,6 @@ def _changed_records(changes, index):
 def _bonds_with_added(bonds, r, n_old, max_A=1.8):
     """The model's bonds plus, for each added atom, up to three to its nearest
     atoms within ``max_A`` in 3D."""
-    from scipy.spatial import cKDTree
-
     new = []
     tree = cKDTree(r)
     for a in range(n_old, len(r)):
