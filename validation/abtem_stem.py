@@ -90,7 +90,7 @@ def _good_fft_size(n: int) -> int:
 
 def maadf_image(positions, Z, shape, scan_sampling, aberrations: Aberrations, *,
                 z_ref=0.0, tile_px=40, margin_A=5.0, pot_sampling=0.05,
-                parametrization="lobato", engine="fast", log=None):
+                parametrization="lobato", engine="fast", log=None, height_atoms=None):
     """MAADF image (fraction of the beam on the 60–200 mrad detector).
 
     Parameters
@@ -103,6 +103,9 @@ def maadf_image(positions, Z, shape, scan_sampling, aberrations: Aberrations, *,
     shape : (rows, cols) of the scan.
     scan_sampling : Å between scan positions (physical).
     aberrations : the probe's aberrations, focused on the plane ``z = z_ref``.
+    height_atoms : optional (N,) bool, the atoms whose mean height under a
+        tile sets its defocus offset (default all; e.g. the sheet without a
+        contamination clump above it).
     tile_px, margin_A, pot_sampling : tiling (see the module docstring) and
         the potential's grid (Å); 0.075 Å reaches 216 mrad after abTEM's
         anti-aliasing, beyond the detector's 200 mrad.
@@ -122,6 +125,8 @@ def maadf_image(positions, Z, shape, scan_sampling, aberrations: Aberrations, *,
 
     pos = np.asarray(positions, float)
     Z = np.broadcast_to(np.asarray(Z, int), (len(pos),))
+    if height_atoms is not None:
+        height_atoms = np.asarray(height_atoms, bool)
     H, W = shape
     img = np.zeros((H, W))
     detector = abtem.AnnularDetector(inner=DETECTOR_MRAD[0], outer=DETECTOR_MRAD[1])
@@ -146,7 +151,13 @@ def maadf_image(positions, Z, shape, scan_sampling, aberrations: Aberrations, *,
             under = (keep & (rel[:, 0] >= margin_A) & (rel[:, 0] < margin_A + nc * scan_sampling)
                      & (rel[:, 1] >= margin_A) & (rel[:, 1] < margin_A + nr * scan_sampling))
             z = pos[keep, 2]
-            z_tile = float(pos[under, 2].mean()) if under.any() else float(z.mean())
+            if height_atoms is not None:
+                hk = keep & height_atoms
+                under = under & height_atoms
+                z_all = pos[hk, 2] if hk.any() else z
+            else:
+                z_all = z
+            z_tile = float(pos[under, 2].mean()) if under.any() else float(z_all.mean())
             thick = float(z.max() - z.min()) + 4.0
             xyz = np.c_[rel[keep], z - z.min() + 2.0]
             atoms = Atoms(numbers=Z[keep], positions=xyz,

@@ -13,6 +13,14 @@ Writes extended XYZ (ASE) files to ``validation/out/structures/NAME.extxyz``:
   minimised in a 24 Å band about the central boundary, the grains beyond it
   held on their inclined planes (held only in far strips, the sheet spreads
   the fold into an arc and the boundary keeps ≈ 2–3° of it);
+* ``gb_<theta>_annealed_kink<alpha>_bump``: for a 512 px field (82 Å): the
+  boundary annealed as above in a wide cell (128 Å across, ≥ 80 Å along it;
+  the sharp seam minimised only briefly first; the annealed wide cell is kept
+  in ``out/structures/parts/``),
+  folded as the kinked one, plus a Gaussian bump (2 Å, σ 8 Å) on the left
+  grain 15 Å from the boundary and 10 Å along it; minimised free within 12 Å
+  of the boundary, heights held within 26 Å of the bump (x, y free), the
+  rest held (``make_kink_bump``);
 * ``gb_sloped_rippled``: the annealed 13° boundary rippled (pinned at the
   ripple's crests and troughs, minimised), then tilted rigidly by 5° and cut
   to a 60 Å square around the boundary (not periodic);
@@ -30,7 +38,8 @@ Usage::
 
     nice -n 10 .venv/bin/python validation/make_relaxed_structures.py [NAME ...]
     # names: addimer vacancy flower gb_<theta>_sharp gb_<theta>_annealed
-    #        gb_<theta>_annealed_kink<alpha> gb_sloped_rippled, or "all"
+    #        gb_<theta>_annealed_kink<alpha> gb_<theta>_annealed_kink<alpha>_bump
+    #        gb_sloped_rippled, or "all"
 
 Needs the ``relax`` extra (LAMMPS).  An annealed structure reuses the sharp
 one's file when it exists.
@@ -61,11 +70,11 @@ WIDTH_A = 64.0      # cell across the boundaries: the partner is 32 Å from the 
 
 # ---------------------------------------------------------------- file I/O
 
-def write(st: Structure, name: str) -> Path:
+def write(st: Structure, name: str, folder: Path = OUT) -> Path:
     from ase import Atoms
     from ase.io import write as ase_write
 
-    OUT.mkdir(parents=True, exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     pos = st.positions.copy()
     info = {}
     periodic = "cell_A" in st.info
@@ -88,7 +97,7 @@ def write(st: Structure, name: str) -> Path:
             v = float(v + shift[0])
         elif k == "boundaries_x":
             v = [float(b + shift[0]) for b in v]
-        elif k == "defect_centre":
+        elif k in ("defect_centre", "bump_centre_A"):
             v = [float(v[0] + shift[0]), float(v[1] + shift[1])]
         info[k] = np.asarray(v) if isinstance(v, (list, tuple)) else v
     for k, v in (st.info.get("relax") or {}).items():
@@ -99,13 +108,13 @@ def write(st: Structure, name: str) -> Path:
     info.setdefault("kink_deg", 0.0)
     atoms = Atoms(numbers=st.Z, positions=pos, cell=[L[0], L[1], 20.0],
                   pbc=[periodic, periodic, False], info=info)
-    path = OUT / f"{name}.extxyz"
+    path = folder / f"{name}.extxyz"
     ase_write(path, atoms, format="extxyz")
     return path
 
 
-def read(name: str) -> Structure | None:
-    path = OUT / f"{name}.extxyz"
+def read(name: str, folder: Path = OUT) -> Structure | None:
+    path = folder / f"{name}.extxyz"
     if not path.exists():
         return None
     from ase.io import read as ase_read
@@ -250,6 +259,105 @@ def make_kink(theta, alpha):
     name = f"gb_{theta}_annealed_kink{alpha:g}"
     report(name, r, near_central_boundary(r), write(r, name))
     return r
+
+
+# The wide cell of the kinked, bumped boundary (a 512 px field at 0.16 Å, 82 Å
+# square, tilted 20°): the partner boundary (the fold's valley, held unrelaxed
+# in the far strips) ≥ 60 Å from the central one, outside what the field and
+# abTEM's margins see, and the bump's periodic images along y ≥ 30 Å beyond
+# the field's edge.
+WIDE = dict(width_A=128.0, min_length_A=80.0)
+PARTS = OUT / "parts"         # intermediates (heldout_set.py reads only OUT/*.extxyz)
+
+
+def make_wide_annealed(theta, seed=1):
+    """The annealed boundary in the wide cell, kept in ``PARTS``: the sharp
+    seam minimised briefly (≤ 3000 CG steps at the built cell, enough to part
+    the seam's closest atoms; the full minimisation of the sharp seam that
+    :func:`make_annealed` starts from only sets the cell, which the anneal's
+    own minimisation relaxes here), then ANNEAL as :func:`make_annealed`."""
+    name = f"gb_{theta}_annealed_w{WIDE['width_A']:g}"
+    got = read(name, PARTS)
+    if got is not None:
+        return got
+    s = tilt_bicrystal(BOUNDARIES[theta], **WIDE)
+    s.positions[:, 2] += np.random.default_rng(8).normal(0, 0.01, len(s))
+    pre = relax_lcbop(s, cell=s.info["cell_A"], max_steps=3000, max_rounds=1,
+                      progress=progress)
+    pre.info["seam"] = "annealed"
+    pre.positions[:, 2] = np.random.default_rng(seed).normal(0, 0.01, len(pre))
+    r = relax_lcbop(pre, cell=pre.info["cell_A"], relax_cell="xy", seed=seed,
+                    progress=progress, **ANNEAL)
+    r.info["relax"]["wall_s"] += pre.info["relax"]["wall_s"]
+    report(name, r, near_central_boundary(r), write(r, name, PARTS))
+    return read(name, PARTS)
+
+
+def kink_of_outside(st: Structure, centre, radius) -> float:
+    """:func:`kink_of` without the atoms within ``radius`` (x, y; periodic in
+    y) of ``centre``: the fold's angle beside a bump."""
+    p = st.positions
+    Ly = st.info["cell_A"][1]
+    dy = (p[:, 1] - centre[1] + Ly / 2) % Ly - Ly / 2
+    far = np.hypot(p[:, 0] - centre[0], dy) > radius
+    return kink_of(Structure(p[far], 6, dict(st.info)))
+
+
+def make_kink_bump(theta, alpha, height_A=2.0, sigma_A=8.0, from_boundary_A=15.0,
+                   along_A=10.0):
+    """The wide annealed boundary folded by ``alpha`` (roof at the central
+    boundary, as :func:`make_kink`) with a Gaussian bump (``height_A``,
+    standard deviation ``sigma_A``) on the left grain, ``from_boundary_A``
+    from the boundary and ``along_A`` along it from the cell's middle.
+
+    Minimised with LCBOP as :func:`make_kink`: free within 12 Å of the
+    central boundary, the grains beyond it held on their inclined planes —
+    except within 3.25 σ of the bump, where the heights are held at the
+    bump's (a frictionless support under the sheet: without it a minimiser
+    flattens any bump) and x, y are free (the sheet draws in over the bump
+    rather than stretching).  The partner boundary (the valley, 64 Å away) is
+    held unrelaxed: it is outside the 512 px field (see ``WIDE``)."""
+    s = make_wide_annealed(theta)
+    f = fold_periodic(s, alpha)
+    L, xb = np.asarray(f.info["cell_A"]), f.info["boundary_x"]
+    p = f.positions
+    dx = (p[:, 0] - xb + L[0] / 2) % L[0] - L[0] / 2
+    o = np.asarray(f.info["cell_origin_A"])
+    c = np.array([xb - from_boundary_A, o[1] + L[1] / 2 + along_A])
+    dy = (p[:, 1] - c[1] + L[1] / 2) % L[1] - L[1] / 2     # periodic in y
+    r = np.hypot(p[:, 0] - c[0], dy)
+    p[:, 2] += height_A * np.exp(-r**2 / (2 * sigma_A**2))
+    band = np.abs(dx) <= 12.0
+    near_bump = r <= 3.25 * sigma_A
+    held = ~band & ~near_bump
+    held_z = ~band & near_bump
+    f.info.update(kind="grain_boundary", bump_height_A=height_A, bump_sigma_A=sigma_A,
+                  bump_centre_A=[float(c[0]), float(c[1])],
+                  bump_from_boundary_A=from_boundary_A, n_held=int(held.sum()),
+                  n_held_z=int(held_z.sum()))
+    out = relax_lcbop(f, cell=L, fixed=held, fixed_z=held_z, progress=progress)
+    out.info["kink_measured_deg"] = kink_of(out)
+    out.info["kink_measured_off_bump_deg"] = kink_of_outside(out, c, 3.0 * sigma_A)
+    # the bump's height over the left grain's plane (fitted 5–40 Å from the
+    # boundary, beyond 3.25 σ of the bump)
+    q = out.positions
+    dxq = (q[:, 0] - xb + L[0] / 2) % L[0] - L[0] / 2
+    dyq = (q[:, 1] - c[1] + L[1] / 2) % L[1] - L[1] / 2
+    rq = np.hypot(q[:, 0] - c[0], dyq)
+    grain = (dxq < -5) & (dxq > -40) & (rq > 3.25 * sigma_A)
+    A = np.c_[q[grain, 0], dyq[grain], np.ones(grain.sum())]
+    coef = np.linalg.lstsq(A, q[grain, 2], rcond=None)[0]
+    top = rq < 2.0
+    out.info["bump_height_measured_A"] = float(np.mean(q[top, 2] - np.c_[
+        q[top, 0], dyq[top], np.ones(top.sum())] @ coef))
+    name = f"gb_{theta}_annealed_kink{alpha:g}_bump"
+    report(name, out, near_central_boundary(out), write(out, name))
+    print(f"    kink {out.info['kink_measured_deg']:.2f}° (off the bump "
+          f"{out.info['kink_measured_off_bump_deg']:.2f}°); bump {height_A} Å / σ {sigma_A} Å at "
+          f"{c.round(1).tolist()}, its top {out.info['bump_height_measured_A']:.2f} Å over the "
+          f"grain's plane; "
+          f"{held.sum()} atoms held, {held_z.sum()} held in z, {len(out)} in all")
+    return out
 
 
 def make_sloped_rippled(theta="13.2", amplitude_A=0.8, slope_deg=5.0, slope_axis_deg=30.0):
@@ -439,12 +547,15 @@ def make(name):
         return make_sharp(theta)
     if len(parts) == 3:
         return make_annealed(theta)
+    if parts[-1] == "bump":
+        return make_kink_bump(theta, float(parts[3].removeprefix("kink")))
     return make_kink(theta, float(parts[3].removeprefix("kink")))
 
 
 ALL = (["addimer", "gb_21.8_sharp", "gb_21.8_annealed", "vacancy", "flower"]
        + [f"gb_{t}_{k}" for t in ("13.2", "27.8", "5.1") for k in ("sharp", "annealed")]
-       + ["gb_21.8_annealed_kink8", "gb_13.2_annealed_kink6", "gb_sloped_rippled"])
+       + ["gb_21.8_annealed_kink8", "gb_13.2_annealed_kink6", "gb_sloped_rippled",
+          "gb_13.2_annealed_kink14_bump"])
 
 
 def main(argv=None):

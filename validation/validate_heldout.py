@@ -45,6 +45,22 @@ still exist; they are marked as such.
   model.  The pristine ``periodic`` pair must be refused (non-zero exit with a
   message); any other refusal fails every criterion of that run.
 
+Masks and more views.  A view whose record has a ``mask_file`` (the
+``_masked`` pairs) gets it through ``--masks`` (the other views ``none``;
+pairs without masks run as before, the CLI's default ``auto``); its true and
+found atoms within 0.5 Å of the mask are not scored (2D), and the 3D
+deviations, their limit (the masked view's pixels dropped), the overlap,
+recall and interior atoms are those away from every mask.  A record of
+three or more views runs them all (``--tilts``, ``--tilt-axis`` or
+``--tilt-axes``), and the limit is over all of them; ``--first-views 2``
+runs only its first two (``draw<d>_first2/``, row ``<pair>_first2``; the
+same noise draws).  Per run also: the registration's shift error (the
+identification's ``shift_A`` against the view's true ``shift_A``; also
+against the affine shift of the true projections, which differs where the
+sample is not at z = 0), ``matched_fraction``, the atoms flagged as changed
+(``changed_atoms`` of report.json) and whether the identification is
+``ambiguous``.
+
 Prints one table (rows: pair × draw) with PASS/FAIL per criterion, and the
 wall time per run; writes ``scores.csv`` and ``scores.json`` into
 ``--heldout``.  ``--rescore`` reuses the runs that exist (``cli.json``) and runs
@@ -52,7 +68,7 @@ only the missing ones; without it every run is repeated (do that after the
 pipeline changed).
 
     python validation/validate_heldout.py [--heldout DIR] [--pairs NAME ...]
-        [--draws 3] [--dose 15000] [--source-sigma 0.3] [--rescore]
+        [--draws 3] [--dose 15000] [--source-sigma 0.3] [--rescore] [--first-views K]
 """
 
 from __future__ import annotations
@@ -96,6 +112,30 @@ def load_pair(d: Path):
     return rec, t["positions"], t["Z"], clean
 
 
+def load_masks(d: Path, rec):
+    """Each view's contamination mask (bool, True = masked) or None."""
+    return [np.load(d / v["mask_file"]).astype(bool) if v.get("mask_file") else None
+            for v in rec["views"]]
+
+
+def unmasked(pos_A, mask, P, margin_A=0.0):
+    """(N,) bool: positions (Å, image frame) at least ``margin_A`` from every
+    masked pixel (all True without a mask; outside the image counts as free)."""
+    pos_A = np.asarray(pos_A, float)
+    if mask is None or not mask.any():
+        return np.ones(len(pos_A), bool)
+    from scipy.ndimage import distance_transform_edt
+
+    dist = distance_transform_edt(~mask) * P
+    H, W = mask.shape
+    c = np.rint(pos_A[:, 0] / P).astype(int)
+    r = np.rint(pos_A[:, 1] / P).astype(int)
+    inside = (c >= 0) & (c < W) & (r >= 0) & (r < H)
+    out = np.ones(len(pos_A), bool)
+    out[inside] = dist[r[inside], c[inside]] >= max(margin_A, 1e-9)
+    return out
+
+
 def geometries(rec):
     return [ViewGeometry(g["tilt_deg"], g["axis_deg"], g["rotation_deg"], g["scale"],
                          tuple(g["shift_A"])) for g in (v["geometry"] for v in rec["views"])]
@@ -121,12 +161,30 @@ def noisy_images(rec, clean, name, draw, dose, source_sigma_A):
 _BROKEN_TREE = ("SyntaxError", "IndentationError", "ImportError", "ModuleNotFoundError")
 
 
-def run_cli(rundir: Path, rec, seed: int):
+def mask_args(d: Path, rec, K: int):
+    """``--masks M1,…,MK`` where a view of the record has a mask (a view
+    without one gets ``none``); nothing where none has (the CLI's default)."""
+    files = [v.get("mask_file") for v in rec["views"][:K]]
+    if not any(files):
+        return []
+    return ["--masks", ",".join(str(d / f) if f else "none" for f in files)]
+
+
+def run_cli(rundir: Path, rec, seed: int, K: int = 2, pairdir: Path | None = None):
     exe = Path(sys.executable).parent / "grain3d"
-    g2 = rec["views"][1]["geometry"]
-    cmd = [str(exe), "reconstruct", str(rundir / "view1.npy"), str(rundir / "view2.npy"),
-           "--pixel-size", f"{rec['pixel_size_A']:g}", "--tilt1", "0",
-           "--tilt2", f"{g2['tilt_deg']:g}", "--tilt-axis", f"{g2['axis_deg']:g}",
+    gs = [v["geometry"] for v in rec["views"][:K]]
+    g2 = gs[1]
+    images = [str(rundir / f"view{k}.npy") for k in range(1, K + 1)]
+    if K == 2:
+        geo = ["--tilt1", "0", "--tilt2", f"{g2['tilt_deg']:g}", "--tilt-axis",
+               f"{g2['axis_deg']:g}"]
+    else:
+        geo = ["--tilts", ",".join(f"{g['tilt_deg']:g}" for g in gs)]
+        axes = [g["axis_deg"] for g in gs[1:]]
+        geo += (["--tilt-axis", f"{axes[0]:g}"] if len(set(axes)) == 1 else
+                ["--tilt-axes", ",".join(f"{a:g}" for a in axes)])
+    cmd = [str(exe), "reconstruct", *images, "--pixel-size", f"{rec['pixel_size_A']:g}", *geo,
+           *mask_args(pairdir or rundir.parent, rec, K),
            "--seed", str(seed), "-o", str(rundir / "out"), "-q"]
     # the working tree changes under a long run: record what ran
     git = ["git", "-C", str(HERE.parent)]
@@ -153,15 +211,19 @@ def run_cli(rundir: Path, rec, seed: int):
     return status
 
 
-def run_fit2d(rundir: Path, rec, seed: int):
+def run_fit2d(rundir: Path, rec, seed: int, K: int = 2, pairdir: Path | None = None):
     """``grain3d fit2d`` on each view, for the 2D scores of a refused pair."""
     exe = Path(sys.executable).parent / "grain3d"
-    for k in (1, 2):
+    margs = mask_args(pairdir or rundir.parent, rec, K)
+    masks = margs[1].split(",") if margs else [None] * K
+    for k in range(1, K + 1):
         out = rundir / f"fit2d_view{k}"
         if (out / "atoms.csv").exists():
             continue
         cmd = [str(exe), "fit2d", str(rundir / f"view{k}.npy"), "--pixel-size",
                f"{rec['pixel_size_A']:g}", "--seed", str(seed), "-o", str(out), "-q"]
+        if masks[k - 1] is not None:
+            cmd += ["--mask", masks[k - 1]]
         p = subprocess.run(cmd, capture_output=True, text=True)
         if p.returncode != 0:
             print(f"    grain3d fit2d view {k} failed: {p.stderr.strip()[-200:]}", flush=True)
@@ -170,6 +232,11 @@ def run_fit2d(rundir: Path, rec, seed: int):
 def read_fit2d(rundir: Path, k: int):
     a = np.atleast_1d(np.genfromtxt(rundir / f"fit2d_view{k}" / "atoms.csv", delimiter=",",
                                     names=True))
+    return np.c_[a["x_A"], a["y_A"]], np.c_[a["sigma_x_A"], a["sigma_y_A"]]
+
+
+def read_view_atoms(outdir: Path, k: int):
+    a = np.atleast_1d(np.genfromtxt(outdir / f"atoms_view{k}.csv", delimiter=",", names=True))
     return np.c_[a["x_A"], a["y_A"]], np.c_[a["sigma_x_A"], a["sigma_y_A"]]
 
 
@@ -186,6 +253,12 @@ def read_outputs(outdir: Path):
                             index1=m.arrays["index_view1"].astype(int),
                             index2=m.arrays["index_view2"].astype(int))
     report = json.loads((outdir / "report.json").read_text())
+    try:       # atoms added in 3D (index_view1 −1) are placed in view 1 by its geometry
+        g1 = dict(report["views"][0]["geometry"])
+        g1["shift_A"] = tuple(g1["shift_A"])
+        model.geometry1 = ViewGeometry(**g1)
+    except (KeyError, IndexError, TypeError):
+        pass
     return atoms(1), atoms(2), model, report
 
 
@@ -237,10 +310,12 @@ def score_2d(truth_A, found, sigma, P, shape, common_cov=None):
     return out
 
 
-def true_views(rec, truth, Z, expected, geoms):
+def true_views(rec, truth, Z, expected, geoms, masks=None):
     """SyntheticView-like records for ``compare.noise_limit_3d``: the true
     probe, and one atom intensity and a background fitted (linear least
-    squares) to the noise-free image at the true atoms."""
+    squares) to the noise-free image at the true atoms.  A masked view's
+    image has the mask (its pixels carry no information), the fit uses the
+    pixels outside it, and atoms more than 1 Å inside it are left out."""
     from heldout_set import point_reflected
 
     from napari_grain3d.core.probe import footprint_table
@@ -249,7 +324,8 @@ def true_views(rec, truth, Z, expected, geoms):
 
     P = rec["pixel_size_A"]
     out = []
-    for v, g, lam in zip(rec["views"], geoms, expected):
+    masks = masks or [None] * len(geoms)
+    for v, g, lam, mask in zip(rec["views"], geoms, expected, masks):
         probe = ProbeParams(aberrations=point_reflected(Aberrations(**v["aberrations"])),
                             source_sigma_A=rec["source_sigma_A"])
         px = g.project(truth) / P
@@ -257,12 +333,20 @@ def true_views(rec, truth, Z, expected, geoms):
         r = 2.5 / P + 2
         near = ((px[:, 0] > -r) & (px[:, 0] < W - 1 + r) & (px[:, 1] > -r)
                 & (px[:, 1] < H - 1 + r))
+        if mask is not None:     # keep atoms within 1 Å of a pixel that counts
+            from scipy.ndimage import distance_transform_edt
+
+            inside = distance_transform_edt(mask) * P
+            c = np.clip(np.rint(px[:, 0]).astype(int), 0, W - 1)
+            rr = np.clip(np.rint(px[:, 1]).astype(int), 0, H - 1)
+            near &= inside[rr, c] <= 1.0
         px = px[near]
         table = footprint_table(probe, P)
         m = render(lam.shape, px, 1.0, table, 0.0)
-        A = np.c_[m.ravel(), np.ones(m.size)]
-        (s, b), *_ = np.linalg.lstsq(A, lam.ravel(), rcond=None)
-        out.append(SimpleNamespace(view=View(lam, P), probe=probe, truth_px=px,
+        sel = np.ones(m.size, bool) if mask is None else ~mask.ravel()
+        A = np.c_[m.ravel()[sel], np.ones(sel.sum())]
+        (s, b), *_ = np.linalg.lstsq(A, lam.ravel()[sel], rcond=None)
+        out.append(SimpleNamespace(view=View(lam, P, mask=mask), probe=probe, truth_px=px,
                                    truth_A=px * P, amplitudes=np.full(len(px), s),
                                    background=float(b), model_fit=dict(scale=s, background=b)))
     return out
@@ -284,14 +368,56 @@ def plane_residual(pos):
     return pos[:, 2] - A @ c
 
 
-def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
+def _masked_2d(t_k, found, sig, mask, P):
+    """The true and found atoms that count in a masked view: those not within
+    ``TOL_2D`` of a masked pixel (true) or not on one (found)."""
+    kt = unmasked(t_k, mask, P, TOL_2D)
+    kf = unmasked(found, mask, P, 0.0)
+    return t_k[kt], found[kf], sig[kf], int((~kt).sum())
+
+
+def registration_scores(rec, report, truth, geoms, used, P, shape, masks):
+    """Per view k ≥ 2: the identification's shift (``p_k ≈ M p_1 + t``, in Å
+    at the nominal pixel size) against the true shift of the view's geometry,
+    and against the affine map's shift of the true projections of the atoms
+    in both fields (what the shift is when z is not 0); the identification's
+    ``ambiguous``."""
+    idn = report.get("identification") or {}
+    per = idn.get("views") or [dict(idn, view=2)]
+    out = {}
+    t1 = geoms[0].project(truth)
+    for e in per:
+        k = int(e.get("view", 2))
+        if k > len(geoms) or e.get("shift_A") is None:
+            continue
+        t_fit = np.asarray(e["shift_A"], float) * (P / used[k - 1])
+        t_true = np.asarray(rec["views"][k - 1]["geometry"]["shift_A"], float)
+        tk = geoms[k - 1].project(truth)
+        both = (in_field(t1, P, shape, 0.5) & in_field(tk, P, shape, 0.5)
+                & unmasked(t1, masks[0], P, TOL_2D) & unmasked(tk, masks[k - 1], P, TOL_2D))
+        X, *_ = np.linalg.lstsq(np.c_[t1[both], np.ones(both.sum())], tk[both], rcond=None)
+        out[f"v{k}_shift_fit_A"] = [float(v) for v in t_fit]
+        out[f"v{k}_shift_true_A"] = [float(v) for v in t_true]
+        out[f"v{k}_shift_err_A"] = float(np.hypot(*(t_fit - t_true)))
+        out[f"v{k}_shift_err_affine_A"] = float(np.hypot(*(t_fit - X[2])))
+        out[f"v{k}_ambiguous"] = bool(e.get("ambiguous"))
+    errs = [v for key, v in out.items() if key.endswith("_shift_err_A")]
+    out["shift_err_A"] = max(errs) if errs else None
+    out["ambiguous"] = any(v for key, v in out.items() if key.endswith("_ambiguous"))
+    return out
+
+
+def score_run(name, rec, truth, Z, noisy, expected, outdir, status, K=2, masks=None):
     P = rec["pixel_size_A"]
     shape = tuple(rec["shape"])
-    geoms = geometries(rec)
+    geoms = geometries(rec)[:K]
+    masks = (masks or [None] * len(rec["views"]))[:K]
     info = rec["info"]
     kind = str(info.get("kind", ""))
     periodic = kind == "pristine"
-    row = dict(pair=name, kind=kind, returncode=status["returncode"], wall_s=status["wall_s"])
+    row = dict(pair=name, kind=kind, returncode=status["returncode"], wall_s=status["wall_s"],
+               n_views=K, field_px=shape[0],
+               masked_views=[k for k, m in enumerate(masks, 1) if m is not None])
     refused = status["returncode"] != 0
     if refused:
         msg = (status["stderr"].strip().splitlines() or ["(no message)"])[-1]
@@ -299,42 +425,54 @@ def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
         row.update(refused=True, crashed=crashed,
                    message=("CRASHED: " if crashed else "") + msg[:300])
         row["pass_refusal"] = periodic
-        if (outdir.parent / "fit2d_view2" / "atoms.csv").exists():
-            geoms = geometries(rec)
-            for k in (1, 2):
+        if (outdir.parent / f"fit2d_view{K}" / "atoms.csv").exists():
+            for k in range(1, K + 1):
                 found, sig = read_fit2d(outdir.parent, k)
-                sc = score_2d(geoms[k - 1].project(truth), found, sig, P, shape)
+                tk, found, sig, _ = _masked_2d(geoms[k - 1].project(truth), found, sig,
+                                               masks[k - 1], P)
+                sc = score_2d(tk, found, sig, P, shape)
                 row.update({f"v{k}_{key}": val for key, val in sc.items()})
             row["scores_2d_from"] = "grain3d fit2d (the pair was refused)"
         return row
     row["refused"] = False
     row["pass_refusal"] = not periodic
     (a1, s1), (a2, s2), model, report = read_outputs(outdir)
+    views_2d = [(a1, s1), (a2, s2)] + [read_view_atoms(outdir, k) for k in range(3, K + 1)]
     t2d = [g.project(truth) for g in geoms]
-    used = [v.get("pixel_size_A", P) for v in report.get("views", [{}, {}])]
-    for k, (found, sig) in enumerate(((a1, s1), (a2, s2)), 1):
+    used = [v.get("pixel_size_A", P) for v in report.get("views", [{}] * K)]
+    for k, (found, sig) in enumerate(views_2d, 1):
         # the pipeline may have replaced the given pixel size by a lattice-measured
         # one: detection is scored in image pixels (at the nominal size), and the
         # pixel size used is recorded
         f = P / used[k - 1]
         fp = report.get("params", {}).get(f"fit2d_view{k}", {})
         cc = fp.get("position_common_cov_A2")
-        sc = score_2d(t2d[k - 1], found * f, sig * f, P, shape,
-                      None if cc is None else np.asarray(cc) * f**2)
+        # a masked view: only the atoms away from the mask count
+        tk, fk, sk, n_masked = _masked_2d(t2d[k - 1], found * f, sig * f, masks[k - 1], P)
+        sc = score_2d(tk, fk, sk, P, shape, None if cc is None else np.asarray(cc) * f**2)
         row.update({f"v{k}_{key}": val for key, val in sc.items()})
         row[f"v{k}_pixel_size_used_A"] = used[k - 1]
+        if masks[k - 1] is not None:
+            row[f"v{k}_n_truth_masked"] = n_masked
+            row[f"v{k}_mask_px"] = int(masks[k - 1].sum())
     # 3D
     a1 = a1 * (P / used[0])          # view 1 defines the model's frame
     truth_m, ok = truth_for_model(model, a1, truth, geoms[0].tilt_deg, geoms[0].axis_deg,
                                   tolerance_A=TOL_2D)
     row["n_model"] = int(len(model.positions))
     row["n_model_matched"] = int(ok.sum())
-    dev = deviation_3d(model.positions[ok], truth_m[ok])
+    # the deviations and their limit over the model's atoms away from every mask
+    free = ok.copy()
+    for g, m in zip(geoms, masks):
+        free &= unmasked(g.project(truth_m), m, P, TOL_2D)
+    row["n_model_near_mask"] = int((ok & ~free).sum())
+    dev = deviation_3d(model.positions[free], truth_m[free])
     row.update(in_plane_A=dev["mean_in_plane_A"], out_of_plane_A=dev["mean_out_of_plane_A"])
     try:
         from napari_grain3d.core.compare import noise_limit_3d
 
-        lim = noise_limit_3d(true_views(rec, truth, Z, expected, geoms), truth_m[ok], geoms)
+        lim = noise_limit_3d(true_views(rec, truth, Z, expected[:K], geoms, masks),
+                             truth_m[free], geoms)
         row.update(limit_in_plane_A=lim["mean_in_plane_A"],
                    limit_out_of_plane_A=lim["mean_out_of_plane_A"])
     except Exception as exc:       # noqa: BLE001 - the table says what happened
@@ -343,26 +481,41 @@ def score_run(name, rec, truth, Z, noisy, expected, outdir, status):
     row["ratio_in_plane"] = row["in_plane_A"] / row["limit_in_plane_A"]
     row["ratio_out_of_plane"] = row["out_of_plane_A"] / row["limit_out_of_plane_A"]
     if model.sigma is not None:
-        mi, mo = mc_limit(truth_m[ok], model.sigma[ok])
+        mi, mo = mc_limit(truth_m[free], model.sigma[free])
         row.update(model_sigma_limit_in_plane_A=mi, model_sigma_limit_out_of_plane_A=mo)
-    # overlap: true atoms inside both fields
-    in1 = in_field(t2d[0], P, shape, 0.5)
-    in2 = in_field(t2d[1], P, shape, 0.5)
-    overlap = in1 & in2
+
+    def seen(margin):      # true atoms inside every field used and away from every mask
+        sel = np.ones(len(truth), bool)
+        for t, m in zip(t2d, masks):
+            sel &= in_field(t, P, shape, margin) & unmasked(t, m, P, margin)
+        return sel
+
+    # overlap: true atoms inside all fields (and away from the masks)
+    overlap = seen(0.5)
+    i1 = model.index1[model.index1 >= 0]
     _, nn = cKDTree(geometry.project(truth, geoms[0].tilt_deg, geoms[0].axis_deg)).query(
-        a1[model.index1])
-    d1 = np.hypot(*(a1[model.index1] - t2d[0][nn]).T)
+        a1[i1])
+    d1 = np.hypot(*(a1[i1] - t2d[0][nn]).T)
     have = np.zeros(len(truth), bool)
     have[nn[d1 < TOL_2D]] = True
     row["n_overlap"] = int(overlap.sum())
     row["recall_3d"] = float(have[overlap].mean()) if overlap.any() else float("nan")
-    inner = in_field(t2d[0], P, shape, 2.0) & in_field(t2d[1], P, shape, 2.0)
+    inner = seen(2.0)
     row["recall_3d_inner"] = float(have[inner].mean()) if inner.any() else float("nan")
-    interior = in_field(t2d[0], P, shape, EDGE_A) & in_field(t2d[1], P, shape, EDGE_A)
+    interior = seen(EDGE_A)
     dm, _ = cKDTree(model.positions[:, :2]).query(t2d[0][interior])
     row["n_interior"] = int(interior.sum())
     row["interior_missing"] = int((dm > TOL_MISSING).sum())
     row["matched_fraction"] = report.get("matched_fraction")
+    if row["matched_fraction"] is None:
+        row["matched_fraction"] = (report.get("identification") or {}).get("matched_fraction")
+    # registration, changes, ambiguity
+    row.update(registration_scores(rec, report, truth, geoms, used, P, shape, masks))
+    changed = report.get("changed_atoms")
+    if changed is None:
+        changed = report.get("params", {}).get("reconstruct", {}).get("changed_atoms") or []
+    row["n_changed"] = int(len(changed))
+    row["n_changed_excluded"] = int(sum(bool(c.get("excluded_from_fit")) for c in changed))
     row["theta_deg"] = report.get("theta_deg")
     row["kink_deg"] = report.get("kink_angle_deg")
     row["kink_sd_deg"] = report.get("kink_angle_sd_deg")      # the pipeline's own ± for α
@@ -408,6 +561,7 @@ def judge(row):
     T = TARGETS
     periodic = row["kind"] == "pristine"
     j = {"refusal": row["pass_refusal"]}
+    views = range(1, row.get("n_views", 2) + 1)
     f = lambda v: v is not None and isinstance(v, (int, float)) and math.isfinite(v)  # noqa
     if row["refused"]:
         if not periodic:
@@ -415,19 +569,19 @@ def judge(row):
                       "theta", "kink"):
                 j[k] = False
             if "v1_recall" in row:      # the 2D fits alone, from grain3d fit2d
-                j["recall_2d"] = all(f(row[f"v{k}_recall"]) and
-                                     row[f"v{k}_recall"] >= T["recall_2d"] for k in (1, 2))
-                j["ratio_2d"] = all(f(row[f"v{k}_ratio"]) and row[f"v{k}_ratio"] <= T["ratio_2d"]
-                                    for k in (1, 2))
+                j["recall_2d"] = all(f(row.get(f"v{k}_recall")) and
+                                     row[f"v{k}_recall"] >= T["recall_2d"] for k in views)
+                j["ratio_2d"] = all(f(row.get(f"v{k}_ratio")) and
+                                    row[f"v{k}_ratio"] <= T["ratio_2d"] for k in views)
         return j
     if periodic:
         return j
     j["recall_2d"] = all(f(row[f"v{k}_recall"]) and row[f"v{k}_recall"] >= T["recall_2d"]
-                         for k in (1, 2))
+                         for k in views)
     j["ratio_2d"] = all(f(row[f"v{k}_ratio"]) and row[f"v{k}_ratio"] <= T["ratio_2d"]
-                        for k in (1, 2))
+                        for k in views)
     j["ratio_2d_rel"] = all(f(row.get(f"v{k}_ratio_rel")) and
-                            row[f"v{k}_ratio_rel"] <= T["ratio_2d"] for k in (1, 2))
+                            row[f"v{k}_ratio_rel"] <= T["ratio_2d"] for k in views)
     j["ratio_3d"] = (f(row["ratio_in_plane"]) and f(row["ratio_out_of_plane"])
                      and row["ratio_in_plane"] <= T["ratio_3d"]
                      and row["ratio_out_of_plane"] <= T["ratio_3d"])
@@ -500,10 +654,10 @@ def print_table(rows):
     print("\nHeld-out abTEM set: grain3d reconstruct with default options "
           "(2D recall ≥ 99.8 %, |Δ|/CRLB ≤ 1.2; 3D dev/limit ≤ 1.15, recall ≥ 99 %, "
           "matched ≥ 99 %, no interior atom missing, θ ± 0.5°, α ± 1°)")
-    head = (f"{'pair':<28}{'dr':>3}{'rec1':>7}{'rec2':>7}{'prec1':>7}{'prec2':>7}"
+    head = (f"{'pair':<34}{'dr':>3}{'rec1':>7}{'rec2':>7}{'prec1':>7}{'prec2':>7}"
             f"{'r2D1':>6}{'r2D2':>6}{'ip Å':>7}{'×lim':>6}{'oop Å':>7}{'×lim':>6}"
             f"{'rec3D':>7}{'in2Å':>6}{'match':>7}{'miss':>5}{'θ':>7}{'θtrue':>7}{'α':>6}{'αtrue':>6}"
-            f"{'wall s':>7}  verdicts")
+            f"{'dt Å':>6}{'chg':>5}{'amb':>4}{'wall s':>7}  verdicts")
     print(head)
     print("-" * len(head))
     for r in rows:
@@ -516,10 +670,10 @@ def print_table(rows):
                        f"{_fmt(100 * r['v1_precision'], '.2f', 7)}"
                        f"{_fmt(100 * r['v2_precision'], '.2f', 7)}"
                        f"{_fmt(r['v1_ratio'], '.2f', 6)}{_fmt(r['v2_ratio'], '.2f', 6)} (fit2d) ")
-            print(f"{r['pair']:<28}{r['draw']:>3}{two}  REFUSED ({r['wall_s']:.0f} s): "
+            print(f"{r['pair']:<34}{r['draw']:>3}{two}  REFUSED ({r['wall_s']:.0f} s): "
                   f"{r['message'][:160]}   {v}")
             continue
-        print(f"{r['pair']:<28}{r['draw']:>3}"
+        print(f"{r['pair']:<34}{r['draw']:>3}"
               f"{_fmt(100 * r['v1_recall'], '.2f', 7)}{_fmt(100 * r['v2_recall'], '.2f', 7)}"
               f"{_fmt(100 * r['v1_precision'], '.2f', 7)}{_fmt(100 * r['v2_precision'], '.2f', 7)}"
               f"{_fmt(r['v1_ratio'], '.2f', 6)}{_fmt(r['v2_ratio'], '.2f', 6)}"
@@ -529,14 +683,20 @@ def print_table(rows):
               f"{_fmt(None if r['matched_fraction'] is None else 100 * r['matched_fraction'], '.1f', 7)}"
               f"{r['interior_missing']:>5}{_fmt(r['theta_deg'], '.2f', 7)}"
               f"{_fmt(r['true_theta_deg'], '.2f', 7)}{_fmt(r['kink_deg'], '.1f', 6)}"
-              f"{_fmt(r['true_kink_deg'], '.1f', 6)}{r['wall_s']:>7.0f}  {v}")
+              f"{_fmt(r['true_kink_deg'], '.1f', 6)}{_fmt(r.get('shift_err_A'), '.2f', 6)}"
+              f"{_fmt(r.get('n_changed'), 'd', 5)}{('yes' if r.get('ambiguous') else 'no'):>4}"
+              f"{r['wall_s']:>7.0f}  {v}")
     uncertainty_summary(rows)
     print("\nrec = 2D recall (%), prec = precision (%), r2D = mean |Δ| / mean Cramér–Rao "
           "E|Δ|, ip/oop = mean in-plane / out-of-plane deviation after rigid alignment, "
           "×lim = over compare.noise_limit_3d at the truth; rec3D = true atoms of the overlap "
           "(≥ 0.5 Å inside both fields) in the model (%), the criterion; in2Å = the same ≥ 2 Å "
           "inside; match = matched_fraction (%); miss = interior atoms with no "
-          "model atom within 0.7 Å; wall = grain3d reconstruct wall time")
+          "model atom within 0.7 Å; dt = |identification shift − true shift| (Å, the worst "
+          "view); chg = atoms flagged as changed; amb = identification ambiguous; wall = "
+          "grain3d reconstruct wall time.  A masked view: atoms within 0.5 Å of its mask "
+          "are not scored; a pair of more than two views: columns 1, 2 are views 1, 2, the "
+          "verdicts cover every view")
 
 
 def main(argv=None):
@@ -553,6 +713,9 @@ def main(argv=None):
                     help="reuse existing runs (run grain3d only where none exists)")
     ap.add_argument("--no-run", action="store_true",
                     help="with --rescore: skip the runs that do not exist yet")
+    ap.add_argument("--first-views", type=int, default=None, metavar="K",
+                    help="run the pairs of more than K views with their first K only (runs "
+                         "in draw<d>_first<K>/, rows named <pair>_first<K>)")
     ap.add_argument("--fit2d-on-refusal", choices=["none", "first", "all"], default="first",
                     help="where grain3d reconstruct refuses, run grain3d fit2d on each view "
                          "for the 2D scores: never, for the first draw (default), always")
@@ -573,9 +736,17 @@ def main(argv=None):
                 data[name] = load_pair(d)
                 data[name][0]["source_sigma_A"] = args.source_sigma
             rec, truth, Z, clean = data[name]
-            rundir = d / f"draw{draw}"
+            masks = load_masks(d, rec)
+            n_all = len(rec["views"])
+            K = min(args.first_views or n_all, n_all)
+            if K < 2:
+                raise SystemExit("--first-views: at least 2")
+            label = name if K == n_all else f"{name}_first{K}"
+            rundir = d / (f"draw{draw}" if K == n_all else f"draw{draw}_first{K}")
             rundir.mkdir(exist_ok=True)
-            noisy, expected = noisy_images(rec, clean, name, draw, args.dose, args.source_sigma)
+            # noise per (pair, draw, view): the first K views are the same draws either way
+            noisy, expected = noisy_images(rec, clean[:K], name, draw, args.dose,
+                                           args.source_sigma)
             if args.rescore and (rundir / "cli.json").exists():
                 status = json.loads((rundir / "cli.json").read_text())
             elif args.no_run:
@@ -583,30 +754,38 @@ def main(argv=None):
             else:
                 for k, img in enumerate(noisy, 1):
                     np.save(rundir / f"view{k}.npy", img)
-                print(f"[{time.perf_counter() - t0:6.0f} s] {name} draw {draw}: grain3d "
-                      f"reconstruct ...", flush=True)
-                status = run_cli(rundir, rec, seed=draw)
+                masked = any(m is not None for m in masks[:K])
+                print(f"[{time.perf_counter() - t0:6.0f} s] {label} draw {draw}: grain3d "
+                      f"reconstruct ({K} views{', masks' if masked else ''}) ...", flush=True)
+                status = run_cli(rundir, rec, seed=draw, K=K, pairdir=d)
             if (status["returncode"] != 0 and rec["info"].get("kind") != "pristine"
                     and not args.no_run
                     and "Traceback" not in status["stderr"]
                     and (args.fit2d_on_refusal == "all"
                          or (args.fit2d_on_refusal == "first" and draw == 0))):
                 print(f"    refused; 2D scores from grain3d fit2d per view", flush=True)
-                run_fit2d(rundir, rec, seed=draw)
+                run_fit2d(rundir, rec, seed=draw, K=K, pairdir=d)
             try:
-                row = score_run(name, rec, truth, Z, noisy, expected, rundir / "out", status)
+                row = score_run(label, rec, truth, Z, noisy, expected, rundir / "out", status,
+                                K=K, masks=masks)
             except Exception as exc:      # noqa: BLE001 - a broken output is a result too
-                row = dict(pair=name, kind=str(rec["info"].get("kind")), refused=True,
+                row = dict(pair=label, kind=str(rec["info"].get("kind")), refused=True,
                            returncode=status["returncode"], wall_s=status["wall_s"],
                            message=f"scoring failed: {type(exc).__name__}: {exc}",
                            pass_refusal=False)
             row["draw"] = draw
             row["judge"] = judge(row)
             rows.append(row)
-            print(f"[{time.perf_counter() - t0:6.0f} s]   {name} draw {draw}: "
+            extra = ""
+            if not row.get("refused"):
+                mf = row.get("matched_fraction")
+                extra = (f"; shift error {_fmt(row.get('shift_err_A'), '.3f', 0)} Å, matched "
+                         f"{_fmt(None if mf is None else 100 * mf, '.1f', 0)} %, changed "
+                         f"{row.get('n_changed')}, ambiguous {row.get('ambiguous')}")
+            print(f"[{time.perf_counter() - t0:6.0f} s]   {label} draw {draw}: "
                   f"rc {status['returncode']}, {status['wall_s']:.0f} s, "
                   + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in row["judge"].items()
-                              if v is not None), flush=True)
+                              if v is not None) + extra, flush=True)
     rows.sort(key=lambda r: (r["pair"], r["draw"]))
     print_table(rows)
     meta = dict(dose_e_per_px=args.dose, source_sigma_A=args.source_sigma, draws=args.draws,
