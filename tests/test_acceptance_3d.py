@@ -264,16 +264,12 @@ def test_an_interior_atom_one_view_missed_is_added_in_3d(given_kink, missed_in):
     assert d[j] < 3 * np.linalg.norm(m3.uncertainties[j])
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 21, open: the extra atom goes in with the fused "
-                   "atom's neighbour refined, but the fused atom itself is flagged 'moved' "
-                   "(0.7 Å off its partner) and left out, with one neighbour")
 def test_two_atoms_one_fit_fused_are_both_in_the_model(given_kink):
     # issue 21: a 2D fit may take two neighbours for one atom between them
-    # (0.7 Å off each). The other view shows both: its extra atom, proposed in
-    # 3D, is refined together with the fused atom's model row, and both go in
-    # (before, the images rejected the extra atom beside the misplaced one and
-    # it and three neighbours were reported as changed)
+    # (0.7 Å off each). The other view shows both; flagged as one atom moved
+    # and one added, the two are tested as two 3D atoms against both images
+    # and both go in (before, they and their neighbours were reported as
+    # changed between the exposures)
     from dataclasses import replace
 
     st, sv, models = given_kink
@@ -290,6 +286,8 @@ def test_two_atoms_one_fit_fused_are_both_in_the_model(given_kink):
     add = m3.params["added_atoms"]
     assert add["n_added"] >= 1
     assert m3.params["changed_atoms"] == []
+    for col in (m3.index1, m3.index2):                     # each 2D atom in one row
+        assert len(set(col[col >= 0].tolist())) == int((col >= 0).sum())
     truth, ok = truth_for_model(m3, fused.positions, st.positions, 0.0, AXIS)
     assert ok.mean() > 0.99
 

@@ -189,36 +189,97 @@ def _with_neighbour_refined(c, r_c, removes, x, gain, reach_A=1.6):
     against both images' windows; accepted on the same terms.  Returns the
     atom's position, the gains, ``(model row, its new position)`` or None,
     and whether accepted."""
-    k, j, r, Ms, ts, loc, units = x.k, x.j, x.r, x.Ms, x.ts, x.loc, x.units
+    k, j, r, Ms, ts = x.k, x.j, x.r, x.Ms, x.ts
     d = np.linalg.norm(r - r_c, axis=1)
     n = int(np.argmin(d))
     if d[n] > reach_A:
         return r_c, gain, None, False
     P = [x.views[0].P, x.views[1].P]
     rem = [list(removes[v]) + [(Ms[v] @ r[n] + ts[v]) / P[v]] for v in (0, 1)]
-    start = np.r_[r_c, r[n]]
-    wins = [loc[v].window(np.vstack([(Ms[v] @ r_c + ts[v]) / P[v]] + rem[v]), 1.0 / P[v])
-            for v in (0, 1)]
+    a, b, g = _two_refined_against_images(x.loc, Ms, ts, P, x.units, r_c, r[n], rem)
+    if not (g[j] >= x.min_gain and g[k] >= -VIEW_COST_MAX and np.linalg.norm(a - b) > 1.2):
+        return r_c, gain, None, False
+    return a, g, (n, [float(v) for v in b]), True
+
+
+def _two_refined_against_images(loc, Ms, ts, P, units, r_a, r_b, removes):
+    """Two 3D atoms from ``r_a``, ``r_b`` refined together against both
+    images' windows (they replace the 2D atoms ``removes[v]``): their
+    positions and each view's loss drop (noise units)."""
+    r_a, r_b = np.asarray(r_a, float), np.asarray(r_b, float)
+    wins = [loc[v].window(np.vstack([(Ms[v] @ q + ts[v]) / P[v] for q in (r_a, r_b)]
+                                    + list(removes[v])), 1.0 / P[v]) for v in (0, 1)]
     L0 = [loc[v].loss(wins[v]) / units[v] for v in (0, 1)]
 
     def loss(q):
         a, b = q[:3], q[3:]
-        if np.linalg.norm(a - r_c) > 1.0 or np.linalg.norm(b - r[n]) > 1.0:
+        if np.linalg.norm(a - r_a) > 1.0 or np.linalg.norm(b - r_b) > 1.0:
             return [1e12, 1e12]
         return [loc[v].loss(wins[v], [(Ms[v] @ a + ts[v]) / P[v], (Ms[v] @ b + ts[v]) / P[v]],
-                            rem[v]) / units[v] for v in (0, 1)]
+                            removes[v]) / units[v] for v in (0, 1)]
 
+    start = np.r_[r_a, r_b]
     res = minimize(lambda q: sum(loss(q)), start, method="Nelder-Mead",
                    options=dict(initial_simplex=start + np.vstack([np.zeros(6),
                                                                    0.25 * np.eye(6)]),
                                 xatol=0.005, fatol=0.05, maxfev=400))
     L1 = loss(res.x)
-    g = [L0[v] - L1[v] for v in (0, 1)]
-    ok = (g[j] >= x.min_gain and g[k] >= -VIEW_COST_MAX
-          and np.linalg.norm(res.x[:3] - res.x[3:]) > 1.2)
-    if not ok:
-        return r_c, gain, None, False
-    return res.x[:3], g, (n, [float(v) for v in res.x[3:]]), True
+    return res.x[:3], res.x[3:], [L0[v] - L1[v] for v in (0, 1)]
+
+
+def judge_fused_pairs(views, geom, th, r, models, moved, added2, reach_A=1.6):
+    """Moved atoms that are a fused 2D fit in view 1: one view-1 atom between
+    two atoms that view 2 shows (its moved partner and an atom flagged as
+    added within ``reach_A``), tested as two 3D atoms against both images.
+
+    Parameters
+    ----------
+    views, geom, th, r, models
+        As for :func:`judge_moved_pairs`.
+    moved : (M, 2) array_like of int
+        The moved pairs ``(view-1 atom, view-2 atom)`` one 3D atom did not
+        explain.
+    added2 : array_like of int
+        View 2's atoms flagged as added.
+    reach_A : float, optional
+        How far (Å, in view 2) the added atom may be from the moved partner.
+
+    Returns
+    -------
+    list of dict
+        Two per accepted case, in :func:`propose_atoms`' form: the moved pair
+        as one atom and the added atom as a view-2-only atom.
+    """
+    Ms, ts = geom.matrices(th), geom.shifts(th)
+    loc = [_Local(v, M, t, r) for v, M, t in zip(views, Ms, ts)]
+    units = [_units(v, v.prob.loss(lc.base)) for v, lc in zip(views, loc)]
+    P = [views[0].P, views[1].P]
+    p2 = np.asarray(models[1].positions)
+    added2 = np.asarray(added2, int)
+    out, used = [], set()
+    for a, b in np.asarray(moved, int).reshape(-1, 2):
+        if not len(added2):
+            break
+        d = np.linalg.norm(p2[added2] - p2[b], axis=1)
+        c = int(added2[np.argmin(d)])
+        if d.min() > reach_A or c in used:
+            continue
+        r_ab = triangulate(geom, th, models, [[a, b]])[0]
+        r_c = r_ab + np.r_[np.linalg.solve(Ms[1][:, :2], p2[c] - p2[b]), 0.0]
+        removes = [[models[0].positions_px[a]], [models[1].positions_px[b],
+                                                  models[1].positions_px[c]]]
+        qa, qc, g = _two_refined_against_images(loc, Ms, ts, P, units, r_ab, r_c, removes)
+        dist = np.linalg.norm(r - qc, axis=1)
+        if (min(g) >= -VIEW_COST_MAX and np.linalg.norm(qa - qc) > 1.2
+                and dist.min() > MIN_SEPARATION_A):
+            used.add(c)
+            common = dict(gain_view1=float(g[0]), gain_view2=float(g[1]), accepted=True,
+                          moved=True)
+            out += [dict(view=1, index=int(a), partner=int(b),
+                         position_A=[float(v) for v in qa], **common),
+                    dict(view=2, index=c, partner=-1, position_A=[float(v) for v in qc],
+                         **common)]
+    return out
 
 
 def _refined_against_images(loc, Ms, ts, P, units, r_c, removes):

@@ -22,7 +22,7 @@ from ..progress import Progress, relay
 from ..results import Residuals, Timings, ViewResiduals
 from ..tilt_check import check_tilts, lattice_compression
 from ..types import FitTrace, Model3D
-from ._add_atoms import judge_moved_pairs, propose_atoms, triangulate
+from ._add_atoms import judge_fused_pairs, judge_moved_pairs, propose_atoms, triangulate
 from ._identify import ViewsIdentified, identify_views
 from ._parallax import pair_by_heights
 from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_residual,
@@ -343,7 +343,10 @@ def iter_add_atoms(run: Run):
     props = propose_atoms(run.ivs, run.geom, run.th, run.r, run.models,
                           (index[:, 0], index[:, 1]), run.ident.networks, run.views,
                           run.ident.edge_A, s.add_atoms_min_gain, exclude=run.excluded)
-    acc = unmoved + [p for p in props if p["accepted"]]
+    taken = {(p["view"], p["index"]) for p in unmoved} | {
+        (3 - p["view"], p["partner"]) for p in unmoved if p["partner"] >= 0}
+    acc = unmoved + [p for p in props if p["accepted"] and (p["view"], p["index"]) not in taken
+                     and (p["partner"] < 0 or (3 - p["view"], p["partner"]) not in taken)]
     for p in acc:       # a model atom a 2D fit had fused with the one added
         if p.get("neighbour_moved"):
             row, pos = p["neighbour_moved"]
@@ -392,8 +395,11 @@ def _unmoved_atoms(run: Run) -> list:
     if not moved:
         return []
     judged = judge_moved_pairs(run.ivs, run.geom, run.th, run.r, run.models, moved)
-    run.unmoved1 = {p["index"] for p in judged if p["accepted"]}
     out = [p for p in judged if p["accepted"]]
+    rest = [(p["index"], p["partner"]) for p in judged if not p["accepted"]]
+    added2 = [r["view_index"] for r in recs if r["kind"] == "added"]
+    out += judge_fused_pairs(run.ivs, run.geom, run.th, run.r, run.models, rest, added2)
+    run.unmoved1 = {p["index"] for p in out if p["view"] == 1}
     around = np.array([(r["view1_index"], r["view_index"]) for r in recs
                        if r["kind"] == "bonds changed" and r.get("moved_atom") in run.unmoved1
                        and r["view_index"] is not None], int).reshape(-1, 2)
