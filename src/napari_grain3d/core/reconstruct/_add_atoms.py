@@ -191,15 +191,14 @@ def _with_neighbour_refined(c, r_c, removes, x, gain, reach_A=1.6):
     and whether accepted."""
     k, j, r, Ms, ts = x.k, x.j, x.r, x.Ms, x.ts
     d = np.linalg.norm(r - r_c, axis=1)
-    n = int(np.argmin(d))
-    if d[n] > reach_A:
-        return r_c, gain, None, False
     P = [x.views[0].P, x.views[1].P]
-    rem = [list(removes[v]) + [(Ms[v] @ r[n] + ts[v]) / P[v]] for v in (0, 1)]
-    a, b, g = _two_refined_against_images(x.loc, Ms, ts, P, x.units, r_c, r[n], rem)
-    if not (g[j] >= x.min_gain and g[k] >= -VIEW_COST_MAX and np.linalg.norm(a - b) > 1.2):
-        return r_c, gain, None, False
-    return a, g, (n, [float(v) for v in b]), True
+    # the fused one is among the nearest few (its neighbours are as near)
+    for n in [int(i) for i in np.argsort(d)[:3] if d[i] <= reach_A]:
+        rem = [list(removes[v]) + [(Ms[v] @ r[n] + ts[v]) / P[v]] for v in (0, 1)]
+        a, b, g = _two_refined_against_images(x.loc, Ms, ts, P, x.units, r_c, r[n], rem)
+        if g[j] >= x.min_gain and g[k] >= -VIEW_COST_MAX and np.linalg.norm(a - b) > 1.2:
+            return a, g, (n, [float(v) for v in b]), True
+    return r_c, gain, None, False
 
 
 def _two_refined_against_images(loc, Ms, ts, P, units, r_a, r_b, removes):
