@@ -36,7 +36,7 @@ def test_identifies_every_common_atom_correctly(kinked):
     assert idn.matched_fraction > 0.95
     # the similarity part of the map is what the views were given
     assert abs(idn.rotation_deg - 7.0) < 0.3 and abs(idn.scale - 1.02) < 0.005
-    assert not idn.ambiguous
+    assert not idn.ambiguous and idn.mismatch_fraction < 0.05 and not idn.warnings
 
 
 def test_large_unknown_rotation_and_shift(kinked):
@@ -52,7 +52,7 @@ def test_large_unknown_rotation_and_shift(kinked):
     except IdentificationError as exc:
         assert "max_rotation_deg" in str(exc)
     else:
-        assert idn.matched_fraction < 0.8
+        assert idn.matched_fraction < 0.8 or idn.mismatch_fraction > 0.05
         assert any("max_rotation_deg" in w for w in idn.warnings)
 
 
@@ -77,7 +77,7 @@ def test_views_that_do_not_overlap_are_flagged(kinked):
         idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
     except IdentificationError:
         return
-    assert idn.ambiguous or idn.matched_fraction < 0.8
+    assert idn.ambiguous or idn.matched_fraction < 0.8 or idn.mismatch_fraction > 0.05
     assert idn.warnings
 
 

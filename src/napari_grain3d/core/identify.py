@@ -44,6 +44,10 @@ __all__ = ["Identification", "IdentificationError", "identify_atoms", "eligible_
 # held-out and bundled pairs); 10° leaves room and excludes every lattice
 # symmetry (60°) and a symmetric defect's 180°.
 MAX_ROTATION_DEG = 10.0
+# Above this fraction of its expected atoms wrong a map is doubtful (right maps
+# 1–3 % on the synthetic and held-out pairs; two different boundaries 9 %, a
+# rotation beyond the search 31 %)
+MAX_MISMATCH = 0.05
 
 
 class IdentificationError(ValueError):
@@ -92,6 +96,11 @@ class Identification:
     params : dict, optional
         The parameters used (tilts and axis in degrees, tolerances in Å) and
         the RMS along-axis misfit of the pairs.
+    mismatch_fraction : float, optional
+        Of the atoms the chosen map expects to have a partner (both views),
+        the fraction it gets wrong (unpaired, or a marker paired with a
+        non-marker): ≈ 1–3 % for a right map, far more for views of
+        different areas or a rotation beyond the search; NaN for a guess.
     """
 
     pairs: np.ndarray
@@ -109,6 +118,7 @@ class Identification:
     n_rejected: int = 0
     warnings: list = field(default_factory=list)
     params: dict = field(default_factory=dict)
+    mismatch_fraction: float = float("nan")
 
     @property
     def n_pairs(self) -> int:
@@ -126,6 +136,8 @@ class Identification:
                     anchor_margin=(None if not np.isfinite(self.anchor_margin)
                                    else float(self.anchor_margin)),
                     ambiguous=self.ambiguous, n_rejected=self.n_rejected,
+                    mismatch_fraction=(None if not np.isfinite(self.mismatch_fraction)
+                                       else float(self.mismatch_fraction)),
                     warnings=list(self.warnings))
 
 
@@ -274,9 +286,9 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     warnings = []
     if guess is not None:
         M0, t0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
-        n_anchor, margin, ambiguous, method = 0, 0, False, "guess"
+        n_anchor, margin, ambiguous, method, mismatch = 0, 0, False, "guess", float("nan")
     else:
-        M0, t0, n_anchor, margin, ambiguous = _register(
+        M0, t0, n_anchor, margin, ambiguous, mismatch = _register(
             p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, fields, warnings,
             max_rotation_deg)
         method = "marker atoms"
@@ -294,6 +306,7 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         matched_fraction=frac, unmatched1=unmatched1, unmatched2=unmatched2,
         n_anchors=n_anchor, anchor_margin=margin,
         ambiguous=ambiguous, method=method, n_rejected=n_rej, warnings=warnings,
+        mismatch_fraction=mismatch,
         params=dict(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg, axis_deg=axis_deg,
                     tol_A=tol_A, seed=seed, scale_range=list(scale_range), drift_A=drift_A,
                     max_rotation_deg=max_rotation_deg, along_axis_rms_A=along_rms,
@@ -402,7 +415,15 @@ def _register(p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, f
             f"({len(r.pairs)} against {len(best.pairs)}) and gets as many wrong "
             f"({r.score:+.0f}; a symmetric defect, or a periodic field). "
             f"The smaller rotation was taken; check the pairs.")
-    return best.matrix, best.shift, best.n_marker_agree, margin, bool(ties)
+    n_exp = int(best.expected[0].sum() + best.expected[1].sum())
+    mismatch = float(best.penalty / max(n_exp, 1))
+    if mismatch > MAX_MISMATCH:
+        warnings.append(
+            f"the best map gets {mismatch:.0%} of the atoms it expects wrong (unpaired, or "
+            f"unlike their partner; a right map ≈ 1–3 %): the views may not show the same "
+            f"structure, or view 2 is turned beyond the ±{max_rotation_deg:g}° searched "
+            f"(max_rotation_deg, --max-rotation)")
+    return best.matrix, best.shift, best.n_marker_agree, margin, bool(ties), mismatch
 
 
 def _pairs_on_map(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u, drift_A, nominal):
