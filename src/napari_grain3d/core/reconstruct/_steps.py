@@ -339,10 +339,10 @@ def iter_add_atoms(run: Run):
         return
     t3 = time.perf_counter()
     index, n_pairs = run.index, run.n_pairs
-    unmoved = _unmoved_atoms(run)
     props = propose_atoms(run.ivs, run.geom, run.th, run.r, run.models,
                           (index[:, 0], index[:, 1]), run.ident.networks, run.views,
                           run.ident.edge_A, s.add_atoms_min_gain, exclude=run.excluded)
+    unmoved = _unmoved_atoms(run, props)
     taken = {(p["view"], p["index"]) for p in unmoved} | {
         (3 - p["view"], p["partner"]) for p in unmoved if p["partner"] >= 0}
     acc = unmoved + [p for p in props if p["accepted"] and (p["view"], p["index"]) not in taken
@@ -385,19 +385,25 @@ def iter_add_atoms(run: Run):
     run.timings.add_atoms = time.perf_counter() - t3
 
 
-def _unmoved_atoms(run: Run) -> list:
+def _unmoved_atoms(run: Run, props=()) -> list:
     """The atoms flagged as moved that one 3D atom explains in both images
-    (:func:`judge_moved_pairs`), with the pairs whose bonds were judged
-    changed because of them: rows to add to the model, as dicts of
-    :func:`propose_atoms`' form; ``run.unmoved1`` their view-1 atoms."""
+    (:func:`judge_moved_pairs`), or two (:func:`judge_fused_pairs`, also for
+    pairs seen in both views that ``props`` rejected beside a view-2 atom
+    seen once), with the pairs whose bonds were judged changed because of
+    them: rows to add to the model, as dicts of :func:`propose_atoms`' form;
+    ``run.unmoved1`` their view-1 atoms."""
     recs = [r for ch in run.changes for r in ch.records]
     moved = [(r["view1_index"], r["view_index"]) for r in recs if r["kind"] == "moved"]
-    if not moved:
-        return []
-    judged = judge_moved_pairs(run.ivs, run.geom, run.th, run.r, run.models, moved)
+    judged = (judge_moved_pairs(run.ivs, run.geom, run.th, run.r, run.models, moved)
+              if moved else [])
     out = [p for p in judged if p["accepted"]]
-    rest = [(p["index"], p["partner"]) for p in judged if not p["accepted"]]
-    added2 = [r["view_index"] for r in recs if r["kind"] == "added"]
+    rejected = [p for p in props if not p["accepted"]]
+    rest = [(p["index"], p["partner"]) for p in judged if not p["accepted"]] + [
+        (p["index"], p["partner"]) for p in rejected if p["view"] == 1 and p["partner"] >= 0]
+    added2 = [r["view_index"] for r in recs if r["kind"] == "added"] + [
+        p["index"] for p in rejected if p["view"] == 2 and p["partner"] < 0]
+    if not rest:
+        return out
     out += judge_fused_pairs(run.ivs, run.geom, run.th, run.r, run.models, rest, added2)
     run.unmoved1 = {p["index"] for p in out if p["view"] == 1}
     around = np.array([(r["view1_index"], r["view_index"]) for r in recs
