@@ -80,8 +80,17 @@ class _Local:
         return float(np.sum(res * res))
 
 
+def image_context(views, geom, th, r):
+    """What the image tests share: each view's projection matrix and shift,
+    its local image model (:class:`_Local`, the model image rendered once)
+    and its loss's noise unit.  Build it once for several tests at one state."""
+    Ms, ts = geom.matrices(th), geom.shifts(th)
+    loc = [_Local(v, M, t, r) for v, M, t in zip(views, Ms, ts)]
+    return Ms, ts, loc, [_units(v, v.prob.loss(lc.base)) for v, lc in zip(views, loc)]
+
+
 def propose_atoms(views, geom, th, r, models, indices, networks, valid_views, edge_A,
-                  min_gain, exclude=None):
+                  min_gain, exclude=None, context=None):
     """Test every one-view atom as a 3D atom; return the accepted ones.
 
     Parameters
@@ -96,6 +105,7 @@ def propose_atoms(views, geom, th, r, models, indices, networks, valid_views, ed
     min_gain : the loss drop (noise units) the other view must show.
     exclude : optional per view (N_k,) bool, 2D atoms never proposed nor taken
         as partners (atoms that changed between the exposures).
+    context : optional, :func:`image_context` of this state (built if None).
 
     Returns
     -------
@@ -103,9 +113,7 @@ def propose_atoms(views, geom, th, r, models, indices, networks, valid_views, ed
     it), ``index`` (its 2D index there), ``partner`` (the other view's 2D index,
     or −1), ``position_A`` (refined 3D), ``gain`` per view, ``accepted``.
     """
-    Ms, ts = geom.matrices(th), geom.shifts(th)
-    loc = [_Local(v, M, t, r) for v, M, t in zip(views, Ms, ts)]
-    units = [_units(v, v.prob.loss(lc.base)) for v, lc in zip(views, loc)]
+    Ms, ts, loc, units = image_context(views, geom, th, r) if context is None else context
     out = []
     for k in (0, 1):
         j = 1 - k
@@ -195,38 +203,14 @@ def _with_neighbour_refined(c, r_c, removes, x, gain, reach_A=1.6):
     # the fused one is among the nearest few (its neighbours are as near)
     for n in [int(i) for i in np.argsort(d)[:3] if d[i] <= reach_A]:
         rem = [list(removes[v]) + [(Ms[v] @ r[n] + ts[v]) / P[v]] for v in (0, 1)]
-        a, b, g = _two_refined_against_images(x.loc, Ms, ts, P, x.units, r_c, r[n], rem)
+        (a, b), g = _refined_against_images(x.loc, Ms, ts, P, x.units, [r_c, r[n]], rem,
+                                            maxfev=400)
         if g[j] >= x.min_gain and g[k] >= -VIEW_COST_MAX and np.linalg.norm(a - b) > 1.2:
             return a, g, (n, [float(v) for v in b]), True
     return r_c, gain, None, False
 
 
-def _two_refined_against_images(loc, Ms, ts, P, units, r_a, r_b, removes):
-    """Two 3D atoms from ``r_a``, ``r_b`` refined together against both
-    images' windows (they replace the 2D atoms ``removes[v]``): their
-    positions and each view's loss drop (noise units)."""
-    r_a, r_b = np.asarray(r_a, float), np.asarray(r_b, float)
-    wins = [loc[v].window(np.vstack([(Ms[v] @ q + ts[v]) / P[v] for q in (r_a, r_b)]
-                                    + list(removes[v])), 1.0 / P[v]) for v in (0, 1)]
-    L0 = [loc[v].loss(wins[v]) / units[v] for v in (0, 1)]
-
-    def loss(q):
-        a, b = q[:3], q[3:]
-        if np.linalg.norm(a - r_a) > 1.0 or np.linalg.norm(b - r_b) > 1.0:
-            return [1e12, 1e12]
-        return [loc[v].loss(wins[v], [(Ms[v] @ a + ts[v]) / P[v], (Ms[v] @ b + ts[v]) / P[v]],
-                            removes[v]) / units[v] for v in (0, 1)]
-
-    start = np.r_[r_a, r_b]
-    res = minimize(lambda q: sum(loss(q)), start, method="Nelder-Mead",
-                   options=dict(initial_simplex=start + np.vstack([np.zeros(6),
-                                                                   0.25 * np.eye(6)]),
-                                xatol=0.005, fatol=0.05, maxfev=400))
-    L1 = loss(res.x)
-    return res.x[:3], res.x[3:], [L0[v] - L1[v] for v in (0, 1)]
-
-
-def judge_fused_pairs(views, geom, th, r, models, moved, added2, reach_A=1.6):
+def judge_fused_pairs(views, geom, th, r, models, moved, added2, reach_A=1.6, context=None):
     """Moved atoms that are a fused 2D fit in view 1: one view-1 atom between
     two atoms that view 2 shows (its moved partner and an atom flagged as
     added within ``reach_A``), tested as two 3D atoms against both images.
@@ -242,6 +226,8 @@ def judge_fused_pairs(views, geom, th, r, models, moved, added2, reach_A=1.6):
         View 2's atoms flagged as added.
     reach_A : float, optional
         How far (Å, in view 2) the added atom may be from the moved partner.
+    context : tuple, optional
+        :func:`image_context` of this state (built if None).
 
     Returns
     -------
@@ -249,9 +235,7 @@ def judge_fused_pairs(views, geom, th, r, models, moved, added2, reach_A=1.6):
         Two per accepted case, in :func:`propose_atoms`' form: the moved pair
         as one atom and the added atom as a view-2-only atom.
     """
-    Ms, ts = geom.matrices(th), geom.shifts(th)
-    loc = [_Local(v, M, t, r) for v, M, t in zip(views, Ms, ts)]
-    units = [_units(v, v.prob.loss(lc.base)) for v, lc in zip(views, loc)]
+    Ms, ts, loc, units = image_context(views, geom, th, r) if context is None else context
     P = [views[0].P, views[1].P]
     p2 = np.asarray(models[1].positions)
     added2 = np.asarray(added2, int)
@@ -267,7 +251,8 @@ def judge_fused_pairs(views, geom, th, r, models, moved, added2, reach_A=1.6):
         r_c = r_ab + np.r_[np.linalg.solve(Ms[1][:, :2], p2[c] - p2[b]), 0.0]
         removes = [[models[0].positions_px[a]], [models[1].positions_px[b],
                                                   models[1].positions_px[c]]]
-        qa, qc, g = _two_refined_against_images(loc, Ms, ts, P, units, r_ab, r_c, removes)
+        (qa, qc), g = _refined_against_images(loc, Ms, ts, P, units, [r_ab, r_c], removes,
+                                              maxfev=400)
         dist = np.linalg.norm(r - qc, axis=1)
         if (min(g) >= -VIEW_COST_MAX and np.linalg.norm(qa - qc) > 1.2
                 and dist.min() > MIN_SEPARATION_A):
@@ -281,27 +266,33 @@ def judge_fused_pairs(views, geom, th, r, models, moved, added2, reach_A=1.6):
     return out
 
 
-def _refined_against_images(loc, Ms, ts, P, units, r_c, removes):
-    """One 3D atom from ``r_c`` refined against both images' local windows
-    (it replaces the 2D atoms ``removes[v]``, pixel positions per view, of
-    each view's background): its position and each view's loss drop, in
-    noise units (negative: the images prefer the 2D atoms)."""
-    wins = [loc[v].window(np.vstack([(Ms[v] @ r_c + ts[v]) / P[v]] + list(removes[v])),
+def _refined_against_images(loc, Ms, ts, P, units, starts, removes, maxfev=150):
+    """3D atoms from ``starts`` ((m, 3) or (3,)) refined together against both
+    images' local windows (they replace the 2D atoms ``removes[v]``, pixel
+    positions per view, of each view's background): their positions (the
+    shape of ``starts``) and each view's loss drop, in noise units
+    (negative: the images prefer the 2D atoms)."""
+    starts = np.asarray(starts, float)
+    s0 = starts.reshape(-1, 3)
+    wins = [loc[v].window(np.vstack([(s0 @ Ms[v].T + ts[v]) / P[v]] + list(removes[v])),
                           1.0 / P[v]) for v in (0, 1)]
     L0 = [loc[v].loss(wins[v]) / units[v] for v in (0, 1)]
 
     def loss(q):
+        q = q.reshape(-1, 3)
         # the windows hold a footprint moved up to 1 Å in projection
-        if np.linalg.norm(q - r_c) > 1.0:
+        if np.any(np.linalg.norm(q - s0, axis=1) > 1.0):
             return [1e12, 1e12]
-        return [loc[v].loss(wins[v], [(Ms[v] @ q + ts[v]) / P[v]], removes[v]) / units[v]
+        return [loc[v].loss(wins[v], list((q @ Ms[v].T + ts[v]) / P[v]), removes[v]) / units[v]
                 for v in (0, 1)]
 
-    res = minimize(lambda q: sum(loss(q)), r_c, method="Nelder-Mead",
-                   options=dict(initial_simplex=r_c + np.vstack([np.zeros(3), 0.25 * np.eye(3)]),
-                                xatol=0.005, fatol=0.05, maxfev=150))
+    x0 = starts.ravel()
+    res = minimize(lambda q: sum(loss(q)), x0, method="Nelder-Mead",
+                   options=dict(initial_simplex=x0 + np.vstack([np.zeros(len(x0)),
+                                                                0.25 * np.eye(len(x0))]),
+                                xatol=0.005, fatol=0.05, maxfev=maxfev))
     L1 = loss(res.x)
-    return res.x, [L0[v] - L1[v] for v in (0, 1)]
+    return res.x.reshape(starts.shape), [L0[v] - L1[v] for v in (0, 1)]
 
 
 def triangulate(geom, th, models, pairs):
@@ -315,7 +306,7 @@ def triangulate(geom, th, models, pairs):
     return np.linalg.lstsq(A, obs.T, rcond=None)[0].T.reshape(-1, 3)
 
 
-def judge_moved_pairs(views, geom, th, r, models, pairs):
+def judge_moved_pairs(views, geom, th, r, models, pairs, context=None):
     """Atoms flagged as moved between the exposures, judged by both images.
 
     Each pair ``(view-1 atom, view-2 atom)`` is taken as one 3D atom
@@ -340,6 +331,8 @@ def judge_moved_pairs(views, geom, th, r, models, pairs):
         The two 2D models.
     pairs : (M, 2) array_like of int
         The moved pairs.
+    context : tuple, optional
+        :func:`image_context` of this state (built if None).
 
     Returns
     -------
@@ -347,9 +340,7 @@ def judge_moved_pairs(views, geom, th, r, models, pairs):
         Per pair: ``view`` (1), ``index``, ``partner``, ``position_A``,
         ``gain_view1``, ``gain_view2`` and ``accepted``.
     """
-    Ms, ts = geom.matrices(th), geom.shifts(th)
-    loc = [_Local(v, M, t, r) for v, M, t in zip(views, Ms, ts)]
-    units = [_units(v, v.prob.loss(lc.base)) for v, lc in zip(views, loc)]
+    Ms, ts, loc, units = image_context(views, geom, th, r) if context is None else context
     pairs = np.asarray(pairs, int).reshape(-1, 2)
     out = []
     for (a, b), r_c in zip(pairs, triangulate(geom, th, models, pairs)):

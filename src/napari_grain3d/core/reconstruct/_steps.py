@@ -22,7 +22,8 @@ from ..progress import Progress, relay
 from ..results import Residuals, Timings, ViewResiduals
 from ..tilt_check import check_tilts, lattice_compression
 from ..types import FitTrace, Model3D
-from ._add_atoms import judge_fused_pairs, judge_moved_pairs, propose_atoms, triangulate
+from ._add_atoms import (image_context, judge_fused_pairs, judge_moved_pairs,
+                         propose_atoms, triangulate)
 from ._identify import ViewsIdentified, identify_views
 from ._parallax import pair_by_heights
 from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_residual,
@@ -339,10 +340,12 @@ def iter_add_atoms(run: Run):
         return
     t3 = time.perf_counter()
     index, n_pairs = run.index, run.n_pairs
+    context = image_context(run.ivs, run.geom, run.th, run.r)   # rendered once for all tests
     props = propose_atoms(run.ivs, run.geom, run.th, run.r, run.models,
                           (index[:, 0], index[:, 1]), run.ident.networks, run.views,
-                          run.ident.edge_A, s.add_atoms_min_gain, exclude=run.excluded)
-    unmoved = _unmoved_atoms(run, props)
+                          run.ident.edge_A, s.add_atoms_min_gain, exclude=run.excluded,
+                          context=context)
+    unmoved = _unmoved_atoms(run, props, context)
     taken = {(p["view"], p["index"]) for p in unmoved} | {
         (3 - p["view"], p["partner"]) for p in unmoved if p["partner"] >= 0}
     acc = unmoved + [p for p in props if p["accepted"] and (p["view"], p["index"]) not in taken
@@ -385,7 +388,7 @@ def iter_add_atoms(run: Run):
     run.timings.add_atoms = time.perf_counter() - t3
 
 
-def _unmoved_atoms(run: Run, props=()) -> list:
+def _unmoved_atoms(run: Run, props=(), context=None) -> list:
     """The atoms flagged as moved that one 3D atom explains in both images
     (:func:`judge_moved_pairs`), or two (:func:`judge_fused_pairs`, also for
     pairs seen in both views that ``props`` rejected beside a view-2 atom
@@ -394,8 +397,8 @@ def _unmoved_atoms(run: Run, props=()) -> list:
     ``run.unmoved1`` their view-1 atoms."""
     recs = [r for ch in run.changes for r in ch.records]
     moved = [(r["view1_index"], r["view_index"]) for r in recs if r["kind"] == "moved"]
-    judged = (judge_moved_pairs(run.ivs, run.geom, run.th, run.r, run.models, moved)
-              if moved else [])
+    judged = (judge_moved_pairs(run.ivs, run.geom, run.th, run.r, run.models, moved,
+                                context=context) if moved else [])
     out = [p for p in judged if p["accepted"]]
     rejected = [p for p in props if not p["accepted"]]
     rest = [(p["index"], p["partner"]) for p in judged if not p["accepted"]] + [
@@ -404,7 +407,8 @@ def _unmoved_atoms(run: Run, props=()) -> list:
         p["index"] for p in rejected if p["view"] == 2 and p["partner"] < 0]
     if not rest:
         return out
-    out += judge_fused_pairs(run.ivs, run.geom, run.th, run.r, run.models, rest, added2)
+    out += judge_fused_pairs(run.ivs, run.geom, run.th, run.r, run.models, rest, added2,
+                             context=context)
     run.unmoved1 = {p["index"] for p in out if p["view"] == 1}
     around = np.array([(r["view1_index"], r["view_index"]) for r in recs
                        if r["kind"] == "bonds changed" and r.get("moved_atom") in run.unmoved1
