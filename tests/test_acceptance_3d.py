@@ -264,20 +264,27 @@ def test_an_interior_atom_one_view_missed_is_added_in_3d(given_kink, missed_in):
     assert d[j] < 3 * np.linalg.norm(m3.uncertainties[j])
 
 
-def test_two_atoms_one_fit_fused_are_both_in_the_model(given_kink):
+@pytest.mark.parametrize("neighbour_off_A", [0.0, 0.3])
+def test_two_atoms_one_fit_fused_are_both_in_the_model(given_kink, neighbour_off_A):
     # issue 21: a 2D fit may take two neighbours for one atom between them
     # (0.7 Å off each). The other view shows both; flagged as one atom moved
     # and one added, the two are tested as two 3D atoms against both images
     # and both go in (before, they and their neighbours were reported as
-    # changed between the exposures)
+    # changed between the exposures). As on the 512² corrugated abTEM pair,
+    # the fit may also pull a third neighbour 0.3 Å toward the fused atom, so
+    # that no pair and no single atom of the three passes alone: they are
+    # tested together, as the atoms of the view that found more of them
     from dataclasses import replace
 
     st, sv, models = given_kink
     m1 = models[0]
     i = int(np.argmin(np.linalg.norm(m1.positions - [20.0, 20.0], axis=1)))
-    j = int(np.argsort(np.linalg.norm(m1.positions - m1.positions[i], axis=1))[1])
+    near = np.argsort(np.linalg.norm(m1.positions - m1.positions[i], axis=1))
+    j = int(near[1])
     pos = m1.positions.copy()
     pos[i] = 0.5 * (m1.positions[i] + m1.positions[j])     # fused, halfway
+    n = int(near[2])                                       # a neighbour of i, not j
+    pos[n] += neighbour_off_A * (pos[i] - pos[n]) / np.linalg.norm(pos[i] - pos[n])
     keep = np.ones(m1.n_atoms, bool)
     keep[j] = False
     fused = _edit(replace(m1, positions=pos), keep=keep)

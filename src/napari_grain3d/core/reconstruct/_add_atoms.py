@@ -25,12 +25,15 @@ from types import SimpleNamespace
 
 import numpy as np
 from scipy.optimize import minimize
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from ..identify import eligible_atoms
 from ..simulate import render
 
 PAIR_RADIUS_A = 0.7     # an unidentified atom of the other view this close is the same atom
+MISPLACED_RADIUS_A = 1.2  # ... this close, the same atom if both images agree (a 2D fit off)
 MIN_SEPARATION_A = 0.9  # closer than this to a model atom in 3D: a duplicate
 VIEW_COST_MAX = 9.0     # 3σ: the view that saw it may not object more than this
 
@@ -184,30 +187,62 @@ def _propose_one(c, x):
     if partner < 0 and not accepted:
         x_best, gain, moved, accepted = _with_neighbour_refined(c, r_c, removes, x, gain)
         dup = False
+    if partner < 0 and not accepted:
+        x_best, gain, partner, moved, accepted = _with_misplaced_partner(c, r_c, pj, removes,
+                                                                         x, gain)
     return dict(view=k + 1, index=int(c), partner=partner, position_A=[float(v) for v in x_best],
                 start_A=[float(v) for v in r_c], gain_view1=float(gain[0]),
                 gain_view2=float(gain[1]), accepted=bool(accepted and not dup),
                 duplicate=bool(dup), neighbour_moved=moved)
 
 
-def _with_neighbour_refined(c, r_c, removes, x, gain, reach_A=1.6):
-    """A one-view atom the images rejected next to a model atom: a 2D fit may
-    have fused the two into one atom between them (in the view that lacks
-    it), so the model atom sits off its own place.  Both refined together
-    against both images' windows; accepted on the same terms.  Returns the
-    atom's position, the gains, ``(model row, its new position)`` or None,
-    and whether accepted."""
+def _with_neighbour_refined(c, r_c, removes, x, gain, seen_twice=False, reach_A=1.6):
+    """A one-view atom the images rejected next to model atoms: a 2D fit may
+    have fused it with a neighbour into one atom between them, or spread its
+    neighbours into its place (in the view that lacks it), so model atoms sit
+    off their own places.  Refined together with each of its nearest model
+    atoms in turn, then with all of them, against both images' windows;
+    accepted on the same terms (``seen_twice``: as a pair, neither image
+    objecting).  Returns the atom's position, the gains, a list of ``(model
+    row, its new position)`` or None, and whether accepted."""
     k, j, r, Ms, ts = x.k, x.j, x.r, x.Ms, x.ts
     d = np.linalg.norm(r - r_c, axis=1)
     P = [x.views[0].P, x.views[1].P]
     # the fused one is among the nearest few (its neighbours are as near)
-    for n in [int(i) for i in np.argsort(d)[:3] if d[i] <= reach_A]:
-        rem = [list(removes[v]) + [(Ms[v] @ r[n] + ts[v]) / P[v]] for v in (0, 1)]
-        (a, b), g = _refined_against_images(x.loc, Ms, ts, P, x.units, [r_c, r[n]], rem,
-                                            maxfev=400)
-        if g[j] >= x.min_gain and g[k] >= -VIEW_COST_MAX and np.linalg.norm(a - b) > 1.2:
-            return a, g, (n, [float(v) for v in b]), True
+    near = [int(i) for i in np.argsort(d)[:3] if d[i] <= reach_A]
+    for ns in [[n] for n in near] + ([near] if len(near) > 1 else []):
+        rem = [list(removes[v]) + [(Ms[v] @ r[n] + ts[v]) / P[v] for n in ns] for v in (0, 1)]
+        q, g = _refined_against_images(x.loc, Ms, ts, P, x.units, [r_c] + [r[n] for n in ns],
+                                       rem, maxfev=400 * len(ns), restarts=len(ns) - 1)
+        ok = (min(g) >= -VIEW_COST_MAX if seen_twice
+              else g[j] >= x.min_gain and g[k] >= -VIEW_COST_MAX)
+        if ok and np.linalg.norm(q[1:] - q[0], axis=1).min() > 1.2:
+            return q[0], g, [(n, [float(v) for v in b]) for n, b in zip(ns, q[1:])], True
     return r_c, gain, None, False
+
+
+def _with_misplaced_partner(c, r_c, pj, removes, x, gain):
+    """A one-view atom the images rejected with a free atom of the other view
+    just beyond the pairing radius: that view's 2D fit may have put the same
+    atom off its place (with its neighbours, as above).  Refined as one atom
+    seen twice (the other view's 2D atom replaced by its projection), alone
+    and with its nearest model atoms; accepted when neither image objects.
+    Returns the position, the gains, the partner (−1: none), the moved model
+    atoms (or None) and whether accepted."""
+    if x.tree_free_j is None:
+        return r_c, gain, -1, None, False
+    d, i = x.tree_free_j.query(pj)
+    if d >= MISPLACED_RADIUS_A:
+        return r_c, gain, -1, None, False
+    partner = int(x.free_j[i])
+    rem = [list(removes[0]), list(removes[1])]
+    rem[x.j].append(x.mj.positions_px[partner])
+    q, g = _refined_against_images(x.loc, x.Ms, x.ts, [x.views[0].P, x.views[1].P], x.units,
+                                   r_c, rem, maxfev=300)
+    if min(g) >= -VIEW_COST_MAX:
+        return q, g, partner, None, True
+    q, g, moved, ok = _with_neighbour_refined(c, r_c, rem, x, gain, seen_twice=True)
+    return (q, g, partner, moved, True) if ok else (r_c, gain, -1, None, False)
 
 
 def judge_fused_pairs(views, geom, th, r, models, moved, added2, reach_A=1.6, context=None):
@@ -244,6 +279,7 @@ def judge_fused_pairs(views, geom, th, r, models, moved, added2, reach_A=1.6, co
         if not len(added2):
             break
         d = np.linalg.norm(p2[added2] - p2[b], axis=1)
+        d[added2 == b] = np.inf          # the partner itself may be flagged as added
         c = int(added2[np.argmin(d)])
         if d.min() > reach_A or c in used:
             continue
@@ -266,7 +302,106 @@ def judge_fused_pairs(views, geom, th, r, models, moved, added2, reach_A=1.6, co
     return out
 
 
-def _refined_against_images(loc, Ms, ts, P, units, starts, removes, maxfev=150):
+def judge_clusters(views, geom, th, r, models, taken, valid_views, edge_A, context=None,
+                   reach_A=1.6, max_atoms=5):
+    """Free atoms of both views that lie together: one view's 2D fit fused
+    two atoms or put one between its places, so no pair or one-view atom
+    passes alone.  Each such cluster is tested as the atoms of the view that
+    found more of them (each view's, where they found as many), in 3D,
+    refined together against both images in place of all the cluster's 2D
+    atoms; kept when neither image objects (each view's loss within 3σ).
+
+    Parameters
+    ----------
+    views, geom, th, r, models
+        As for :func:`judge_moved_pairs`.
+    taken : sequence of two (N_k,) bool
+        2D atoms in the model, already added or excluded: not in a cluster.
+    valid_views : sequence of two View
+        Their shape, pixel size and valid pixels.
+    edge_A : float
+        Atoms closer than this to an edge or mask take no part.
+    context : tuple, optional
+        :func:`image_context` of this state (built if None).
+    reach_A : float, optional
+        Atoms whose starting 3D places are closer than this (in x, y) belong
+        to one cluster.
+    max_atoms : int, optional
+        Larger clusters (per view) are not tested.
+
+    Returns
+    -------
+    list of dict
+        The kept atoms, in :func:`propose_atoms`' form (``view`` the view
+        whose atom it is, ``partner`` the other view's atom or −1), each with
+        ``cluster`` (its number).
+    """
+    Ms, ts, loc, units = image_context(views, geom, th, r) if context is None else context
+    P = [views[0].P, views[1].P]
+    nodes, starts = [], []
+    for k in (0, 1):
+        vk = valid_views[k]
+        free = np.nonzero(~np.asarray(taken[k], bool) & eligible_atoms(
+            models[k].positions, vk.pixel_size, vk.shape, vk.valid, edge_A))[0]
+        if not len(free):
+            continue
+        tree = cKDTree(r @ Ms[k].T + ts[k])
+        for i in free:
+            near = tree.query_ball_point(models[k].positions[i], 3.0)
+            if not near:
+                continue
+            z = float(np.mean(r[near, 2]))
+            M, t = Ms[k], ts[k]
+            nodes.append((k, int(i)))
+            starts.append(np.r_[np.linalg.solve(M[:, :2], models[k].positions[i] - t
+                                                - M[:, 2] * z), z])
+    if not nodes:
+        return []
+    starts = np.asarray(starts)
+    pairs = cKDTree(starts[:, :2]).query_pairs(reach_A, output_type="ndarray")
+    n = len(nodes)
+    _, label = connected_components(coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                                               shape=(n, n)), directed=False)
+    out = []
+    for lab in np.unique(label):
+        members = np.nonzero(label == lab)[0]
+        per = [[m for m in members if nodes[m][0] == k] for k in (0, 1)]
+        if not per[0] or not per[1] or max(map(len, per)) > max_atoms:
+            continue        # single atoms were proposed alone; one view's pairs are fused pairs
+        removes = [[models[k].positions_px[nodes[m][1]] for m in per[k]] for k in (0, 1)]
+        best = None
+        for s in (0, 1):
+            if len(per[s]) < len(per[1 - s]):
+                continue
+            q, g = _refined_against_images(loc, Ms, ts, P, units, starts[per[s]], removes,
+                                           maxfev=400 * len(per[s]), restarts=len(per[s]) - 1)
+            q = q.reshape(-1, 3)
+            sep = np.linalg.norm(q[:, None] - q[None], axis=2)[np.triu_indices(len(q), 1)]
+            if (min(g) >= -VIEW_COST_MAX and (not len(sep) or sep.min() > 1.2)
+                    and np.linalg.norm(r[:, None] - q[None], axis=2).min() > MIN_SEPARATION_A
+                    and (best is None or sum(g) > sum(best[2]))):
+                best = (s, q, g)
+        if best is None:
+            continue
+        s, q, g = best
+        o = 1 - s
+        # the other view's atoms: each the partner of the nearest 3D atom
+        proj = (q @ Ms[o].T + ts[o])
+        partner = -np.ones(len(q), int)
+        for m in sorted(per[o], key=lambda m: np.min(np.linalg.norm(
+                proj - models[o].positions[nodes[m][1]], axis=1))):
+            d = np.linalg.norm(proj - models[o].positions[nodes[m][1]], axis=1)
+            d[partner >= 0] = np.inf
+            if d.min() < MISPLACED_RADIUS_A:
+                partner[int(np.argmin(d))] = nodes[m][1]
+        for m, x, b in zip(per[s], q, partner):
+            out.append(dict(view=s + 1, index=nodes[m][1], partner=int(b),
+                            position_A=[float(v) for v in x], gain_view1=float(g[0]),
+                            gain_view2=float(g[1]), accepted=True, cluster=int(lab)))
+    return out
+
+
+def _refined_against_images(loc, Ms, ts, P, units, starts, removes, maxfev=150, restarts=0):
     """3D atoms from ``starts`` ((m, 3) or (3,)) refined together against both
     images' local windows (they replace the 2D atoms ``removes[v]``, pixel
     positions per view, of each view's background): their positions (the
@@ -280,19 +415,24 @@ def _refined_against_images(loc, Ms, ts, P, units, starts, removes, maxfev=150):
 
     def loss(q):
         q = q.reshape(-1, 3)
-        # the windows hold a footprint moved up to 1 Å in projection
-        if np.any(np.linalg.norm(q - s0, axis=1) > 1.0):
+        # the windows hold a footprint moved up to 1 Å in projection (a height
+        # moves it little: two views see heights poorly, so they may move more)
+        dq = q - s0
+        if (np.any(np.abs(dq[:, 2]) > 3.0) or any(np.any(np.linalg.norm(
+                dq @ Ms[v].T, axis=1) > 1.0) for v in (0, 1))):
             return [1e12, 1e12]
         return [loc[v].loss(wins[v], list((q @ Ms[v].T + ts[v]) / P[v]), removes[v]) / units[v]
                 for v in (0, 1)]
 
-    x0 = starts.ravel()
-    res = minimize(lambda q: sum(loss(q)), x0, method="Nelder-Mead",
-                   options=dict(initial_simplex=x0 + np.vstack([np.zeros(len(x0)),
-                                                                0.25 * np.eye(len(x0))]),
-                                xatol=0.005, fatol=0.05, maxfev=maxfev))
-    L1 = loss(res.x)
-    return res.x.reshape(starts.shape), [L0[v] - L1[v] for v in (0, 1)]
+    x = starts.ravel()
+    for _ in range(restarts + 1):     # Nelder–Mead stalls in many dimensions: start anew
+        res = minimize(lambda q: sum(loss(q)), x, method="Nelder-Mead",
+                       options=dict(initial_simplex=x + np.vstack([np.zeros(len(x)),
+                                                                   0.25 * np.eye(len(x))]),
+                                    xatol=0.005, fatol=0.05, maxfev=maxfev))
+        x = res.x
+    L1 = loss(x)
+    return x.reshape(starts.shape), [L0[v] - L1[v] for v in (0, 1)]
 
 
 def triangulate(geom, th, models, pairs):

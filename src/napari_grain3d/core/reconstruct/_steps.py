@@ -22,8 +22,8 @@ from ..progress import Progress, relay
 from ..results import Residuals, Timings, ViewResiduals
 from ..tilt_check import check_tilts, lattice_compression
 from ..types import FitTrace, Model3D
-from ._add_atoms import (image_context, judge_fused_pairs, judge_moved_pairs,
-                         propose_atoms, triangulate)
+from ._add_atoms import (image_context, judge_clusters, judge_fused_pairs,
+                         judge_moved_pairs, propose_atoms, triangulate)
 from ._identify import ViewsIdentified, identify_views
 from ._parallax import pair_by_heights
 from ._phase1 import (GaugeTerms, _Geometry, _gauge_rows, _iter_phase1, _phase1_residual,
@@ -350,9 +350,20 @@ def iter_add_atoms(run: Run):
         (3 - p["view"], p["partner"]) for p in unmoved if p["partner"] >= 0}
     acc = unmoved + [p for p in props if p["accepted"] and (p["view"], p["index"]) not in taken
                      and (p["partner"] < 0 or (3 - p["view"], p["partner"]) not in taken)]
-    for p in acc:       # a model atom a 2D fit had fused with the one added
-        if p.get("neighbour_moved"):
-            row, pos = p["neighbour_moved"]
+    taken = [np.zeros(m.n_atoms, bool) for m in run.models[:2]]
+    for k in (0, 1):
+        taken[k][index[:, k][index[:, k] >= 0]] = True
+        if run.excluded is not None:
+            taken[k] |= np.asarray(run.excluded[k], bool)
+    for p in acc:
+        taken[p["view"] - 1][p["index"]] = True
+        if p["partner"] >= 0:
+            taken[2 - p["view"]][p["partner"]] = True
+    clusters = judge_clusters(run.ivs, run.geom, run.th, run.r, run.models, taken, run.views,
+                              run.ident.edge_A, context=context)
+    acc += clusters
+    for p in acc:       # model atoms a 2D fit had fused with or spread into the one added
+        for row, pos in p.get("neighbour_moved") or ():
             run.r[row] = pos
     if acc:
         run.r = np.vstack([run.r, [p["position_A"] for p in acc]])
@@ -384,7 +395,8 @@ def iter_add_atoms(run: Run):
                      n_added_from_view1=sum(p["view"] == 1 and p["partner"] < 0 for p in acc),
                      n_added_from_view2=sum(p["view"] == 2 for p in acc),
                      n_added_seen_in_both=sum(p["partner"] >= 0 for p in acc),
-                     n_proposed=len(props), min_gain=s.add_atoms_min_gain, proposals=props)
+                     n_added_in_clusters=len(clusters), n_proposed=len(props),
+                     min_gain=s.add_atoms_min_gain, proposals=props, clusters=clusters)
     run.timings.add_atoms = time.perf_counter() - t3
 
 
@@ -392,8 +404,9 @@ def _unmoved_atoms(run: Run, props=(), context=None) -> list:
     """The atoms flagged as moved that one 3D atom explains in both images
     (:func:`judge_moved_pairs`), or two (:func:`judge_fused_pairs`, also for
     pairs seen in both views that ``props`` rejected beside a view-2 atom
-    seen once), with the pairs whose bonds were judged changed because of
-    them: rows to add to the model, as dicts of :func:`propose_atoms`' form;
+    seen once; a pair that ``props`` accepted gives way to two atoms), with
+    the pairs whose bonds were judged changed because of them: rows to add to
+    the model, as dicts of :func:`propose_atoms`' form;
     ``run.unmoved1`` their view-1 atoms."""
     recs = [r for ch in run.changes for r in ch.records]
     moved = [(r["view1_index"], r["view_index"]) for r in recs if r["kind"] == "moved"]
@@ -401,8 +414,10 @@ def _unmoved_atoms(run: Run, props=(), context=None) -> list:
                                 context=context) if moved else [])
     out = [p for p in judged if p["accepted"]]
     rejected = [p for p in props if not p["accepted"]]
+    # pairs seen in both views, rejected or not: one may be a view-1 fit that
+    # fused two atoms, the second of them a view-2 atom the images rejected alone
     rest = [(p["index"], p["partner"]) for p in judged if not p["accepted"]] + [
-        (p["index"], p["partner"]) for p in rejected if p["view"] == 1 and p["partner"] >= 0]
+        (p["index"], p["partner"]) for p in props if p["view"] == 1 and p["partner"] >= 0]
     added2 = [r["view_index"] for r in recs if r["kind"] == "added"] + [
         p["index"] for p in rejected if p["view"] == 2 and p["partner"] < 0]
     if not rest:
