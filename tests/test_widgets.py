@@ -437,3 +437,77 @@ def test_reconstruct_dock_names_a_mislabelled_tilt(make_napari_viewer, qtbot):
     assert m is not None, rw.status.value
     assert m.params["sample_slope"]["across_axis_deg"] < -5.0
     assert "mislabelled" in rw.status.value and "sloped" in rw.status.value
+
+
+def _image_on_canvas(viewer, layer):
+    """The layer's extent on the canvas, in canvas pixels: (top, left, bottom,
+    right), and the canvas (height, width)."""
+    H, W = viewer.window._qt_viewer.canvas.size
+    z, c = viewer.camera.zoom, np.asarray(viewer.camera.center[-2:], float)
+    ext = np.asarray(layer.extent.world, float)[:, -2:]      # [[row0, col0], [row1, col1]]
+    (r0, c0), (r1, c1) = (ext - c) * z + [H / 2, W / 2]
+    return (r0, c0, r1, c1), (H, W)
+
+
+def test_use_these_views_fits_the_camera_to_the_rescaled_images(make_napari_viewer, qtbot):
+    # issue 22: typed pixel sizes rescale the layers to Å; the camera used to
+    # stay where it was (the 32 Å images a patch in the top-left corner)
+    viewer = make_napari_viewer(show=True)
+    rng = np.random.default_rng(0)
+    for name in ("a", "b"):
+        viewer.add_image(100 + rng.random((200, 200)), name=name)
+    qtbot.wait(50)
+    w = ViewsWidget(viewer)
+    w.image[1].value, w.image[2].value = "a", "b"
+    for P in (0.16, 0.3):                         # and again at a new pixel size
+        w.pixel[1].value = w.pixel[2].value = P
+        w.apply()
+        qtbot.wait(100)
+        np.testing.assert_allclose(viewer.layers["a"].scale, [P, P])
+        (r0, c0, r1, c1), (H, W) = _image_on_canvas(viewer, viewer.layers["a"])
+        assert r0 >= -1 and c0 >= -1 and r1 <= H + 1 and c1 <= W + 1       # inside
+        assert max((r1 - r0) / H, (c1 - c0) / W) >= 0.5                    # fills it
+        shot = viewer.screenshot(canvas_only=True, flash=False)[..., :3].max(axis=2)
+        lit = np.mean(shot > 40)
+        assert lit >= 0.5 * (r1 - r0) * (c1 - c0) / (H * W), lit
+    # the user's own camera is left alone when nothing is rescaled
+    viewer.camera.zoom *= 3
+    zoom = viewer.camera.zoom
+    w.apply()
+    assert viewer.camera.zoom == pytest.approx(zoom)
+
+
+def test_an_opened_sample_and_the_way_back_from_3d_fit_the_camera(make_napari_viewer, qtbot,
+                                                                  small_pair):
+    # issue 22: napari fits the camera to the first layer of an empty viewer
+    # only; a sample opened beside other layers, and the 2D stages after the
+    # 3D display, are fitted too
+    from napari_grain3d.core.types import Model3D, ViewGeometry
+
+    viewer = make_napari_viewer(show=True)
+    viewer.add_image(np.ones((20, 20)), name="small")
+    ViewsWidget(viewer)
+    viewer.open_sample("napari-grain3d", "grain_boundary_pair")
+    qtbot.wait(100)
+    sample = [ly for ly in viewer.layers if ly.name.startswith("sample view 1")][0]
+    (r0, c0, r1, c1), (H, W) = _image_on_canvas(viewer, sample)
+    assert r0 >= -1 and c0 >= -1 and r1 <= H + 1 and c1 <= W + 1
+    assert max((r1 - r0) / H, (c1 - c0) / W) >= 0.5
+    # to 3D and back: the Fit stage shows its layers in 2D, fitted
+    pos = np.c_[np.random.default_rng(0).random((50, 2)) * 30, np.zeros(50)]   # the field, Å
+    m = Model3D(positions=pos, uncertainties=np.full((50, 3), 0.1), Z=np.full(50, 6),
+                indices=np.c_[np.arange(50), np.arange(50)], bonds=np.zeros((0, 2), int),
+                geometries=[ViewGeometry(0, 0), ViewGeometry(20, 0)])
+    ReconstructWidget(viewer).show_model(m)
+    assert viewer.dims.ndisplay == 3 and not sample.visible
+    fit = FitWidget(viewer)
+    sv = small_pair.view1
+    from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
+
+    m2 = fit_atoms_2d(sv.view, FitSettings(probe=sv.probe, init=sv.truth_A, max_rounds=0,
+                                           fit_aberrations=False, fit_source_size=False))
+    fit.show_model(1, m2, sv.view)
+    qtbot.wait(100)
+    assert viewer.dims.ndisplay == 2 and sample.visible
+    (r0, c0, r1, c1), (H, W) = _image_on_canvas(viewer, sample)
+    assert max((r1 - r0) / H, (c1 - c0) / W) >= 0.5

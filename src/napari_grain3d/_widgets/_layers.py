@@ -35,6 +35,61 @@ def upsert(viewer, name, kind, data, **kwargs):
     return getattr(viewer, f"add_{kind}")(data, name=name, **kwargs)
 
 
+def fit_camera(viewer) -> None:
+    """Fit the camera to the layers shown: after layers are rescaled (pixels to
+    Å) or opened, the old camera would leave them as a patch in a corner.
+    Hidden layers (those of the other display) do not count where napari can
+    leave them out (all layers shown have the viewer's dimensions)."""
+    shown = [ly for ly in viewer.layers if ly.visible]
+    viewer.reset_view(layers=shown if shown and all(ly.ndim == viewer.dims.ndim
+                                                    for ly in shown) else None)
+
+
+def opened_by_grain3d(layer) -> bool:
+    """A layer of this plugin's sample data or of a reopened analysis."""
+    meta = getattr(layer, "metadata", None) or {}
+    return ("grain3d_view" in meta or "grain3d_fit" in meta
+            or str(meta.get("source", "")).startswith("napari-grain3d"))
+
+
+def watch_opened_layers(viewer) -> None:
+    """Fit the camera once a sample or a saved analysis has been opened into
+    ``viewer`` (napari fits it only to the first layer of an empty viewer)."""
+    pending = []
+
+    def fit_once():
+        pending.clear()
+        fit_camera(viewer)
+
+    def inserted(event):
+        if not opened_by_grain3d(event.value) or pending:
+            return
+        pending.append(True)
+        try:        # after the reader's last layer (they arrive one by one)
+            from qtpy.QtCore import QTimer
+
+            QTimer.singleShot(0, fit_once)
+        except ImportError:
+            fit_once()
+
+    viewer.layers.events.inserted.connect(inserted)
+
+
+def show_2d(viewer, hidden=()) -> None:
+    """Back to the 2D stages from the 3D display: the 3D layers hidden, the
+    layers in ``hidden`` (the 2D ones the 3D stage hid) shown, and the camera
+    fitted to them."""
+    if viewer.dims.ndisplay == 2:
+        return
+    for ly in viewer.layers:
+        if ly.ndim == 3:
+            ly.visible = False
+        elif ly.name in hidden:
+            ly.visible = True
+    viewer.dims.ndisplay = 2
+    fit_camera(viewer)
+
+
 def read_by_rosettasciio(layer) -> bool:
     """Whether napari-rosettasciio opened this layer (it keeps the file's signal
     dictionary, axes and all, as the layer's metadata)."""

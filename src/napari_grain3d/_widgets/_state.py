@@ -30,6 +30,7 @@ class Session:
     report: object = None
     collected: list = field(default_factory=list)   # reports of several boundaries
     relaxed: object = None                          # the LCBOP-relaxed model
+    hidden_for_3d: tuple = ()                       # 2D layers the 3D display hid
 
     def view_layer_name(self, k):
         v = self.views.get(k)
@@ -53,6 +54,9 @@ def session(viewer) -> Session:
     s = _SESSIONS.get(viewer)
     if s is None:
         s = _SESSIONS[viewer] = Session()
+        from ._layers import watch_opened_layers
+
+        watch_opened_layers(viewer)     # the camera follows samples and analyses opened
     return s
 
 

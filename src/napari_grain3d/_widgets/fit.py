@@ -22,7 +22,7 @@ from ..core.progress import relay
 from ..core.simulate import simulate_image
 from ._docking import mark_stage
 from ._layers import (atoms_features, points_edited, points_from_model,
-                      positions_from_points, upsert)
+                      positions_from_points, show_2d, upsert)
 from ._plots import PlotCanvas, plot_traces, wrapped_label
 from ._state import (
     atoms_name,
@@ -197,6 +197,7 @@ class FitWidget(Container):
     def show_model(self, k, m, view):
         """Put a fitted model into its layers (in place)."""
         self.session.models[k] = m
+        show_2d(self.viewer, self.session.hidden_for_3d)   # from the 3D stage back to 2D
         P = m.pixel_size
         upsert(self.viewer, atoms_name(k), "points", points_from_model(m), scale=(P, P),
                features=atoms_features(m), size=0.8 / P * 1.0, face_color="orange",

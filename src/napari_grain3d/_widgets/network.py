@@ -15,7 +15,7 @@ from ..core.reconstruct import ReconstructSettings, identify_views
 from ..core.types import Model2D, ProbeParams
 from ._docking import mark_stage
 from ._layers import (bond_vectors2d, network_features, points_edited,
-                      positions_from_points, upsert)
+                      positions_from_points, show_2d, upsert)
 from ._plots import wrapped_label
 from ._state import atoms_name, bonds_name, changed_name, current_views, session
 
@@ -101,6 +101,7 @@ class NetworkWidget(Container):
             partner[k][idn.pairs[:, 1]] = idn.pairs[:, 0]
             flagged[1] |= changes[k].flagged1
             flagged[k] |= changes[k].flagged_k
+        show_2d(self.viewer, self.session.hidden_for_3d)   # from the 3D stage back to 2D
         for k in ks:
             net, P = nets[k], views[k].pixel_size
             layer = self.viewer.layers[atoms_name(k)]

@@ -9,7 +9,7 @@ from napari.utils.notifications import show_error, show_info
 
 from ..core.reconstruct import iter_reconstruct_3d_views
 from ._docking import mark_stage
-from ._layers import bond_vectors3d, points3d, points_edited, upsert
+from ._layers import bond_vectors3d, fit_camera, points3d, points_edited, upsert
 from ._plots import PlotCanvas, plot_colorbar, plot_traces, wrapped_label
 from ._state import (
     ATOMS_3D,
@@ -127,11 +127,15 @@ class ReconstructWidget(Container):
         upsert(self.viewer, BONDS_3D, "vectors", vec, features=vf, edge_color="z",
                edge_colormap="viridis", edge_contrast_limits=(lo, hi), edge_width=0.15,
                vector_style="line", scale=(1, 1, 1))
+        hidden = [ly.name for ly in self.viewer.layers if ly.ndim == 2 and ly.visible]
         for ly in self.viewer.layers:
             if ly.ndim == 2:
                 ly.visible = False
+        if self.viewer.dims.ndisplay == 3:     # a rerun: what the first run hid stays hidden
+            hidden += list(self.session.hidden_for_3d)
+        self.session.hidden_for_3d = tuple(dict.fromkeys(hidden))
         self.viewer.dims.ndisplay = 3
-        self.viewer.reset_view()
+        fit_camera(self.viewer)
         sl, add = m.params.get("sample_slope"), m.params.get("added_atoms")
         extra = ""
         if sl:

@@ -14,7 +14,8 @@ from ..core.calibrate import choose_pixel_size, measure_lattice
 from ..core.prepare import contamination_mask, high_pass
 from ..core.preparation import AUTO_HIGH_PASS_A
 from ._docking import mark_stage
-from ._layers import calibration_of, read_by_rosettasciio, upsert, view_from_layers
+from ._layers import (calibration_of, fit_camera, read_by_rosettasciio, upsert,
+                      view_from_layers)
 from ._plots import wrapped_label
 from ._state import load_settings, mask_layer, mask_name, save_settings, session
 
@@ -191,8 +192,10 @@ class ViewsWidget(Container):
             return
         s = self.session
         said = []
+        rescaled = False
         for k, v in views.items():
             layer = self.viewer.layers[self.image[k].value]
+            rescaled |= not np.allclose(layer.scale[-2:], v.pixel_size)
             layer.scale = (v.pixel_size, v.pixel_size)
             if [str(u) for u in getattr(layer, "units", ())] not in ([], ["pixel"] * 2,
                                                                      ["angstrom"] * 2):
@@ -202,6 +205,8 @@ class ViewsWidget(Container):
                 # a new mask layer starts with the suggestion (the CLI's --mask auto)
                 self._mask_layer(k, v.pixel_size)
                 said.append(self._suggest(k, v))
+        if rescaled:        # pixels became Å: the old camera would show a corner
+            fit_camera(self.viewer)
         for k in [k for k in s.views if k > len(views)]:   # beyond the number picked
             del s.views[k]
         s.axis_deg = self.axis.value
