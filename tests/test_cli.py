@@ -242,3 +242,31 @@ def test_api_and_cli_defaults_give_the_same_model(tmp_path):
     assert len(atoms) == api.model.n_atoms
     assert np.abs(atoms.get_positions() - api.model.positions).max() < 1e-3
     assert abs(rep["theta_deg"] - api.report.theta_deg) < 1e-3
+
+
+@pytest.mark.slow
+def test_compile_fills_the_kernel_cache_once(tmp_path):
+    # issue 22: the kernels are compiled ahead (`grain3d compile`, run by the
+    # install scripts), and a fit that would compile them says so first
+    import os
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    exe = [sys.executable, "-m", "napari_grain3d.cli"]
+    cached = [sys.executable, "-c", "from napari_grain3d.core.precompile import "
+              "kernels_cached; print(kernels_cached())"]
+
+    def run(cmd):
+        p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+        assert p.returncode == 0, p.stderr
+        return p.stdout + p.stderr
+
+    assert run(cached).strip() == "False"
+    # said before anything else (here the image is missing: nothing compiles)
+    p = subprocess.run(exe + ["fit2d", str(tmp_path / "missing.npy"), "--pixel-size", "0.16",
+                              "-o", str(tmp_path / "no")], env=env, capture_output=True,
+                       text=True, timeout=900)
+    assert p.returncode == 2 and "compiling the image kernels" in p.stderr.splitlines()[0]
+    out = run(exe + ["compile"])
+    assert "compiling" in out and "done in" in out and "could not be written" not in out
+    assert run(cached).strip() == "True"
+    assert "compiled already" in run(exe + ["compile"])

@@ -14,6 +14,7 @@ from .core.identify import Identification, IdentificationError, identify_atoms
 from .core.network import Network, bond_network
 from .core.pipeline import (Reconstruction, iter_reconstruct_pair, iter_reconstruct_views,
                             reconstruct_pair, reconstruct_views)
+from .core.precompile import kernels_cached, precompile_kernels
 from .core.prepare import contamination_mask, high_pass, normalize
 from .core.probe import footprint_table, wavelength_A
 from .core.reconstruct import (ReconstructionError, ReconstructSettings, ViewsIdentified,
@@ -29,6 +30,8 @@ from .core.types import Aberrations, FitTrace, Model2D, Model3D, ProbeParams, Vi
 __version__ = "0.1.0"
 
 __all__ = [
+    "kernels_cached",
+    "precompile_kernels",
     "Aberrations",
     "BoundaryReport",
     "FitSettings",

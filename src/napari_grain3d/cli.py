@@ -670,6 +670,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_verbosity_args(x)
     x.set_defaults(func=cmd_relax)
 
+    c = sub.add_parser("compile", help="compile the image kernels now (once after an install; "
+                                       "otherwise the first fit does it, about a minute)")
+    c.add_argument("--force", action="store_true",
+                   help="compile even when the cache already holds them")
+    c.set_defaults(func=cmd_compile)
+
     d = sub.add_parser("demo", help="run the pipeline on the bundled synthetic sample")
     d.add_argument("-o", "--output", default="grain3d-demo", help="output folder")
     d.add_argument("--seed", type=int, default=_FIT.seed)
@@ -678,8 +684,32 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def cmd_compile(args) -> int:
+    from .core.precompile import kernels_cached, precompile_kernels
+
+    if not args.force and kernels_cached():
+        print("grain3d compile: the image kernels are compiled already (numba's cache)")
+        return 0
+    print("grain3d compile: compiling the image kernels on a tiny synthetic pair "
+          "(once after an install, about a minute) ...", flush=True)
+    s = precompile_kernels(force=True)
+    print(f"grain3d compile: done in {s:.0f} s; fits start at once from now on"
+          + ("" if kernels_cached() else " (but numba's cache could not be written: "
+             "every new process compiles again; see NUMBA_CACHE_DIR)"))
+    return 0
+
+
+# the commands whose first kernel call would compile them
+_FITTING = ("fit2d", "reconstruct", "batch", "demo")
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command in _FITTING:
+        from .core.precompile import PRECOMPILE_NOTE, kernels_cached
+
+        if not kernels_cached():        # no silent minute: say why the first fit is slow
+            print(f"grain3d {args.command}: {PRECOMPILE_NOTE}", file=sys.stderr, flush=True)
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError, TypeError) as exc:

@@ -55,8 +55,10 @@ def session(viewer) -> Session:
     if s is None:
         s = _SESSIONS[viewer] = Session()
         from ._layers import watch_opened_layers
+        from ._worker import precompile_in_background
 
         watch_opened_layers(viewer)     # the camera follows samples and analyses opened
+        precompile_in_background()      # after an install: the first fit not a silent minute
     return s
 
 

@@ -33,3 +33,30 @@ def run_generator(gen_func, *args, desc="", on_yield=None, on_return=None, on_do
         worker.finished.connect(on_done)
     worker.start()
     return worker
+
+
+_PRECOMPILING = []      # the one background compilation of this process, if any
+
+
+def precompile_in_background():
+    """After an install, compile the image kernels in a worker thread as soon
+    as a stage opens (the activity dock shows it), so that the first *Fit*
+    does not silently spend a minute on it; nothing to do once cached."""
+    from ..core.precompile import PRECOMPILE_NOTE, kernels_cached, precompile_kernels
+
+    if _PRECOMPILING or kernels_cached():
+        return None
+    from napari.utils.notifications import show_info
+
+    show_info(PRECOMPILE_NOTE[0].upper() + PRECOMPILE_NOTE[1:] + " in the background")
+
+    def gen():
+        yield
+        return precompile_kernels()
+
+    def done(seconds):
+        show_info(f"image kernels compiled ({seconds:.0f} s): fits start at once from now on")
+
+    worker = run_generator(gen, desc="compiling the image kernels", on_return=done)
+    _PRECOMPILING.append(worker)
+    return worker

@@ -338,26 +338,9 @@ def judge_clusters(views, geom, th, r, models, taken, valid_views, edge_A, conte
     """
     Ms, ts, loc, units = image_context(views, geom, th, r) if context is None else context
     P = [views[0].P, views[1].P]
-    nodes, starts = [], []
-    for k in (0, 1):
-        vk = valid_views[k]
-        free = np.nonzero(~np.asarray(taken[k], bool) & eligible_atoms(
-            models[k].positions, vk.pixel_size, vk.shape, vk.valid, edge_A))[0]
-        if not len(free):
-            continue
-        tree = cKDTree(r @ Ms[k].T + ts[k])
-        for i in free:
-            near = tree.query_ball_point(models[k].positions[i], 3.0)
-            if not near:
-                continue
-            z = float(np.mean(r[near, 2]))
-            M, t = Ms[k], ts[k]
-            nodes.append((k, int(i)))
-            starts.append(np.r_[np.linalg.solve(M[:, :2], models[k].positions[i] - t
-                                                - M[:, 2] * z), z])
+    nodes, starts = _free_atoms_in_3d(Ms, ts, r, models, taken, valid_views, edge_A)
     if not nodes:
         return []
-    starts = np.asarray(starts)
     pairs = cKDTree(starts[:, :2]).query_pairs(reach_A, output_type="ndarray")
     n = len(nodes)
     _, label = connected_components(coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
@@ -385,20 +368,51 @@ def judge_clusters(views, geom, th, r, models, taken, valid_views, edge_A, conte
             continue
         s, q, g = best
         o = 1 - s
-        # the other view's atoms: each the partner of the nearest 3D atom
-        proj = (q @ Ms[o].T + ts[o])
-        partner = -np.ones(len(q), int)
-        for m in sorted(per[o], key=lambda m: np.min(np.linalg.norm(
-                proj - models[o].positions[nodes[m][1]], axis=1))):
-            d = np.linalg.norm(proj - models[o].positions[nodes[m][1]], axis=1)
-            d[partner >= 0] = np.inf
-            if d.min() < MISPLACED_RADIUS_A:
-                partner[int(np.argmin(d))] = nodes[m][1]
+        partner = _nearest_partners(q @ Ms[o].T + ts[o],
+                                    models[o].positions[[nodes[m][1] for m in per[o]]],
+                                    [nodes[m][1] for m in per[o]])
         for m, x, b in zip(per[s], q, partner):
             out.append(dict(view=s + 1, index=nodes[m][1], partner=int(b),
                             position_A=[float(v) for v in x], gain_view1=float(g[0]),
                             gain_view2=float(g[1]), accepted=True, cluster=int(lab)))
     return out
+
+
+def _free_atoms_in_3d(Ms, ts, r, models, taken, valid_views, edge_A):
+    """Every free, eligible 2D atom of both views as ``(view, index)`` and a
+    3D start: back-projected at the mean height of the model atoms within 3 Å
+    (in its view); atoms with none are left out."""
+    nodes, starts = [], []
+    for k in (0, 1):
+        vk = valid_views[k]
+        free = np.nonzero(~np.asarray(taken[k], bool) & eligible_atoms(
+            models[k].positions, vk.pixel_size, vk.shape, vk.valid, edge_A))[0]
+        if not len(free):
+            continue
+        M, t = Ms[k], ts[k]
+        tree = cKDTree(r @ M.T + t)
+        for i in free:
+            near = tree.query_ball_point(models[k].positions[i], 3.0)
+            if near:
+                z = float(np.mean(r[near, 2]))
+                nodes.append((k, int(i)))
+                starts.append(np.r_[np.linalg.solve(M[:, :2], models[k].positions[i] - t
+                                                    - M[:, 2] * z), z])
+    return nodes, np.asarray(starts).reshape(-1, 3)
+
+
+def _nearest_partners(proj, other_xy, other_index):
+    """For 3D atoms projected to ``proj`` in the other view: the other view's
+    atom each takes (nearest first, each once, within MISPLACED_RADIUS_A),
+    else −1."""
+    partner = -np.ones(len(proj), int)
+    order = np.argsort([np.min(np.linalg.norm(proj - xy, axis=1)) for xy in other_xy])
+    for m in order:
+        d = np.linalg.norm(proj - other_xy[m], axis=1)
+        d[partner >= 0] = np.inf
+        if d.min() < MISPLACED_RADIUS_A:
+            partner[int(np.argmin(d))] = other_index[m]
+    return partner
 
 
 def _refined_against_images(loc, Ms, ts, P, units, starts, removes, maxfev=150, restarts=0):
