@@ -16,11 +16,12 @@ apt_install() {
 }
 
 PY=${PYTHON:-python3}
-if [ ! -x .venv/bin/python ]; then
-  if ! "$PY" -m venv .venv 2>/dev/null; then
+VENV=${VENV:-.venv}       # scripts/validation_env.sh makes its own
+if [ ! -x "$VENV/bin/python" ]; then
+  if ! "$PY" -m venv "$VENV" 2>/dev/null; then
     apt_install python3-venv
-    rm -rf .venv
-    "$PY" -m venv .venv
+    rm -rf "$VENV"
+    "$PY" -m venv "$VENV"
   fi
-  .venv/bin/python -m pip install -q --upgrade pip
+  "$VENV/bin/python" -m pip install -q --upgrade pip
 fi

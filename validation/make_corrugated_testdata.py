@@ -8,7 +8,7 @@ Stored per view k: ``positions{k}`` and ``sigma{k}`` (Å, float32, from
 within 0.5 Å, −1 where none), plus ``shape``, ``pixel_size`` and
 ``true_shift_A`` (view 2's).
 
-    .venv/bin/python validation/make_corrugated_testdata.py
+    .venv-validation/bin/python validation/make_corrugated_testdata.py
 """
 
 import json

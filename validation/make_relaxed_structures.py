@@ -36,7 +36,7 @@ the cell's centre in x (and the defects in y).
 
 Usage::
 
-    nice -n 10 .venv/bin/python validation/make_relaxed_structures.py [NAME ...]
+    nice -n 10 .venv-validation/bin/python validation/make_relaxed_structures.py [NAME ...]
     # names: addimer vacancy flower gb_<theta>_sharp gb_<theta>_annealed
     #        gb_<theta>_annealed_kink<alpha> gb_<theta>_annealed_kink<alpha>_bump
     #        gb_sloped_rippled, or "all"

@@ -14,7 +14,11 @@ from .core.identify import Identification, IdentificationError, identify_atoms
 from .core.network import Network, bond_network
 from .core.pipeline import (Reconstruction, iter_reconstruct_pair, iter_reconstruct_views,
                             reconstruct_pair, reconstruct_views)
+from .core.batch import read_pair_table, run_batch
+from .core.io import load_view_file
 from .core.precompile import kernels_cached, precompile_kernels
+from .core.preparation import prepare_view
+from .core.progress import tqdm_progress
 from .core.prepare import contamination_mask, high_pass, normalize
 from .core.probe import footprint_table, wavelength_A
 from .core.reconstruct import (ReconstructionError, ReconstructSettings, ViewsIdentified,
@@ -31,7 +35,12 @@ __version__ = "0.1.0"
 
 __all__ = [
     "kernels_cached",
+    "load_view_file",
     "precompile_kernels",
+    "prepare_view",
+    "read_pair_table",
+    "run_batch",
+    "tqdm_progress",
     "Aberrations",
     "BoundaryReport",
     "FitSettings",

@@ -104,3 +104,45 @@ def drive(gen, progress=None):
             return stop.value
         if progress is not None:
             progress(p)
+
+
+class tqdm_progress:  # noqa: N801  (used like a function: ``progress=tqdm_progress("…")``)
+    """A ``progress=`` callback that drives a ``tqdm.auto`` bar (a widget in a
+    notebook, text in a terminal) from each :class:`Progress`' fraction done,
+    its phase and message as the bar's text.
+
+    Parameters
+    ----------
+    desc : str, optional
+        The bar's label.
+
+    Examples
+    --------
+    >>> with tqdm_progress("fit view 1") as bar:            # doctest: +SKIP
+    ...     model = fit_atoms_2d(view, progress=bar)
+    """
+
+    def __init__(self, desc: str = ""):
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=100, desc=desc, bar_format="{l_bar}{bar}| {elapsed} {postfix}")
+
+    def __call__(self, p: Progress) -> None:
+        f = getattr(p, "fraction", float("nan"))
+        if f == f:                          # not NaN
+            self.bar.n = min(100, int(round(100 * f)))
+        self.bar.set_postfix_str(f"{p.phase}: {p.message}"[:70], refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        """Fill the bar and close it."""
+        self.bar.n = 100
+        self.bar.refresh()
+        self.bar.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
