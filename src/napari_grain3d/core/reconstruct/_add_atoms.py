@@ -31,6 +31,7 @@ from scipy.spatial import cKDTree
 
 from ..identify import eligible_atoms
 from ..simulate import render
+from ._parallax import lift_to_3d
 
 PAIR_RADIUS_A = 0.7     # an unidentified atom of the other view this close is the same atom
 MISPLACED_RADIUS_A = 1.2  # ... this close, the same atom if both images agree (a 2D fit off)
@@ -380,25 +381,19 @@ def judge_clusters(views, geom, th, r, models, taken, valid_views, edge_A, conte
 
 def _free_atoms_in_3d(Ms, ts, r, models, taken, valid_views, edge_A):
     """Every free, eligible 2D atom of both views as ``(view, index)`` and a
-    3D start: back-projected at the mean height of the model atoms within 3 Å
-    (in its view); atoms with none are left out."""
-    nodes, starts = [], []
+    3D start, lifted to the heights of the model atoms within 3 Å in its view
+    (:func:`lift_to_3d`); atoms with none are left out."""
+    nodes, starts = [], [np.zeros((0, 3))]
     for k in (0, 1):
         vk = valid_views[k]
         free = np.nonzero(~np.asarray(taken[k], bool) & eligible_atoms(
             models[k].positions, vk.pixel_size, vk.shape, vk.valid, edge_A))[0]
-        if not len(free):
-            continue
-        M, t = Ms[k], ts[k]
-        tree = cKDTree(r @ M.T + t)
-        for i in free:
-            near = tree.query_ball_point(models[k].positions[i], 3.0)
-            if near:
-                z = float(np.mean(r[near, 2]))
-                nodes.append((k, int(i)))
-                starts.append(np.r_[np.linalg.solve(M[:, :2], models[k].positions[i] - t
-                                                    - M[:, 2] * z), z])
-    return nodes, np.asarray(starts).reshape(-1, 3)
+        q = lift_to_3d(models[k].positions[free], Ms[k], ts[k], r @ Ms[k].T + ts[k], r[:, 2],
+                       radius_A=3.0)
+        ok = np.isfinite(q).all(axis=1)
+        nodes += [(k, int(i)) for i in free[ok]]
+        starts.append(q[ok])
+    return nodes, np.vstack(starts)
 
 
 def _nearest_partners(proj, other_xy, other_index):
