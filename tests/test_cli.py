@@ -250,23 +250,25 @@ def test_compile_fills_the_kernel_cache_once(tmp_path):
     # install scripts), and a fit that would compile them says so first
     import os
 
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
     exe = [sys.executable, "-m", "napari_grain3d.cli"]
     cached = [sys.executable, "-c", "from napari_grain3d.core.precompile import "
               "kernels_cached; print(kernels_cached())"]
 
-    def run(cmd):
+    def run(cmd, env=None):
         p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
         assert p.returncode == 0, p.stderr
         return p.stdout + p.stderr
 
-    assert run(cached).strip() == "False"
-    # said before anything else (here the image is missing: nothing compiles)
+    # an empty cache (a fresh install): not cached, and said before anything
+    # else (here the image is missing: nothing compiles)
+    empty = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    assert run(cached, empty).strip() == "False"
     p = subprocess.run(exe + ["fit2d", str(tmp_path / "missing.npy"), "--pixel-size", "0.16",
-                              "-o", str(tmp_path / "no")], env=env, capture_output=True,
+                              "-o", str(tmp_path / "no")], env=empty, capture_output=True,
                        text=True, timeout=900)
     assert p.returncode == 2 and "compiling the image kernels" in p.stderr.splitlines()[0]
+    # the install's cache (scripts/test.sh compiled it; a minute here if not)
     out = run(exe + ["compile"])
-    assert "compiling" in out and "done in" in out and "could not be written" not in out
+    assert "could not be written" not in out
     assert run(cached).strip() == "True"
     assert "compiled already" in run(exe + ["compile"])

@@ -43,6 +43,38 @@ def three():
     return svs, [fit_atoms_2d(sv.view, START) for sv in svs]
 
 
+OFF_A = 0.3
+
+
+def test_an_atom_one_of_three_views_put_off_stays_in_the_model(three):
+    # issue 21: seen in three views, an atom view 2's fit put 0.3 Å off along
+    # its tilt axis (where no height can explain it; within the pairing
+    # tolerance), its σ 0.02 Å as a full-dose fit's: 15σ. That view's position
+    # goes, the atom stays, placed by the other two (before, the whole atom was
+    # left out as an outlier)
+    from dataclasses import replace
+
+    svs, models = three
+    m2 = models[1]
+    i = int(np.argmin(np.linalg.norm(m2.positions - m2.positions.mean(axis=0), axis=1)))
+    pos, sig = m2.positions.copy(), m2.uncertainties.copy()
+    pos[i] += OFF_A * np.array([np.cos(np.radians(AXES[0])), np.sin(np.radians(AXES[0]))])
+    sig[i] = 0.02                  # as sure of it as a full-dose fit: far beyond 5σ
+    views = [sv.view for sv in svs]
+    models_off = [models[0], replace(m2, positions=pos, uncertainties=sig), models[2]]
+    m3 = reconstruct_3d_views(views, models_off, tilts_deg=TILTS, axes_deg=AXES,
+                              image_phase=False)
+    assert i not in m3.indices[:, 1]                     # view 2's misplaced position: out
+    base = reconstruct_3d_views(views, models, tilts_deg=TILTS, axes_deg=AXES,
+                                image_phase=False)
+    [row] = np.flatnonzero(base.indices[:, 1] == i)
+    a1 = base.indices[row, 0]
+    [kept] = np.flatnonzero(m3.indices[:, 0] == a1)      # the atom: still in, from 1 and 3
+    assert m3.indices[kept, 2] == base.indices[row, 2] >= 0
+    assert np.linalg.norm(m3.positions[kept] - base.positions[row]) < 0.3
+    assert any("off in one of them: kept" in w for w in m3.warnings)
+
+
 def scored(m3, svs, models):
     st = svs[0].structure
     truth, ok = truth_for_model(m3, models[0].positions, st.positions, TILTS[0], AXES[0])

@@ -45,6 +45,9 @@ _A_PER_UNIT = {
 _NO_UNITS = {"", "px", "pixel", "pixels", "pix", "<undefined>", "undefined", "none",
              "unknown", "<auto>", "n/a"}
 
+# formats stored as a folder (a zarr directory store): read like files
+FOLDER_FORMATS = (".zspy",)
+
 
 def _unit_key(unit) -> str:
     u = str(unit).strip().replace("\\u00B5", "µ").replace("\\u00b5", "µ")
@@ -284,9 +287,10 @@ def read_image_calibrated(path) -> tuple[np.ndarray, Calibration | None]:
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"no such image file: {p}")
-    if p.is_dir():
-        raise ValueError(f"cannot read {p}: it is a folder, not an image file")
     suffix = p.suffix.lower()
+    if p.is_dir() and suffix not in FOLDER_FORMATS:
+        raise ValueError(f"cannot read {p}: it is a folder, not an image file (of the "
+                         f"folder formats, {', '.join(FOLDER_FORMATS)} is read)")
     if suffix not in (".npy", ".tif", ".tiff"):
         try:
             import rsciio  # noqa: F401

@@ -65,6 +65,7 @@ class Run:
     trace2: FitTrace = field(default_factory=FitTrace)
     r: np.ndarray | None = None
     n_outliers: int = 0
+    n_outlier_views: int = 0        # atoms kept without the one view that disagreed
     rejected_rows: list = field(default_factory=list)
     n_pairing_rounds: int = 0
     pairing: dict | None = None
@@ -195,6 +196,17 @@ def iter_positions(run: Run, new_rows=None):
             bad &= new_rows
         if attempt or not bad.any() or bad.mean() > 0.2:
             break
+        # seen in three views or more, one of them (not view 1, the model's
+        # frame) off: that view's position goes, the atom stays
+        off_view = _one_view_off(run, th, np.flatnonzero(
+            bad & (np.sum(run.index >= 0, axis=1) >= 3)))
+        for i, k in off_view.items():
+            row = -np.ones(K, int)
+            row[[0, k]] = run.index[i, [0, k]]
+            run.rejected_rows.append(tuple(row.tolist()))     # that pair, not the atom
+            run.index[i, k] = -1
+            bad[i] = False
+        run.n_outlier_views += len(off_view)
         run.n_outliers += int(bad.sum())
         run.rejected_rows += [tuple(row) for row in run.index[bad].tolist()]
         run.index = run.index[~bad]
@@ -206,6 +218,30 @@ def iter_positions(run: Run, new_rows=None):
     run.timings.phase1_positions = (run.timings.phase1_positions or 0.0) + (
         time.perf_counter() - t1)
     _consistency(run)
+
+
+def _one_view_off(run, th, rows) -> dict:
+    """Of the atoms ``rows`` (seen in three views or more, inconsistent), those
+    that the other views place consistently without one view k ≥ 2: row →
+    that view (the one whose absence leaves the least χ², within the
+    outlier limit), each atom triangulated alone at the current geometry."""
+    Ms, ts = run.geom.matrices(th), run.geom.shifts(th)
+    out = {}
+    for i in rows:
+        seen = [k for k in range(run.K) if run.index[i, k] >= 0]
+        best = None
+        for drop in seen[1:] if seen[0] == 0 else ():
+            keep = [k for k in seen if k != drop]
+            sw = [np.sqrt(run.w[k][i]) for k in keep]
+            A = np.vstack([s_[:, None] * Ms[k] for s_, k in zip(sw, keep)])
+            b = np.concatenate([s_ * (run.obs[k][i] - ts[k]) for s_, k in zip(sw, keep)])
+            r, *_ = np.linalg.lstsq(A, b, rcond=None)
+            chi2 = float(np.sum((A @ r - b) ** 2))
+            if best is None or chi2 < best[1]:
+                best = (drop, chi2)
+        if best is not None and best[1] <= run.s.outlier_chi2:
+            out[int(i)] = best[0]
+    return out
 
 
 def _consistency(run):
@@ -475,6 +511,10 @@ def check_geometry(run: Run) -> dict:
         run.warnings.append(f"{run.n_outliers} identified atoms disagreed between the views "
                             f"by more than {np.sqrt(s.outlier_chi2):.0f}σ and were left out "
                             f"of the model")
+    if run.n_outlier_views:
+        run.warnings.append(f"{run.n_outlier_views} atoms seen in three or more views were "
+                            f"more than {np.sqrt(s.outlier_chi2):.0f}σ off in one of them: "
+                            f"kept, from the others")
     gs = run.geom.views(run.th)
     for k in range(2, K + 1):
         run.warnings += _geometry_checks(gs[k - 1], k, s, tilts[k - 1], axes[k - 2], run.views)
