@@ -32,6 +32,13 @@ from ._phase2 import _ImageView, _iter_phase2, _laplacian
 from ._settings import ReconstructionError, ReconstructSettings
 
 
+# The fast image model's own accuracy of a 2D position: at high doses the
+# Cramér–Rao σ falls below it (0.002 Å at 10⁴ counts per atom), and abTEM
+# images of relaxed structures then put the views' positions 0.01 Å apart
+# beyond their σ; phase 1 would refuse every such pair as inconsistent.
+POSITION_FLOOR_A = 0.015
+
+
 @dataclass
 class Run:
     """What the steps of one reconstruction share.
@@ -647,8 +654,9 @@ def _combine(pairs_per_view, n_views):
 
 
 def _position_weights(sig):
-    """1/σ² of 2D positions, σ floored at 0.005 Å (an unknown σ counts as 1 Å)."""
-    sig = np.where(np.isfinite(sig), np.maximum(sig, 0.005), 1.0)
+    """1/σ² of 2D positions, σ floored at POSITION_FLOOR_A (an unknown σ
+    counts as 1 Å)."""
+    sig = np.where(np.isfinite(sig), np.maximum(sig, POSITION_FLOOR_A), 1.0)
     return 1.0 / sig**2
 
 
