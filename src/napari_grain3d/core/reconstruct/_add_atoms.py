@@ -36,6 +36,7 @@ from ._parallax import lift_to_3d
 PAIR_RADIUS_A = 0.7     # an unidentified atom of the other view this close is the same atom
 MISPLACED_RADIUS_A = 1.2  # ... this close, the same atom if both images agree (a 2D fit off)
 MIN_SEPARATION_A = 0.9  # closer than this to a model atom in 3D: a duplicate
+DISTINCT_A = 1.2        # two atoms refined together must end this far apart (else one atom)
 VIEW_COST_MAX = 9.0     # 3σ: the view that saw it may not object more than this
 
 
@@ -217,7 +218,7 @@ def _with_neighbour_refined(c, r_c, removes, x, gain, seen_twice=False, reach_A=
                                        rem, maxfev=400 * len(ns), restarts=len(ns) - 1)
         ok = (min(g) >= -VIEW_COST_MAX if seen_twice
               else g[j] >= x.min_gain and g[k] >= -VIEW_COST_MAX)
-        if ok and np.linalg.norm(q[1:] - q[0], axis=1).min() > 1.2:
+        if ok and np.linalg.norm(q[1:] - q[0], axis=1).min() > DISTINCT_A:
             return q[0], g, [(n, [float(v) for v in b]) for n, b in zip(ns, q[1:])], True
     return r_c, gain, None, False
 
@@ -291,7 +292,7 @@ def judge_fused_pairs(views, geom, th, r, models, moved, added2, reach_A=1.6, co
         (qa, qc), g = _refined_against_images(loc, Ms, ts, P, units, [r_ab, r_c], removes,
                                               maxfev=400)
         dist = np.linalg.norm(r - qc, axis=1)
-        if (min(g) >= -VIEW_COST_MAX and np.linalg.norm(qa - qc) > 1.2
+        if (min(g) >= -VIEW_COST_MAX and np.linalg.norm(qa - qc) > DISTINCT_A
                 and dist.min() > MIN_SEPARATION_A):
             used.add(c)
             common = dict(gain_view1=float(g[0]), gain_view2=float(g[1]), accepted=True,
@@ -361,7 +362,7 @@ def judge_clusters(views, geom, th, r, models, taken, valid_views, edge_A, conte
                                            maxfev=400 * len(per[s]), restarts=len(per[s]) - 1)
             q = q.reshape(-1, 3)
             sep = np.linalg.norm(q[:, None] - q[None], axis=2)[np.triu_indices(len(q), 1)]
-            if (min(g) >= -VIEW_COST_MAX and (not len(sep) or sep.min() > 1.2)
+            if (min(g) >= -VIEW_COST_MAX and (not len(sep) or sep.min() > DISTINCT_A)
                     and np.linalg.norm(r[:, None] - q[None], axis=2).min() > MIN_SEPARATION_A
                     and (best is None or sum(g) > sum(best[2]))):
                 best = (s, q, g)

@@ -389,19 +389,23 @@ def iter_add_atoms(run: Run):
                           run.ident.edge_A, s.add_atoms_min_gain, exclude=run.excluded,
                           context=context)
     unmoved = _unmoved_atoms(run, props, context)
-    taken = {(p["view"], p["index"]) for p in unmoved} | {
-        (3 - p["view"], p["partner"]) for p in unmoved if p["partner"] >= 0}
-    acc = unmoved + [p for p in props if p["accepted"] and (p["view"], p["index"]) not in taken
-                     and (p["partner"] < 0 or (3 - p["view"], p["partner"]) not in taken)]
+    # each view's 2D atoms in the model, excluded, or taken by a row to add
     taken = [np.zeros(m.n_atoms, bool) for m in run.models[:2]]
     for k in (0, 1):
         taken[k][index[:, k][index[:, k] >= 0]] = True
         if run.excluded is not None:
             taken[k] |= np.asarray(run.excluded[k], bool)
-    for p in acc:
-        taken[p["view"] - 1][p["index"]] = True
-        if p["partner"] >= 0:
-            taken[2 - p["view"]][p["partner"]] = True
+
+    def take(rows):
+        for p in rows:
+            taken[p["view"] - 1][p["index"]] = True
+            if p["partner"] >= 0:
+                taken[2 - p["view"]][p["partner"]] = True
+
+    take(unmoved)       # the proposals give way to them
+    acc = unmoved + [p for p in props if p["accepted"] and not taken[p["view"] - 1][p["index"]]
+                     and (p["partner"] < 0 or not taken[2 - p["view"]][p["partner"]])]
+    take(acc[len(unmoved):])
     clusters = judge_clusters(run.ivs, run.geom, run.th, run.r, run.models, taken, run.views,
                               run.ident.edge_A, context=context)
     acc += clusters
