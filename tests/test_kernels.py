@@ -152,3 +152,39 @@ def test_local_position_sd_is_the_dense_inverse(table, atoms):
     ok = np.isfinite(sd[:, 0])
     assert ok.mean() > 0.9
     np.testing.assert_allclose(sd[ok], dense[ok], rtol=1e-8)
+
+
+def test_probe_sd_is_the_dense_inverse_of_the_whole_fisher_information():
+    """The probe's Cramér–Rao sd from the sparse, exact Schur complement of
+    the atoms equals the dense inverse of the whole Fisher matrix (atoms,
+    background and probe), built column by column from the matrix-free product."""
+    from napari_grain3d.core.fit2d.settings import FitSettings
+    from napari_grain3d.core.image_model import (GaussNewtonSystem, ImageModel,
+                                                 fisher_uncertainties, global_images)
+    from napari_grain3d.core.types import View
+
+    xy = graphene((9.0, 9.0), angle_deg=11.0).positions[:, :2] / P + 4.0
+    rng = np.random.default_rng(5)
+    pos = np.ascontiguousarray(xy + rng.normal(0, 0.2, xy.shape))
+    amp = 40.0 * (1.0 + 0.1 * rng.random(len(pos)))
+    shape = (72, 72)
+    t0 = footprint_table(ProbeParams(), P)
+    image = rng.poisson(render(shape, pos, amp, t0, 3.0)).astype(float)
+    prob = ImageModel(View(image, pixel_size=P), FitSettings(noise="poisson"))
+    pvec = prob.probe_vector(ProbeParams())
+    _, probe_sd, _ = fisher_uncertainties(prob, pos, amp, 3.0, pvec, True)
+
+    table = prob.table(pvec, derivatives=True)
+    model = prob.model(pos, amp, 3.0, table)
+    iv = prob.inv_var(model, pos, amp)
+    G = global_images(prob, pos, amp, table, np.ones(8, bool), True, None)
+    fisher = GaussNewtonSystem(prob, pos, amp, table, G, iv, np.zeros_like(model), True,
+                               floor_scale=1e-6, hessian_radius_A=None)
+    n = 3 * len(pos) + len(G)
+    F = fisher.matvec(np.eye(n), 0.0)
+    cov = np.linalg.inv(0.5 * (F + F.T))
+    dense = np.sqrt(np.diag(cov)[3 * len(pos):])
+    keys = ("background", "C10", "C12a", "C12b", "C21a", "C21b", "C23a", "C23b",
+            "source_sigma_A")
+    got = np.array([probe_sd[k] for k in keys])
+    np.testing.assert_allclose(got, dense, rtol=1e-6)

@@ -12,7 +12,9 @@ the image phase of the 3D reconstruction and :mod:`~napari_grain3d.core.compare`
   equations of atoms, background and probe, solved matrix-free by
   preconditioned conjugate gradients.
 - :func:`fisher_uncertainties`: the Cramér–Rao standard deviations of the
-  atoms from the Fisher information of the same system.
+  atoms from the Fisher information of the same system, and the probe's
+  through the exact Schur complement of the atoms (their sparse Fisher block
+  factorised once).
 
 Positions and the footprint table are in pixels inside; ``ImageModel.P`` is
 the pixel size in Å.
@@ -23,6 +25,8 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from . import kernels
@@ -599,7 +603,7 @@ def solve_pcg(matvec, M, b, maxiter, rtol):
     return X if np.ndim(b) == 2 else X[0]
 
 
-UNCERTAINTY_RTOL = 3e-3   # CG tolerance of the Schur solves (their error enters squared)
+UNCERTAINTY_RTOL = 3e-3   # CG tolerance of the Schur solves where the direct one fails
 COMMON_BORDER_A = 0.5     # the common offset is that of the atoms this far inside the field
 
 
@@ -633,19 +637,18 @@ def fisher_uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
     model = prob.model(pos, amp, bg, table)
     iv = prob.inv_var(model, pos, amp)
     N = len(pos)
-    S, R = table.oversample, table.radius
-    tree = cKDTree(pos)
-    nbrs = tree.query_ball_point(pos, r_local_A / prob.P)
-    ptr = np.zeros(N + 1, np.int64)
-    ptr[1:] = np.cumsum([len(n) for n in nbrs])
-    idx = np.fromiter((k for n in nbrs for k in sorted(n)), np.int64, count=ptr[-1])
+    # with the probe free, every pair of atoms whose footprints overlap (the
+    # exact atom block, for the Schur complement); else the local ones only
+    ptr, idx = _neighbour_lists(pos, r_local_A / prob.P, 2 * table.radius + 2 if with_probe else None)
     blocks = np.zeros((ptr[-1], 3, 3))
-    kernels.fisher_blocks(pos, amp, table.T, table.Tx, table.Ty, S, R, iv, ptr, idx, blocks)
-    sig = kernels.local_position_sd(ptr, idx, blocks)
+    kernels.fisher_blocks(pos, amp, table.T, table.Tx, table.Ty, table.oversample, table.radius,
+                          iv, ptr, idx, blocks)
+    lp, li, lb = _within(pos, ptr, idx, blocks, r_local_A / prob.P) if with_probe else (ptr, idx, blocks)
+    sig = kernels.local_position_sd(lp, li, lb)
     for i in np.nonzero(np.isnan(sig[:, 0]))[0]:
         # numerically not positive definite (an atom the data barely see):
         # the general inverse, as far as it goes
-        sig[i] = _local_sd_by_inverse(i, ptr, idx, blocks)
+        sig[i] = _local_sd_by_inverse(i, lp, li, lb)
     probe_sig, common = {}, None
     if with_probe:
         # Exact Schur complement of the atoms (coupled to each other through
@@ -654,9 +657,8 @@ def fisher_uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
         G = global_images(prob, pos, amp, table, np.ones(N_PROBE, bool), True, None)
         fisher = GaussNewtonSystem(prob, pos, amp, table, G, iv, np.zeros_like(model), True,
                            floor_scale=1e-6, hessian_radius_A=None)
-        M = fisher.atom_preconditioner()
         rhs = fisher.H_ga.reshape(N, len(G), 3).transpose(1, 0, 2).reshape(len(G), -1)
-        X = solve_pcg(fisher.atom_matvec, M, rhs, 60, UNCERTAINTY_RTOL)          # (ng, 3N)
+        X = _atom_block_solve(fisher, ptr, idx, blocks, rhs)                  # (ng, 3N)
         Sg = fisher.H_gg - rhs @ X.T
         try:
             cov = np.linalg.inv(0.5 * (Sg + Sg.T))
@@ -683,6 +685,48 @@ def fisher_uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
         except np.linalg.LinAlgError:
             probe_sig = {}
     return sig * prob.P, probe_sig, common
+
+
+def _neighbour_lists(pos, r_px, reach_px=None):
+    """Each atom's neighbours (itself included, sorted) as CSR ``(ptr, idx)``:
+    within ``r_px`` (Euclidean), or with ``reach_px`` every atom less than
+    that many pixels away along both axes (footprints that overlap)."""
+    tree = cKDTree(pos)
+    nbrs = (tree.query_ball_point(pos, r_px) if reach_px is None
+            else tree.query_ball_point(pos, reach_px, p=np.inf))
+    ptr = np.zeros(len(pos) + 1, np.int64)
+    ptr[1:] = np.cumsum([len(n) for n in nbrs])
+    idx = np.fromiter((k for n in nbrs for k in sorted(n)), np.int64, count=ptr[-1])
+    return ptr, idx
+
+
+def _within(pos, ptr, idx, blocks, r_px):
+    """The part of neighbour lists ``(ptr, idx, blocks)`` within ``r_px``."""
+    rows = np.repeat(np.arange(len(pos)), np.diff(ptr))
+    keep = np.linalg.norm(pos[rows] - pos[idx], axis=1) <= r_px
+    ptr_k = np.zeros_like(ptr)
+    ptr_k[1:] = np.cumsum(np.bincount(rows[keep], minlength=len(pos)))
+    return ptr_k, idx[keep], np.ascontiguousarray(blocks[keep])
+
+
+def _atom_block_solve(fisher, ptr, idx, blocks, rhs):
+    """``H_aa⁻¹ rhsᵀ`` for the Fisher system's atom block, assembled exactly
+    from the footprint-overlap blocks and factorised once (sparse LU: the
+    block is positive definite and sparse, and CG on it at ~10⁴ counts per
+    atom did not converge in 60 iterations); by CG where it is numerically
+    singular."""
+    n = 3 * fisher.N
+    K = (sp.bsr_matrix((blocks, idx, ptr), shape=(n, n)).tocsc()
+         + sp.diags(fisher.floor[:n])).tocsc()
+    try:
+        lu = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options=dict(SymmetricMode=True))
+        X = lu.solve(np.ascontiguousarray(rhs.T)).T
+        if np.all(np.isfinite(X)):
+            return X
+    except RuntimeError:           # exactly singular
+        pass
+    return solve_pcg(fisher.atom_matvec, fisher.atom_preconditioner(), rhs, 60, UNCERTAINTY_RTOL)
 
 
 def _local_sd_by_inverse(i, ptr, idx, blocks):

@@ -118,7 +118,7 @@ def local_delta(model, data, valid, pos, amp, T, S, R, poisson, apply):
     return delta
 
 
-@nb.njit(**_JIT)
+@nb.njit(parallel=True, **_JIT)
 def fisher_blocks(pos, amp, T, Tx, Ty, S, R, inv_var, nbr_ptr, nbr_idx, out):
     """Fisher information between each atom and its listed neighbours.
 
@@ -128,7 +128,7 @@ def fisher_blocks(pos, amp, T, Tx, Ty, S, R, inv_var, nbr_ptr, nbr_idx, out):
     ``nbr_ptr[i]:nbr_ptr[i+1]``.
     """
     H, W = inv_var.shape
-    for i in range(pos.shape[0]):
+    for i in nb.prange(pos.shape[0]):
         cxi, gxi, fxi = _phase(pos[i, 0], S)
         cyi, gyi, fyi = _phase(pos[i, 1], S)
         for p in range(nbr_ptr[i], nbr_ptr[i + 1]):
