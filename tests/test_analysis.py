@@ -225,3 +225,22 @@ def test_kink_uncertainty_needs_one_sigma_per_atom():
     st = grain_boundary(21.8, size=(30.0, 30.0))
     with pytest.raises(ValueError, match="one finite positive height uncertainty"):
         analyze_boundary(st.positions, sigma_z_A=np.ones(3))
+
+
+def test_without_a_boundary_the_report_says_what_was_looked_for_and_missing():
+    """Issue 23: no θ is never silent: the report names what was looked for
+    (two lattice orientations) and what was missing."""
+    rng = np.random.default_rng(4)
+    g = graphene((60.0, 60.0), angle_deg=5.0)
+    g.positions[:, :2] += rng.normal(0.0, 0.05, (len(g), 2))
+    why = analyze_boundary(g.positions).params["no_boundary_because"]
+    assert "two lattice orientations" in why and "connected patch" in why
+    # too few atoms in hexagons for any lattice
+    why = analyze_boundary(g.positions[:5]).params["no_boundary_because"]
+    assert "only" in why and "of 5 atoms" in why
+    # a boundary: θ, and no such entry
+    st = grain_boundary(misorientation_of(7, 1))
+    r = analyze_boundary(st.positions)
+    assert r.theta_deg is not None and "no_boundary_because" not in r.params
+    # the model's report carries it to report.json
+    assert "no_boundary_because" in json.dumps(analyze_boundary(g.positions).to_dict())

@@ -434,6 +434,8 @@ def _print_summary(rec):
           f"{fmt(r.kink_angle_deg, '°')}{plus_minus(r.kink_angle_sd_deg, '°')}, "
           f"Δz = {fmt(r.delta_z_A, ' Å')}{plus_minus(r.delta_z_sd_A, ' Å')}, "
           f"σz = {r.sigma_z_A:.2f}{plus_minus(r.sigma_z_sd_A)} Å; {rec.runtime_s:.1f} s")
+    if r.theta_deg is None:
+        print(f"no boundary: {r.params.get('no_boundary_because', 'no two grains found')}")
     sl, add = m.params.get("sample_slope"), m.params.get("added_atoms")
     if sl:
         print(f"mean slope of the sample: {sl['x_deg']:+.2f}° along x, {sl['y_deg']:+.2f}° along "

@@ -99,7 +99,8 @@ class AnalyzeWidget(Container):
                             "± sd": [r[2] for r in rows]}
         fit_table(self.table)
         self._plot_profiles(rep, m.positions)
-        self.status.value = ("no boundary found: θ and α are absent" if rep.theta_deg is None
+        why = rep.params.get("no_boundary_because", "")
+        self.status.value = (f"no boundary found: θ and α are absent. {why}" if rep.theta_deg is None
                              else f"θ = {rep.theta_deg:.2f}{plus_minus(rep.theta_sd_deg)}°, "
                              f"α = {rep.kink_angle_deg:.2f}{plus_minus(rep.kink_angle_sd_deg)}°")
 

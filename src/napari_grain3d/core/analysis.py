@@ -364,7 +364,8 @@ def _hexagonal_atoms(net):
 
 
 def _find_grains(pos, net, min_grain_atoms):
-    """The grains as atom index arrays, largest first (one or none without a boundary)."""
+    """The grains as atom index arrays, largest first (one or none without a
+    boundary), and why there is no boundary (None when two grains were found)."""
     n = len(pos)
     bonds = net.bonds
     xy = pos[:, :2]
@@ -382,23 +383,40 @@ def _find_grains(pos, net, min_grain_atoms):
     cand &= np.abs(local) > 1e-9
     psi = np.full(n, np.nan)
     psi[cand] = np.degrees(np.angle(local[cand])) / 6
-    grains = []
+    grains, why = [], (f"two lattice orientations were looked for among the atoms in "
+                       f"hexagons, but only {int(cand.sum())} of {n} atoms are")
     if cand.sum() >= 2:
-        lab = np.full(n, -1)
-        lab[cand] = _two_clusters(psi[cand])
-        for k in (0, 1):
-            g = _largest_component(lab == k, bonds, n)
-            if len(g) >= min_grain_atoms and len(g) >= _MIN_GRAIN_FRACTION * (lab == k).sum():
-                grains.append(g)
-        grains.sort(key=len, reverse=True)
-        if len(grains) == 2 and abs(_circ_diff(_circ_mean(psi[grains[0]]),
-                                               _circ_mean(psi[grains[1]]))) <= _MIN_DIFF_DEG:
-            grains = []
+        grains, why = _two_grains(psi, cand, bonds, n, min_grain_atoms)
     if len(grains) < 2:
         # no boundary: one grain, the largest connected patch of hexagons
         g = _largest_component(cand, bonds, n)
         grains = [g] if len(g) >= max(min_grain_atoms, 3) else []
-    return grains
+    return grains, why
+
+
+def _two_grains(psi, cand, bonds, n, min_grain_atoms):
+    """The two orientation clusters' grains (each its largest connected patch),
+    or fewer and the reason."""
+    lab = np.full(n, -1)
+    lab[cand] = _two_clusters(psi[cand])
+    grains, found = [], []
+    for k in (0, 1):
+        g = _largest_component(lab == k, bonds, n)
+        found.append((len(g), int((lab == k).sum()), _circ_mean(psi[lab == k])
+                      if (lab == k).any() else float("nan")))
+        if len(g) >= min_grain_atoms and len(g) >= _MIN_GRAIN_FRACTION * (lab == k).sum():
+            grains.append(g)
+    grains.sort(key=len, reverse=True)
+    if len(grains) == 2:
+        d = abs(_circ_diff(_circ_mean(psi[grains[0]]), _circ_mean(psi[grains[1]])))
+        if d <= _MIN_DIFF_DEG:
+            return [], (f"two patches of lattice, but their orientations differ by {d:.2f}° "
+                        f"(≤ {_MIN_DIFF_DEG:g}°: one grain)")
+        return grains, None
+    parts = "; ".join(f"{c} atoms at {o:.1f}°, its largest connected patch {g}" for g, c, o in found)
+    return grains, (f"two lattice orientations were looked for ({parts}); a grain needs a "
+                    f"connected patch of ≥ {min_grain_atoms} atoms holding at least "
+                    f"{_MIN_GRAIN_FRACTION:.0%} of its orientation's atoms")
 
 
 def _fit_line(pos, net, grains):
@@ -472,9 +490,11 @@ def analyze_boundary(positions, network=None, *, sigma_z_A=None, band_A=10.0, ex
               "network": dict(net.params)}
     sz = _height_sd(sigma_z_A, n)
     params["plane_weights"] = "1/sigma_z^2" if sz is not None else "equal"
-    grains = _find_grains(pos, net, int(min_grain_atoms))
+    grains, why = _find_grains(pos, net, int(min_grain_atoms))
     point, direction, line_atoms, dist, along, labels, grains = _line_and_grains(
         pos, net, grains, params)
+    if why is not None:
+        params["no_boundary_because"] = why
     far = np.ones(n, bool) if dist is None else np.abs(dist) > exclude_A
     fit_sets, planes, normals = _grain_planes(pos, grains, far, sz)
     orient = _orientations(pos, net, grains, fit_sets, normals)

@@ -157,7 +157,7 @@ def embed_model(positions, supercell_nm=PAPER_SUPERCELL_NM,
     R = np.array([e1, e2, n])                     # rows: the model's plane axes
     p = (pos - centre) @ R.T
     net = bond_network(p)
-    grains = _find_grains(p, net, 30)       # as analyze_boundary finds grains
+    grains = _find_grains(p, net, 30)[0]    # as analyze_boundary finds grains
     if not grains:
         raise ValueError("the model has no patch of hexagons to match the supercell's "
                          "lattice to; a pristine far field needs the model's lattice")

@@ -366,6 +366,8 @@ def report_dict(rec: Reconstruction) -> dict:
     g1, g2 = m.geometry1, m.geometry2
     return {
         "theta_deg": rep.theta_deg,
+        # what was looked for and missing when there is no θ (None with a boundary)
+        "no_boundary_because": rep.params.get("no_boundary_because"),
         "kink_angle_deg": rep.kink_angle_deg,
         "kink_angle_sd_deg": rep.kink_angle_sd_deg,
         "theta_sd_deg": rep.theta_sd_deg,
