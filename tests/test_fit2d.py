@@ -317,3 +317,26 @@ def test_even_aberration_branch_needs_decisive_evidence(small_gb_fit):
             half = 0.5 * abs(fitted[i] - other[k])
             assert m.aberration_uncertainty[k] == pytest.approx(np.hypot(within[k], half))
             assert m.aberration_uncertainty[k] >= half
+
+
+def test_the_dose_and_the_limit_it_gives_are_reported():
+    """Issue 23: fit.json says at which dose, and at which Cramér–Rao limit, a
+    view was measured; nine times the dose (signal and background) is an atom
+    peak nine times higher and a limit three times smaller (1/√dose)."""
+    from conftest import P_SMALL, PROBE
+    from napari_grain3d.core.simulate import synthetic_view
+    from napari_grain3d.core.structures import graphene
+
+    st = graphene((96 * P_SMALL + 6.0,) * 2, angle_deg=7.0)
+    st.positions[:, :2] -= 3.0
+    doses = []
+    for k in (1, 9):
+        sv = synthetic_view(st, shape=(96, 96), pixel_size=P_SMALL, probe=PROBE,
+                            peak_counts=20.0 * k, background=3.0 * k, seed=2)
+        doses.append(fit_atoms_2d(sv.view, seed=1).params["dose"])
+    lo, hi = doses
+    assert lo["noise_model"] == "poisson"
+    assert lo["atom_peak_over_background"] == pytest.approx(20.0, rel=0.05)
+    assert hi["atom_peak_over_background"] == pytest.approx(180.0, rel=0.05)
+    assert hi["counts_per_A2"] / lo["counts_per_A2"] == pytest.approx(9.0, rel=0.02)
+    assert lo["median_position_sd_A"] / hi["median_position_sd_A"] == pytest.approx(3.0, rel=0.1)

@@ -385,6 +385,7 @@ def report_dict(rec: Reconstruction) -> dict:
         "view2_scale": g2.scale,
         "view2_shift_A": list(g2.shift_A),
         "median_sigma_z_A": float(np.median(m.uncertainties[:, 2])),
+        "median_sigma_xy_A": float(np.median(m.uncertainties[:, :2])),
         "tilt_gauge": m.params.get("tilt_gauge"),
         "sample_slope": m.params.get("sample_slope"),
         "added_atoms": m.params.get("added_atoms"),
@@ -401,7 +402,8 @@ def report_dict(rec: Reconstruction) -> dict:
                    "n_masked_pixels": int((~v.valid).sum()), "n_atoms_2d": mm.n_atoms,
                    "n_atoms_in_model": int(np.sum(m.indices[:, k - 1] >= 0)),
                    "geometry": g.to_dict(), "residuals": m.residuals.view(k).to_dict(),
-                   "probe": p.to_dict(), "background": b, "scale": s}
+                   "probe": p.to_dict(), "background": b, "scale": s,
+                   "dose": mm.params.get("dose")}
                   for k, (v, mm, g, p, b, s) in enumerate(zip(
                       rec.views, rec.models, m.geometries, m.probes, m.backgrounds, m.scales),
                       1)],

@@ -258,6 +258,7 @@ def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
     params = s.to_dict()
     params.update(mode=mode, noise_model=prob.noise, pixel_size_A=prob.P,
                   image_shape=list(prob.data.shape), n_valid_pixels=prob.n_valid)
+    params["dose"] = dose_record(prob, pos, amp, bg, table, sig if len(pos) else None)
     if common is not None:
         # where the whole atom set sits is known less well than where its atoms
         # sit relative to each other (coma shifts every atom's image alike)
@@ -279,6 +280,52 @@ def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
         pixel_size=prob.P, image_shape=tuple(prob.data.shape),
         aberration_uncertainty=probe_sig, sigma=float(sigma), trace=trace, params=params,
         runtime_s=time.perf_counter() - t0)
+
+
+def dose_record(prob, pos, amp, bg, table, sigma_A=None) -> dict:
+    """The dose an image was taken at, and the limit the fit reached there.
+
+    Parameters
+    ----------
+    prob : ImageModel
+        The view.
+    pos : (N, 2) ndarray
+        The atoms' fitted positions (pixels).
+    amp : (N,) ndarray
+        The atoms' fitted intensities.
+    bg : float
+        The fitted background.
+    table : FootprintTable
+        The fitted probe's footprint.
+    sigma_A : (N, 2) ndarray, optional
+        The atoms' Cramér–Rao sd (Å).
+
+    Returns
+    -------
+    dict
+        ``noise_model``; for raw counts ``mean_counts_per_px`` and
+        ``counts_per_A2`` (the dose as detected), else ``noise_sd`` (the
+        residual's, image units); ``atom_peak_over_background`` (an atom's
+        footprint peak, median, image units), ``atom_peak_snr`` (that peak over
+        the noise sd at the background) and ``median_position_sd_A``: the
+        Cramér–Rao limit of a 2D position at this dose (it grows as 1/√dose).
+    """
+    d = prob.data[prob.valid]
+    peak = float(np.median(amp) * table.peak) if len(amp) else float("nan")
+    out = {"noise_model": prob.noise}
+    if prob.poisson:
+        out["mean_counts_per_px"] = float(d.mean())
+        out["counts_per_A2"] = float(d.mean() / prob.P**2)
+        noise_sd = float(np.sqrt(max(bg, 1e-12)))
+    else:
+        r = (prob.model(pos, amp, bg, table) - prob.data)[prob.valid]
+        noise_sd = float(np.sqrt(np.mean(r * r)))
+        out["noise_sd"] = noise_sd
+    out["atom_peak_over_background"] = peak
+    out["atom_peak_snr"] = peak / noise_sd if noise_sd > 0 else float("inf")
+    out["median_position_sd_A"] = (float(np.median(sigma_A)) if sigma_A is not None
+                                   and len(sigma_A) else None)
+    return out
 
 
 def fit_atoms_2d(view: View, settings: FitSettings | None = None, progress=None, **kwargs):
