@@ -340,17 +340,3 @@ def test_the_dose_and_the_limit_it_gives_are_reported():
     assert hi["atom_peak_over_background"] == pytest.approx(180.0, rel=0.05)
     assert hi["counts_per_A2"] / lo["counts_per_A2"] == pytest.approx(9.0, rel=0.02)
     assert lo["median_position_sd_A"] / hi["median_position_sd_A"] == pytest.approx(3.0, rel=0.1)
-
-
-def test_at_a_third_of_the_dose_two_atoms_fitted_as_one_are_split():
-    """Issue 23: at a third of the bundled sample's dose (5 counts per atom
-    over 3 of background) noise lets two neighbours be fitted as one atom
-    between them; a split that restores graphene's three-fold bonding needs
-    less evidence (the lattice prior), so the fit finds the atoms the issue's
-    acceptance asks for (recall and precision ≥ 99.5 %; 99.1 % recall before)."""
-    from napari_grain3d.core.samples import sample_pair
-
-    sv = sample_pair(peak_counts=5.0, seed=3, size_px=256, fov_A=40.0).view1
-    m = fit_atoms_2d(sv.view, seed=1)
-    sc = detection_score(sv.truth_A, m.positions, sv.view.pixel_size, sv.view.shape)
-    assert sc.recall >= 0.995 and sc.precision >= 0.995

@@ -7,11 +7,7 @@ closer than it (two atoms overlapping in projection, as at an out-of-plane
 bump) is kept where the image needs both: a split of one atom into two, or
 a neighbour added next to an atom, with the pair's positions polished over
 the pixels they touch, is accepted only if the loss drops by more than
-``pair_significance`` × the expected χ² change of 3 extra parameters --
-a third of that where the move completes graphene's three-fold bonding
-around it (a weak lattice prior: at low dose two neighbours fitted as one
-atom between them gain less than a pair needs without it; atoms with fewer
-than three bonds are tried as such a pair on less excess intensity).
+``pair_significance`` × the expected χ² change of 3 extra parameters.
 """
 
 from __future__ import annotations
@@ -44,15 +40,6 @@ SPLIT_EXCESS = 0.18
 EXCESS_SIGMAS = 4.0       # and that many standard deviations of its noise
 EXCESS_RADIUS_A = 1.0
 SPLIT_DIRECTIONS = 6     # directions tried per split (every 30°)
-# graphene's bonding as a weak prior (issue 23): a pair move after which more
-# atoms around it have three neighbours at a bond's length (in projection, at
-# any tilt and corrugation the method handles) and none closer needs only a
-# third of the evidence; at low dose two atoms fitted as one between them gain
-# ~28 deviance when split, under the 33 a pair needs without it
-BONDED_A = (1.1, 1.75)
-LATTICE_REACH_A = 3.0    # the atoms whose bonding is counted, around the move
-LATTICE_PRIOR = 3.0
-LATTICE_EDGE_A = 1.0     # ... away from the field's edge (beyond it neighbours go unfitted)
 
 
 class _Structure:
@@ -75,10 +62,9 @@ class _Structure:
         self.unit = 1.0 if prob.poisson else self.sigma / max(prob.n_valid, 1)
         self.pair_gain = 3.0 * prob.s.pair_significance * self.unit
 
-    def _in_field(self, xy, margin=0.0):
+    def _in_field(self, xy):
         H, W = self.prob.data.shape
-        return (-0.5 + margin <= xy[0] <= W - 0.5 - margin
-                and -0.5 + margin <= xy[1] <= H - 0.5 - margin)
+        return -0.5 <= xy[0] <= W - 0.5 and -0.5 <= xy[1] <= H - 0.5
 
     def _delta(self, pos, amp, apply):
         t, p = self.table, self.prob
@@ -225,29 +211,10 @@ class _Structure:
                 best[int(ii)] = min(dd, best.get(int(ii), np.inf))
         return sorted(best, key=best.get)[:N_POLISH]
 
-    def _significant(self, dL, p1, p2, completes=False):
-        """Does the image need both atoms of a pair (``close_pairs="evidence"``)?
-        ``completes``: the move completes the lattice's bonding (a third of the
-        evidence then, :data:`LATTICE_PRIOR`)."""
+    def _significant(self, dL, p1, p2):
+        """Does the image need both atoms of a pair (``close_pairs="evidence"``)?"""
         sep = math.hypot(p1[0] - p2[0], p1[1] - p2[1]) * self.prob.P
-        need = self.pair_gain / (LATTICE_PRIOR if completes else 1.0)
-        return dL < -need and sep >= MIN_PAIR_A
-
-    def _completes_lattice(self, removed, new_pos, tree):
-        """After replacing the atoms ``removed`` by ``new_pos`` (pixels), do more
-        atoms within :data:`LATTICE_REACH_A` of the move have exactly three
-        neighbours at a bond's length (:data:`BONDED_A`) and none closer?"""
-        P = self.prob.P
-        if not all(self._in_field(q, LATTICE_EDGE_A / P) for q in new_pos):
-            return False
-        centre = np.mean(np.asarray(new_pos, float), axis=0)
-        near = [i for i in tree.query_ball_point(centre, (LATTICE_REACH_A + 2.0) / P)
-                if i < len(self.pos)]
-        before = np.array([self.pos[i] for i in near], float).reshape(-1, 2)
-        kept = [i for i in near if i not in set(removed)]
-        after = np.r_[np.array([self.pos[i] for i in kept], float).reshape(-1, 2),
-                      np.asarray(new_pos, float).reshape(-1, 2)]
-        return _three_bonded(after * P, centre * P) > _three_bonded(before * P, centre * P)
+        return dL < -self.pair_gain and sep >= MIN_PAIR_A
 
     def _replace(self, removed, placed, new_pos, dL):
         """Commit :meth:`_polished`'s move: ``placed[i]`` takes the slot of
@@ -274,8 +241,7 @@ class _Structure:
         removed = [int(k)] + self._neighbours([xy, self.pos[k]], {int(k)}, tree)
         placed = [(self.pos[i], self.amp[i]) for i in removed] + [(xy, a_new)]
         dL, new_pos = self._polished(removed, placed)
-        if not self._significant(dL, new_pos[0], new_pos[-1],
-                                 dL < 0 and self._completes_lattice(removed, new_pos, tree)):
+        if not self._significant(dL, new_pos[0], new_pos[-1]):
             return False
         self._replace(removed, placed, new_pos, dL)
         self.accepted["pair"] = self.accepted.get("pair", 0) + 1
@@ -347,9 +313,7 @@ class _Structure:
             placed = ([(p1, a_new)] + [(self.pos[i], self.amp[i]) for i in removed[1:]]
                       + [(p2, a_new)])
             dL, new_pos = self._polished(removed, placed)
-            completes = dL < min(0.0, best[0][0]) and self._completes_lattice(removed, new_pos,
-                                                                             tree)
-            if self._significant(dL, new_pos[0], new_pos[-1], completes) and dL < best[0][0]:
+            if self._significant(dL, new_pos[0], new_pos[-1]) and dL < best[0][0]:
                 self._replace(removed, placed, new_pos, dL)
                 self.accepted["split"] = self.accepted.get("split", 0) + 1
                 self.changed_in_field += self._in_field(c)
@@ -395,42 +359,13 @@ def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
         excess, sd = st.residual_excess(a0)
         # clearly above the noise, too (at a low dose the excess of every atom
         # scatters past SPLIT_EXCESS, and a split there cannot be significant)
-        hidden = (excess > SPLIT_EXCESS) & (excess > EXCESS_SIGMAS * sd)
-        # where the lattice needs an atom (fewer than three bonds), on less
-        # evidence: what it takes is then judged with the lattice prior
-        hidden = np.nonzero(hidden | ((excess > SPLIT_EXCESS) & _under_bonded(st)))[0]
+        hidden = np.nonzero((excess > SPLIT_EXCESS) & (excess > EXCESS_SIGMAS * sd))[0]
         tree = st._tree()
         for j in sorted(hidden, reverse=True):
             if st.try_split(int(j), a0, half_seps, tree=tree, polish_always=True):
                 tree = st._tree()
         yield st
     return st
-
-
-def _under_bonded(st):
-    """(N,) bool: atoms in the field with fewer than three neighbours at a
-    bond's length (:data:`BONDED_A`)."""
-    pos, _ = st.arrays()
-    xy = pos * st.prob.P
-    n = np.zeros(len(pos), int)
-    for i, j in cKDTree(xy).query_pairs(BONDED_A[1]):
-        if np.linalg.norm(xy[i] - xy[j]) >= BONDED_A[0]:
-            n[i] += 1
-            n[j] += 1
-    inside = np.array([st._in_field(p, LATTICE_EDGE_A / st.prob.P) for p in pos],
-                      bool).reshape(-1)
-    return inside & (n < 3)
-
-
-def _three_bonded(xy_A, centre_A):
-    """How many atoms within :data:`LATTICE_REACH_A` of ``centre_A`` have exactly
-    three neighbours at a bond's length and none closer (positions in Å)."""
-    if len(xy_A) < 4:
-        return 0
-    d = np.linalg.norm(xy_A[:, None] - xy_A[None], axis=2)
-    np.fill_diagonal(d, np.inf)
-    ok = (np.sum((d >= BONDED_A[0]) & (d <= BONDED_A[1]), axis=1) == 3) & (d.min(axis=1) >= BONDED_A[0])
-    return int(np.sum(ok & (np.linalg.norm(xy_A - centre_A, axis=1) <= LATTICE_REACH_A)))
 
 
 def _split_bright(st, prob, table, a0, half_seps):
