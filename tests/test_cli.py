@@ -50,6 +50,10 @@ def test_fit2d_writes_atoms_and_fit_json(image_files, capsys):
     assert info["n_atoms"] == len(rows)
     assert info["parameters"]["seed"] == 4 and info["pixel_size_A"] == P_SMALL
     assert not list(out.glob(".*.tmp"))
+    # the dose it was taken at and the limit that gives, in fit.json and on the line
+    dose = info["parameters"]["dose"]
+    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("dose:")][0]
+    assert f"{dose['median_position_sd_A']:.3f} Å" in line and "SNR" in line
 
 
 def test_fit2d_tiff_and_mask(image_files):

@@ -186,7 +186,20 @@ def cmd_fit2d(args) -> int:
           f"({model.params['noise_model']}), pixel size {prep.view.pixel_size:.5f} Å "
           f"({p_used['from']}), {100 * rec['mask']['masked_fraction']:.1f} % "
           f"masked, {model.runtime_s:.1f} s -> {paths['atoms']}")
+    print(_dose_line(model.params.get("dose")))
     return 0
+
+
+def _dose_line(d):
+    """The dose and the limit it gives, one line (fit.json's ``params.dose``)."""
+    if not d:
+        return "dose: not measured (no atoms)"
+    counts = (f"{d['counts_per_A2']:.0f} counts/Å² detected, " if "counts_per_A2" in d
+              else f"noise sd {d['noise_sd']:.3g}, ")
+    sd = d.get("median_position_sd_A")
+    return (f"dose: {counts}an atom's peak {d['atom_peak_over_background']:.3g} over the "
+            f"background (SNR {d['atom_peak_snr']:.1f}); Cramér–Rao limit of a position "
+            f"{'n/a' if sd is None else f'{sd:.3f} Å'} (median)")
 
 
 def _reconstruct_settings(args, **geometry):
