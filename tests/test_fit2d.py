@@ -340,3 +340,6 @@ def test_the_dose_and_the_limit_it_gives_are_reported():
     assert hi["atom_peak_over_background"] == pytest.approx(180.0, rel=0.05)
     assert hi["counts_per_A2"] / lo["counts_per_A2"] == pytest.approx(9.0, rel=0.02)
     assert lo["median_position_sd_A"] / hi["median_position_sd_A"] == pytest.approx(3.0, rel=0.1)
+    # counting noise where an atom peaks: √(background + peak)
+    assert lo["atom_peak_snr"] == pytest.approx(20.0 / np.sqrt(23.0), rel=0.05)
+    assert hi["atom_peak_snr"] == pytest.approx(3.0 * lo["atom_peak_snr"], rel=0.05)

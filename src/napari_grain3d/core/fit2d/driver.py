@@ -307,7 +307,7 @@ def dose_record(prob, pos, amp, bg, table, sigma_A=None) -> dict:
         ``counts_per_A2`` (the dose as detected), else ``noise_sd`` (the
         residual's, image units); ``atom_peak_over_background`` (an atom's
         footprint peak, median, image units), ``atom_peak_snr`` (that peak over
-        the noise sd at the background) and ``median_position_sd_A``: the
+        the noise sd where it peaks) and ``median_position_sd_A``: the
         Cramér–Rao limit of a 2D position at this dose (it grows as 1/√dose).
     """
     d = prob.data[prob.valid]
@@ -316,7 +316,8 @@ def dose_record(prob, pos, amp, bg, table, sigma_A=None) -> dict:
     if prob.poisson:
         out["mean_counts_per_px"] = float(d.mean())
         out["counts_per_A2"] = float(d.mean() / prob.P**2)
-        noise_sd = float(np.sqrt(max(bg, 1e-12)))
+        # counting noise where the atom peaks (the background alone may be ~0)
+        noise_sd = float(np.sqrt(max(bg, 0.0) + max(peak, 0.0)))
     else:
         r = (prob.model(pos, amp, bg, table) - prob.data)[prob.valid]
         noise_sd = float(np.sqrt(np.mean(r * r)))
