@@ -639,7 +639,8 @@ def fisher_uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
     N = len(pos)
     # with the probe free, every pair of atoms whose footprints overlap (the
     # exact atom block, for the Schur complement); else the local ones only
-    ptr, idx = _neighbour_lists(pos, r_local_A / prob.P, 2 * table.radius + 2 if with_probe else None)
+    ptr, idx = (_neighbour_lists(pos, 2 * table.radius + 2, p=np.inf) if with_probe
+                else _neighbour_lists(pos, r_local_A / prob.P))
     blocks = np.zeros((ptr[-1], 3, 3))
     kernels.fisher_blocks(pos, amp, table.T, table.Tx, table.Ty, table.oversample, table.radius,
                           iv, ptr, idx, blocks)
@@ -687,13 +688,11 @@ def fisher_uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
     return sig * prob.P, probe_sig, common
 
 
-def _neighbour_lists(pos, r_px, reach_px=None):
-    """Each atom's neighbours (itself included, sorted) as CSR ``(ptr, idx)``:
-    within ``r_px`` (Euclidean), or with ``reach_px`` every atom less than
-    that many pixels away along both axes (footprints that overlap)."""
-    tree = cKDTree(pos)
-    nbrs = (tree.query_ball_point(pos, r_px) if reach_px is None
-            else tree.query_ball_point(pos, reach_px, p=np.inf))
+def _neighbour_lists(pos, r_px, p=2):
+    """Each atom's neighbours (itself included, sorted) within ``r_px`` as CSR
+    ``(ptr, idx)``; the distance is the Minkowski ``p``-norm (``np.inf``: along
+    both axes, i.e. footprints that overlap)."""
+    nbrs = cKDTree(pos).query_ball_point(pos, r_px, p=p)
     ptr = np.zeros(len(pos) + 1, np.int64)
     ptr[1:] = np.cumsum([len(n) for n in nbrs])
     idx = np.fromiter((k for n in nbrs for k in sorted(n)), np.int64, count=ptr[-1])

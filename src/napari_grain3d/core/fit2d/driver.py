@@ -258,7 +258,7 @@ def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
     params = s.to_dict()
     params.update(mode=mode, noise_model=prob.noise, pixel_size_A=prob.P,
                   image_shape=list(prob.data.shape), n_valid_pixels=prob.n_valid)
-    params["dose"] = dose_record(prob, pos, amp, bg, table, sig if len(pos) else None)
+    params["dose"] = dose_record(prob, amp, bg, table, sigma, sig if len(pos) else None)
     if common is not None:
         # where the whole atom set sits is known less well than where its atoms
         # sit relative to each other (coma shifts every atom's image alike)
@@ -282,21 +282,22 @@ def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
         runtime_s=time.perf_counter() - t0)
 
 
-def dose_record(prob, pos, amp, bg, table, sigma_A=None) -> dict:
+def dose_record(prob, amp, bg, table, loss, sigma_A=None) -> dict:
     """The dose an image was taken at, and the limit the fit reached there.
 
     Parameters
     ----------
     prob : ImageModel
         The view.
-    pos : (N, 2) ndarray
-        The atoms' fitted positions (pixels).
     amp : (N,) ndarray
         The atoms' fitted intensities.
     bg : float
         The fitted background.
     table : FootprintTable
         The fitted probe's footprint.
+    loss : float
+        The fit's loss (:meth:`ImageModel.loss`; for least squares the sum of
+        squared residuals over the valid pixels).
     sigma_A : (N, 2) ndarray, optional
         The atoms' Cramér–Rao sd (Å).
 
@@ -319,8 +320,7 @@ def dose_record(prob, pos, amp, bg, table, sigma_A=None) -> dict:
         # counting noise where the atom peaks (the background alone may be ~0)
         noise_sd = float(np.sqrt(max(bg, 0.0) + max(peak, 0.0)))
     else:
-        r = (prob.model(pos, amp, bg, table) - prob.data)[prob.valid]
-        noise_sd = float(np.sqrt(np.mean(r * r)))
+        noise_sd = float(np.sqrt(loss / max(prob.n_valid, 1)))
         out["noise_sd"] = noise_sd
     out["atom_peak_over_background"] = peak
     out["atom_peak_snr"] = peak / noise_sd if noise_sd > 0 else float("inf")
