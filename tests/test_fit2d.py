@@ -322,7 +322,10 @@ def test_even_aberration_branch_needs_decisive_evidence(small_gb_fit):
 def test_the_dose_and_the_limit_it_gives_are_reported():
     """Issue 23: fit.json says at which dose, and at which Cramér–Rao limit, a
     view was measured; nine times the dose (signal and background) is an atom
-    peak nine times higher and a limit three times smaller (1/√dose)."""
+    peak nine times higher and a limit three times smaller (1/√dose).  The
+    probe is given: with it free, a 96² field leaves coma undetermined (sd
+    ~300 Å), and the part of each position's sd it passes on scatters the
+    ratio by ±0.4 from one fit seed to the next (2.2-3.1 over three seeds)."""
     from conftest import P_SMALL, PROBE
     from napari_grain3d.core.simulate import synthetic_view
     from napari_grain3d.core.structures import graphene
@@ -333,7 +336,8 @@ def test_the_dose_and_the_limit_it_gives_are_reported():
     for k in (1, 9):
         sv = synthetic_view(st, shape=(96, 96), pixel_size=P_SMALL, probe=PROBE,
                             peak_counts=20.0 * k, background=3.0 * k, seed=2)
-        doses.append(fit_atoms_2d(sv.view, seed=1).params["dose"])
+        doses.append(fit_atoms_2d(sv.view, seed=1, probe=PROBE, fit_aberrations=False,
+                                  fit_source_size=False).params["dose"])
     lo, hi = doses
     assert lo["noise_model"] == "poisson"
     assert lo["atom_peak_over_background"] == pytest.approx(20.0, rel=0.05)

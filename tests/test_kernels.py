@@ -51,11 +51,12 @@ def test_jvp_is_the_derivative_of_the_render(table, atoms):
 
 
 @pytest.mark.parametrize("m", [1, 3])
-def test_vjp_is_the_adjoint_of_jvp(table, atoms, m):
+@pytest.mark.parametrize("nc", [2, 3])
+def test_vjp_is_the_adjoint_of_jvp(table, atoms, m, nc):
     pos, amp = atoms
     rng = np.random.default_rng(m)
     F, org = K.footprint_patches(pos, amp, table.T, table.Tx, table.Ty, table.oversample,
-                                 table.radius, table.radius - 3)
+                                 table.radius, table.radius - 3, nc)
     dpos, damp = rng.normal(size=(m, len(pos), 2)), rng.normal(size=(m, len(pos)))
     r = rng.normal(size=SHAPE + (m,))
     jv = K.jvp_patches(F, org, dpos, damp, SHAPE, 2)
@@ -64,6 +65,17 @@ def test_vjp_is_the_adjoint_of_jvp(table, atoms, m):
         lhs = np.sum(jv[:, :, v] * r[:, :, v])
         rhs = np.sum(jtr[v, :, :2] * dpos[v]) + np.sum(jtr[v, :, 2] * damp[v])
         assert lhs == pytest.approx(rhs, rel=1e-5)
+    if nc == 2:
+        # two channels are the positions' part of the three-channel products
+        F3, _ = K.footprint_patches(pos, amp, table.T, table.Tx, table.Ty, table.oversample,
+                                    table.radius, table.radius - 3, 3)
+        assert np.array_equal(F, F3[..., :2])
+        no_amp = np.zeros_like(damp)
+        np.testing.assert_allclose(jv, K.jvp_patches(F3, org, dpos, no_amp, SHAPE, 2),
+                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(jtr[:, :, :2], K.vjp_patches(r, F3, org)[:, :, :2],
+                                   rtol=1e-12)
+        assert not jtr[:, :, 2].any()
 
 
 def test_patch_gram_is_each_atoms_own_curvature(table, atoms):

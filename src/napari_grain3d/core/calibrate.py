@@ -167,6 +167,13 @@ class _Fourier:
         er = np.exp(-2j * np.pi * k[1] * self.r)
         return float(abs(er @ (self.img @ ec)) ** 2)
 
+    def power_grid(self, kx, ky):
+        """|F|² on the grid ``kx`` × ``ky`` (len(ky), len(kx)): one pass over
+        the image for all columns' frequencies together."""
+        ec = np.exp(-2j * np.pi * np.outer(self.c, kx))
+        er = np.exp(-2j * np.pi * np.outer(ky, self.r))
+        return np.abs(er @ (self.img @ ec)) ** 2
+
     def refine(self, k0, step, rounds=4):
         """Peak of |F|² near ``k0``: a quadratic through 3×3 samples of log |F|²,
         recentred and narrowed each round (to ~1/100 of a bin)."""
@@ -175,8 +182,7 @@ class _Fourier:
         d = np.array([-1.0, 0.0, 1.0])
         A = np.array([[1, x, y, x * x, x * y, y * y] for y in d for x in d])
         for _ in range(rounds):
-            z = np.log([max(self.power(k + h * np.array([x, y])), 1e-300)
-                        for y in d for x in d])
+            z = np.log(np.maximum(self.power_grid(k[0] + h * d, k[1] + h * d), 1e-300)).ravel()
             c = np.linalg.lstsq(A, z, rcond=None)[0]
             H = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
             if np.all(np.linalg.eigvalsh(H) < 0):

@@ -115,6 +115,27 @@ class ImageModel:
         self.C30 = settings.probe.aberrations.C30
         self._cache = None
 
+    def in_field(self, pos, border_A=None):
+        """Which atoms lie in the field, ``border_A`` (default
+        ``COMMON_BORDER_A``) or more inside its edge: the atoms that are
+        scored, not those fitted beyond the edge from their footprint's tail.
+
+        Parameters
+        ----------
+        pos : (N, 2) ndarray
+            Atom positions ``(col, row)`` in pixels.
+        border_A : float, optional
+            How far inside (Å).
+
+        Returns
+        -------
+        (N,) bool ndarray
+        """
+        b = (COMMON_BORDER_A if border_A is None else border_A) / self.P
+        H, W = self.data.shape
+        return ((pos[:, 0] >= -0.5 + b) & (pos[:, 0] <= W - 0.5 - b)
+                & (pos[:, 1] >= -0.5 + b) & (pos[:, 1] <= H - 0.5 - b))
+
     # probe parameter vector ↔ ProbeParams
     def probe_vector(self, probe: ProbeParams) -> np.ndarray:
         """The probe's fitted parameters as a vector.
@@ -356,16 +377,25 @@ class GaussNewtonSystem:
         grad_a = np.zeros((N, 3))
         H_aa = np.zeros((N, 3, 3))
         H_ga = np.zeros((N, ng, 3))
-        self._full = None
+        self._full = self._patches = None
+        self._H_ga_h = np.zeros((N, ng, self.k))
         if N:
             # every atom's footprint and derivatives, sampled once for this system
             self._full = kernels.footprint_patches(pos, amp, table.T, table.Tx, table.Ty,
-                                                    table.oversample, table.radius, table.radius)
+                                                    table.oversample, table.radius, table.radius,
+                                                    self.k)
             grad_a = kernels.vjp_patches(np.ascontiguousarray(g[:, :, None]), *self._full)[0]
             H_aa = kernels.patch_gram(w, *self._full)
             if ng:
                 GW = np.ascontiguousarray(np.moveaxis(G * w, 0, -1))
                 H_ga = kernels.vjp_patches(GW, *self._full).transpose(1, 0, 2)
+                # the same coupling over the patches the products use, so that
+                # the products (the Gram matrix of one Jacobian, positive
+                # definite) take the globals' blocks from it and H_gg instead
+                # of from two products over the whole image each
+                H_ga_h = (H_ga if hessian_radius_A is None else
+                          kernels.vjp_patches(GW, *self.patches()).transpose(1, 0, 2))
+                self._H_ga_h = np.ascontiguousarray(H_ga_h[:, :, :self.k])
         self.Gf = G.reshape(ng, -1)
         self.grad = np.concatenate([grad_a[:, :self.k].ravel(), self.Gf @ g.ravel()])
         self.H_aa = H_aa[:, :self.k, :self.k]
@@ -390,16 +420,15 @@ class GaussNewtonSystem:
         fl_g = 1e-9 * np.maximum(np.diag(self.H_gg), 1e-300)
         self.floor = np.concatenate([fl.ravel(), fl_g])
         self.diag = np.maximum(self.diag, self.floor)
-        self._patches = None
 
     def patches(self):
         """Each atom's footprint and derivatives sampled once for this system.
 
         Returns
         -------
-        F : (N, 2Rh+2, 2Rh+2, 3) ndarray
-            Per atom ``(−amp ∂T/∂col, −amp ∂T/∂row, T)`` over the pixels
-            within ``hessian_radius_A``.
+        F : (N, 2Rh+2, 2Rh+2, k) ndarray
+            Per atom ``(−amp ∂T/∂col, −amp ∂T/∂row[, T])`` over the pixels
+            within ``hessian_radius_A`` (``T`` only with per-atom intensities).
         org : (N, 2) int ndarray
             Each patch's top-left pixel ``(row, col)``.
         """
@@ -431,20 +460,23 @@ class GaussNewtonSystem:
         V = np.atleast_2d(v)
         m = len(V)
         N, k = self.N, self.k
-        va = V[:, :N * k].reshape(m, N, k)
-        dpos = np.ascontiguousarray(va[:, :, :2])
-        damp = np.ascontiguousarray(va[:, :, 2]) if k == 3 else np.zeros((m, N))
-        shape = self.prob.data.shape
-        img = (V[:, N * k:] @ self.Gf).T.reshape(shape + (m,))
+        va = V[:, :N * k]
+        vg = V[:, N * k:]
+        # only the atom–atom block needs images; the blocks with the globals
+        # are the assembled H_ga and H_gg (no product over the whole image)
+        oa = np.zeros((m, N * k))
         if N:
             F, org = self.patches()
-            img += kernels.jvp_patches(F, org, dpos, damp, shape, kernels.N_CHUNKS)
-        r = np.ascontiguousarray(img * self.w[:, :, None])
-        oa = (kernels.vjp_patches(r, *self.patches())[:, :, :k] if N
-              else np.zeros((m, 0, k)))
-        r = r.reshape(-1, m).T
-        out = (np.concatenate([oa.reshape(m, -1), r.reshape(m, -1) @ self.Gf.T], axis=1)
-               + (lam * self.diag + self.floor) * V)
+            v3 = va.reshape(m, N, k)
+            dpos = np.ascontiguousarray(v3[:, :, :2])
+            damp = np.ascontiguousarray(v3[:, :, 2]) if k == 3 else np.zeros((m, N))
+            img = kernels.jvp_patches(F, org, dpos, damp, self.prob.data.shape, kernels.N_CHUNKS)
+            img *= self.w[:, :, None]
+            oa = kernels.vjp_patches(img, F, org)[:, :, :k].reshape(m, -1)
+        H_ga = self._H_ga_h
+        oa = oa + np.einsum("ngi,mg->mni", H_ga, vg).reshape(m, -1)
+        og = np.einsum("ngi,mni->mg", H_ga, va.reshape(m, N, k)) + vg @ self.H_gg
+        out = np.concatenate([oa, og], axis=1) + (lam * self.diag + self.floor) * V
         return out if np.ndim(v) == 2 else out[0]
 
     def preconditioner(self, lam):
@@ -677,10 +709,7 @@ def fisher_uncertainties(prob, pos, amp, bg, pvec, with_probe, r_local_A=3.0):
             # follow the odd aberrations several times less, and averaging them
             # in (a third of a 200² field's atoms) shrank the reported offset
             # sd by a quarter
-            Hh, Ww = prob.data.shape
-            b = COMMON_BORDER_A / prob.P
-            inside = ((pos[:, 0] >= -0.5 + b) & (pos[:, 0] <= Ww - 0.5 - b)
-                      & (pos[:, 1] >= -0.5 + b) & (pos[:, 1] <= Hh - 0.5 - b))
+            inside = prob.in_field(pos)
             Xm = Xa[inside].mean(axis=0) if inside.any() else Xa.mean(axis=0)
             common = Xm @ cov @ Xm.T * prob.P**2
         except np.linalg.LinAlgError:

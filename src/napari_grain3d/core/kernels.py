@@ -228,13 +228,15 @@ def gauss_newton_terms(g, w, pos, amp, T, Tx, Ty, S, R, G, grad_a, H_aa, H_ga):
 
 
 @nb.njit(parallel=True, **_JIT)
-def footprint_patches(pos, amp, T, Tx, Ty, S, R, Rh):
+def footprint_patches(pos, amp, T, Tx, Ty, S, R, Rh, nc=3):
     """Per-atom patches ``(−amp ∂T/∂col, −amp ∂T/∂row, T)`` over the
     ``(2Rh+2)²`` pixels nearest each atom (``Rh ≤ R``), float32, shape
-    (N, 2Rh+2, 2Rh+2, 3), and each patch's top-left pixel (row, col)."""
+    (N, 2Rh+2, 2Rh+2, nc), and each patch's top-left pixel (row, col).
+    ``nc = 2`` leaves out ``T`` (the intensity's column): with one shared
+    scale no product needs it, and every product reads a third less."""
     N = pos.shape[0]
     nf = 2 * Rh + 2
-    F = np.empty((N, nf, nf, 3), np.float32)
+    F = np.empty((N, nf, nf, nc), np.float32)
     org = np.empty((N, 2), np.int64)
     for j in nb.prange(N):
         cx0, gix, fx = _phase(pos[j, 0], S)
@@ -247,7 +249,8 @@ def footprint_patches(pos, amp, T, Tx, Ty, S, R, Rh):
                 qx = (b - Rh + R + 1) * S - gix - 1
                 F[j, a, b, 0] = -amp[j] * _sample(Tx, qy, qx, fy, fx)
                 F[j, a, b, 1] = -amp[j] * _sample(Ty, qy, qx, fy, fx)
-                F[j, a, b, 2] = _sample(T, qy, qx, fy, fx)
+                if nc == 3:
+                    F[j, a, b, 2] = _sample(T, qy, qx, fy, fx)
     return F, org
 
 
@@ -260,6 +263,12 @@ def _jvp_patch_chunk(img, F, org, dpos, damp, v, j0, j1):
         r0, c0 = org[j, 0], org[j, 1]
         b0 = max(0, -c0)
         b1 = min(nf, W - c0)
+        if F.shape[3] == 2:
+            for a in range(max(0, -r0), min(nf, H - r0)):
+                row = r0 + a
+                for b in range(b0, b1):
+                    img[row, c0 + b] += cx * F[j, a, b, 0] + cy * F[j, a, b, 1]
+            continue
         for a in range(max(0, -r0), min(nf, H - r0)):
             row = r0 + a
             for b in range(b0, b1):
@@ -280,7 +289,8 @@ def _jvp_patch_chunk_m(img, F, org, dpos, damp, j0, j1):
         for a in range(max(0, -r0), min(nf, H - r0)):
             row = r0 + a
             for b in range(max(0, -c0), min(nf, W - c0)):
-                f0, f1, f2 = F[j, a, b, 0], F[j, a, b, 1], F[j, a, b, 2]
+                f0, f1 = F[j, a, b, 0], F[j, a, b, 1]
+                f2 = F[j, a, b, 2] if F.shape[3] == 3 else 0.0
                 for v in range(m):
                     img[row, c0 + b, v] += c[v, 0] * f0 + c[v, 1] * f1 + c[v, 2] * f2
 
@@ -315,10 +325,12 @@ def jvp_patches(F, org, dpos, damp, shape, n_chunks):
 @nb.njit(parallel=True, **_JIT)
 def vjp_patches(r, F, org):
     """``Jᵀ · r`` for ``m`` images ``r`` (H, W, m) at once: (m, N, 3) with
-    per-atom ``(∂/∂col, ∂/∂row, ∂/∂amp)``, over :func:`footprint_patches`."""
+    per-atom ``(∂/∂col, ∂/∂row, ∂/∂amp)``, over :func:`footprint_patches`
+    (``∂/∂amp`` zero for two-channel patches)."""
     H, W, m = r.shape
     N = F.shape[0]
     nf = F.shape[1]
+    three = F.shape[3] == 3
     out = np.zeros((m, N, 3))
     if m == 1:      # every CG product: scalar sums, no per-atom allocation
         rv = np.ascontiguousarray(r[:, :, 0])
@@ -329,13 +341,21 @@ def vjp_patches(r, F, org):
             s0 = 0.0
             s1 = 0.0
             s2 = 0.0
-            for a in range(max(0, -r0), min(nf, H - r0)):
-                row = r0 + a
-                for b in range(b0, b1):
-                    x = rv[row, c0 + b]
-                    s0 += x * F[j, a, b, 0]
-                    s1 += x * F[j, a, b, 1]
-                    s2 += x * F[j, a, b, 2]
+            if three:
+                for a in range(max(0, -r0), min(nf, H - r0)):
+                    row = r0 + a
+                    for b in range(b0, b1):
+                        x = rv[row, c0 + b]
+                        s0 += x * F[j, a, b, 0]
+                        s1 += x * F[j, a, b, 1]
+                        s2 += x * F[j, a, b, 2]
+            else:
+                for a in range(max(0, -r0), min(nf, H - r0)):
+                    row = r0 + a
+                    for b in range(b0, b1):
+                        x = rv[row, c0 + b]
+                        s0 += x * F[j, a, b, 0]
+                        s1 += x * F[j, a, b, 1]
             out[0, j, 0] = s0
             out[0, j, 1] = s1
             out[0, j, 2] = s2
@@ -346,7 +366,8 @@ def vjp_patches(r, F, org):
         for a in range(max(0, -r0), min(nf, H - r0)):
             row = r0 + a
             for b in range(max(0, -c0), min(nf, W - c0)):
-                f0, f1, f2 = F[j, a, b, 0], F[j, a, b, 1], F[j, a, b, 2]
+                f0, f1 = F[j, a, b, 0], F[j, a, b, 1]
+                f2 = F[j, a, b, 2] if three else 0.0
                 for v in range(m):
                     x = r[row, c0 + b, v]
                     acc[v, 0] += x * f0
@@ -545,7 +566,8 @@ def polish_positions(model, data, valid, rpos, ramp, ppos, pamp, T, Tx, Ty, S, R
 @nb.njit(parallel=True, **_JIT)
 def patch_gram(w, F, org):
     """Per-atom ``Σ_px w · f fᵀ`` (N, 3, 3) over :func:`footprint_patches`:
-    each atom's own Gauss–Newton block (``w`` the per-pixel weight)."""
+    each atom's own Gauss–Newton block (``w`` the per-pixel weight; zero in
+    the intensity's row and column for two-channel patches)."""
     H, W = w.shape
     N = F.shape[0]
     nf = F.shape[1]
@@ -559,7 +581,8 @@ def patch_gram(w, F, org):
                 wv = w[row, c0 + b]
                 if wv == 0.0:
                     continue
-                f0, f1, f2 = F[j, a, b, 0], F[j, a, b, 1], F[j, a, b, 2]
+                f0, f1 = F[j, a, b, 0], F[j, a, b, 1]
+                f2 = F[j, a, b, 2] if F.shape[3] == 3 else 0.0
                 acc[0, 0] += wv * f0 * f0
                 acc[0, 1] += wv * f0 * f1
                 acc[0, 2] += wv * f0 * f2

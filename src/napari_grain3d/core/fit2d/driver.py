@@ -258,7 +258,8 @@ def _finish(prob, s, pos, amp, bg, pvec, with_probe, trace, t0, mode):
     params = s.to_dict()
     params.update(mode=mode, noise_model=prob.noise, pixel_size_A=prob.P,
                   image_shape=list(prob.data.shape), n_valid_pixels=prob.n_valid)
-    params["dose"] = dose_record(prob, amp, bg, table, sigma, sig if len(pos) else None)
+    params["dose"] = dose_record(prob, amp, bg, table, sigma,
+                                 sig[prob.in_field(pos)] if len(pos) else None)
     if common is not None:
         # where the whole atom set sits is known less well than where its atoms
         # sit relative to each other (coma shifts every atom's image alike)
@@ -298,8 +299,10 @@ def dose_record(prob, amp, bg, table, loss, sigma_A=None) -> dict:
     loss : float
         The fit's loss (:meth:`ImageModel.loss`; for least squares the sum of
         squared residuals over the valid pixels).
-    sigma_A : (N, 2) ndarray, optional
-        The atoms' Cramér–Rao sd (Å).
+    sigma_A : (M, 2) ndarray, optional
+        The Cramér–Rao sd (Å) of the atoms in the field (those fitted beyond
+        its edge, seen by a tail, are many on a small field and would set
+        the median).
 
     Returns
     -------
