@@ -258,21 +258,19 @@ def footprint_patches(pos, amp, T, Tx, Ty, S, R, Rh, nc=3):
 def _jvp_patch_chunk(img, F, org, dpos, damp, v, j0, j1):
     H, W = img.shape
     nf = F.shape[1]
+    three = F.shape[3] == 3
     for j in range(j0, j1):
         cx, cy, ca = dpos[v, j, 0], dpos[v, j, 1], damp[v, j]
         r0, c0 = org[j, 0], org[j, 1]
         b0 = max(0, -c0)
         b1 = min(nf, W - c0)
-        if F.shape[3] == 2:
-            for a in range(max(0, -r0), min(nf, H - r0)):
-                row = r0 + a
-                for b in range(b0, b1):
-                    img[row, c0 + b] += cx * F[j, a, b, 0] + cy * F[j, a, b, 1]
-            continue
         for a in range(max(0, -r0), min(nf, H - r0)):
             row = r0 + a
             for b in range(b0, b1):
-                img[row, c0 + b] += cx * F[j, a, b, 0] + cy * F[j, a, b, 1] + ca * F[j, a, b, 2]
+                d = cx * F[j, a, b, 0] + cy * F[j, a, b, 1]
+                if three:
+                    d += ca * F[j, a, b, 2]
+                img[row, c0 + b] += d
 
 
 @nb.njit(**_JIT)
@@ -341,21 +339,14 @@ def vjp_patches(r, F, org):
             s0 = 0.0
             s1 = 0.0
             s2 = 0.0
-            if three:
-                for a in range(max(0, -r0), min(nf, H - r0)):
-                    row = r0 + a
-                    for b in range(b0, b1):
-                        x = rv[row, c0 + b]
-                        s0 += x * F[j, a, b, 0]
-                        s1 += x * F[j, a, b, 1]
+            for a in range(max(0, -r0), min(nf, H - r0)):
+                row = r0 + a
+                for b in range(b0, b1):
+                    x = rv[row, c0 + b]
+                    s0 += x * F[j, a, b, 0]
+                    s1 += x * F[j, a, b, 1]
+                    if three:
                         s2 += x * F[j, a, b, 2]
-            else:
-                for a in range(max(0, -r0), min(nf, H - r0)):
-                    row = r0 + a
-                    for b in range(b0, b1):
-                        x = rv[row, c0 + b]
-                        s0 += x * F[j, a, b, 0]
-                        s1 += x * F[j, a, b, 1]
             out[0, j, 0] = s0
             out[0, j, 1] = s1
             out[0, j, 2] = s2
