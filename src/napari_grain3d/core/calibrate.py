@@ -163,9 +163,7 @@ class _Fourier:
         self.c = np.arange(img.shape[1])
 
     def power(self, k):
-        ec = np.exp(-2j * np.pi * k[0] * self.c)
-        er = np.exp(-2j * np.pi * k[1] * self.r)
-        return float(abs(er @ (self.img @ ec)) ** 2)
+        return float(self.power_grid([k[0]], [k[1]])[0, 0])
 
     def power_grid(self, kx, ky):
         """|F|² on the grid ``kx`` × ``ky`` (len(ky), len(kx)): one pass over

@@ -8,6 +8,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
+from .geometry import in_field
+
 __all__ = ["match_points", "MatchScore", "DetectionScore", "detection_score", "rigid_align",
            "deviation_3d", "truth_for_model", "noise_limit_3d"]
 
@@ -152,15 +154,6 @@ class DetectionScore:
                 "mean_error_A": self.mean_error_A,
                 "rms_error_per_coord_A": self.rms_error_per_coord_A,
                 "n_truth_in_field": self.n_truth, "n_found_in_field": self.n_found}
-
-
-def in_field(points_A, pixel_size, shape, border_A=0.0):
-    """Which points lie inside the image (pixel centres at integer indices)."""
-    px = np.asarray(points_A, float).reshape(-1, 2) / pixel_size
-    b = border_A / pixel_size
-    H, W = shape
-    return ((px[:, 0] >= -0.5 + b) & (px[:, 0] <= W - 0.5 - b)
-            & (px[:, 1] >= -0.5 + b) & (px[:, 1] <= H - 0.5 - b))
 
 
 def detection_score(truth_A, found_A, pixel_size, shape, tolerance_A=0.5,

@@ -14,7 +14,33 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["rotation_about_axis", "in_plane", "view_matrix", "project",
-           "flat_compression", "mean_slope"]
+           "flat_compression", "mean_slope", "in_field"]
+
+
+def in_field(points_A, pixel_size, shape, border_A=0.0):
+    """Which points lie inside the image, ``border_A`` or more inside its edge
+    (pixel centres at integer indices, a pixel reaching ±0.5 around its centre).
+
+    Parameters
+    ----------
+    points_A : (N, 2) array_like
+        ``(x, y)`` in Å (``x = col·P``, ``y = row·P``).
+    pixel_size : float
+        Å per pixel.
+    shape : tuple of int
+        ``(rows, cols)`` of the image.
+    border_A : float, optional
+        How far inside the edge (Å).
+
+    Returns
+    -------
+    (N,) bool ndarray
+    """
+    px = np.asarray(points_A, float).reshape(-1, 2) / pixel_size
+    b = border_A / pixel_size
+    H, W = shape
+    return ((px[:, 0] >= -0.5 + b) & (px[:, 0] <= W - 0.5 - b)
+            & (px[:, 1] >= -0.5 + b) & (px[:, 1] <= H - 0.5 - b))
 
 
 def rotation_about_axis(tilt_deg: float, axis_deg: float) -> np.ndarray:

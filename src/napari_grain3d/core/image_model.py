@@ -30,6 +30,7 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from . import kernels
+from .geometry import in_field
 from .prepare import estimate_noise_model, high_pass
 from .probe import PROBE_PARAM_KEYS, FootprintTable, footprint_table
 from .simulate import render
@@ -131,10 +132,8 @@ class ImageModel:
         -------
         (N,) bool ndarray
         """
-        b = (COMMON_BORDER_A if border_A is None else border_A) / self.P
-        H, W = self.data.shape
-        return ((pos[:, 0] >= -0.5 + b) & (pos[:, 0] <= W - 0.5 - b)
-                & (pos[:, 1] >= -0.5 + b) & (pos[:, 1] <= H - 0.5 - b))
+        return in_field(pos * self.P, self.P, self.data.shape,
+                        COMMON_BORDER_A if border_A is None else border_A)
 
     # probe parameter vector ↔ ProbeParams
     def probe_vector(self, probe: ProbeParams) -> np.ndarray:

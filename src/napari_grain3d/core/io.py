@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .geometry import in_field
 from .types import Model2D
 
 __all__ = ["read_image", "read_image_calibrated", "read_calibration", "Calibration",
@@ -661,17 +662,14 @@ def jsonable(obj):
 def atoms_csv_text(model: Model2D, model_index=None) -> str:
     """CSV of a 2D model; with ``model_index`` ((N,) int, −1 = not in the 3D
     model) a column linking each atom to its row in ``model.extxyz``."""
-    H, W = model.image_shape
-    px = model.positions_px
-    in_field = ((px[:, 0] >= -0.5) & (px[:, 0] <= W - 0.5)
-                & (px[:, 1] >= -0.5) & (px[:, 1] <= H - 0.5))
+    inside = in_field(model.positions, model.pixel_size, model.image_shape)
     buf = _io.StringIO()
     w = csv.writer(buf)
     head = ["x_A", "y_A", "intensity", "sigma_x_A", "sigma_y_A", "Z", "in_field"]
     w.writerow(head + ([] if model_index is None else ["model_index"]))
     extra = np.full(model.n_atoms, -1) if model_index is None else np.asarray(model_index)
     for (x, y), a, (sx, sy), z, f, k in zip(model.positions, model.intensities,
-                                            model.uncertainties, model.Z, in_field, extra):
+                                            model.uncertainties, model.Z, inside, extra):
         row = [f"{x:.5f}", f"{y:.5f}", f"{a:.4f}", f"{sx:.5f}", f"{sy:.5f}", int(z), int(f)]
         w.writerow(row + ([] if model_index is None else [int(k)]))
     return buf.getvalue()
