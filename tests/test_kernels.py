@@ -147,6 +147,45 @@ def test_polish_puts_misplaced_atoms_back_where_the_image_has_them(table):
     assert np.all(np.hypot(*(q2 - far).T) <= 2.0 + 1e-9)
 
 
+@pytest.mark.parametrize("k", [2, 3])
+def test_newton_sweeps_bring_edge_atoms_back_and_keep_the_model_true(table, k):
+    """Atoms across the field's edge, seen by part of their footprint and
+    misplaced by 1-2 px (and, k = 3, 30 % too bright): Gauss–Seidel sweeps
+    put them back, the model they update is the render of where they end,
+    the gain they report is the loss's change, and no sweep loses."""
+    rng = np.random.default_rng(5)
+    truth = np.array([[2.0, 20.0], [-4.5, 24.0], [3.0, 40.0], [-3.0, 44.0], [30.0, 30.0]])
+    a = 400.0 / table.peak
+    amp_true = np.full(len(truth), a)
+    data = rng.poisson(render(SHAPE, truth, amp_true, table, 3.0)).astype(float)
+    valid = np.ones(SHAPE, bool)
+    pos = truth + rng.uniform(-1.5, 1.5, truth.shape)
+    amp = amp_true * (1.3 if k == 3 else 1.0)
+    model = render(SHAPE, pos, amp, table, 3.0)
+
+    def loss(m):
+        return float(np.sum(2 * (np.where(data > 0, data * np.log(data / m), 0) - (data - m))))
+
+    idx = np.arange(4)                        # the four at the edge; the inner one stays
+    floor = np.full((4, k), 1e-6)
+    L0, before = loss(model), pos.copy()
+    gains = []
+    for _ in range(10):
+        gains.append(K.newton_sweep(model, data, valid, pos, amp, idx, table.T, table.Tx,
+                                    table.Ty, table.oversample, table.radius, True, floor, 1.0))
+    assert min(gains) >= 0.0
+    np.testing.assert_allclose(model, render(SHAPE, pos, amp, table, 3.0), rtol=1e-9, atol=1e-9)
+    assert L0 - loss(model) == pytest.approx(sum(gains), rel=1e-6)
+    assert np.array_equal(pos[4], before[4])
+    err = np.hypot(*(pos[:4] - truth[:4]).T)
+    assert err[[0, 2]].max() < 0.1            # px; inside the field, ~0.01 Å at this dose
+    assert err[[1, 3]].max() < 0.5            # 0.7 Å outside, seen by their tails
+    if k == 3:
+        assert np.abs(amp[[0, 2]] / a - 1).max() < 0.05
+    else:
+        assert np.array_equal(amp, amp_true)
+
+
 def test_local_position_sd_is_the_dense_inverse(table, atoms):
     pos, amp = atoms
     from scipy.spatial import cKDTree

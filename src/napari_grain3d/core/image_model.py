@@ -413,7 +413,7 @@ class GaussNewtonSystem:
         d_atoms = self.diag[:N * self.k].reshape(N, self.k)
         med = np.median(d_atoms, axis=0) if N else np.ones(self.k)
         weak = d_atoms < 0.2 * med
-        # weak atoms are held in the joint step and moved by _weak_sweep
+        # weak atoms are held in the joint step and moved by _weak_sweeps
         fl = np.where(weak, fl_atom * 1e6, 0.01 * fl_atom)
         self.weak = np.nonzero(weak.any(axis=1))[0]
         fl_g = 1e-9 * np.maximum(np.diag(self.H_gg), 1e-300)

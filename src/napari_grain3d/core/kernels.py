@@ -118,6 +118,86 @@ def local_delta(model, data, valid, pos, amp, T, S, R, poisson, apply):
     return delta
 
 
+@nb.njit(**_JIT)
+def newton_sweep(model, data, valid, pos, amp, idx, T, Tx, Ty, S, R, poisson, floor, clip):
+    """One Gauss–Seidel sweep of damped Newton steps over the atoms ``idx``.
+
+    Each atom's gradient and Gauss–Newton curvature are taken from the
+    current ``model`` (so coupled neighbours see each other's moves); its
+    parameters are ``(col, row)`` or, with ``floor`` (n, 3), also its
+    intensity; ``floor`` is added to the curvature's diagonal; the step is
+    clipped to ``clip`` px (the intensity to a factor of two), priced exactly
+    and kept only if the loss decreases.  Updates ``model``, ``pos`` and
+    ``amp`` in place; returns the loss gained.
+    """
+    H, W = model.shape
+    k = floor.shape[1]
+    gain = 0.0
+    pair = np.empty((2, 2))
+    amps = np.empty(2)
+    Hk = np.empty((k, k))
+    gk = np.empty(k)
+    jac = np.empty(3)
+    for n in range(idx.shape[0]):
+        j = idx[n]
+        cx0, gix, fx = _phase(pos[j, 0], S)
+        cy0, giy, fy = _phase(pos[j, 1], S)
+        a = amp[j]
+        Hk[:, :] = 0.0
+        gk[:] = 0.0
+        for dy in range(-R, R + 2):
+            row = cy0 + dy
+            if row < 0 or row >= H:
+                continue
+            qy = (dy + R + 1) * S - giy - 1
+            for dx in range(-R, R + 2):
+                col = cx0 + dx
+                if col < 0 or col >= W or not valid[row, col]:
+                    continue
+                qx = (dx + R + 1) * S - gix - 1
+                jac[0] = -a * _sample(Tx, qy, qx, fy, fx)
+                jac[1] = -a * _sample(Ty, qy, qx, fy, fx)
+                if k == 3:
+                    jac[2] = _sample(T, qy, qx, fy, fx)
+                m = model[row, col]
+                if poisson:       # as ImageModel.loss and gauss_newton_weights
+                    gp = 2.0 * (1.0 - data[row, col] / (m if m > 1e-9 else 1e-9))
+                    wp = 2.0 / (m if m > 1e-6 else 1e-6)
+                else:
+                    gp = 2.0 * (m - data[row, col])
+                    wp = 2.0
+                for u in range(k):
+                    gk[u] += gp * jac[u]
+                    for v in range(u, k):
+                        Hk[u, v] += wp * jac[u] * jac[v]
+        for u in range(k):
+            Hk[u, u] += floor[n, u]
+            for v in range(u):
+                Hk[u, v] = Hk[v, u]
+        if not Hk[0, 0] * Hk[1, 1] - Hk[0, 1] * Hk[1, 0] > 0.0:
+            continue
+        step = -np.linalg.solve(Hk, gk)
+        if not np.all(np.isfinite(step)):
+            continue
+        new_a = a
+        if k == 3:
+            new_a = min(max(a + step[2], 0.5 * a), 2.0 * a)
+        pair[0, 0] = pos[j, 0]
+        pair[0, 1] = pos[j, 1]
+        pair[1, 0] = pos[j, 0] + min(max(step[0], -clip), clip)
+        pair[1, 1] = pos[j, 1] + min(max(step[1], -clip), clip)
+        amps[0] = -a
+        amps[1] = new_a
+        dL = local_delta(model, data, valid, pair, amps, T, S, R, poisson, False)
+        if dL < 0.0:
+            local_delta(model, data, valid, pair, amps, T, S, R, poisson, True)
+            pos[j, 0] = pair[1, 0]
+            pos[j, 1] = pair[1, 1]
+            amp[j] = new_a
+            gain -= dL
+    return gain
+
+
 @nb.njit(parallel=True, **_JIT)
 def fisher_blocks(pos, amp, T, Tx, Ty, S, R, inv_var, nbr_ptr, nbr_idx, out):
     """Fisher information between each atom and its listed neighbours.
@@ -169,54 +249,6 @@ def fisher_blocks(pos, amp, T, Tx, Ty, S, R, inv_var, nbr_ptr, nbr_idx, out):
                         for v in range(3):
                             acc[u, v] += w * a[u] * b[v]
             out[p] = acc
-
-
-@nb.njit(**_JIT)
-def gauss_newton_terms(g, w, pos, amp, T, Tx, Ty, S, R, G, grad_a, H_aa, H_ga):
-    """Per-atom Gauss–Newton terms over each footprint.
-
-    ``g`` = ∂L/∂model, ``w`` = GN weight per pixel (∂²L/∂model², 0 where
-    masked).  Atom parameters are ``(col, row, amp)``.  ``G`` (ng, H, W) are
-    image derivatives w.r.t. global parameters (ng may be 0).  Fills
-    ``grad_a`` (N, 3), ``H_aa`` (N, 3, 3) and ``H_ga`` (N, ng, 3).
-    """
-    Hh, Ww = g.shape
-    ng = G.shape[0]
-    for j in range(pos.shape[0]):
-        cx0, gix, fx = _phase(pos[j, 0], S)
-        cy0, giy, fy = _phase(pos[j, 1], S)
-        ga = np.zeros(3)
-        Ha = np.zeros((3, 3))
-        Hg = np.zeros((ng, 3))
-        for dy in range(-R, R + 2):
-            row = cy0 + dy
-            if row < 0 or row >= Hh:
-                continue
-            qy = (dy + R + 1) * S - giy - 1
-            for dx in range(-R, R + 2):
-                col = cx0 + dx
-                if col < 0 or col >= Ww:
-                    continue
-                wv = w[row, col]
-                if wv == 0.0:
-                    continue
-                qx = (dx + R + 1) * S - gix - 1
-                a0 = -amp[j] * _sample(Tx, qy, qx, fy, fx)
-                a1 = -amp[j] * _sample(Ty, qy, qx, fy, fx)
-                a2 = _sample(T, qy, qx, fy, fx)
-                a = (a0, a1, a2)
-                gv = g[row, col]
-                for u in range(3):
-                    ga[u] += gv * a[u]
-                    for v in range(3):
-                        Ha[u, v] += wv * a[u] * a[v]
-                for i in range(ng):
-                    gi = G[i, row, col] * wv
-                    for u in range(3):
-                        Hg[i, u] += gi * a[u]
-        grad_a[j] = ga
-        H_aa[j] = Ha
-        H_ga[j] = Hg
 
 
 # --------------------------------------------------------------------------

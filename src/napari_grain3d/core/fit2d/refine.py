@@ -11,45 +11,32 @@ from .settings import N_PROBE
 
 LAM0 = 1e-2                     # Levenberg–Marquardt damping at the first step
 CONVERGED_PER_PARAMETER = 1e-3  # deviance gain per free parameter that is converged
-WEAK_SWEEPS = 2                 # sweeps over the barely seen atoms per step
+WEAK_SWEEPS = 10                # Gauss–Seidel sweeps over the barely seen atoms per step, at most
+WEAK_STEP_PX = 1.0              # a barely seen atom's step per sweep, at most
 
 
-def _weak_sweep(prob, pos, amp, table, model, idx, floor, sweeps=2):
-    """Move the atoms the data barely see one at a time (their loss is far from
-    quadratic): a damped Newton step each (``floor`` (n, 3) its damping),
-    priced exactly over the pixels it touches, kept only if the loss
-    decreases.  Updates pos, amp, model in place; returns the loss gained."""
+def _weak_sweeps(prob, pos, amp, table, model, idx, floor, tol):
+    """Gauss–Seidel sweeps of damped Newton steps over the atoms the data
+    barely see (``idx``: beyond the field's or the mask's edge, seen by a
+    footprint's tail), each step priced exactly and kept only if the loss
+    decreases, until a sweep gains less than ``tol`` or after
+    ``WEAK_SWEEPS``.  Their loss is far from quadratic, so the joint step
+    holds them; they are coupled to each other and to their neighbours in
+    the field, and two Jacobi sweeps of half a pixel per joint step let them
+    slide into place over tens of steps, dragging the probe (coma) along.
+    ``floor`` (n, k) damps each atom's k parameters (k = 3: with its
+    intensity).  Updates pos, amp and model in place; returns the loss
+    gained."""
     if len(idx) == 0:
         return 0.0
     t = table
     gain = 0.0
-    for _ in range(sweeps):
-        _, g = prob.loss(model, grad=True)
-        w = gauss_newton_weights(prob, model)
-        sub_pos = np.ascontiguousarray(pos[idx])
-        sub_amp = np.ascontiguousarray(amp[idx])
-        grad_a = np.zeros((len(idx), 3))
-        H_aa = np.zeros((len(idx), 3, 3))
-        H_ga = np.zeros((len(idx), 0, 3))
-        kernels.gauss_newton_terms(g, w, sub_pos, sub_amp, t.T, t.Tx, t.Ty, t.oversample,
-                                    t.radius, np.zeros((0,) + model.shape), grad_a, H_aa, H_ga)
-        H_aa[:, np.arange(3), np.arange(3)] += floor
-        steps = -np.linalg.solve(H_aa, grad_a[..., None])[..., 0]
-        steps[:, :2] = np.clip(steps[:, :2], -0.5, 0.5)
-        for n, j in enumerate(idx):
-            new_p = pos[j] + steps[n, :2]
-            new_a = max(amp[j] + steps[n, 2], 1e-6)
-            pair = np.array([pos[j], new_p])
-            dL = kernels.local_delta(model, prob.data, prob.valid, pair,
-                                      np.array([-amp[j], new_a]), t.T, t.oversample,
-                                      t.radius, prob.poisson, False)
-            if dL < 0:
-                kernels.local_delta(model, prob.data, prob.valid, pair,
-                                     np.array([-amp[j], new_a]), t.T, t.oversample,
-                                     t.radius, prob.poisson, True)
-                pos[j] = new_p
-                amp[j] = new_a
-                gain -= dL
+    for _ in range(WEAK_SWEEPS):
+        g = kernels.newton_sweep(model, prob.data, prob.valid, pos, amp, idx, t.T, t.Tx, t.Ty,
+                                 t.oversample, t.radius, prob.poisson, floor, WEAK_STEP_PX)
+        gain += g
+        if g < tol:
+            break
     return gain
 
 
@@ -146,13 +133,13 @@ def _iter_refine(prob: ImageModel, pos, amp, bg, pvec, *, with_probe, per_atom, 
                 pos, amp, bg, pvec, table, model = p_new, a_new, b_new, pv_new, t_new, m_new
                 if not per_atom:
                     scale = s_new
-                if len(system.weak):
+                weak = system.weak
+                if len(weak):
                     pos, amp = pos.copy(), amp.copy()
-                    # the weak atoms' own step prior (the joint step held them)
-                    fl = system.floor[:N * k].reshape(N, k)[system.weak] * 1e-6
-                    if k < 3:      # one shared scale: intensities stay put
-                        fl = np.c_[fl, np.full(len(fl), 1e30)]
-                    _weak_sweep(prob, pos, amp, table, model, system.weak, fl, sweeps=WEAK_SWEEPS)
+                    # the weak atoms' own step prior (the joint step held
+                    # them); with one shared scale the intensities stay put
+                    fl = np.ascontiguousarray(system.floor[:N * k].reshape(N, k)[weak] * 1e-6)
+                    _weak_sweeps(prob, pos, amp, table, model, weak, fl, unit)
                 L, g = prob.loss(model, grad=True)
                 lam = max(lam / 4, 1e-5)
                 break

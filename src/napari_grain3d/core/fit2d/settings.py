@@ -21,7 +21,8 @@ BRANCH_DECISIVE_DEVIANCE = 10.0
 # fit before its own last refinement is not refined for a fair comparison:
 # that last refinement gains a few units, edge atoms some tens at most
 BRANCH_CLEAR_DEVIANCE = 100.0
-BRANCH_REFINE_STEPS = 3   # Gauss–Newton steps given to each branch
+BRANCH_REFINE_STEPS = 2   # Gauss–Newton steps given to each branch (3 gained nothing
+                          # with the barely seen atoms swept: the same branch, the same loss)
 
 
 # A fit's starting spherical aberration (Å), held: 1 µm, a corrected 60 kV
@@ -120,7 +121,7 @@ class FitSettings:
     max_rounds: int = 4
     uniform_trials: int = 2000
     aberration_trials: int = 30
-    refine_maxiter: int = 6
+    refine_maxiter: int = 4
     seed: int = 0
     high_pass_A: float | None = None
 
