@@ -271,6 +271,65 @@ def test_a_fused_pair_whose_neighbours_moved_in_is_split():
         assert np.min(np.hypot(*(new - q).T)) < 0.15
 
 
+def _tilted_low_dose_view(seed):
+    """Graphene at 20° tilt (bonds across the axis 1.33 Å in projection) at a
+    third of the sample's dose (peak 5 counts over 1)."""
+    from conftest import PROBE
+    from napari_grain3d.core.simulate import synthetic_view
+    from napari_grain3d.core.structures import graphene
+
+    n_px, margin = 96, 3.0
+    fov = n_px * P_SMALL
+    st = graphene((fov + 2 * margin,) * 2, angle_deg=0.0)   # armchair across the axis
+    st.positions[:, :2] -= margin
+    return synthetic_view(st, shape=(n_px, n_px), pixel_size=P_SMALL, probe=PROBE,
+                          tilt_deg=20.0, axis_deg=0.0, peak_counts=5.0, background=1.0,
+                          seed=seed)
+
+
+def test_two_atoms_a_projected_bond_apart_fitted_as_one_are_split():
+    """Issue 23: at a third of the dose a tilted view's pair of atoms 1.33 Å
+    apart is often fitted as one atom between them, its neighbours pulled in,
+    and no unpolished split gains (held-out 13.2° builder pair, view 2: 3 % of
+    the atoms).  The fused atom is flagged by its cheap unpolished bond split and
+    the polished bond split puts both atoms back; on the true atoms nothing is
+    split."""
+    from scipy.spatial import cKDTree
+
+    from napari_grain3d.core.fit2d.structure import _fused_bond_trials, _Structure
+
+    sv = _tilted_low_dose_view(7)
+    t = sv.truth_A
+    centre = np.array(sv.view.shape[::-1]) * P_SMALL / 2
+    tree = cKDTree(t)
+    d, nb = tree.query(t, 4)
+    # the pair nearest the centre whose projected bond is the shortest (across the axis)
+    short = np.nonzero(np.abs(d[:, 1] - 1.42 * np.cos(np.radians(20.0))) < 0.03)[0]
+    iA = short[np.argmin(np.hypot(*(t[short] - centre).T))]
+    iB = int(nb[iA, 1])
+    A, B = t[iA], t[iB]
+    st, prob = _structure_at_truth(sv)
+    a0 = float(np.median(sv.amplitudes))
+    # on the true atoms: no atom is split
+    n = len(st.pos)
+    _fused_bond_trials(st, prob, st.table, a0)
+    assert len(st.pos) == n and st.accepted.get("bond split", 0) == 0
+    # the pair fused at its midpoint, the atoms within 1.8 Å pulled 0.2 Å toward it
+    mid = (sv.truth_px[iA] + sv.truth_px[iB]) / 2
+    pos = [np.array(p) for k, p in enumerate(sv.truth_px) if k not in (iA, iB)]
+    for k in cKDTree(np.array(pos)).query_ball_point(mid, 1.8 / P_SMALL):
+        u = mid - pos[k]
+        pos[k] = pos[k] + 0.2 / P_SMALL * u / np.linalg.norm(u)
+    fused = _Structure(prob, st.table, np.array(pos + [mid]), np.full(len(pos) + 1, a0),
+                       sv.background, np.random.default_rng(0))
+    loss = fused.sigma
+    _fused_bond_trials(fused, prob, fused.table, a0)
+    assert fused.accepted.get("bond split", 0) == 1 and fused.sigma < loss
+    new = np.array(fused.pos) * P_SMALL
+    for q in (A, B):
+        assert np.min(np.hypot(*(new - q).T)) < 0.2
+
+
 def test_excess_split_trigger_leaves_single_atoms_alone():
     from napari_grain3d.core.fit2d.structure import SPLIT_EXCESS, SPLIT_HALF_SEPS_A
 

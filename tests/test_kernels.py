@@ -109,7 +109,7 @@ def test_split_prices_are_the_trial_by_trial_prices(table, atoms):
                          table.oversample, table.radius, True)
     for j in range(0, len(pos), 5):
         for k, h in enumerate(half):
-            best = 0.0
+            best = np.inf           # the best split, costly or not
             for d in range(6):
                 u = h * np.array([math.cos(math.pi * d / 6), math.sin(math.pi * d / 6)])
                 trial = np.array([pos[j], pos[j] + u, pos[j] - u])

@@ -427,7 +427,7 @@ def split_deltas(model, data, valid, pos, amp, a_new, half_seps, n_dir, T, S, R,
     """For every atom j, the loss change of replacing it by two atoms of
     intensity ``a_new`` ``2·half_seps[k]`` apart through its place, the best of
     ``n_dir`` directions: (N, len(half_seps)), priced against ``model`` as it is
-    (each atom alone, nothing applied)."""
+    (each atom alone, nothing applied); positive where every split costs."""
     H, W = model.shape
     N = pos.shape[0]
     K = half_seps.shape[0]
@@ -449,7 +449,7 @@ def split_deltas(model, data, valid, pos, amp, a_new, half_seps, n_dir, T, S, R,
                     l0[i, k] = pixel_loss(model[r0 + i, c0 + k], data[r0 + i, c0 + k], poisson)
         patch = np.empty((h, w))
         for kk in range(K):
-            best = 0.0
+            best = math.inf
             for d in range(n_dir):
                 ang = math.pi * d / n_dir
                 ux = half_seps[kk] * math.cos(ang)

@@ -20,7 +20,7 @@ from .problem import _background_guess, _peak_start
 from .refine import _iter_refine, _refine
 from .settings import (BOND_A, BRANCH_CLEAR_DEVIANCE, BRANCH_DECISIVE_DEVIANCE,
                        BRANCH_REFINE_STEPS, FitSettings)
-from .structure import _drop_outside, _structure_round
+from .structure import _Structure, _drop_outside, _fused_bond_trials, _structure_round
 
 
 def _settings(settings, kwargs):
@@ -141,6 +141,8 @@ def _iter_fit(view, settings, **kwargs):
                        f"round {rnd + 1}: {n_changed} atoms added/removed/merged in the field")
         if rnd >= 1 and n_changed <= max(2, 0.002 * len(f.pos)):
             break
+    if len(f.pos) and s.max_rounds and s.close_pairs == "evidence":
+        yield from _iter_fused_bonds(f, rng, moves)     # (a refinement changes no atom set)
     branch = {}
     if f.with_probe and s.fit_aberrations and len(f.pos):
         branch = yield from _iter_mirror_branch(f)
@@ -174,6 +176,20 @@ def _iter_structure(f, rng, default_amp, rnd, moves):
     pos, amp = st.arrays()
     f.pos, f.amp = _drop_outside(prob, pos, amp)
     return st.changed_in_field
+
+
+def _iter_fused_bonds(f, rng, moves):
+    """Atoms fused in pairs a projected bond apart, tried once more at the final
+    probe and positions (the rounds' last trials ran before their refinement),
+    then refined if any was split."""
+    table = f.prob.table(f.pvec)
+    st = _Structure(f.prob, table, f.pos, f.amp, f.bg, rng)
+    _fused_bond_trials(st, f.prob, table, st.typical_amp())
+    n = st.accepted.get("bond split", 0)
+    if n:
+        moves["bond split"] = moves.get("bond split", 0) + n
+        f.pos, f.amp = st.arrays()
+        yield from f.iter_refine(f.with_probe, 2, 0.95)
 
 
 def _iter_aberrations(f, rng, rnd):

@@ -8,6 +8,11 @@ bump) is kept where the image needs both: a split of one atom into two, or
 a neighbour added next to an atom, with the pair's positions polished over
 the pixels they touch, is accepted only if the loss drops by more than
 ``pair_significance`` × the expected χ² change of 3 extra parameters.
+
+Two atoms a projected bond apart (1.2–1.45 Å) that a low-dose fit took for
+one atom between them are split by a polished bond split where that gains
+:data:`BOND_SPLIT_GAIN` and completes graphene's three-fold bonding around it
+(:func:`_fused_bond_trials`).
 """
 
 from __future__ import annotations
@@ -40,6 +45,28 @@ SPLIT_EXCESS = 0.18
 EXCESS_SIGMAS = 4.0       # and that many standard deviations of its noise
 EXCESS_RADIUS_A = 1.0
 SPLIT_DIRECTIONS = 6     # directions tried per split (every 30°)
+# two atoms a projected bond apart (1.33 Å across the axis at 20° tilt) fitted as
+# one at their midpoint, its neighbours pulled in: no unpolished split gains, and
+# at a third of the paper's dose 3 % of a tilted view's atoms end so (held-out
+# 13.2° builder pair, view 2: polished, the true pair gains 11–36 in deviance,
+# a split of a correctly fitted atom at most 8).  Unpolished, a bond split of a
+# fused atom costs less than half what it costs at a typical atom (there 3.9–23
+# against a median of 56, 1 % of the others below 22): those are polished
+BOND_SPLIT_SEPS_A = (1.25, BOND_A)
+BOND_SPLIT_DIRECTIONS = 12
+BOND_SPLIT_POLISHED = 2        # best unpolished trials that are polished
+BOND_SPLIT_GAIN = 10.0         # loss drop (χ² units) a polished bond split must give
+FUSED_SPLIT_FRACTION = 0.5     # of the median atom's unpolished bond-split cost
+# ... and only this far inside the field: at its edge half a footprint is unseen,
+# and a split with one atom beyond it gains on noise (≈ 10–18 at a third of the dose)
+BOND_SPLIT_EDGE_A = 1.0
+# ... and only where it completes graphene's bonding: more atoms within
+# LATTICE_REACH_A of it with three neighbours at a bond's length in projection
+# (BONDED_RANGE_A, at any tilt and corrugation the method handles) and none
+# closer.  Without it, at a ninth of the dose ~1 in 20 accepted splits is of a
+# single atom (polished, noise gains up to ~10 there as well)
+BONDED_RANGE_A = (1.1, 1.75)
+LATTICE_REACH_A = 3.0
 
 
 class _Structure:
@@ -62,9 +89,10 @@ class _Structure:
         self.unit = 1.0 if prob.poisson else self.sigma / max(prob.n_valid, 1)
         self.pair_gain = 3.0 * prob.s.pair_significance * self.unit
 
-    def _in_field(self, xy):
+    def _in_field(self, xy, margin=0.0):
         H, W = self.prob.data.shape
-        return -0.5 <= xy[0] <= W - 0.5 and -0.5 <= xy[1] <= H - 0.5
+        return (-0.5 + margin <= xy[0] <= W - 0.5 - margin
+                and -0.5 + margin <= xy[1] <= H - 0.5 - margin)
 
     def _delta(self, pos, amp, apply):
         t, p = self.table, self.prob
@@ -331,6 +359,54 @@ class _Structure:
         self.changed_in_field += self._in_field(c)
         return True
 
+    def try_bond_split(self, j, a_new, tree):
+        """Replace atom j by two atoms a projected bond apart through its place,
+        they and their neighbours polished, if the loss drops by more than
+        :data:`BOND_SPLIT_GAIN` (see the module's constants)."""
+        c = self.pos[j]
+        trials = []
+        for sep in BOND_SPLIT_SEPS_A:
+            h = 0.5 * sep / self.prob.P
+            for k in range(BOND_SPLIT_DIRECTIONS):
+                ang = np.pi * k / BOND_SPLIT_DIRECTIONS
+                p1 = (c[0] + h * math.cos(ang), c[1] + h * math.sin(ang))
+                p2 = (c[0] - h * math.cos(ang), c[1] - h * math.sin(ang))
+                trials.append((self._delta([c, p1, p2], [-self.amp[j], a_new, a_new], False),
+                               p1, p2))
+        trials.sort(key=lambda tr: tr[0])
+        best = (-BOND_SPLIT_GAIN * self.unit, None)
+        for _, p1, p2 in trials[:BOND_SPLIT_POLISHED]:
+            removed = [j] + self._neighbours([p1, p2], {j}, tree)
+            placed = ([(p1, a_new)] + [(self.pos[i], self.amp[i]) for i in removed[1:]]
+                      + [(p2, a_new)])
+            dL, new_pos = self._polished(removed, placed)
+            sep = math.hypot(new_pos[0][0] - new_pos[-1][0],
+                             new_pos[0][1] - new_pos[-1][1]) * self.prob.P
+            if (dL < best[0] and sep >= PAIR_REACH_A
+                    and all(self._in_field(q, BOND_SPLIT_EDGE_A / self.prob.P)
+                            for q in (new_pos[0], new_pos[-1]))):
+                best = (dL, (removed, placed, new_pos))
+        if best[1] is None or not self._completes_lattice(best[1][0], best[1][2], tree):
+            return False
+        self._replace(*best[1], best[0])
+        self.accepted["bond split"] = self.accepted.get("bond split", 0) + 1
+        self.changed_in_field += self._in_field(c)
+        return True
+
+    def _completes_lattice(self, removed, new_pos, tree):
+        """After replacing the atoms ``removed`` by ``new_pos`` (pixels), do more
+        atoms within :data:`LATTICE_REACH_A` of the move have exactly three
+        neighbours at a bond's length and none closer?"""
+        P = self.prob.P
+        centre = np.mean(np.asarray(new_pos, float), axis=0)
+        near = [i for i in tree.query_ball_point(centre, (LATTICE_REACH_A + 2.0) / P)
+                if i < len(self.pos)]
+        gone = set(removed)
+        before = np.array([self.pos[i] for i in near], float).reshape(-1, 2)
+        after = np.r_[np.array([self.pos[i] for i in near if i not in gone],
+                               float).reshape(-1, 2), np.asarray(new_pos, float).reshape(-1, 2)]
+        return _three_bonded(after * P, centre * P) > _three_bonded(before * P, centre * P)
+
     def arrays(self):
         return np.asarray(self.pos, float).reshape(-1, 2), np.asarray(self.amp, float)
 
@@ -348,6 +424,8 @@ def _structure_round(prob, table, pos, amp, bg, rng, n_uniform, default_amp):
     _residual_trials(st, prob, table, a0)
     yield st
     _triangle_trials(st, prob, a0)
+    if st.evidence:
+        _fused_bond_trials(st, prob, table, a0)
     yield st
     _uniform_trials(st, prob, table, rng, n_uniform, a0)
     yield st
@@ -417,6 +495,42 @@ def _triangle_trials(st, prob, a0):
     for c in cents:
         if st.trial_at(tuple(c), a0, tree, push_to=bond_px):
             tree = st._tree()
+
+
+def _fused_bond_trials(st, prob, table, a0):
+    """2c. Atoms in the field that may be two atoms a projected bond apart fused
+    into one (an unpolished bond split costs them less than
+    :data:`FUSED_SPLIT_FRACTION` of what it costs the median atom): polished
+    bond splits tried there."""
+    pos_now, amps = st.arrays()
+    if len(pos_now) < 5:
+        return
+    inside = np.array([st._in_field(p, BOND_SPLIT_EDGE_A / prob.P) for p in pos_now], bool)
+    if not inside.any():
+        return
+    cost = kernels.split_deltas(st.model, prob.data, prob.valid, pos_now, amps, a0,
+                                np.asarray(BOND_SPLIT_SEPS_A) / (2 * prob.P),
+                                BOND_SPLIT_DIRECTIONS, table.T, table.oversample, table.radius,
+                                prob.poisson).min(axis=1)
+    cand = inside & (cost < FUSED_SPLIT_FRACTION * np.median(cost[inside]))
+    tree = st._tree()
+    # a split keeps every index (its second atom is appended)
+    for j in np.nonzero(cand)[0]:
+        if st.try_bond_split(int(j), a0, tree):
+            tree = st._tree()
+
+
+def _three_bonded(xy_A, centre_A):
+    """How many atoms within :data:`LATTICE_REACH_A` of ``centre_A`` have exactly
+    three neighbours at a bond's length (:data:`BONDED_RANGE_A`) and none closer
+    (positions in Å)."""
+    if len(xy_A) < 4:
+        return 0
+    d = np.linalg.norm(xy_A[:, None] - xy_A[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    lo, hi = BONDED_RANGE_A
+    ok = (np.sum((d >= lo) & (d <= hi), axis=1) == 3) & (d.min(axis=1) >= lo)
+    return int(np.sum(ok & (np.linalg.norm(xy_A - centre_A, axis=1) <= LATTICE_REACH_A)))
 
 
 def _uniform_trials(st, prob, table, rng, n_uniform, a0):
