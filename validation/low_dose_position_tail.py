@@ -21,7 +21,9 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -32,25 +34,13 @@ from napari_grain3d.core.fit2d.structure import _Structure
 from napari_grain3d.core.image_model import ImageModel
 from napari_grain3d.core.samples import SAMPLE_PROBE
 from napari_grain3d.core.simulate import synthetic_view
-from napari_grain3d.core.structures import add_bump, add_kink, add_stone_wales, grain_boundary, graphene
 from napari_grain3d.core.types import Aberrations, ProbeParams
 
-N_PX, P, AXIS, TILT2 = 256, 0.15625, 80.0, 20.0
-PEAK, BACKGROUND = 10.0, 3.0          # the paper-SNR dose of tests/test_acceptance_3d.py
+# the structures, field and dose of the 3D acceptance test (one definition)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from test_acceptance_3d import AXIS, N_PX, P, PEAK, TILT2, structure  # noqa: E402
 
-
-def structure(kind):
-    fov, m = N_PX * P, 8.0
-    if kind == "kink":
-        st = add_kink(add_stone_wales(grain_boundary(21.8, size=(fov + 2 * m, fov + 2 * m)),
-                                      centre=(m + 0.3 * fov, m + 0.6 * fov)), 10.0)
-    else:
-        c = (m + 0.5 * fov, m + 0.5 * fov)
-        st = add_bump(add_stone_wales(graphene((fov + 2 * m, fov + 2 * m), 9.0), centre=c),
-                      2.0, 6.0, centre=c)
-    st.positions[:, :2] -= m
-    st.positions[:, 2] -= st.positions[:, 2].mean()
-    return st
+BACKGROUND = 3.0          # the paper-SNR dose's background, with PEAK
 
 
 def main():
