@@ -63,8 +63,8 @@ BOND_SPLIT_EDGE_A = 1.0
 # ... and only where it completes graphene's bonding: more atoms within
 # LATTICE_REACH_A of it with three neighbours at a bond's length in projection
 # (BONDED_RANGE_A, at any tilt and corrugation the method handles) and none
-# closer.  Without it, at a ninth of the dose ~1 in 20 accepted splits is of a
-# single atom (polished, noise gains up to ~10 there as well)
+# closer.  Without it the splits at a ninth of the dose cost the fits recall and
+# precision (the 3D acceptance test's bump, view 2: 87.1 → 86.4 %, 93.9 → 93.4 %)
 BONDED_RANGE_A = (1.1, 1.75)
 LATTICE_REACH_A = 3.0
 
