@@ -159,13 +159,7 @@ def newton_sweep(model, data, valid, pos, amp, idx, T, Tx, Ty, S, R, poisson, fl
                 jac[1] = -a * _sample(Ty, qy, qx, fy, fx)
                 if k == 3:
                     jac[2] = _sample(T, qy, qx, fy, fx)
-                m = model[row, col]
-                if poisson:       # as ImageModel.loss and gauss_newton_weights
-                    gp = 2.0 * (1.0 - data[row, col] / (m if m > 1e-9 else 1e-9))
-                    wp = 2.0 / (m if m > 1e-6 else 1e-6)
-                else:
-                    gp = 2.0 * (m - data[row, col])
-                    wp = 2.0
+                gp, wp = _pixel_grad_weight(model[row, col], data[row, col], poisson)
                 for u in range(k):
                     gk[u] += gp * jac[u]
                     for v in range(u, k):

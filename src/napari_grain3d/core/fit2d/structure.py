@@ -89,10 +89,9 @@ class _Structure:
         self.unit = 1.0 if prob.poisson else self.sigma / max(prob.n_valid, 1)
         self.pair_gain = 3.0 * prob.s.pair_significance * self.unit
 
-    def _in_field(self, xy, margin=0.0):
+    def _in_field(self, xy):
         H, W = self.prob.data.shape
-        return (-0.5 + margin <= xy[0] <= W - 0.5 - margin
-                and -0.5 + margin <= xy[1] <= H - 0.5 - margin)
+        return -0.5 <= xy[0] <= W - 0.5 and -0.5 <= xy[1] <= H - 0.5
 
     def _delta(self, pos, amp, apply):
         t, p = self.table, self.prob
@@ -383,8 +382,8 @@ class _Structure:
             sep = math.hypot(new_pos[0][0] - new_pos[-1][0],
                              new_pos[0][1] - new_pos[-1][1]) * self.prob.P
             if (dL < best[0] and sep >= PAIR_REACH_A
-                    and all(self._in_field(q, BOND_SPLIT_EDGE_A / self.prob.P)
-                            for q in (new_pos[0], new_pos[-1]))):
+                    and self.prob.in_field(np.array([new_pos[0], new_pos[-1]]),
+                                           BOND_SPLIT_EDGE_A).all()):
                 best = (dL, (removed, placed, new_pos))
         if best[1] is None or not self._completes_lattice(best[1][0], best[1][2], tree):
             return False
@@ -505,7 +504,7 @@ def _fused_bond_trials(st, prob, table, a0):
     pos_now, amps = st.arrays()
     if len(pos_now) < 5:
         return
-    inside = np.array([st._in_field(p, BOND_SPLIT_EDGE_A / prob.P) for p in pos_now], bool)
+    inside = prob.in_field(pos_now, BOND_SPLIT_EDGE_A)
     if not inside.any():
         return
     cost = kernels.split_deltas(st.model, prob.data, prob.valid, pos_now, amps, a0,
