@@ -235,3 +235,49 @@ def test_a_masked_patch_does_not_shift_a_periodic_boundary_by_a_period(seed):
     assert idn.n_pairs >= 0.98 * len(np.intersect1d(i1, i2[el2 & (i2 >= 0)]))
     assert np.linalg.norm(idn.shift_A - [2.3, -1.6]) < 0.5
     assert not idn.ambiguous
+
+
+def _judged(n_expected, bad, n_atoms=200, offset=0):
+    """A judged candidate for register_views: the first ``n_expected`` atoms
+    of each view expected, the first ``bad`` of them wrong, pairs offset."""
+    from napari_grain3d.core.register import Registration
+
+    exp = np.zeros(n_atoms, bool)
+    exp[:n_expected] = True
+    b = np.zeros(n_atoms, bool)
+    b[:bad] = True
+    c = Registration(np.eye(2), np.array([float(offset), 0.0]), 0.0)
+    c.pairs = np.c_[np.arange(n_expected), (np.arange(n_expected) + offset) % n_atoms]
+    c.expected, c.bad = (exp, exp.copy()), (b, b.copy())
+    c.penalty, c.n_expected = 2.0 * bad, n_expected
+    return c
+
+
+def test_a_strip_of_the_overlap_cannot_rule_out_the_whole():
+    # a map a period off along a boundary overlaps a strip of the right map's
+    # field; at a low dose its few atoms there may count fewer wrong, which
+    # says nothing of the rest (a third of the paper's dose: such a strip
+    # took the 13.2° boundary a period off)
+    from napari_grain3d.core.register import register_views
+
+    whole, strip = _judged(200, 30), _judged(120, 10, offset=7)
+    best, rival, ties = register_views([strip, whole], lambda M, t: None,
+                                       lambda c, pairs: c)
+    assert best is whole and rival is strip
+    # where the two overlap mostly, the count decides
+    near = _judged(190, 10, offset=7)
+    best, rival, _ = register_views([near, whole], lambda M, t: None, lambda c, pairs: c)
+    assert best is near and best.significance > 2
+
+
+def test_registration_reports_its_lead_over_other_maps(kinked):
+    # the lead (in standard deviations of the count's scatter) over the
+    # closest comparable map pairing the atoms differently: large at low
+    # noise, small where noise breaks bonds (0.15 Å, a tenth of the dose)
+    leads = []
+    for noise in (0.05, 0.15):
+        p1, p2, i1, i2 = two_views(kinked, noise=noise)
+        idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0)
+        assert np.mean(i1[idn.pairs[:, 0]] == i2[idn.pairs[:, 1]]) > 0.95
+        leads.append(idn.summary()["significance"])
+    assert leads[0] > 5 and 0 < leads[1] < leads[0]
