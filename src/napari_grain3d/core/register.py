@@ -471,8 +471,8 @@ def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: fl
     rival : Registration or None
         The strongest other candidate pairing the atoms differently.
     ties : list of Registration
-        Those of the others that tie with the best: no fewer atoms wrong and
-        as many atoms paired.
+        Those of the others that tie with the best: a comparable overlap, no
+        fewer atoms wrong and as many atoms paired.
     """
     judged = [judge_one(c, grow(c.matrix, c.shift)) for c in cands]
     judged = [c for c in judged if c.pairs is not None and len(c.pairs) >= 3]
@@ -514,8 +514,8 @@ def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: fl
             # a tie is a map as good on every count: as few atoms wrong and as
             # many paired (a map a period off along a periodic boundary pairs
             # a period's strip fewer: the overlap says which is right)
-            c.tied = not beats(best, c) and len(c.pairs) >= len(best.pairs) - max(
-                3.0, pair_slack * len(best.pairs))
+            c.tied = (comparable(best, c, min_common) and not beats(best, c)
+                      and len(c.pairs) >= len(best.pairs) - max(3.0, pair_slack * len(best.pairs)))
             others.append(c)
             if comparable(best, c, min_common):
                 d, sd = lead(best, c)
