@@ -101,10 +101,6 @@ class Identification:
         the fraction it gets wrong (unpaired, or a marker paired with a
         non-marker): ≈ 1–3 % for a right map, far more for views of
         different areas or a rotation beyond the search; NaN for a guess.
-    significance : float, optional
-        By how many standard deviations of the count's scatter the chosen map
-        gets fewer atoms wrong than the closest comparable map pairing the
-        atoms differently (``inf`` where none; NaN for a guess).
     """
 
     pairs: np.ndarray
@@ -123,7 +119,6 @@ class Identification:
     warnings: list = field(default_factory=list)
     params: dict = field(default_factory=dict)
     mismatch_fraction: float = float("nan")
-    significance: float = float("nan")
 
     @property
     def n_pairs(self) -> int:
@@ -143,8 +138,6 @@ class Identification:
                     ambiguous=self.ambiguous, n_rejected=self.n_rejected,
                     mismatch_fraction=(None if not np.isfinite(self.mismatch_fraction)
                                        else float(self.mismatch_fraction)),
-                    significance=(None if not np.isfinite(self.significance)
-                                  else float(self.significance)),
                     warnings=list(self.warnings))
 
 
@@ -294,9 +287,8 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     if guess is not None:
         M0, t0 = np.asarray(guess[0], float), np.asarray(guess[1], float)
         n_anchor, margin, ambiguous, method, mismatch = 0, 0, False, "guess", float("nan")
-        significance = float("nan")
     else:
-        M0, t0, n_anchor, margin, ambiguous, mismatch, significance = _register(
+        M0, t0, n_anchor, margin, ambiguous, mismatch = _register(
             p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, fields, warnings,
             max_rotation_deg)
         method = "marker atoms"
@@ -314,7 +306,7 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         matched_fraction=frac, unmatched1=unmatched1, unmatched2=unmatched2,
         n_anchors=n_anchor, anchor_margin=margin,
         ambiguous=ambiguous, method=method, n_rejected=n_rej, warnings=warnings,
-        mismatch_fraction=mismatch, significance=significance,
+        mismatch_fraction=mismatch,
         params=dict(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg, axis_deg=axis_deg,
                     tol_A=tol_A, seed=seed, scale_range=list(scale_range), drift_A=drift_A,
                     max_rotation_deg=max_rotation_deg, along_axis_rms_A=along_rms,
@@ -356,8 +348,8 @@ def _checked_positions(positions1, positions2):
 def _register(p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, fields,
               warnings, max_rotation_deg=None):
     """The map view 1 → view 2 from the marker atoms: (matrix, shift, anchors
-    that agree, the rival's margin, ambiguous, mismatch, significance); a
-    warning where another map fits as well."""
+    that agree, the rival's margin, ambiguous); a warning where another map
+    fits as well."""
     m1, m2 = marker_atoms(net1, p1), marker_atoms(net2, p2)
 
     # markers 3 Å inside the field and away from masks, the registration's
@@ -431,8 +423,7 @@ def _register(p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, f
             f"unlike their partner; a right map ≈ 1–3 %): the views may not show the same "
             f"structure, or view 2 is turned beyond the ±{max_rotation_deg:g}° searched "
             f"(max_rotation_deg, --max-rotation)")
-    return (best.matrix, best.shift, best.n_marker_agree, margin, bool(ties), mismatch,
-            float(best.significance))
+    return best.matrix, best.shift, best.n_marker_agree, margin, bool(ties), mismatch
 
 
 def _pairs_on_map(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u, drift_A, nominal):

@@ -31,8 +31,6 @@ Registration therefore goes:
 
 The best map wins; a rival with a penalty within ``margin`` of it that also
 pairs as many atoms (and pairs them differently) makes the result ambiguous.
-Two maps are compared only where their overlaps are mostly common: a map
-that expects a strip of another's overlap cannot rule that one out.
 Of two maps a period apart along a periodic boundary, the one that pairs more
 of the overlap wins.  Among tied maps the
 smallest in-plane rotation wins, as a microscope's re-found view is rotated by
@@ -85,10 +83,6 @@ class Registration:
     centre : (2,) ndarray or None, optional
         Mean view-1 position (Å) of the markers that voted for it, where
         the refinement starts.
-    significance : float, optional
-        For the best map: by how many standard deviations of the count's
-        scatter it gets fewer atoms wrong than the closest comparable map
-        that pairs the atoms differently (inf where there is none).
     """
 
     matrix: np.ndarray
@@ -104,7 +98,6 @@ class Registration:
     expected: tuple | None = None
     tied: bool = False
     centre: np.ndarray | None = None
-    significance: float = np.inf
 
 
 def interior_atoms(positions, border_A: float = 3.0) -> np.ndarray:
@@ -419,28 +412,15 @@ def compare(a: Registration, b: Registration):
     return d, n
 
 
-def comparable(a: Registration, b: Registration, min_common: float = 0.8) -> bool:
-    """Whether two judged maps expect mostly the same atoms: the atoms both
-    expect a partner for are at least ``min_common`` of each one's."""
-    common = sum(int(np.sum(a.expected[k] & b.expected[k])) for k in (0, 1))
-    na = sum(int(np.sum(e)) for e in a.expected)
-    nb = sum(int(np.sum(e)) for e in b.expected)
-    return common >= min_common * na and common >= min_common * nb
-
-
 def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: float = 0.05,
-                   pair_slack: float = 0.02, min_common: float = 0.8):
+                   pair_slack: float = 0.02):
     """Grow and judge every candidate; choose the best.
 
     Candidates are compared two at a time on the atoms both expect
-    (:func:`compare`); one wins when it gets ``margin`` fewer atoms wrong,
-    and only over a comparable map (:func:`comparable`): a map whose overlap
-    is a strip of another's (a period off along a boundary, in a small field)
-    says nothing of the atoms it leaves out, so its count there cannot rule
-    the other out (at a third of the paper's dose, noise let such a strip
-    beat the right map).  Ties go to the smaller in-plane rotation, then to
-    the larger overlap (the microscopist re-found the same area; a periodic
-    boundary ties along its period).
+    (:func:`compare`); one wins when it gets ``margin`` fewer atoms wrong.
+    Ties go to the smaller in-plane rotation, then to the larger overlap (the
+    microscopist re-found the same area; a periodic boundary ties along its
+    period).
 
     Parameters
     ----------
@@ -459,20 +439,16 @@ def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: fl
     pair_slack : float, optional
         A rival ties only when it also pairs as many atoms, to this fraction
         (or 3 atoms).
-    min_common : float, optional
-        The common part of two maps' overlaps for one to beat the other
-        (:func:`comparable`).
 
     Returns
     -------
     best : Registration or None
-        The best map (None where no candidate grows to 3 pairs), with its
-        ``significance`` over the comparable maps that pair differently.
+        The best map (None where no candidate grows to 3 pairs).
     rival : Registration or None
         The strongest other candidate pairing the atoms differently.
     ties : list of Registration
-        Those of the others that tie with the best: a comparable overlap, no
-        fewer atoms wrong and as many atoms paired.
+        Those of the others that tie with the best: no fewer atoms wrong and
+        as many atoms paired.
     """
     judged = [judge_one(c, grow(c.matrix, c.shift)) for c in cands]
     judged = [c for c in judged if c.pairs is not None and len(c.pairs) >= 3]
@@ -482,22 +458,14 @@ def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: fl
     def preferred(c):
         return (abs(c.rotation_deg) > 10.0, -c.n_expected)
 
-    def lead(a, b):
-        """How many fewer atoms ``a`` gets wrong than ``b``, and the count's
-        scatter."""
+    def beats(a, b):
         d, n = compare(a, b)
         # a map that overlaps less has fewer atoms to get wrong: overlap lost
         # costs a little (20 atoms ≈ one bad atom), and where the two views'
         # networks differ anyway (bonds near the 2 Å cut-off) the count
         # scatters: allow for it
         d += overlap_cost * max(b.n_expected - a.n_expected, 0)
-        return -d, np.sqrt(n / 2)
-
-    def beats(a, b):
-        if not comparable(a, b, min_common):
-            return False
-        d, sd = lead(a, b)
-        return d > margin + sd
+        return d < -(margin + np.sqrt(n / 2))
 
     # the best is a candidate no other beats, the preferred one among those
     unbeaten = [c for c in judged if not any(beats(o, c) for o in judged if o is not c)]
@@ -514,12 +482,9 @@ def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: fl
             # a tie is a map as good on every count: as few atoms wrong and as
             # many paired (a map a period off along a periodic boundary pairs
             # a period's strip fewer: the overlap says which is right)
-            c.tied = (comparable(best, c, min_common) and not beats(best, c)
-                      and len(c.pairs) >= len(best.pairs) - max(3.0, pair_slack * len(best.pairs)))
+            c.tied = not beats(best, c) and len(c.pairs) >= len(best.pairs) - max(
+                3.0, pair_slack * len(best.pairs))
             others.append(c)
-            if comparable(best, c, min_common):
-                d, sd = lead(best, c)
-                best.significance = min(best.significance, d / max(sd, 1.0))
     others.sort(key=lambda c: c.score)
     rival = others[0] if others else None
     ties = [c for c in others if c.tied]
