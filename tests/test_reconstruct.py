@@ -269,3 +269,18 @@ def test_a_large_corrugated_field_is_paired_whole_and_nothing_changes():
     # missed (and its neighbours) stays a candidate for the images to decide
     kinds = [c["kind"] for c in m3.params["changed_atoms"]]
     assert "moved" not in kinds and kinds.count("gone") + kinds.count("added") <= 1
+
+
+@pytest.mark.parametrize("sigma, edge", [(0.01, 0.5), (0.09, 0.5), (0.15, 1.5)])
+def test_the_field_edge_margin_grows_only_where_the_2d_fits_fail_there(kinked, sigma, edge):
+    """Atoms this close to a field's edge are left out of the 3D model.  At the
+    paper's dose and at a third of it (σ ≈ 0.09 Å, tolerance 0.54 Å) the 2D
+    fits find ≥ 99.45 % of the atoms 0.5 Å inside the field, so 0.5 Å (a wider
+    margin there cost 3–5 % of the 3D recall on the held-out set); at a ninth
+    (σ ≈ 0.15 Å) atoms 0.5–1.3 Å inside made phase 1 inconsistent: 1.5 Å."""
+    from napari_grain3d.core.reconstruct import identify_views
+
+    _, m1, m2 = pair(kinked, noise=sigma, seed=3)
+    vi = identify_views([blank_view(), blank_view()], [m1, m2], ReconstructSettings(
+        tilt1_deg=0.0, tilt2_deg=20.0, axis_deg=30.0))
+    assert vi.edge_A == pytest.approx(edge)

@@ -99,11 +99,13 @@ def identify_views(views, models, settings: ReconstructSettings | None = None,
     tol = s.identify_tol_A or float(np.clip(6 * sig, 0.45, 1.0))
     # atoms cut by a field's edge are the first a noisy fit invents or misplaces:
     # the margin grows with the noise as the identification's tolerance does,
-    # from 0.5 Å where the tolerance is at its floor (the paper's dose: 2D recall
-    # 0.5 Å inside ≥ 99.8 %) to 1.5 Å from 0.9 Å up (a ninth of that dose, tolerance
-    # 0.91 Å: atoms 0.5-1.34 Å inside made phase 1 inconsistent, reduced χ² 4.7-5.1)
+    # 0.5 Å up to a tolerance of 0.6 Å (the paper's dose: 2D recall 0.5 Å inside
+    # ≥ 99.8 %; a third of it, tolerance 0.5-0.58 Å: ≥ 99.45 %, and a margin
+    # growing from 0.45 Å cost 3-5 % of the 3D recall there), 1.5 Å from 0.9 Å
+    # up (a ninth of that dose, tolerance 0.91 Å: atoms 0.5-1.34 Å inside made
+    # phase 1 inconsistent, reduced χ² 4.7-5.1)
     edge = s.edge_A if s.edge_A is not None else float(
-        np.interp(tol, [0.45, 0.9], [EDGE_A, 1.5]))
+        np.interp(tol, [0.6, 0.9], [EDGE_A, 1.5]))
     els = [eligible_atoms(m.positions, v.pixel_size, v.shape, v.valid, edge)
            for v, m in zip(views, models)]
     nets: list[Network] = [bond_network(m.positions) for m in models]
