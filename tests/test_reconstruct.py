@@ -276,9 +276,9 @@ def test_the_field_edge_margin_grows_only_where_the_2d_fits_fail_there(kinked, s
     """Atoms this close to a field's edge are left out of the 3D model.  At the
     paper's dose and at a third of it (σ ≈ 0.09 Å, tolerance 0.54 Å) the 2D
     fits of the LCBOP held-out pairs find ≥ 99.45 % of the atoms 0.5 Å inside
-    the field, so 0.5 Å (a wider
-    margin there cost 3–5 % of the 3D recall on the held-out set); at a ninth
-    (σ ≈ 0.15 Å) atoms 0.5–1.3 Å inside made phase 1 inconsistent: 1.5 Å."""
+    the field, so 0.5 Å (a wider margin there cost 3–5 % of the 3D recall on
+    the held-out set); at a ninth (σ ≈ 0.15 Å) atoms 0.5–1.3 Å inside made
+    phase 1 inconsistent: 1.5 Å."""
     from napari_grain3d.core.reconstruct import identify_views
 
     _, m1, m2 = pair(kinked, noise=sigma, seed=3)

@@ -102,9 +102,9 @@ def identify_views(views, models, settings: ReconstructSettings | None = None,
     # 0.5 Å up to a tolerance of 0.6 Å (the paper's dose: 2D recall 0.5 Å inside
     # ≥ 99.8 %; a third of it, tolerance 0.5-0.58 Å: ≥ 99.45 % on the LCBOP pairs,
     # and a margin growing from 0.45 Å cost 3-5 % of the 3D recall there, with
-    # the 3D ratios the same at either margin), 1.5 Å from 0.9 Å
-    # up (a ninth of that dose, tolerance 0.91 Å: atoms 0.5-1.34 Å inside made
-    # phase 1 inconsistent, reduced χ² 4.7-5.1)
+    # the 3D ratios the same at either margin), 1.5 Å from 0.9 Å up (a ninth of
+    # that dose, tolerance 0.91 Å: atoms 0.5-1.34 Å inside made phase 1
+    # inconsistent, reduced χ² 4.7-5.1)
     edge = s.edge_A if s.edge_A is not None else float(
         np.interp(tol, [0.6, 0.9], [EDGE_A, 1.5]))
     els = [eligible_atoms(m.positions, v.pixel_size, v.shape, v.valid, edge)
