@@ -13,8 +13,8 @@ import pytest
 
 from napari_grain3d.core.compare import deviation_3d, noise_limit_3d, truth_for_model
 from napari_grain3d.core.fit2d import FitSettings, fit_atoms_2d
-from napari_grain3d.core.geometry import mean_slope
-from napari_grain3d.core.identify import IdentificationError
+from napari_grain3d.core.geometry import flat_compression, in_plane, mean_slope
+from napari_grain3d.core.identify import IdentificationError, identify_atoms
 from napari_grain3d.core.pipeline import reconstruct_pair
 from napari_grain3d.core.reconstruct import ReconstructionError, reconstruct_3d
 from napari_grain3d.core.samples import SAMPLE_PROBE
@@ -130,19 +130,32 @@ def test_three_times_worse_noise_within_1_3_of_the_limit(kind):
     """A ninth of the dose (peak ≈ 1.1, background 0.33 counts), so every
     Cramér–Rao limit is three times larger (≈ 0.17 Å per coordinate), the whole
     pipeline from the images.  The 2D fits then miss or invent ~10 % of the
-    atoms; the kinked boundary still anchors the identification, the bump's one
-    Stone–Wales defect may not: then the reconstruction must refuse clearly,
-    never return a wrong model."""
+    atoms, and the two networks disagree on 30–43 % of the atoms under their
+    best map: the marker atoms no longer tell the right map (for the kinked
+    boundary, noise seeds 10–13, the best map was a wrong one for seeds 11
+    and 12; issue 23).  The reconstruction must then refuse, for that reason,
+    never return a wrong model; the kinked boundary with the map given must be
+    within 1.3× of the limit."""
     st = structure(kind)
     sv = views(st, PEAK / 9.0, seed=10, background=3.0 / 9.0)
     models = [fit_atoms_2d(s.view, START) for s in sv]
+    kw = dict(tilt1_deg=0.0, tilt2_deg=TILT2, axis_deg=AXIS, seed=1)
     try:
-        m3 = reconstruct_3d(sv[0].view, models[0], sv[1].view, models[1], tilt1_deg=0.0,
-                            tilt2_deg=TILT2, axis_deg=AXIS, seed=1)
+        m3 = reconstruct_3d(sv[0].view, models[0], sv[1].view, models[1], **kw)
     except (ReconstructionError, IdentificationError) as exc:
         print(f"\n3× noise, {kind}: refused: {exc}")
-        assert kind == "bump", "the kinked boundary must reconstruct at this noise"
-        return
+        if kind == "bump":      # its one Stone–Wales defect may not anchor at all
+            return
+        assert "cannot be registered reliably" in str(exc)
+        # the map known (as a user may give it): p2 = S·C·p1 + t, as simulated
+        M = in_plane(V2["rotation_deg"], V2["scale"]) @ flat_compression(0.0, TILT2, AXIS)
+        sig = float(np.median(np.concatenate([m.uncertainties.ravel() for m in models])))
+        idn = identify_atoms(models[0].positions, models[1].positions, 0.0, TILT2, AXIS,
+                             guess=(M, np.array(V2["shift_A"])),
+                             tol_A=float(np.clip(6 * sig, 0.45, 1.0)),
+                             drift_A=max(1.0, 5 * np.sqrt(2) * sig))
+        m3 = reconstruct_3d(sv[0].view, models[0], sv[1].view, models[1], identification=idn,
+                            **kw)
     assert_within_1_3_of_the_limit(m3, models, st, sv, f"3× noise, {kind}", min_found=0.95)
 
 

@@ -39,6 +39,7 @@ OPTIONS = {
     "--tilt-accuracy": (["--tilt-accuracy", "0.2"], lambda kw: rec(kw).tilt_accuracy_deg == 0.2),
     "--no-add-atoms": (["--no-add-atoms"], lambda kw: rec(kw).add_atoms is False),
     "--max-rotation": (["--max-rotation", "90"], lambda kw: rec(kw).max_rotation_deg == 90.0),
+    "--max-mismatch": (["--max-mismatch", "0.4"], lambda kw: rec(kw).max_mismatch == 0.4),
     "--pixel-size-from": (["--pixel-size-from", "given"],
                           lambda kw: kw["pixel_size_from"] == "given"),
     "--high-pass": (["--high-pass", "1.5"], lambda kw: kw["background"] == 1.5),

@@ -2,8 +2,10 @@ import numpy as np
 import pytest
 
 from napari_grain3d.core.geometry import flat_compression, in_plane, project
-from napari_grain3d.core.identify import IdentificationError, _check_topology, identify_atoms
+from napari_grain3d.core.identify import (IdentificationError, _check_topology, identify_atoms,
+                                          max_registration_mismatch)
 from napari_grain3d.core.network import bond_network
+from napari_grain3d.core.reconstruct import ReconstructSettings
 from napari_grain3d.core.structures import (add_kink, add_stone_wales, grain_boundary,
                                             graphene)
 
@@ -54,6 +56,26 @@ def test_large_unknown_rotation_and_shift(kinked):
     else:
         assert idn.matched_fraction < 0.8 or idn.mismatch_fraction > 0.05
         assert any("max_rotation_deg" in w for w in idn.warnings)
+
+
+def test_networks_broken_by_noise_refuse_rather_than_register_wrongly(kinked):
+    # positions σ 0.15 Å and 5 % of each view's atoms missed, as a 2D fit at a
+    # tenth of the paper's dose: noise-made marker atoms outnumber the
+    # defects', and the best map (2 of 3 seeds a lattice vector off) gets over
+    # a third of its atoms wrong; refused, saying why and what to do
+    p1, p2, i1, i2 = two_views(kinked, noise=0.15, seed=0)
+    rng = np.random.default_rng(100)
+    p1, p2 = p1[rng.random(len(p1)) > 0.05], p2[rng.random(len(p2)) > 0.05]
+    kw = dict(tol_A=0.9, drift_A=1.06)
+    assert max_registration_mismatch(0.9) < 0.15 < max_registration_mismatch(0.45)
+    with pytest.raises(IdentificationError, match="cannot be registered reliably.*dose"):
+        identify_atoms(p1, p2, 0.0, 20.0, 30.0, **kw)
+    # the limit lifted, the same map comes back with its mismatch (at the user's risk)
+    idn = identify_atoms(p1, p2, 0.0, 20.0, 30.0, max_mismatch=1.0, **kw)
+    assert idn.mismatch_fraction > max_registration_mismatch(0.9)
+    assert idn.params["max_mismatch"] == 1.0
+    with pytest.raises(ValueError, match="max_mismatch"):
+        ReconstructSettings(max_mismatch=1.5)
 
 
 def test_pristine_lattice_needs_a_guess():

@@ -208,7 +208,8 @@ def _reconstruct_settings(args, **geometry):
     return ReconstructSettings(image_phase=not args.no_image_phase, prior=args.prior,
                                tilt_gauge=args.tilt_gauge, tilt_accuracy_deg=args.tilt_accuracy,
                                add_atoms=not args.no_add_atoms,
-                               max_rotation_deg=args.max_rotation, **geometry)
+                               max_rotation_deg=args.max_rotation,
+                               max_mismatch=args.max_mismatch, **geometry)
 
 
 def _number_list(text, flag):
@@ -575,6 +576,11 @@ def _add_reconstruct_options(p):
                    help="largest in-plane rotation between the views that the registration "
                         "searches, ° (%(default)g: a re-found area is turned by a few "
                         "degrees; up to 180 for views rotated on purpose)")
+    p.add_argument("--max-mismatch", type=float, default=None, metavar="FRACTION",
+                   help="refuse the registration when its best map gets more than this "
+                        "fraction of the atoms it expects wrong (default: 0.25 at low "
+                        "noise, down to 0.12 at a tenth of the paper's dose, where the "
+                        "marker atoms no longer tell the right map)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -38,7 +38,7 @@ from .register import (candidate_maps, covered_by, interior_atoms, judge, marker
                        register_views)
 
 __all__ = ["Identification", "IdentificationError", "identify_atoms", "eligible_atoms",
-           "EDGE_A", "MAX_ROTATION_DEG", "registration_text"]
+           "EDGE_A", "MAX_ROTATION_DEG", "registration_text", "max_registration_mismatch"]
 
 # A goniometer re-finds the area turned by a few degrees (1.5–3° in the
 # held-out and bundled pairs); 10° leaves room and excludes every lattice
@@ -48,6 +48,36 @@ MAX_ROTATION_DEG = 10.0
 # 1–3 % on the synthetic and held-out pairs; two different boundaries 9 %, a
 # rotation beyond the search 31 %)
 MAX_MISMATCH = 0.05
+
+
+def max_registration_mismatch(tol_A: float) -> float:
+    """The largest fraction of its expected atoms the best map may get wrong
+    before the registration is refused.
+
+    Parameters
+    ----------
+    tol_A : float
+        The identification's tolerance (Å), which grows with the 2D fits'
+        position uncertainty (six times its median, 0.45–1 Å).
+
+    Returns
+    -------
+    float
+        The fraction: 0.25 up to a tolerance of 0.6 Å, 0.12 from 0.75 Å up,
+        linear between.
+
+    Notes
+    -----
+    The marker atoms register the views only while the two networks agree on
+    most atoms.  On the held-out pairs (validation/README, "Issue 23, session
+    14") right maps got 0–20 % wrong up to a tolerance of 0.6 Å (a third of
+    the paper's dose and above); at a tenth of it and at the 1/9-dose
+    acceptance kink (tolerance 0.78–0.95 Å) every best map got 15–54 % wrong,
+    16 of 27 were wrong maps, and neither their mismatch nor their lead over
+    the rivals told which: the networks' noise-made markers outnumber the
+    defects'.
+    """
+    return float(np.interp(tol_A, [0.6, 0.75], [0.25, 0.12]))
 
 
 class IdentificationError(ValueError):
@@ -238,7 +268,8 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
                    network2: Network | None = None, eligible1=None, eligible2=None,
                    guess=None, tol_A: float = 0.45, seed: int = 0,
                    scale_range=(0.9, 1.1), drift_A: float = 1.0,
-                   fields=None, max_rotation_deg: float = MAX_ROTATION_DEG) -> Identification:
+                   fields=None, max_rotation_deg: float = MAX_ROTATION_DEG,
+                   max_mismatch: float | None = None) -> Identification:
     """Find the same atoms in two 2D models of one sample seen at two tilts.
 
     Parameters
@@ -261,9 +292,10 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         masked) as a third item: markers are then taken 3 Å or more inside
         each image and from masks (a field's or a mask's edge is no feature of
         the sample); without it, 3 Å inside each view's convex hull.
-    max_rotation_deg : in-plane rotation (degrees) of view 2 searched, at
-        most (a goniometer turns by a few degrees, never by a lattice's 60°);
-        up to 180 for views rotated on purpose.
+    max_rotation_deg : in-plane rotation (degrees) of view 2 searched, at most (a
+        goniometer turns by a few degrees); up to 180 for views rotated on purpose.
+    max_mismatch : the largest fraction of its expected atoms the best map may get
+        wrong (default: :func:`max_registration_mismatch` at ``tol_A``).
 
     Returns
     -------
@@ -272,13 +304,13 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     Raises
     ------
     IdentificationError
-        If no map between the views is found (no common defects and no
-        ``guess``) or the views do not overlap.
+        If no map between the views is found (no common defects and no ``guess``,
+        or more atoms wrong than ``max_mismatch``) or the views do not overlap.
     """
     p1, p2 = _checked_positions(positions1, positions2)
     max_rotation_deg = 180.0 if max_rotation_deg is None else float(max_rotation_deg)
-    net1 = network1 or bond_network(p1)
-    net2 = network2 or bond_network(p2)
+    max_mismatch = max_registration_mismatch(tol_A) if max_mismatch is None else max_mismatch
+    net1, net2 = network1 or bond_network(p1), network2 or bond_network(p2)
     el1 = np.ones(len(p1), bool) if eligible1 is None else np.asarray(eligible1, bool)
     el2 = np.ones(len(p2), bool) if eligible2 is None else np.asarray(eligible2, bool)
     C = flat_compression(tilt1_deg, tilt2_deg, axis_deg)
@@ -290,7 +322,7 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
     else:
         M0, t0, n_anchor, margin, ambiguous, mismatch = _register(
             p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, fields, warnings,
-            max_rotation_deg)
+            max_rotation_deg, max_mismatch)
         method = "marker atoms"
     pairs, M, t, n_rej = _pairs_on_map(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u,
                                        drift_A, (tilt1_deg, tilt2_deg, axis_deg))
@@ -309,8 +341,8 @@ def identify_atoms(positions1, positions2, tilt1_deg: float, tilt2_deg: float,
         mismatch_fraction=mismatch,
         params=dict(tilt1_deg=tilt1_deg, tilt2_deg=tilt2_deg, axis_deg=axis_deg,
                     tol_A=tol_A, seed=seed, scale_range=list(scale_range), drift_A=drift_A,
-                    max_rotation_deg=max_rotation_deg, along_axis_rms_A=along_rms,
-                    guess=None if guess is None else "given"))
+                    max_rotation_deg=max_rotation_deg, max_mismatch=float(max_mismatch),
+                    along_axis_rms_A=along_rms, guess=None if guess is None else "given"))
 
 
 def _rotation_and_scale(src, dst, scale_range):
@@ -346,7 +378,7 @@ def _checked_positions(positions1, positions2):
 
 
 def _register(p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, fields,
-              warnings, max_rotation_deg=None):
+              warnings, max_rotation_deg=None, max_mismatch=1.0):
     """The map view 1 → view 2 from the marker atoms: (matrix, shift, anchors
     that agree, the rival's margin, ambiguous); a warning where another map
     fits as well."""
@@ -415,15 +447,36 @@ def _register(p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, f
             f"({len(r.pairs)} against {len(best.pairs)}) and gets as many wrong "
             f"({r.score:+.0f}; a symmetric defect, or a periodic field). "
             f"The smaller rotation was taken; check the pairs.")
+    return (best.matrix, best.shift, best.n_marker_agree, margin, bool(ties),
+            _mismatch(best, m1, m2, tol_A, max_mismatch, max_rotation_deg, warnings))
+
+
+def _mismatch(best, m1, m2, tol_A, max_mismatch, max_rotation_deg, warnings):
+    """The fraction of its expected atoms the best map gets wrong; an error
+    above ``max_mismatch``, a warning above ``MAX_MISMATCH``."""
     n_exp = int(best.expected[0].sum() + best.expected[1].sum())
     mismatch = float(best.penalty / max(n_exp, 1))
+    if mismatch > max_mismatch:
+        raise IdentificationError(
+            f"the views cannot be registered reliably: the best map gets {mismatch:.0%} of "
+            f"the {n_exp} atoms it expects wrong (unpaired, or a marker atom in one view and "
+            f"not in the other), above the {max_mismatch:.0%} allowed at this noise "
+            f"(identification tolerance {tol_A:.2f} Å, from the 2D fits' position "
+            f"uncertainties; marker atoms {int(m1.sum())} in view 1, {int(m2.sum())} in "
+            f"view 2). Bonds broken by noise then outnumber the defects' marker atoms, and "
+            f"a map a lattice vector off scores as well as the right one (at a tenth of "
+            f"the paper's dose most such maps were wrong). Record more dose per image or a "
+            f"larger field, check the 2D fits, check that view 2 is not turned beyond the "
+            f"±{max_rotation_deg:g}° searched (max_rotation_deg, --max-rotation), or pass "
+            f"guess=(matrix, shift); max_mismatch (--max-mismatch) raises the limit at "
+            f"the risk of a wrong map.")
     if mismatch > MAX_MISMATCH:
         warnings.append(
             f"the best map gets {mismatch:.0%} of the atoms it expects wrong (unpaired, or "
             f"unlike their partner; a right map ≈ 1–3 %): the views may not show the same "
             f"structure, or view 2 is turned beyond the ±{max_rotation_deg:g}° searched "
             f"(max_rotation_deg, --max-rotation)")
-    return best.matrix, best.shift, best.n_marker_agree, margin, bool(ties), mismatch
+    return mismatch
 
 
 def _pairs_on_map(p1, p2, net1, net2, el1, el2, M0, t0, tol_A, u, drift_A, nominal):

@@ -35,7 +35,9 @@ Of two maps a period apart along a periodic boundary, the one that pairs more
 of the overlap wins.  Among tied maps the
 smallest in-plane rotation wins, as a microscope's re-found view is rotated by
 a few degrees at most.  With no markers agreeing under any map the overlap is
-periodic and the shift cannot be known: that, and only that, is refused.
+periodic and the shift cannot be known: that is refused here, and
+:func:`identify.identify_atoms` refuses a best map that gets too many of its
+atoms wrong for the noise (``max_mismatch``).
 """
 
 from __future__ import annotations

@@ -121,7 +121,7 @@ def identify_views(views, models, settings: ReconstructSettings | None = None,
                 axes[k - 2], nets[0], nets[k - 1], els[0], els[k - 1], tol_A=tol,
                 seed=s.seed, drift_A=max(1.0, 5 * np.sqrt(2) * sig),
                 fields=[(v.shape, v.pixel_size, v.valid) for v in (views[0], views[k - 1])],
-                max_rotation_deg=s.max_rotation_deg)
+                max_rotation_deg=s.max_rotation_deg, max_mismatch=s.max_mismatch)
     warnings = []
     for k, idn in enumerate(idns, 2):
         warnings += idn.warnings if K == 2 else [f"view {k}: {w}" for w in idn.warnings]

@@ -128,6 +128,12 @@ class ReconstructSettings:
         view that the registration searches (``identify.MAX_ROTATION_DEG``,
         10°: a re-found area is turned by a few degrees); up to 180 for
         views rotated on purpose.
+    max_mismatch : float or None
+        Refuse the registration when its best map gets more than this
+        fraction of its expected atoms wrong; by default (None) 25 % at low
+        noise, down to 12 % at a tenth of the paper's dose, where the marker
+        atoms no longer tell the right map
+        (``identify.max_registration_mismatch``).
     pair_by_heights : bool
         After phase 1, pair atoms again at the places the current heights
         predict in each view (parallax beyond the affine map), and judge the
@@ -160,6 +166,7 @@ class ReconstructSettings:
     prior_sigma_A: float = 0.1
     identify_tol_A: float | None = None
     max_rotation_deg: float = MAX_ROTATION_DEG
+    max_mismatch: float | None = None
     pair_by_heights: bool = True
     tilt_gauge: str = "prior"
     add_atoms: bool = True
@@ -253,6 +260,10 @@ class ReconstructSettings:
                                  f"tilt_gauge='nominal' to hold the nominal values exactly")
         if self.prior not in (None, "bending"):
             raise ValueError(f"prior must be None or 'bending', got {self.prior!r}")
+        if self.max_mismatch is not None and not 0 < self.max_mismatch <= 1:
+            raise ValueError(f"max_mismatch must be a fraction in (0, 1] of the atoms the "
+                             f"registration's map expects, or None for the default, got "
+                             f"{self.max_mismatch!r}")
 
     @property
     def n_views(self) -> int | None:
