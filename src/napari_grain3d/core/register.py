@@ -414,7 +414,7 @@ def compare(a: Registration, b: Registration):
     return d, n
 
 
-def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: float = 0.05,
+def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: float = 0.15,
                    pair_slack: float = 0.02):
     """Grow and judge every candidate; choose the best.
 
@@ -463,9 +463,11 @@ def register_views(cands, grow, judge_one, margin: float = 3.0, overlap_cost: fl
     def beats(a, b):
         d, n = compare(a, b)
         # a map that overlaps less has fewer atoms to get wrong: overlap lost
-        # costs a little (20 atoms ≈ one bad atom), and where the two views'
-        # networks differ anyway (bonds near the 2 Å cut-off) the count
-        # scatters: allow for it
+        # costs (7 atoms ≈ one bad atom: a 2D fit's missed atom spoils ~10
+        # atoms of a period's strip of ~100, which a map a period off leaves
+        # out; held-out pairs at a third of the dose all right at 0.11-0.2),
+        # and where the networks differ anyway (bonds near the 2 Å cut-off)
+        # the count scatters: allow for it
         d += overlap_cost * max(b.n_expected - a.n_expected, 0)
         return d < -(margin + np.sqrt(n / 2))
 
