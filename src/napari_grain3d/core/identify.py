@@ -72,8 +72,8 @@ def max_registration_mismatch(tol_A: float) -> float:
     most atoms.  On the held-out pairs (validation/README, "Issue 23, session
     14") right maps got 0–20 % wrong up to a tolerance of 0.6 Å (a third of
     the paper's dose and above); at a tenth of it and at the 1/9-dose
-    acceptance kink (tolerance 0.78–0.95 Å) every best map got 15–54 % wrong,
-    16 of 27 were wrong maps, and neither their mismatch nor their lead over
+    acceptance kink (tolerance 0.78–0.96 Å) every best map got 15–54 % wrong,
+    17 of 31 were wrong maps, and neither their mismatch nor their lead over
     the rivals told which: the networks' noise-made markers outnumber the
     defects'.
     """
