@@ -330,6 +330,59 @@ def test_two_atoms_a_projected_bond_apart_fitted_as_one_are_split():
         assert np.min(np.hypot(*(new - q).T)) < 0.2
 
 
+def test_a_pair_dimmed_by_noise_is_split_where_it_completes_the_lattice():
+    """Issue 23: at a third of the dose noise dims a pair of atoms now and then
+    (the held-out ad-dimer, view 1: 3σ under the median bond's counts) until
+    the two gain only a few units of deviance over one atom between them; the
+    split completes three-fold bonding, and that prior lets the little evidence
+    do.  Here an untilted view's pair is dimmed by 29.5 % of its own image: its
+    polished split gains less than the former threshold (10) and is kept; on
+    the true atoms nothing is split."""
+    from scipy.spatial import cKDTree
+
+    from conftest import PROBE
+    from napari_grain3d.core.fit2d.structure import (BOND_SPLIT_GAIN, _fused_bond_trials,
+                                                     _Structure)
+    from napari_grain3d.core.simulate import render, synthetic_view
+    from napari_grain3d.core.structures import graphene
+
+    n_px, margin = 96, 3.0
+    st = graphene((n_px * P_SMALL + 2 * margin,) * 2)
+    st.positions[:, :2] -= margin
+    sv = synthetic_view(st, shape=(n_px, n_px), pixel_size=P_SMALL, probe=PROBE,
+                        peak_counts=5.0, background=1.0, seed=3)
+    t, centre = sv.truth_A, np.array([n_px, n_px]) * P_SMALL / 2
+    iA = int(np.argmin(np.hypot(*(t - centre).T)))
+    iB = int(cKDTree(t).query(t[iA], 2)[1][1])
+    truth_state, prob = _structure_at_truth(sv)
+    table, a0 = truth_state.table, float(np.median(sv.amplitudes))
+    pair = sv.truth_px[[iA, iB]]
+    prob.data = np.maximum(prob.data - 0.295 * render(prob.data.shape, pair, sv.amplitudes[[iA, iB]],
+                                                      table, 0.0), 0.0)
+    # on the true atoms (the dimmed image): nothing is split
+    on_truth = _Structure(prob, table, sv.truth_px, sv.amplitudes, sv.background,
+                          np.random.default_rng(0))
+    _fused_bond_trials(on_truth, prob, table, a0)
+    assert on_truth.accepted.get("bond split", 0) == 0
+    # the pair fused at its midpoint
+    mid = pair.mean(axis=0)
+    pos = np.r_[np.delete(sv.truth_px, [iA, iB], axis=0), mid[None]]
+    fused = _Structure(prob, table, pos, np.full(len(pos), a0), sv.background,
+                       np.random.default_rng(0))
+    j = len(pos) - 1
+    removed = [j] + fused._neighbours(list(map(tuple, pair)), {j}, fused._tree())
+    placed = ([(tuple(pair[0]), a0)] + [(fused.pos[i], fused.amp[i]) for i in removed[1:]]
+              + [(tuple(pair[1]), a0)])
+    gain = -fused._polished(removed, placed)[0]
+    print(f"\nthe dimmed pair's polished split gains {gain:.1f}")
+    assert BOND_SPLIT_GAIN < gain < 10.0      # little evidence: the prior's case
+    _fused_bond_trials(fused, prob, table, a0)
+    assert fused.accepted.get("bond split", 0) == 1
+    new = np.array(fused.pos) * P_SMALL
+    for q in t[[iA, iB]]:
+        assert np.min(np.hypot(*(new - q).T)) < 0.25
+
+
 def test_excess_split_trigger_leaves_single_atoms_alone():
     from napari_grain3d.core.fit2d.structure import SPLIT_EXCESS, SPLIT_HALF_SEPS_A
 
