@@ -33,6 +33,7 @@ from .core.fit2d import FitSettings, fit_atoms_2d
 from .core.io import (atomic_write_bytes, load_view_file, mask_argument, mask_npy_bytes,
                       pixel_size_calibration, pixel_size_record, read_image_calibrated, resolve_pixel_size,
                       write_model2d)
+from .core.identify import max_registration_mismatch
 from .core.reconstruct import ReconstructSettings
 from .core.types import Aberrations, ProbeParams, View
 
@@ -578,9 +579,10 @@ def _add_reconstruct_options(p):
                         "degrees; up to 180 for views rotated on purpose)")
     p.add_argument("--max-mismatch", type=float, default=None, metavar="FRACTION",
                    help="refuse the registration when its best map gets more than this "
-                        "fraction of the atoms it expects wrong (default: 0.25 at low "
-                        "noise, down to 0.12 at a tenth of the paper's dose, where the "
-                        "marker atoms no longer tell the right map)")
+                        f"fraction of the atoms it expects wrong (default: "
+                        f"{max_registration_mismatch(0.0):g} at low noise, down to "
+                        f"{max_registration_mismatch(1.0):g} at a tenth of the paper's dose, "
+                        "where the marker atoms no longer tell the right map)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -380,8 +380,8 @@ def _checked_positions(positions1, positions2):
 def _register(p1, p2, net1, net2, el1, el2, C, scale_range, tol_A, u, drift_A, fields,
               warnings, max_rotation_deg=None, max_mismatch=1.0):
     """The map view 1 → view 2 from the marker atoms: (matrix, shift, anchors
-    that agree, the rival's margin, ambiguous); a warning where another map
-    fits as well."""
+    that agree, the rival's margin, ambiguous, mismatch); a warning where
+    another map fits as well, an error where it gets too many atoms wrong."""
     m1, m2 = marker_atoms(net1, p1), marker_atoms(net2, p2)
 
     # markers 3 Å inside the field and away from masks, the registration's

@@ -67,7 +67,6 @@ BOND_SPLIT_POLISHED = 2        # best unpolished trials that are polished
 # 0 gave the same within a draw's scatter, the full dose the same (11 of 12 runs
 # to the digit)
 BOND_SPLIT_GAIN = 2.0
-BOND_SPLIT_MIN_A = 1.1         # the polished pair at least this far apart (BONDED_RANGE_A)
 FUSED_SPLIT_FRACTION = 0.5     # of the median atom's unpolished bond-split cost
 # ... and only this far inside the field: at its edge half a footprint is unseen,
 # and a split with one atom beyond it gains on noise (≈ 10–18 at a third of the dose)
@@ -78,6 +77,7 @@ BOND_SPLIT_EDGE_A = 1.0
 # closer.  Without it the splits at a ninth of the dose cost the fits recall and
 # precision (the 3D acceptance test's bump, view 2: 87.1 → 86.4 %, 93.9 → 93.4 %)
 BONDED_RANGE_A = (1.1, 1.75)
+BOND_SPLIT_MIN_A = BONDED_RANGE_A[0]   # the polished pair at least a bond's shortest apart
 LATTICE_REACH_A = 3.0
 
 
